@@ -1,0 +1,1 @@
+"""SUMO networks shipped as package data (plain-XML sources and the built .net.xml)."""

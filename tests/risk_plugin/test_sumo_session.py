@@ -1,0 +1,65 @@
+"""The SUMO adapter: start/stop on every path, bad inputs as one-line user errors."""
+from __future__ import annotations
+
+import pytest
+
+from risk_plugin.errors import UserError
+from risk_plugin.scenarios import default_net_file
+from risk_plugin.sumo_session import SessionConfig, SumoSession
+
+
+def _libsumo_loaded() -> bool:
+    import libsumo
+
+    return bool(libsumo.isLoaded())
+
+
+def test_snapshot_reports_pose_and_dimensions():
+    with SumoSession(SessionConfig(net_file=str(default_net_file()), seed=1)) as s:
+        assert s.step_length_s == pytest.approx(0.05)
+        s.sim.route.add("r", ["W2C", "C2E"])
+        s.sim.vehicle.add("v", "r", depart="now", departPos="50", departSpeed="0")
+        s.step()
+        (v,) = s.snapshot()
+        assert v.vehicle_id == "v"
+        assert (v.x_front_m, v.y_front_m) == pytest.approx((50.0, 148.25))
+        assert v.angle_deg == pytest.approx(90.0)  # heading east
+        assert v.length_m == 5.0 and v.width_m == 1.8  # SUMO's default passenger car
+        assert v.centre_xy == pytest.approx((47.5, 148.25))
+    assert not _libsumo_loaded()
+
+
+def test_session_closes_when_the_body_raises():
+    with pytest.raises(RuntimeError), SumoSession(SessionConfig(net_file=str(default_net_file()))):
+        raise RuntimeError("boom")
+    assert not _libsumo_loaded()
+
+
+def test_missing_malformed_and_refused_nets(tmp_path):
+    with pytest.raises(UserError, match="not found"):
+        SumoSession(SessionConfig(net_file=str(tmp_path / "none.net.xml"))).start()
+    bad = tmp_path / "bad.net.xml"
+    bad.write_text("<net><edge id='a'")
+    with pytest.raises(UserError, match="malformed"):
+        SumoSession(SessionConfig(net_file=str(bad))).start()
+    wrong = tmp_path / "wrong.net.xml"
+    wrong.write_text("<routes/>")
+    with pytest.raises(UserError, match="not a SUMO net"):
+        SumoSession(SessionConfig(net_file=str(wrong))).start()
+    refused = tmp_path / "refused.net.xml"
+    refused.write_text('<net version="1.20"><edge id="e" from="nowhere" to="nothing"><lane id="e_0" index="0" '
+                       'speed="10" length="10" shape="0,0 10,0"/></edge></net>')
+    with pytest.raises(UserError, match="SUMO refused"):
+        SumoSession(SessionConfig(net_file=str(refused))).start()
+    assert not _libsumo_loaded()
+
+
+def test_config_rejects_impossible_settings():
+    with pytest.raises(UserError):
+        SessionConfig(net_file="x.net.xml", backend="carla")
+    with pytest.raises(UserError):
+        SessionConfig(net_file="x.net.xml", gui=True)
+    with pytest.raises(UserError):
+        SessionConfig()
+    with pytest.raises(UserError):
+        SessionConfig(net_file="x.net.xml", step_length_s=0.0)
