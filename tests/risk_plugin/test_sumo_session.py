@@ -49,8 +49,18 @@ def test_missing_malformed_and_refused_nets(tmp_path):
     refused = tmp_path / "refused.net.xml"
     refused.write_text('<net version="1.20"><edge id="e" from="nowhere" to="nothing"><lane id="e_0" index="0" '
                        'speed="10" length="10" shape="0,0 10,0"/></edge></net>')
-    with pytest.raises(UserError, match="SUMO refused"):
+    # SUMO segfaults on such a net, so it is refused before SUMO sees it
+    with pytest.raises(UserError, match="missing junction 'nowhere'"):
         SumoSession(SessionConfig(net_file=str(refused))).start()
+    assert not _libsumo_loaded()
+
+
+@pytest.mark.parametrize("backend", ["libsumo", "traci"])
+def test_sumo_refusal_carries_sumos_own_reason(tmp_path, backend):
+    cfg = tmp_path / "bad.sumocfg"
+    cfg.write_text(f'<configuration><input><net-file value="{tmp_path / "gone.net.xml"}"/></input></configuration>')
+    with pytest.raises(UserError, match=r"SUMO refused to start .*gone\.net\.xml.* is not accessible"):
+        SumoSession(SessionConfig(sumocfg=str(cfg), backend=backend)).start()
     assert not _libsumo_loaded()
 
 
