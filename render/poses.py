@@ -37,8 +37,9 @@ class VehicleState:
 
 def sumo_angle_to_yaw(angle_deg: float) -> float:
     """SUMO heading (deg, clockwise from north) -> yaw (rad, counter-clockwise from +x), in (-pi, pi]."""
-    yaw = math.radians(90.0 - angle_deg)
-    return math.atan2(math.sin(yaw), math.cos(yaw))
+    raw = math.radians(90.0 - angle_deg)
+    yaw = math.atan2(math.sin(raw), math.cos(raw))
+    return math.pi if yaw <= -math.pi else yaw  # atan2 gives -pi for angle 270; keep the documented range
 
 
 def yaw_to_sumo_angle(yaw_rad: float) -> float:

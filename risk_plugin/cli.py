@@ -39,9 +39,13 @@ def _add_simulate(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--scenario", required=True, help=f"one of {', '.join(SCENARIOS)}")
     p.add_argument("--delay", type=_nonneg_float, required=True, help="ego start delay in seconds (>= 0)")
     p.add_argument("--seed", type=int, default=0, help="seeds the sampled parameters and SUMO")
-    p.add_argument("--render", dest="render", action="store_true", default=False,
-                   help="render the ego cameras with pybullet (needs --out)")
-    p.add_argument("--no-render", dest="render", action="store_false")
+    p.add_argument("--render", dest="render", action="store_true", default=True,
+                   help="render the ego cameras with pybullet and write the episode HDF5 to --out (default)")
+    p.add_argument("--no-render", dest="render", action="store_false",
+                   help="SUMO and labels only; --out gets CSV trajectories")
+    p.add_argument("--cameras", default="left,dash,right", help="comma-separated subset of left,dash,right")
+    p.add_argument("--image-size", type=int, default=64, help="square image size in pixels")
+    p.add_argument("--preview", action="store_true", help="also write a contact sheet PNG and an MP4 (with --render)")
     p.add_argument("--net", default=None, help="alternative .net.xml with the same edge ids")
     p.add_argument("--backend", default="libsumo", choices=("libsumo", "traci"))
     p.add_argument("--out", default=None, help="directory for the episode's trajectories")
@@ -53,24 +57,55 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     from risk_plugin.scenarios import sample_params, validate_scenario
 
     validate_scenario(args.scenario)
-    if args.render:
-        raise UserError("--render is not available yet in this build")
     params = sample_params(args.scenario, delay_s=args.delay, seed=args.seed)
-    from risk_plugin.episode import run_episode
+    if args.preview and not (args.render and args.out):
+        raise UserError("--preview needs --render and --out DIR")
+    if args.render and args.out is not None:
+        summary = _simulate_rendered(args, params)
+    else:
+        from risk_plugin.episode import run_episode
 
-    result = run_episode(params, seed=args.seed, backend=args.backend, net_file=args.net,
-                         keep_trajectories=args.out is not None)
-    summary = result.summary()
-    if args.out is not None:
-        from risk_plugin.trajectories import write_trajectories
+        result = run_episode(params, seed=args.seed, backend=args.backend, net_file=args.net,
+                             keep_trajectories=args.out is not None)
+        summary = result.summary()
+        if args.out is not None:
+            from risk_plugin.trajectories import write_trajectories
 
-        summary["files"] = [str(p) for p in write_trajectories(result, args.out)]
+            summary["files"] = [str(p) for p in write_trajectories(result, args.out)]
     if args.json:
         _print_json(summary)
     else:
         print(f"{summary['scenario']}: collided={summary['collided']} event_time_s={summary['event_time_s']} "
               f"min_distance_m={summary['min_distance_m']} n_steps={summary['n_steps']}")
     return 0
+
+
+def _simulate_rendered(args: argparse.Namespace, params: Any) -> dict[str, Any]:
+    from pathlib import Path
+
+    from risk_plugin.cosim import RecordConfig, record_scenario_episode
+    from risk_plugin.episode_io import write_episode
+
+    config = RecordConfig(cameras=tuple(c.strip() for c in args.cameras.split(",") if c.strip()),
+                          image_size=args.image_size)
+    episode_id = f"{params.scenario}-d{params.delay_s:.2f}-s{args.seed}"
+    record = record_scenario_episode(params, seed=args.seed, episode_id=episode_id, config=config,
+                                     net_file=args.net)
+    out = Path(args.out)
+    h5 = out / f"{episode_id}.h5"
+    info = write_episode(h5, record)
+    files = [str(h5)]
+    if args.preview:
+        from risk_plugin.preview import contact_sheet, episode_video
+
+        files.append(str(contact_sheet(record, out / f"{episode_id}.contact.png")))
+        files.append(str(episode_video(record, out / f"{episode_id}.mp4")))
+    return {
+        "scenario": params.scenario, "seed": args.seed, "parameters": record.meta["parameters"],
+        "collided": record.collided, "event_time_s": round(record.event_time_s, 4),
+        "min_distance_m": round(record.meta["min_distance_m"], 4), "n_steps": record.n_frames,
+        "step_length_s": record.step_length_s, "sha256": info["sha256"], "files": files,
+    }
 
 
 # -- bench ------------------------------------------------------------------------------------

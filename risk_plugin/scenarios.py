@@ -234,6 +234,8 @@ class ScenarioDriver:
             raise UserError(f"foe start {p.foe_start_m:.1f} m does not fit on the approach lane")
         sim.vehicle.add(FOE_ID, "route_foe", typeID="foe_type", depart="now",
                         departPos=f"{foe_depart:.3f}", departSpeed="0", departLane="0")
+        sim.vehicle.setColor(EGO_ID, EGO_COLOR)  # a vehicle's own colour wins over its type's
+        sim.vehicle.setColor(FOE_ID, FOE_COLOR)
         for vid in (EGO_ID, FOE_ID):
             sim.vehicle.setSpeedMode(vid, IGNORE_RIGHT_OF_WAY_SPEED_MODE)
             sim.vehicle.setLaneChangeMode(vid, 0)
