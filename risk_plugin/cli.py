@@ -45,6 +45,8 @@ def _add_simulate(sub: argparse._SubParsersAction) -> None:
                    help="SUMO and labels only; --out gets CSV trajectories")
     p.add_argument("--cameras", default="left,dash,right", help="comma-separated subset of left,dash,right")
     p.add_argument("--image-size", type=int, default=64, help="square image size in pixels")
+    p.add_argument("--renderer", default="tiny", choices=("tiny", "egl"),
+                   help="pybullet TinyRenderer (CPU, default) or the EGL plugin (GPU)")
     p.add_argument("--preview", action="store_true", help="also write a contact sheet PNG and an MP4 (with --render)")
     p.add_argument("--net", default=None, help="alternative .net.xml with the same edge ids")
     p.add_argument("--backend", default="libsumo", choices=("libsumo", "traci"))
@@ -87,7 +89,7 @@ def _simulate_rendered(args: argparse.Namespace, params: Any) -> dict[str, Any]:
     from risk_plugin.episode_io import write_episode
 
     config = RecordConfig(cameras=tuple(c.strip() for c in args.cameras.split(",") if c.strip()),
-                          image_size=args.image_size)
+                          image_size=args.image_size, renderer=args.renderer)
     episode_id = f"{params.scenario}-d{params.delay_s:.2f}-s{args.seed}"
     record = record_scenario_episode(params, seed=args.seed, episode_id=episode_id, config=config,
                                      net_file=args.net)
@@ -112,6 +114,7 @@ def _simulate_rendered(args: argparse.Namespace, params: Any) -> dict[str, Any]:
 BENCHES: dict[str, tuple[str, str]] = {
     # name: (module, function) — imported only when that bench runs
     "sim": ("risk_plugin.bench_sim", "bench_sim"),
+    "render": ("risk_plugin.bench_render", "bench_render"),
 }
 
 
