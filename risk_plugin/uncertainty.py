@@ -1,0 +1,195 @@
+"""Summaries of MC-dropout pass probabilities: mean, spread, Gaussian fit and the paper's three modes.
+
+The paper (Sec. "Prediction using Multiple Cameras", Discussion) reads the histogram of stochastic
+forward passes as one of three kinds of output:
+
+* ``certain``     — one narrow peak;
+* ``uncertain``   — one wide peak;
+* ``conflicting`` — bimodal, probability mass on both sides.
+
+Rule (``ModeRule``, all thresholds configurable), checked in this order:
+
+1. **conflicting** if a two-component 1-D Gaussian mixture describes the passes clearly better than
+   one Gaussian *and* its components are far apart and both substantial:
+   ``BIC_2 + bic_margin < BIC_1``, Ashman's ``D = sqrt(2)|mu1-mu2| / sqrt(s1^2+s2^2) >= min_ashman_d``
+   (D > 2 is the usual "clean separation"; we require a bit more because a skewed or flat single
+   peak can reach ~2.5-3), ``|mu1-mu2| >= min_gap`` (in probability units) and
+   ``min(w1, w2) >= min_weight``;
+2. **uncertain** if the pass standard deviation is ``>= uncertain_std``;
+3. **certain** otherwise.
+
+Speed: this runs for every equipped vehicle at every evaluated SUMO step, so the mixture is fitted
+with a few vectorised EM iterations over all vehicles at once (numpy, no per-vehicle Python loop,
+no scikit-learn estimator objects), started from the exact 1-D 2-means split (sort + prefix sums).
+A few hundred vehicles x 1000 passes take milliseconds.
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+from scipy.special import expit
+
+MODES = ("certain", "uncertain", "conflicting")
+
+
+@dataclass(frozen=True)
+class ModeRule:
+    """Thresholds of the certain/uncertain/conflicting rule (see the module docstring)."""
+
+    uncertain_std: float = 0.1
+    min_gap: float = 0.2
+    min_weight: float = 0.1
+    min_ashman_d: float = 2.0
+    max_valley: float = 0.5
+    bic_margin: float = 10.0
+    em_iterations: int = 25
+    var_floor: float = 1e-6
+
+    def __post_init__(self) -> None:
+        if self.uncertain_std <= 0 or self.min_gap < 0 or not 0 <= self.min_weight < 0.5:
+            raise ValueError("uncertain_std must be > 0, min_gap >= 0 and min_weight in [0, 0.5)")
+        if self.em_iterations < 0 or self.var_floor <= 0:
+            raise ValueError("em_iterations must be >= 0 and var_floor > 0")
+
+
+@dataclass(frozen=True)
+class RiskEstimate:
+    """Summary of one vehicle's MC pass probabilities.
+
+    ``p_std`` is the sample standard deviation (ddof=1); ``mu``/``sigma`` are the maximum-likelihood
+    Gaussian fit of the paper's histograms (``scipy.stats.norm.fit``: mean and ddof=0 std).
+    ``mixture`` is ``(w1, mu1, s1, w2, mu2, s2)`` of the two-component fit with ``mu1 <= mu2``.
+    """
+
+    p_mean: float
+    p_std: float
+    p_q05: float
+    p_q95: float
+    mu: float
+    sigma: float
+    mode: str
+    n_samples: int
+    ashman_d: float = 0.0
+    mixture: tuple[float, float, float, float, float, float] = (1.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_samples(cls, probs: np.ndarray, rule: ModeRule | None = None) -> RiskEstimate:
+        """Summary of one vehicle's pass probabilities (1-D array)."""
+        probs = np.asarray(probs, dtype=np.float64)
+        if probs.ndim != 1:
+            raise ValueError(f"expected a 1-D array of pass probabilities, got shape {probs.shape}")
+        return summarize(probs[:, None], rule)[0]
+
+
+def _two_means_split(sorted_x: np.ndarray) -> np.ndarray:
+    """Index k (1..n-1) of the best split x[:k] | x[k:] of sorted rows: exact 1-D 2-means."""
+    n = sorted_x.shape[1]
+    csum = np.cumsum(sorted_x, axis=1)
+    csq = np.cumsum(sorted_x ** 2, axis=1)
+    k = np.arange(1, n)
+    left_sum, left_sq = csum[:, :-1], csq[:, :-1]
+    right_sum, right_sq = csum[:, -1:] - left_sum, csq[:, -1:] - left_sq
+    sse = (left_sq - left_sum ** 2 / k) + (right_sq - right_sum ** 2 / (n - k))
+    return np.argmin(sse, axis=1) + 1
+
+
+def _gauss_logpdf(x: np.ndarray, mu: np.ndarray, var: np.ndarray) -> np.ndarray:
+    return -0.5 * (np.log(2 * np.pi * var) + (x - mu) ** 2 / var)
+
+
+def _fit_two_gaussians(x: np.ndarray, rule: ModeRule) -> tuple[np.ndarray, ...]:
+    """Vectorised EM for a 2-component 1-D mixture on each row of ``x`` [V, n] (rows sorted).
+
+    Started from the exact 2-means split; returns weights, means, variances (each [V, 2],
+    component 0 the lower mean) and the total log-likelihood [V].
+    """
+    v, n = x.shape
+    split = _two_means_split(x)
+    r1 = (np.arange(n)[None, :] >= split[:, None]).astype(np.float64)  # responsibility of the upper part
+    total = x.sum(axis=1, keepdims=True)
+    for it in range(rule.em_iterations + 1):
+        n1 = np.clip(r1.sum(axis=1, keepdims=True), 1e-9, n - 1e-9)  # M-step
+        n0 = n - n1
+        s1 = (r1 * x).sum(axis=1, keepdims=True)
+        mu1, mu0 = s1 / n1, (total - s1) / n0
+        d1, d0 = (x - mu1) ** 2, (x - mu0) ** 2
+        var1 = np.maximum((r1 * d1).sum(axis=1, keepdims=True) / n1, rule.var_floor)
+        var0 = np.maximum(((1 - r1) * d0).sum(axis=1, keepdims=True) / n0, rule.var_floor)
+        l1 = np.log(n1 / n) - 0.5 * (np.log(2 * np.pi * var1) + d1 / var1)  # E-step
+        l0 = np.log(n0 / n) - 0.5 * (np.log(2 * np.pi * var0) + d0 / var0)
+        if it < rule.em_iterations:
+            r1 = expit(l1 - l0)
+    loglik = np.logaddexp(l0, l1).sum(axis=1)
+    w = np.concatenate([n0, n1], axis=1) / n
+    mu = np.concatenate([mu0, mu1], axis=1)
+    var = np.concatenate([var0, var1], axis=1)
+    order = np.argsort(mu, axis=1)  # EM can swap the components' positions
+    take = np.take_along_axis
+    return take(w, order, 1), take(mu, order, 1), take(var, order, 1), loglik
+
+
+def _valley_ratio(x: np.ndarray, mu1: np.ndarray, mu2: np.ndarray) -> np.ndarray:
+    """Empirical density in the middle third between the two means over the mean density at them.
+
+    Near 1 for a flat or single wide peak (which a mixture can still split with a large D), near 0
+    for two separated peaks: the histogram check that keeps "flat" out of "conflicting".
+    """
+    third = (mu2 - mu1)[:, None] / 3.0
+    lo, hi = mu1[:, None], mu2[:, None]
+    mid = ((x > lo + third) & (x < hi - third)).sum(axis=1)
+    near = (np.abs(x - lo) < third / 2).sum(axis=1) + (np.abs(x - hi) < third / 2).sum(axis=1)
+    return mid / np.maximum(near / 2.0, 1.0)
+
+
+def summarize_arrays(probs: np.ndarray, rule: ModeRule | None = None) -> dict[str, np.ndarray]:
+    """Column-wise summaries of ``probs`` [n_samples, V] (the layout ``mc_predict`` returns).
+
+    Returns arrays of length V: p_mean, p_std, p_q05, p_q95, mu, sigma, ashman_d, mode (str), and
+    mixture [V, 6]. One call for all vehicles of a step.
+    """
+    rule = rule or ModeRule()
+    p = np.asarray(probs, dtype=np.float64)
+    if p.ndim != 2 or p.shape[0] < 1:
+        raise ValueError(f"expected pass probabilities [n_samples, V], got shape {p.shape}")
+    if not np.isfinite(p).all():
+        raise ValueError("pass probabilities contain NaN/inf")
+    n, v = p.shape
+    mean = p.mean(axis=0)
+    sigma = p.std(axis=0)
+    std = p.std(axis=0, ddof=1) if n > 1 else np.zeros(v)
+    q05, q95 = np.quantile(p, [0.05, 0.95], axis=0)
+    modes = np.where(std >= rule.uncertain_std, "uncertain", "certain").astype(object)
+    d = np.zeros(v)
+    mixture = np.zeros((v, 6))
+    mixture[:, 0], mixture[:, 1], mixture[:, 2] = 1.0, mean, sigma
+    if n >= 4:
+        x = np.sort(p.T, axis=1)  # [V, n]; sorted rows for the 2-means start
+        w, mu, var, ll2 = _fit_two_gaussians(x, rule)
+        var1 = np.maximum(sigma ** 2, rule.var_floor)
+        ll1 = _gauss_logpdf(x, mean[:, None], var1[:, None]).sum(axis=1)
+        bic1 = 2 * np.log(n) - 2 * ll1
+        bic2 = 5 * np.log(n) - 2 * ll2
+        gap = mu[:, 1] - mu[:, 0]
+        d = np.sqrt(2.0) * gap / np.sqrt(var[:, 0] + var[:, 1])
+        valley = _valley_ratio(x, mu[:, 0], mu[:, 1])
+        conflicting = ((bic2 + rule.bic_margin < bic1) & (d >= rule.min_ashman_d) & (gap >= rule.min_gap)
+                       & (w.min(axis=1) >= rule.min_weight) & (valley <= rule.max_valley))
+        modes[conflicting] = "conflicting"
+        mixture = np.stack([w[:, 0], mu[:, 0], np.sqrt(var[:, 0]), w[:, 1], mu[:, 1], np.sqrt(var[:, 1])], axis=1)
+    return {"p_mean": mean, "p_std": std, "p_q05": q05, "p_q95": q95, "mu": mean, "sigma": sigma,
+            "ashman_d": d, "mode": modes, "mixture": mixture}
+
+
+def summarize(probs: np.ndarray, rule: ModeRule | None = None) -> list[RiskEstimate]:
+    """One ``RiskEstimate`` per column of ``probs`` [n_samples, V]."""
+    a = summarize_arrays(probs, rule)
+    n = int(np.asarray(probs).shape[0])
+    return [RiskEstimate(p_mean=float(a["p_mean"][i]), p_std=float(a["p_std"][i]), p_q05=float(a["p_q05"][i]),
+                         p_q95=float(a["p_q95"][i]), mu=float(a["mu"][i]), sigma=float(a["sigma"][i]),
+                         mode=str(a["mode"][i]), n_samples=n, ashman_d=float(a["ashman_d"][i]),
+                         mixture=tuple(float(m) for m in a["mixture"][i]))  # type: ignore[arg-type]
+            for i in range(len(a["p_mean"]))]
