@@ -47,7 +47,9 @@ class Bridge:
     """One pybullet world for one SUMO net; see the module docstring. Use as a context manager."""
 
     def __init__(self, net_path: str | Path, config: BridgeConfig | None = None) -> None:
-        import pybullet
+        from render._pybullet import load
+
+        pybullet = load()
 
         self._p = pybullet
         self.config = config or BridgeConfig()

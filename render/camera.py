@@ -113,7 +113,9 @@ class CameraRig:
     """Renders the configured cameras of one vehicle pose in one pybullet client."""
 
     def __init__(self, client: int, config: CameraConfig | None = None) -> None:
-        import pybullet
+        from render._pybullet import load
+
+        pybullet = load()
 
         self._p = pybullet
         self._client = client
@@ -177,7 +179,9 @@ def _load_egl(client: int) -> int:
     """Load pybullet's EGL renderer plugin into ``client``; a clear error where it cannot run."""
     import importlib.util
 
-    import pybullet
+    from render._pybullet import load
+
+    pybullet = load()
 
     spec = importlib.util.find_spec("eglRenderer")
     if spec is None or not spec.origin:

@@ -53,7 +53,9 @@ class BodyPool:
     """Car bodies keyed by vehicle id, reused across steps; see the module docstring for why."""
 
     def __init__(self, client: int, config: PoolConfig | None = None) -> None:
-        import pybullet
+        from render._pybullet import load
+
+        pybullet = load()
 
         self._p = pybullet
         self._client = client

@@ -336,7 +336,9 @@ def build_scene(geometry: NetGeometry, *, client: int) -> list[int]:
     """
     import tempfile
 
-    import pybullet as p
+    from render._pybullet import load
+
+    p = load()
 
     bodies: list[int] = []
     with tempfile.TemporaryDirectory(prefix="risk_plugin_scene_") as tmp:

@@ -131,7 +131,9 @@ class SyntheticTraffic:
 
 
 def _bench_one(image_size: int, n_vehicles: int, *, repeats: int, iters: int, net: Path) -> list[dict]:
-    import pybullet as p
+    from render._pybullet import load
+
+    p = load()
 
     cam = CameraConfig(width_px=image_size, height_px=image_size)
     cfg = BridgeConfig(camera=cam, range_m=1000.0)  # every synthetic vehicle is mirrored

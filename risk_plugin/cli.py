@@ -110,11 +110,161 @@ def _simulate_rendered(args: argparse.Namespace, params: Any) -> dict[str, Any]:
     }
 
 
+# -- run --------------------------------------------------------------------------------------
+def _add_equip_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--equip-ids", default="", help="comma-separated vehicle ids to equip")
+    p.add_argument("--equip-vtype", default=None, help="equip every vehicle of this vType")
+    p.add_argument("--equip-probability", type=float, default=0.0, help="equip each departing vehicle with P")
+
+
+def _add_plugin_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--model", default=None, help="model directory (model.safetensors + model.json); "
+                   "default: the shipped model")
+    p.add_argument("--samples", type=int, default=100, help="MC-dropout passes per prediction")
+    p.add_argument("--every", type=int, default=1, help="predict every K-th 20 Hz frame")
+    p.add_argument("--flag-threshold", type=float, default=0.5, help="risk.flag = 1 when p_mean >= this")
+    p.add_argument("--react", default="none", choices=("none", "brake"), help="reaction to a confident flag")
+    p.add_argument("--react-source", default="dpm", choices=("dpm", "ttc"), help="which warning brakes")
+    p.add_argument("--react-quantile", type=float, default=0.5, help="brake when p_q05 >= this")
+    p.add_argument("--brake-decel", type=float, default=6.0, help="braking deceleration m/s^2")
+    p.add_argument("--ttc-threshold", type=float, default=1.5, help="SSM TTC warning threshold, s")
+    p.add_argument("--no-ttc", action="store_true", help="no SSM device baseline")
+    p.add_argument("--no-color", action="store_true", help="do not colour vehicles by risk")
+    p.add_argument("--bf16", action="store_true", help="bfloat16 autocast for the model")
+
+
+def _plugin_config(args: argparse.Namespace) -> Any:
+    from risk_plugin.plugin import PluginConfig
+
+    return PluginConfig(samples=args.samples, every=args.every, flag_threshold=args.flag_threshold,
+                        react=args.react, react_source=args.react_source,
+                        react_quantile_threshold=args.react_quantile, brake_decel_mps2=args.brake_decel,
+                        ttc_threshold_s=args.ttc_threshold, ttc_baseline=not args.no_ttc,
+                        color_by_risk=not args.no_color, seed=args.seed, bf16=args.bf16)
+
+
+def _add_run(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("run", help="the risk plugin on a .sumocfg or a built-in scenario")
+    p.add_argument("sumocfg", nargs="?", default=None, help="the user's .sumocfg")
+    p.add_argument("--scenario", default=None, help="a built-in scenario instead of a .sumocfg")
+    p.add_argument("--delay", type=_nonneg_float, default=1.0, help="ego delay for --scenario")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--end", type=float, default=None, help="stop after this many simulated seconds")
+    p.add_argument("--keep-step-length", action="store_true",
+                   help="keep the sumocfg's step length (must divide 0.05 s) instead of forcing 0.05 s")
+    p.add_argument("--cameras", default=None, help="the rig; must match the model's cameras")
+    p.add_argument("--log", default=None, help="risk log, .parquet or .csv")
+    p.add_argument("--ssm-file", default=None, help="also keep SUMO's own SSM output here")
+    p.add_argument("--gui", action="store_true", help="sumo-gui through traci, to watch the colours")
+    p.add_argument("--json", action="store_true")
+    _add_equip_args(p)
+    _add_plugin_args(p)
+    p.set_defaults(func=_cmd_run)
+
+
+def _cmd_run(args: argparse.Namespace) -> int:
+    from risk_plugin.plugin import EquipPolicy
+    from risk_plugin.run import RunConfig, run
+
+    if args.scenario is not None:
+        from risk_plugin.scenarios import validate_scenario
+
+        validate_scenario(args.scenario)
+    equip = EquipPolicy(ids=tuple(x for x in args.equip_ids.split(",") if x), vtype=args.equip_vtype,
+                        probability=args.equip_probability, seed=args.seed)
+    cameras = tuple(c.strip() for c in args.cameras.split(",")) if args.cameras else None
+    cfg = RunConfig(sumocfg=args.sumocfg, scenario=args.scenario, delay_s=args.delay, seed=args.seed,
+                    model=args.model, cameras=cameras, end_s=args.end,
+                    step_length_s=None if args.keep_step_length else 0.05, log=args.log, gui=args.gui,
+                    plugin=_plugin_config(args), equip=equip, ssm_file=args.ssm_file)
+    result = run(cfg)
+    summary = result.summary()
+    if args.json:
+        _print_json(summary)
+    else:
+        print(f"simulated {summary['simulated_s']} s in {summary['wall_s']} s "
+              f"(realtime factor {summary['realtime_factor']}), {summary['evaluations']} evaluations, "
+              f"{summary['equipped_vehicles']} equipped vehicles, collisions: {summary['collisions'] or 'none'}")
+        for s in summary["scores"]:
+            print(f"  {s['method']:>4}: AP={s['average_precision']} AUROC={s['auroc']} "
+                  f"warned {s['warned_collisions']}/{s['collisions']} collisions, "
+                  f"lead {s['mean_lead_time_s']} s, false flags/h {s['false_flags_per_hour']:.1f}")
+        if summary["log"]:
+            print(f"risk log: {summary['log']}")
+    return 0
+
+
+# -- sweep ------------------------------------------------------------------------------------
+def _float_list(text: str) -> tuple[float, ...]:
+    try:
+        return tuple(float(x) for x in text.split(",") if x.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a comma-separated list of numbers: {text!r}") from None
+
+
+def _int_range(text: str) -> tuple[int, ...]:
+    """'0-9' or '0,3,5'."""
+    try:
+        if "-" in text and "," not in text:
+            lo, hi = (int(x) for x in text.split("-", 1))
+            return tuple(range(lo, hi + 1))
+        return tuple(int(x) for x in text.split(",") if x.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"seeds must look like 0-9 or 0,3,5, got {text!r}") from None
+
+
+def _add_sweep(sub: argparse._SubParsersAction) -> None:
+    from risk_plugin.scenarios import SCENARIOS
+
+    p = sub.add_parser("sweep", help="closed-loop runs of the built-in scenarios x delays x seeds (Ray)")
+    p.add_argument("--out", required=True, help="folder for runs.jsonl, logs and the summary")
+    p.add_argument("--scenarios", default=",".join(SCENARIOS))
+    p.add_argument("--delays", type=_float_list, default=(0.0, 0.5, 1.0, 1.5, 2.0, 3.0), help="e.g. 0,0.5,1")
+    p.add_argument("--seeds", type=_int_range, default=(0,), help="e.g. 0-9")
+    p.add_argument("--variants", default="none,dpm,ttc", help="which reactions to compare")
+    p.add_argument("--workers", type=int, default=1, help="Ray workers (1: in-process, no Ray)")
+    p.add_argument("--address", default=None, help="an existing Ray cluster")
+    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--json", action="store_true")
+    _add_plugin_args(p)
+    p.set_defaults(func=_cmd_sweep, seed=0)
+
+
+def _cmd_sweep(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from risk_plugin.sweep import SweepConfig, markdown, summary_table, sweep
+
+    cfg = SweepConfig(scenarios=tuple(s.strip() for s in args.scenarios.split(",") if s.strip()),
+                      delays_s=args.delays, seeds=args.seeds, model=args.model, plugin=_plugin_config(args),
+                      variants=tuple(v.strip() for v in args.variants.split(",") if v.strip()))
+    if cfg.model is None:
+        from risk_plugin.shipped import shipped_model_dir
+
+        shipped_model_dir()  # fail before any run when the package lacks its model
+    else:
+        from risk_plugin.shipped import resolve_model_dir
+
+        resolve_model_dir(cfg.model)
+    rows = sweep(cfg, out=args.out, workers=args.workers, address=args.address, progress=not args.no_progress)
+    table = summary_table(rows)
+    md = markdown(table)
+    Path(args.out, "summary.md").write_text(md + "\n")
+    if args.json:
+        _print_json({"summary": table, "runs": len(rows), "out": args.out})
+    else:
+        print(md)
+        print(f"runs: {Path(args.out) / 'runs.jsonl'}; summary: {Path(args.out) / 'summary.md'}")
+    return 0
+
+
 # -- bench ------------------------------------------------------------------------------------
 BENCHES: dict[str, tuple[str, str]] = {
     # name: (module, function) — imported only when that bench runs
     "sim": ("risk_plugin.bench_sim", "bench_sim"),
     "render": ("risk_plugin.bench_render", "bench_render"),
+    "mc": ("risk_plugin.bench_mc", "bench_mc"),
+    "generate": ("risk_plugin.bench_generate", "bench_generate"),
 }
 
 
@@ -156,7 +306,10 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     return 0
 
 
-COMMANDS: tuple[Callable[[argparse._SubParsersAction], None], ...] = (_add_simulate, _add_bench, _add_demo)
+from risk_plugin.cli_dataset import add_dataset, add_generate  # noqa: E402
+
+COMMANDS: tuple[Callable[[argparse._SubParsersAction], None], ...] = (_add_simulate, _add_run, _add_sweep, _add_bench, _add_demo,
+                                                                     add_generate, add_dataset)
 
 
 def build_parser() -> argparse.ArgumentParser:

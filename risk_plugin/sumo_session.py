@@ -129,6 +129,30 @@ def check_net_file(path: str | os.PathLike[str]) -> Path:
     return p
 
 
+def snapshot(sim: Any) -> list[VehicleState]:
+    """Every vehicle of a running simulation (libsumo module or traci connection) as pose records."""
+    v = sim.vehicle
+    states = []
+    for vid in v.getIDList():
+        x, y = v.getPosition(vid)
+        states.append(
+            VehicleState(
+                vehicle_id=vid,
+                x_front_m=float(x),
+                y_front_m=float(y),
+                angle_deg=float(v.getAngle(vid)),
+                length_m=float(v.getLength(vid)),
+                width_m=float(v.getWidth(vid)),
+                height_m=float(v.getHeight(vid)),
+                speed_mps=float(v.getSpeed(vid)),
+                accel_mps2=float(v.getAcceleration(vid)),
+                color=tuple(int(c) for c in v.getColor(vid)),  # type: ignore[arg-type]
+                type_id=str(v.getTypeID(vid)),
+            )
+        )
+    return states
+
+
 class SumoSession:
     """A running SUMO simulation; use as a context manager so SUMO is closed on every path."""
 
@@ -250,26 +274,7 @@ class SumoSession:
 
     def snapshot(self) -> list[VehicleState]:
         """Every vehicle in the network now, as pose records (front bumper, SUMO angle)."""
-        v = self.sim.vehicle
-        states = []
-        for vid in v.getIDList():
-            x, y = v.getPosition(vid)
-            states.append(
-                VehicleState(
-                    vehicle_id=vid,
-                    x_front_m=float(x),
-                    y_front_m=float(y),
-                    angle_deg=float(v.getAngle(vid)),
-                    length_m=float(v.getLength(vid)),
-                    width_m=float(v.getWidth(vid)),
-                    height_m=float(v.getHeight(vid)),
-                    speed_mps=float(v.getSpeed(vid)),
-                    accel_mps2=float(v.getAcceleration(vid)),
-                    color=tuple(int(c) for c in v.getColor(vid)),  # type: ignore[arg-type]
-                    type_id=str(v.getTypeID(vid)),
-                )
-            )
-        return states
+        return snapshot(self.sim)
 
     def collisions(self) -> list[tuple[str, str]]:
         """(collider, victim) pairs SUMO detected in the last step."""

@@ -20,3 +20,45 @@ def cli_env() -> dict[str, str]:
 @pytest.fixture
 def cli_cmd() -> list[str]:
     return [sys.executable, "-m", "risk_plugin.cli"]
+
+
+def build_tiny_net(directory: Path, *, step_length_s: float = 0.05, flows: str | None = None) -> Path:
+    """A T-junction the project has never seen (skewed arms, two lanes on the main road) and a
+    .sumocfg with a little traffic; returns the .sumocfg path."""
+    import subprocess
+
+    from risk_plugin.sumo_session import sumo_binary
+
+    directory.mkdir(parents=True, exist_ok=True)
+    (directory / "t.nod.xml").write_text(
+        '<nodes><node id="a" x="0" y="0"/><node id="j" x="80" y="10" type="priority"/>'
+        '<node id="b" x="170" y="0"/><node id="c" x="95" y="-90"/></nodes>')
+    (directory / "t.edg.xml").write_text(
+        '<edges><edge id="aj" from="a" to="j" numLanes="2" speed="13.9"/><edge id="ja" from="j" to="a" numLanes="2" speed="13.9"/>'
+        '<edge id="jb" from="j" to="b" numLanes="2" speed="13.9"/><edge id="bj" from="b" to="j" numLanes="2" speed="13.9"/>'
+        '<edge id="cj" from="c" to="j" numLanes="1" speed="10"/><edge id="jc" from="j" to="c" numLanes="1" speed="10"/></edges>')
+    netconvert = Path(sumo_binary(gui=False)).with_name("netconvert")
+    subprocess.run([str(netconvert), "-n", "t.nod.xml", "-e", "t.edg.xml", "-o", "t.net.xml", "--no-turnarounds"],
+                   cwd=directory, check=True, capture_output=True)
+    flows = flows or (
+        '<flow id="ab" begin="0" end="600" period="4" from="aj" to="jb" departSpeed="max"/>'
+        '<flow id="ba" begin="1" end="600" period="5" from="bj" to="ja" departSpeed="max"/>'
+        '<flow id="cb" begin="2" end="600" period="7" from="cj" to="jb" departSpeed="max"/>')
+    (directory / "t.rou.xml").write_text(f"<routes>{flows}</routes>")
+    (directory / "t.sumocfg").write_text(
+        '<configuration><input><net-file value="t.net.xml"/><route-files value="t.rou.xml"/></input>'
+        f'<time><step-length value="{step_length_s}"/></time></configuration>')
+    return directory / "t.sumocfg"
+
+
+@pytest.fixture
+def tiny_model_dir(tmp_path: Path) -> Path:
+    """An untrained, tiny DPM checkpoint (dash camera, 32x32) for plumbing tests of the plugin."""
+    from risk_plugin import checkpoint
+    from risk_plugin.model import DPM, ModelConfig
+
+    cfg = ModelConfig(cameras=("dash",), image_size=32, state_dim=5 + 5, action_dim=2, stem_stride=8,
+                      filters=4, stem_channels=4, lstm_hidden=8, head_hidden=8)
+    out = tmp_path / "tiny_model"
+    checkpoint.save(out, DPM(cfg), {"note": "untrained, for tests"})
+    return out
