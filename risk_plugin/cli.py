@@ -265,6 +265,7 @@ BENCHES: dict[str, tuple[str, str]] = {
     "render": ("risk_plugin.bench_render", "bench_render"),
     "mc": ("risk_plugin.bench_mc", "bench_mc"),
     "generate": ("risk_plugin.bench_generate", "bench_generate"),
+    "step": ("risk_plugin.bench_step", "bench_step"),
 }
 
 
@@ -288,28 +289,37 @@ def _cmd_bench(args: argparse.Namespace) -> int:
 
 # -- demo -------------------------------------------------------------------------------------
 def _add_demo(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("demo", help="the main job: the built-in scenarios end to end")
+    p = sub.add_parser("demo", help="the main job: the built-in intersection sweep with the shipped model, "
+                       "risk logs, summary table, risk plot and birds-eye video")
     p.add_argument("--out", default="demo_out", help="output directory")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--workers", type=int, default=2, help="Ray workers for the sweep (1: in-process)")
+    p.add_argument("--samples", type=int, default=100, help="MC-dropout passes per prediction")
+    p.add_argument("--model", default=None, help="model directory (default: the shipped model)")
+    p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=_cmd_demo)
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
-    from risk_plugin.episode import run_episode
-    from risk_plugin.scenarios import SCENARIOS, sample_params
+    from risk_plugin.demo import run_demo
+    from risk_plugin.shipped import resolve_model_dir
 
-    print(f"{'scenario':<18}{'delay_s':>8}{'collided':>10}{'event_s':>9}{'min_dist_m':>12}")
-    for scenario in SCENARIOS:
-        for delay in (0.0, 1.0, 2.0, 3.0):
-            r = run_episode(sample_params(scenario, delay_s=delay, seed=args.seed), seed=args.seed)
-            print(f"{scenario:<18}{delay:>8.1f}{r.collided!s:>10}{r.event_time_s:>9.2f}{r.min_distance_m:>12.2f}")
+    resolve_model_dir(args.model)  # fail in one line before anything runs
+    res = run_demo(out=args.out, seed=args.seed, workers=args.workers, samples=args.samples, model=args.model,
+                   progress=not args.no_progress)
+    print(res["markdown"])
+    print("\nwritten:")
+    for key in ("summary_table", "risk_logs", "risk_over_time", "birdseye_video", "birdseye_risk_log"):
+        print(f"  {key:<18} {res[key]}")
     return 0
 
 
 from risk_plugin.cli_dataset import add_dataset, add_generate  # noqa: E402
+from risk_plugin.cli_model import add_cv, add_experiment, add_predict, add_train  # noqa: E402
 
 COMMANDS: tuple[Callable[[argparse._SubParsersAction], None], ...] = (_add_simulate, _add_run, _add_sweep, _add_bench, _add_demo,
-                                                                     add_generate, add_dataset)
+                                                                     add_generate, add_dataset, add_train, add_cv,
+                                                                     add_experiment, add_predict)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -163,6 +163,7 @@ class RiskPlugin(StepListener):
         self.collisions: dict[str, float] = {}
         self._step = 0
         self._frame = 0
+        self._attached = False
         self.evaluations = 0
         self.predict_s = 0.0
         self.brakes: dict[str, float] = {}  # vehicle id -> first time a reaction braked it
@@ -175,7 +176,11 @@ class RiskPlugin(StepListener):
     def step(self, t: float = 0) -> bool:
         sim = self.sim
         cap = self.equip.max_equipped
-        for vid in sim.simulation.getDepartedIDList():
+        departed = sim.simulation.getDepartedIDList()
+        if not self._attached:  # attached mid-run: vehicles already driving are candidates too
+            self._attached = True
+            departed = list(dict.fromkeys([*sim.vehicle.getIDList(), *departed]))
+        for vid in departed:
             if cap is not None and len(self.tracks) >= cap:
                 break
             if self.equip.equips(vid, sim.vehicle.getTypeID(vid)):

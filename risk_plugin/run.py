@@ -93,7 +93,7 @@ class RunResult:
 
 
 def run(config: RunConfig, *, model: Any = None, model_meta: dict[str, Any] | None = None,
-        bridge: Any = None) -> RunResult:
+        bridge: Any = None, on_frame: Any = None) -> RunResult:
     """Run the plugin to the end (``end_s``, the scenario's end, or no vehicles left)."""
     import tempfile
 
@@ -147,7 +147,9 @@ def run(config: RunConfig, *, model: Any = None, model_meta: dict[str, Any] | No
             dt = session.step_length_s
             frame_every_steps(dt)
             action_fn = _scenario_action(driver) if driver is not None else None
-            kwargs = {"action_fn": action_fn} if action_fn is not None else {}
+            kwargs: dict[str, Any] = {"action_fn": action_fn} if action_fn is not None else {}
+            if on_frame is not None:
+                kwargs["on_frame"] = on_frame
             plugin = RiskPlugin(sim, model=model, model_meta=model_meta, bridge=bridge, config=pc, equip=equip,
                                 log=log, step_length_s=dt, **kwargs)
             # libsumo keeps listeners across simulations in one process: always remove ours.

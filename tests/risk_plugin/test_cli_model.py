@@ -1,0 +1,192 @@
+"""`risk-plugin train / cv / predict` on a tiny generated dataset: files, JSON, grouped folds, one-line errors."""
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from risk_plugin.cli import main
+from risk_plugin.dataset import read_manifest
+
+TINY = """
+[model]
+stem_stride = 8
+stem_channels = 4
+filters = 4
+lstm_hidden = 8
+head_hidden = 8
+
+[train]
+epochs = 1
+batch_size = 32
+"""
+PREDICT_KEYS = {"p_mean", "p_std", "p_q05", "p_q95", "mode", "mu", "sigma", "n_samples", "time_s", "label"}
+
+
+def run(argv: list[str]) -> tuple[int, str, str]:
+    """The CLI in-process (no interpreter start-up per call): exit code, stdout, stderr."""
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        try:
+            rc = main(argv)
+        except SystemExit as exc:  # argparse errors
+            rc = int(exc.code or 0)
+    return rc, out.getvalue(), err.getvalue()
+
+
+def one_line_error(rc: int, err: str) -> str:
+    lines = [line for line in err.splitlines() if line.strip()]
+    assert rc == 2, err
+    assert len(lines) == 1 and lines[0].startswith("risk-plugin"), err
+    return lines[0]
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory) -> Path:
+    from risk_plugin.cosim import RecordConfig
+    from risk_plugin.generate import GenerateConfig, generate
+
+    out = tmp_path_factory.mktemp("cli_model") / "data"
+    generate(GenerateConfig(episodes=8, seed=3, record=RecordConfig(cameras=("left",), image_size=32)), out=out,
+             workers=1, progress=False)
+    return out
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory) -> Path:
+    path = tmp_path_factory.mktemp("cfg") / "tiny.toml"
+    path.write_text(TINY)
+    return path
+
+
+@pytest.fixture(scope="module")
+def trained(data, tiny, tmp_path_factory) -> tuple[Path, dict]:
+    out = tmp_path_factory.mktemp("model") / "m"
+    rc, stdout, err = run(["train", "--data", str(data), "--out", str(out), "--cameras", "left", "--stride", "8",
+                           "--config", str(tiny), "--val-fraction", "0.25", "--mc-samples", "10", "--json",
+                           "--no-progress"])
+    assert rc == 0, err
+    return out, json.loads(stdout)
+
+
+def test_train_writes_checkpoint_and_model_card(trained, data):
+    out, summary = trained
+    for name in ("model.safetensors", "model.json", "MODEL_CARD.md"):
+        assert (out / name).is_file()
+    meta = json.loads((out / "model.json").read_text())
+    assert meta["cameras"] == ["left"] and meta["image_size"] == 32 and meta["project_version"]
+    assert meta["model_config"]["filters"] == 4 and meta["train_config"]["epochs"] == 1
+    assert meta["training_data_fingerprint"] and meta["dataset_fingerprint"]
+    assert meta["dataset_dir"] == str(data.resolve())
+    assert meta["command"].startswith("risk-plugin train --data")
+    assert "risk-plugin generate" in meta["data_command"] and "--episodes 8" in meta["data_command"]
+    val = meta["metrics"]["validation"]
+    # the validation split is by episode and holds both classes (stratified)
+    assert summary["val_episodes"] == 2 and summary["train_episodes"] == 6
+    assert 0 < val["positives"] < val["n"] == summary["val_windows"]
+    assert summary["train_windows"] + summary["val_windows"] == summary["windows"]
+    assert set(summary["metrics"]) >= {"accuracy", "mcc", "auroc", "ece", "mtta_s"}
+    card = (out / "MODEL_CARD.md").read_text()
+    assert "risk-plugin generate" in card and "risk-plugin train" in card and "## Limits" in card
+
+
+def test_predict_prints_summary_and_writes_histogram(trained, data, tmp_path):
+    model, _ = trained
+    row = next(r for r in read_manifest(data) if r["scenario"] == "from_right")
+    t = round(row["event_time_s"] - 1.0, 2)
+    rc, stdout, err = run(["predict", "--episode", str(data / row["file"]), "--time", str(t), "--samples", "200",
+                           "--model", str(model), "--json", "--out", str(tmp_path / "pred")])
+    assert rc == 0, err
+    s = json.loads(stdout)
+    assert PREDICT_KEYS <= set(s)
+    assert s["n_samples"] == 200 and s["time_s"] == pytest.approx(t, abs=0.026)
+    assert s["label"] == int(row["collided"]) and s["time_to_event_s"] == pytest.approx(1.0, abs=0.026)
+    assert s["p_q05"] <= s["p_mean"] <= s["p_q95"] and s["mode"] in ("certain", "uncertain", "conflicting")
+    png = Path(s["histogram"])
+    assert png.parent == tmp_path / "pred" and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_predict_refuses_bad_time_and_incompatible_models(trained, data, tmp_path):
+    from risk_plugin import checkpoint
+    from risk_plugin.model import DPM, ModelConfig
+
+    model, _ = trained
+    row = read_manifest(data)[0]
+    ep = str(data / row["file"])
+    base = ["predict", "--episode", ep, "--samples", "10", "--model", str(model)]
+    assert "a window needs 5" in one_line_error(*run(base + ["--time", "0.1"])[::2])
+    assert "outside episode" in one_line_error(*run(base + ["--time", "1e6"])[::2])
+    meta = json.loads((model / "model.json").read_text())
+    for name, change, words in (("right", {"cameras": ("right",)}, "cameras"), ("big", {"image_size": 64}, "64x64")):
+        cfg = ModelConfig(**{**meta["model_config"], "cameras": tuple(meta["model_config"]["cameras"]), **change})
+        checkpoint.save(tmp_path / name, DPM(cfg))
+        msg = one_line_error(*run(["predict", "--episode", ep, "--time", "5", "--model", str(tmp_path / name)])[::2])
+        assert words in msg
+    bad = tmp_path / "corrupt"
+    shutil.copytree(model, bad)
+    (bad / "model.safetensors").write_bytes(b"not a safetensors file")
+    assert "corrupt" in one_line_error(*run(["predict", "--episode", ep, "--time", "5", "--model", str(bad)])[::2])
+    missing = one_line_error(*run(["predict", "--episode", str(tmp_path / "nope.h5"), "--time", "5",
+                                   "--model", str(model)])[::2])
+    assert "not found" in missing
+
+
+def test_cv_two_grouped_folds_and_resume(data, tiny, tmp_path):
+    out = tmp_path / "cv"
+    argv = ["cv", "--data", str(data), "--cameras", "left", "--k", "2", "--stride", "8", "--config", str(tiny),
+            "--mc-samples", "5", "--out", str(out), "--json", "--no-progress"]
+    rc, stdout, err = run(argv)
+    assert rc == 0, err
+    s = json.loads(stdout)
+    assert len(s["folds"]) == 2 and s["folds_run"] == 2 and s["summary"]["accuracy"]["folds"] == 2
+    assert (out / "cv.md").is_file() and json.loads((out / "cv.json").read_text())["k"] == 2
+    md = (out / "cv.md").read_text()
+    assert "| model | 0 |" in md and "| model | 1 |" in md and "±" in md
+    all_eps = {r["episode_id"] for r in read_manifest(data)}
+    tested = set()
+    for f in range(2):
+        doc = json.loads((out / f"fold_{f:02d}.json").read_text())
+        train_eps, test_eps = set(doc["train_episode_ids"]), set(doc["test_episode_ids"])
+        assert not train_eps & test_eps and train_eps | test_eps == all_eps  # grouped: no shared episode
+        tested |= test_eps
+        with np.load(out / doc["predictions"]) as z:
+            assert set(z["episode_ids"].tolist()) == test_eps and len(z["p"]) == doc["n_test"]
+    assert tested == all_eps
+    rc, stdout, _ = run(argv)  # resume: nothing left to train
+    assert rc == 0 and json.loads(stdout)["folds_skipped"] == 2 and json.loads(stdout)["folds_run"] == 0
+
+
+def test_bad_input_is_one_line_exit_2(data, tiny, tmp_path):
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    shutil.copy(data / "dataset.json", empty / "dataset.json")  # a dataset with no finished episode
+    bad_cfg = tmp_path / "bad.toml"
+    bad_cfg.write_text("[model]\nfilterz = 3\n")
+    common = ["--stride", "8", "--config", str(tiny), "--no-progress"]
+    cases = [
+        (["train", "--data", str(tmp_path / "missing"), "--out", str(tmp_path / "o")], "not found"),
+        (["train", "--data", str(empty), "--out", str(tmp_path / "o"), "--cameras", "left"], "no finished episodes"),
+        (["train", "--data", str(data), "--out", str(tmp_path / "o"), "--cameras", "front"], "front"),
+        (["train", "--data", str(data), "--out", str(tmp_path / "o"), "--cameras", "right"], "right"),
+        (["train", "--data", str(data), "--out", str(tmp_path / "o"), "--inputs", "state"], "inputs"),
+        (["cv", "--data", str(data), "--out", str(tmp_path / "o"), "--cameras", "left", "--k", "20"], "20-fold"),
+        (["cv", "--data", str(data), "--out", str(tmp_path / "o"), "--k", "1"], "--k"),
+    ]
+    for argv, words in cases:
+        assert words in one_line_error(*run(argv + common)[::2]), argv
+    msg = one_line_error(*run(["train", "--data", str(data), "--out", str(tmp_path / "o"), "--cameras", "left",
+                               "--config", str(bad_cfg)])[::2])
+    assert "filterz" in msg
+    assert not (tmp_path / "o").exists()  # nothing trained or written
+
+
+def test_cli_import_stays_light():
+    code = "import sys, risk_plugin.cli; sys.exit(int(any(m in sys.modules for m in ('torch', 'matplotlib'))))"
+    assert subprocess.run([sys.executable, "-c", code]).returncode == 0
