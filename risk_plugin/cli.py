@@ -341,6 +341,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     except UserError as exc:
         print(f"risk-plugin: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
+    except ValueError as exc:  # EpisodeFileError and RenderError name the bad file
+        from render.errors import RenderError
+        from risk_plugin.episode_io import EpisodeFileError
+
+        if isinstance(exc, EpisodeFileError | RenderError):
+            print(f"risk-plugin: error: {exc}", file=sys.stderr)
+            return EXIT_USAGE
+        raise
     except KeyboardInterrupt:
         print("risk-plugin: interrupted", file=sys.stderr)
         return 130

@@ -155,7 +155,7 @@ def run(config: RunConfig, *, model: Any = None, model_meta: dict[str, Any] | No
             # libsumo keeps listeners across simulations in one process: always remove ours.
             listener_id = sim.addStepListener(plugin)
             try:
-                _loop(session, driver, end_s, clock)
+                _loop(session, driver, end_s, clock, plugin)
             finally:
                 sim.removeStepListener(listener_id)
     except BaseException as exc:  # keep the log of what ran, then report
@@ -183,9 +183,13 @@ def run(config: RunConfig, *, model: Any = None, model_meta: dict[str, Any] | No
     return result
 
 
-def _loop(session: Any, driver: Any, end_s: float | None, clock: list[float]) -> None:
-    """Step SUMO to the end, keeping ``clock[0]`` at the simulated seconds."""
-    from risk_plugin.scenarios import EGO_ID
+def _loop(session: Any, driver: Any, end_s: float | None, clock: list[float], plugin: RiskPlugin) -> None:
+    """Step SUMO to the end, keeping ``clock[0]`` at the simulated seconds.
+
+    A built-in scenario ends when its outcome is known: 1 s after the ego's collision, or once the
+    ego is 30 m past the junction centre (nothing can hit it any more), or when it leaves.
+    """
+    from risk_plugin.scenarios import EGO_ID, JUNCTION_XY
 
     sim, dt = session.sim, session.step_length_s
     if driver is not None:
@@ -198,6 +202,11 @@ def _loop(session: Any, driver: Any, end_s: float | None, clock: list[float]) ->
             break
         if driver is not None:
             if t > 0 and EGO_ID not in sim.vehicle.getIDList():
+                break
+            hit = plugin.collisions.get(EGO_ID)
+            if hit is not None and t >= hit + 1.0:
+                break
+            if hit is None and t > 0 and sim.vehicle.getPosition(EGO_ID)[0] > JUNCTION_XY[0] + 30.0:
                 break
             driver.before_step(sim, t + dt)
         elif sim.simulation.getMinExpectedNumber() <= 0:

@@ -68,14 +68,22 @@ def run_point(point: dict[str, Any], config: SweepConfig, log_dir: str | None = 
 
 
 def _done(path: Path) -> dict[str, dict[str, Any]]:
+    """Finished runs; a line cut by a kill is dropped from the file (that run is redone), so
+    the next append starts on a fresh line."""
     done: dict[str, dict[str, Any]] = {}
-    if path.is_file():
-        for line in path.read_text().splitlines():
-            try:
-                row = json.loads(line)
-            except json.JSONDecodeError:
-                continue  # a line cut by a kill: that run is redone
-            done[run_key(row)] = row
+    if not path.is_file():
+        return done
+    good = []
+    for line in path.read_text().splitlines():
+        try:
+            row = json.loads(line)
+        except json.JSONDecodeError:
+            continue
+        done[run_key(row)] = row
+        good.append(line)
+    tmp = path.with_suffix(".jsonl.tmp")
+    tmp.write_text("".join(g + "\n" for g in good))
+    os.replace(tmp, path)
     return done
 
 

@@ -1,0 +1,59 @@
+"""The shipped model inside SUMO: it sees a crossing collision coming and stays calm on a miss."""
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from risk_plugin.checkpoint import load
+from risk_plugin.plugin import PluginConfig
+from risk_plugin.risklog import read_log
+from risk_plugin.run import RunConfig, run
+from risk_plugin.scenarios import sample_params
+from risk_plugin.shipped import shipped_model_dir
+
+PLUGIN = PluginConfig(samples=30, ttc_baseline=False, seed=0)
+
+
+@pytest.fixture(scope="module")
+def shipped():
+    return load(shipped_model_dir())
+
+
+def _ego_rows(path):
+    return [r for r in read_log(path).to_pylist() if r["method"] == "dpm" and r["vehicle_id"] == "ego"]
+
+
+def test_shipped_model_is_small_and_documented(shipped):
+    model, meta = shipped
+    d = shipped_model_dir()
+    assert (d / "model.safetensors").stat().st_size < 5 * 2**20
+    assert (d / "MODEL_CARD.md").is_file()
+    assert tuple(meta["cameras"]) == ("left", "dash", "right") and meta["image_size"] == 64
+    assert "training_data_fingerprint" in meta or "training_data" in meta
+
+
+@pytest.mark.parametrize("seed", [101, 102])
+def test_flag_rises_before_a_crossing_collision(tmp_path, shipped, seed):
+    p = sample_params("from_right", delay_s=0.0, seed=seed)
+    delay = p.conflict_delay_s  # both reach the conflict point together: a sure collision
+    log = tmp_path / "risk.parquet"
+    res = run(RunConfig(scenario="from_right", delay_s=delay, seed=seed, plugin=PLUGIN, log=str(log)),
+              model=shipped[0], model_meta=shipped[1])
+    t_coll = res.collisions["ego"]
+    rows = _ego_rows(log)
+    flagged = [r["time_s"] for r in rows if r["flagged"]]
+    assert flagged and min(flagged) < t_coll - 0.5, f"first flag {min(flagged, default=None)}, collision {t_coll}"
+    last_second = [r["p_mean"] for r in rows if t_coll - 1.0 <= r["time_s"] < t_coll]
+    assert min(last_second) > 0.5
+
+
+@pytest.mark.parametrize("seed", [101, 102])
+def test_risk_stays_low_on_a_headon_miss(tmp_path, shipped, seed):
+    log = tmp_path / "risk.parquet"
+    res = run(RunConfig(scenario="headon_miss", delay_s=1.0, seed=seed, plugin=PLUGIN, log=str(log)),
+              model=shipped[0], model_meta=shipped[1])
+    assert not res.collisions
+    rows = _ego_rows(log)
+    share_flagged = sum(r["flagged"] for r in rows) / len(rows)
+    assert share_flagged < 0.05 and not math.isnan(share_flagged)
