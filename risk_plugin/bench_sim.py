@@ -38,7 +38,7 @@ def bench_sim(*, repeats: int = 5) -> list[dict]:
                      "value": round(statistics.median(x[0] for x in v), 1), **ctx})
         rows.append({"bench": "sim", "figure": f"startup_s_{b}", "unit": "s",
                      "value": round(statistics.median(x[1] for x in v), 4), **ctx})
-    runs = {b: [x[0] for x in v] for b, v in runs.items()}  # type: ignore[misc]
+    speed = {b: statistics.median(x[0] for x in v) for b, v in runs.items()}
     rows.append({"bench": "sim", "figure": "libsumo_over_traci", "unit": "ratio", "repeats": repeats,
-                 "value": round(statistics.median(runs["libsumo"]) / statistics.median(runs["traci"]), 2)})
+                 "value": round(speed["libsumo"] / speed["traci"], 2)})
     return rows

@@ -108,7 +108,12 @@ class BirdsEye:
         cams = images.get(self.ego)
         h = top.shape[0] // 3
         if cams:
-            tiles = [cv2.resize(cams[k], (h, h), interpolation=cv2.INTER_NEAREST) for k in cams]
+            tiles = []
+            for k in cams:
+                tile = cv2.resize(cams[k], (h - 4, h - 4), interpolation=cv2.INTER_NEAREST)
+                tile = cv2.copyMakeBorder(tile, 2, 2, 2, 2, cv2.BORDER_CONSTANT, value=(0, 0, 0))
+                cv2.putText(tile, k, (6, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 160), 1, cv2.LINE_AA)
+                tiles.append(tile)
             strip = np.concatenate(tiles, axis=1)
             strip = cv2.resize(strip, (top.shape[1], h), interpolation=cv2.INTER_NEAREST)
         else:
@@ -123,7 +128,7 @@ class BirdsEye:
             y5, y95 = 20 + int((1 - r.p_q05) * full), 20 + int((1 - r.p_q95) * full)
             cv2.line(bar, (35, y5), (35, y95), (0, 0, 0), 2)
             cv2.putText(bar, f"{r.p_mean:.2f}", (8, 14), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1)
-            cv2.putText(bar, r.mode[:5], (8, bar.shape[0] - 6), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1)
+            cv2.putText(bar, r.mode, (2, bar.shape[0] - 6), cv2.FONT_HERSHEY_SIMPLEX, 0.3, (0, 0, 0), 1)
         frame = np.concatenate([np.concatenate([top, strip], axis=0), bar], axis=1)
         cv2.putText(frame, f"t={now:5.2f}s", (6, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.55, (255, 255, 255), 1)
         self.frames.append(frame)
@@ -144,14 +149,15 @@ class BirdsEye:
 
 
 def run_demo(*, out: str | Path, seed: int = 0, workers: int = 2, samples: int = 100,
-             model: str | None = None, progress: bool = True) -> dict[str, Any]:
+             model: str | None = None, progress: bool = True,
+             delays_s: tuple[float, ...] = DEMO_DELAYS) -> dict[str, Any]:
     from risk_plugin.run import RunConfig, run
     from risk_plugin.scenarios import default_net_file
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     plugin = PluginConfig(samples=samples, seed=seed)
-    cfg = SweepConfig(delays_s=DEMO_DELAYS, seeds=(seed,), model=model, plugin=plugin)
+    cfg = SweepConfig(delays_s=delays_s, seeds=(seed,), model=model, plugin=plugin)
     rows = sweep(cfg, out=out / "sweep", workers=workers, progress=progress)
     table = summary_table(rows)
     md = markdown(table)
