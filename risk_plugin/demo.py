@@ -18,7 +18,7 @@ from risk_plugin.plugin import PluginConfig
 from risk_plugin.risklog import read_log
 from risk_plugin.sweep import SweepConfig, markdown, summary_table, sweep
 
-DEMO_DELAYS = (0.5, 1.0, 1.5, 2.5)
+DEMO_DELAYS = (0.5, 1.5)
 
 
 def risk_over_time(logs: dict[str, Path], out: Path, *, threshold: float) -> Path:
