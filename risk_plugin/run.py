@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import math
 import time
-import xml.etree.ElementTree as ET
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -44,20 +43,6 @@ class RunConfig:
             raise UserError(f"--end must be > 0 s, got {self.end_s}")
         if self.log is not None and Path(self.log).suffix not in (".parquet", ".csv"):
             raise UserError(f"--log must end in .parquet or .csv, got {self.log}")
-
-
-def net_file_of(sumocfg: str | Path) -> Path:
-    """The net named by a .sumocfg (relative to the config's folder)."""
-    from risk_plugin.sumo_session import check_xml_file
-
-    cfg = check_xml_file(sumocfg, kind="sumocfg", root_tag="configuration")
-    node = ET.parse(cfg).getroot().find("./input/net-file")
-    if node is None or not node.get("value"):
-        raise UserError(f"sumocfg {cfg} names no <net-file>")
-    net = (cfg.parent / node.get("value").split(",")[0]).resolve()
-    if not net.is_file():
-        raise UserError(f"sumocfg {cfg} names a net that does not exist: {net}")
-    return net
 
 
 def load_model_for_run(model_dir: str | None, cameras: tuple[str, ...] | None) -> tuple[Any, dict[str, Any]]:
@@ -123,7 +108,9 @@ def run(config: RunConfig, *, model: Any = None, model_meta: dict[str, Any] | No
             equip = EquipPolicy(ids=(EGO_ID,))
         end_s = config.end_s if config.end_s is not None else params.max_duration_s
     else:
-        net = net_file_of(config.sumocfg)
+        from risk_plugin.traffic import read_sumocfg
+
+        net = read_sumocfg(config.sumocfg).net_file
         session_cfg = SessionConfig(sumocfg=config.sumocfg, step_length_s=config.step_length_s, seed=config.seed,
                                     backend="traci" if config.gui else "libsumo", gui=config.gui,
                                     extra_args=extra)

@@ -161,12 +161,11 @@ def _unit(seed: int, salt: str, vehicle_id: str) -> float:
 def is_equipped(vehicle_id: str, vtype: str, *, seed: int, config: TrafficConfig) -> bool:
     """Listed id or vType, else a draw fixed by (seed, id) — the same hash as the plugin's
     ``EquipPolicy``, so ``run`` and ``generate --sumocfg`` with one seed equip the same vehicles."""
-    if vehicle_id in config.equip_ids or (config.equip_vtype is not None and vtype == config.equip_vtype):
-        return True
-    if config.equip_probability <= 0.0:
-        return False
-    digest = hashlib.sha256(f"{int(seed)}:{vehicle_id}".encode()).digest()
-    return int.from_bytes(digest[:8], "little") / 2.0**64 < config.equip_probability
+    from risk_plugin.plugin import EquipPolicy
+
+    policy = EquipPolicy(ids=tuple(config.equip_ids), vtype=config.equip_vtype,
+                         probability=config.equip_probability, seed=int(seed))
+    return policy.equips(vehicle_id, vtype)
 
 
 def is_careless(vehicle_id: str, *, seed: int, config: TrafficConfig) -> bool:
