@@ -105,15 +105,10 @@ def _cfg_value(root: ET.Element, option: str) -> str | None:
 
 def read_sumocfg(path: str | Path) -> SumocfgInfo:
     """Parse ``path`` for its net file, step length (SUMO's default 1 s) and begin time."""
-    p = Path(path).resolve()
-    if not p.is_file():
-        raise UserError(f"sumocfg not found: {path}")
-    try:
-        root = ET.parse(p).getroot()
-    except ET.ParseError as exc:
-        raise UserError(f"sumocfg {path} is malformed XML: {exc}") from None
-    if root.tag != "configuration":
-        raise UserError(f"{path} is not a SUMO configuration (root element <{root.tag}>)")
+    from risk_plugin.sumo_session import check_xml_file
+
+    p = check_xml_file(path, kind="sumocfg", root_tag="configuration").resolve()
+    root = ET.parse(p).getroot()
     net = _cfg_value(root, "net-file")
     if not net:
         raise UserError(f"sumocfg {path} names no net-file")
