@@ -232,14 +232,42 @@ def _log(args: argparse.Namespace) -> Callable[[str], None]:
 
 # -- train ------------------------------------------------------------------------------------
 def add_train(sub: argparse._SubParsersAction) -> None:
+    from risk_plugin.dataset import LABEL_RULES
+
     p = sub.add_parser("train", help="train one DPM; writes model.safetensors + model.json + MODEL_CARD.md",
                        description="Train one Deep Predictive Model on a dataset. A share of the *episodes* "
                                    "(never single windows) is held out for early stopping and the reported "
                                    "validation metrics.")
     _add_data_args(p, inputs_help="images | images+state | images+state+action (default images+state+action)")
     p.add_argument("--out", required=True, help="model directory to write")
+    p.add_argument("--labels", default="episode", choices=LABEL_RULES,
+                   help="episode: the paper's (the last --horizon s of each episode, labelled with its outcome); "
+                        "online: every window, labelled 1 when a collision follows within --horizon s "
+                        "(what the plugin asks every step)")
+    p.add_argument("--init", default=None, metavar="MODEL",
+                   help="start from this model directory's weights (same model config, cameras and inputs)")
     _add_model_train_args(p, mc_default=100)
     p.set_defaults(func=cmd_train, _parser=p)
+
+
+def _init_from(path: str, mcfg: Any, ds: Any) -> tuple[dict[str, Any], dict[str, Any]]:
+    """(state_dict, provenance) of ``--init``; a one-line error when it cannot start this training."""
+    from dataclasses import asdict
+
+    from risk_plugin import checkpoint
+
+    model, meta = checkpoint.load(path)
+    theirs, ours = asdict(meta["model_config"]), asdict(mcfg)
+    diff = [f"{k} {theirs[k]!r} (this run: {ours[k]!r})" for k in ours if theirs.get(k) != ours[k]]
+    if diff:
+        raise UserError(f"--init {path}: its model config differs: {'; '.join(diff[:4])}")
+    for key in ("state_columns", "action_columns"):
+        if list(meta.get(key) or []) != list(getattr(ds, key, ()) or []) and meta.get(key) is not None:
+            raise UserError(f"--init {path}: its {key.replace('_', ' ')} differ from the dataset's")
+    prov = {"dir": str(Path(path).resolve()), "command": meta.get("command"),
+            "data_command": meta.get("data_command"), "training_data_fingerprint": meta.get("training_data_fingerprint"),
+            "init_from": (meta.get("init_from") or {}).get("dir")}
+    return model.state_dict(), prov
 
 
 @_guarded
@@ -261,8 +289,9 @@ def cmd_train(args: argparse.Namespace) -> int:
     _apply_threads(res.train)
     command = command_line(args, ["risk-plugin", "train"])
     ds = ex.open_windows(args.data, res.cameras, res.inputs, seq_len=res.model.seq_len, stride=args.stride,
-                         horizon_s=args.horizon, max_windows=args.max_windows, seed=args.seed)
+                         horizon_s=args.horizon, max_windows=args.max_windows, seed=args.seed, label_rule=args.labels)
     mcfg = ex.model_for(res.model, ds, res.cameras, res.inputs)
+    init_state, init_prov = _init_from(args.init, mcfg, ds) if args.init else (None, None)
     facts = ex.dataset_facts(ds, args.data, stride=args.stride, horizon_s=args.horizon, max_windows=args.max_windows)
     if res.train.val_fraction > 0:
         tr, va = ex.stratified_episode_split(ds.episode_ids, ds.labels, res.train.val_fraction, seed=args.seed)
@@ -271,13 +300,21 @@ def cmd_train(args: argparse.Namespace) -> int:
     val_ds = Subset(ds, list(map(int, va))) if len(va) else None
     fit_cfg = res.train if val_ds is not None else replace(res.train, val_fraction=0.0)
     model, hist = train(mcfg, Subset(ds, list(map(int, tr))), val_ds, fit_cfg, seed=args.seed,
-                        progress=not args.no_progress)
+                        progress=not args.no_progress, init_state=init_state)
     t_train = time.perf_counter() - t0
-    metrics = None
+    metrics = paper_metrics = None
+    ids = [str(e) for e in ds.episode_ids]
     if val_ds is not None:
         metrics = evaluate(model, val_ds, n_samples=args.mc_samples, seed=args.seed, bf16=res.train.bf16,
                            num_workers=res.train.num_workers)
-    ids = [str(e) for e in ds.episode_ids]
+        if args.labels != "episode":  # the same held-out episodes, cut and labelled as the paper does
+            from risk_plugin.windows import WindowDataset
+
+            paper_val = WindowDataset(args.data, cameras=res.cameras, inputs=res.inputs, seq_len=res.model.seq_len,
+                                      stride=args.stride, horizon_s=args.horizon, label_rule="episode",
+                                      episode_ids=sorted({ids[int(i)] for i in va}))
+            paper_metrics = evaluate(model, paper_val, n_samples=args.mc_samples, seed=args.seed,
+                                     bf16=res.train.bf16, num_workers=res.train.num_workers)
     facts.update({"train_windows": len(tr), "val_windows": len(va),
                   "train_episodes": len({ids[int(i)] for i in tr}), "val_episodes": len({ids[int(i)] for i in va})})
     meta = {
@@ -285,7 +322,9 @@ def cmd_train(args: argparse.Namespace) -> int:
         "dataset_dir": facts["dir"], "dataset": facts, "state_columns": facts["state_columns"],
         "action_columns": facts["action_columns"], "train_config": to_dict(res.train), "seed": args.seed,
         "command": command, "data_command": facts["data_command"],
-        "metrics": {"validation": metrics, "mc_samples": args.mc_samples}, "history": hist.to_dict(),
+        "metrics": {"validation": metrics, "mc_samples": args.mc_samples,
+                    **({"validation_paper_windows": paper_metrics} if paper_metrics else {})},
+        "history": hist.to_dict(), **({"init_from": init_prov} if init_prov else {}),
         "hardware": ex.hardware_info(), "trained_s": round(t_train, 1),
     }
     checkpoint.save(out, model, jsonable(meta))
@@ -303,6 +342,9 @@ def cmd_train(args: argparse.Namespace) -> int:
         "train_s": t_train, "wall_s": time.perf_counter() - t0, "parameters": count_parameters(model),
         "weights_bytes": weights_bytes, "training_data_fingerprint": hist.fingerprint,
         "metrics": {k: v for k, v in (metrics or {}).items() if k != "reliability"} or None,
+        "label_rule": args.labels,
+        **({"metrics_paper_windows": {k: v for k, v in paper_metrics.items() if k != "reliability"}}
+           if paper_metrics else {}),
     }
     if args.json:
         _print_json(summary)
@@ -312,6 +354,11 @@ def cmd_train(args: argparse.Namespace) -> int:
               f"{summary['train_windows']} training windows, {t_train:.0f} s")
         if m:
             print(f"validation ({summary['val_episodes']} episodes, {args.mc_samples} MC passes): "
+                  f"accuracy {m['accuracy']:.4f} MCC {m['mcc']:.4f} AUROC {m['auroc'] or float('nan'):.4f} "
+                  f"ECE {m['ece']:.4f}")
+        if paper_metrics:
+            m = paper_metrics
+            print(f"  the same episodes, paper windows (last {args.horizon:g} s, episode outcome): "
                   f"accuracy {m['accuracy']:.4f} MCC {m['mcc']:.4f} AUROC {m['auroc'] or float('nan'):.4f} "
                   f"ECE {m['ece']:.4f}")
     return 0

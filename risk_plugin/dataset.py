@@ -21,6 +21,10 @@ from typing import Any
 from risk_plugin.episode_io import EpisodeFileError, content_sha256, read_episode
 from risk_plugin.errors import UserError
 
+# How windows are cut and labelled for training (risk_plugin.windows explains both); here, not
+# there, so the CLI can offer the choice without importing torch.
+LABEL_RULES = ("episode", "online")
+
 DATASET_FORMAT = "risk-plugin-dataset"
 DATASET_FORMAT_VERSION = 1
 DATASET_JSON = "dataset.json"

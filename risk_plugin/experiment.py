@@ -122,6 +122,9 @@ def _subset_class() -> type:
             super().__init__(dataset, list(indices))
             self.episode_ids = [dataset.episode_ids[i] for i in self.indices]
             self.labels = np.asarray(dataset.labels, dtype=np.float32)[self.indices]
+            self.episode_collided = np.asarray(getattr(dataset, "episode_collided", dataset.labels),
+                                               dtype=np.float32)[self.indices]
+            self.label_rule = getattr(dataset, "label_rule", "episode")
             self.image_size, self.state_dim, self.action_dim = dataset.image_size, dataset.state_dim, dataset.action_dim
             self.fingerprint = f"{dataset.fingerprint}:{tag}"
             for name in ("state_columns", "action_columns", "data_dir", "cameras"):
@@ -132,7 +135,8 @@ def _subset_class() -> type:
 
 
 def open_windows(data_dir: str | Path, cameras: Sequence[str], inputs: str, *, seq_len: int = 5, stride: int = 1,
-                 horizon_s: float = 5.0, max_windows: int | None = None, seed: int = 0) -> Any:
+                 horizon_s: float = 5.0, max_windows: int | None = None, seed: int = 0,
+                 label_rule: str = "episode") -> Any:
     """The WindowDataset of a study configuration (UserError for a missing/empty dataset).
 
     ``max_windows`` keeps a seeded random subset of that many windows (the same subset for every
@@ -148,7 +152,7 @@ def open_windows(data_dir: str | Path, cameras: Sequence[str], inputs: str, *, s
         raise UserError(f"data directory not found: {data_dir}")
     try:
         ds = WindowDataset(data_dir, cameras=tuple(cameras), inputs=inputs, seq_len=seq_len, stride=stride,
-                           horizon_s=horizon_s)
+                           horizon_s=horizon_s, label_rule=label_rule)
     except EpisodeFileError as exc:
         raise UserError(str(exc)) from None
     if len(ds) == 0:
@@ -214,6 +218,8 @@ def dataset_facts(ds: Any, data_dir: str | Path, *, stride: int, horizon_s: floa
         "per_scenario": dict(sorted(per.items())), "image_size": int(ds.image_size),
         "cameras_recorded": list(info.get("config", {}).get("record", {}).get("cameras", [])),
         "stride": stride, "horizon_s": horizon_s, "max_windows": max_windows,
+        "label_rule": str(getattr(ds, "label_rule", "episode")),
+        "collided_episode_windows": int(np.asarray(getattr(ds, "episode_collided", labels)).sum()),
         "fingerprint": str(ds.fingerprint), "state_columns": list(getattr(ds, "state_columns", ())),
         "action_columns": list(getattr(ds, "action_columns", ())), "data_command": data_command(data_dir, info),
     }
@@ -1022,15 +1028,26 @@ def model_card_markdown(meta: Mapping[str, Any], *, n_params: int, weights_bytes
         f"- Dataset `{ds.get('dir')}` ({ds.get('manifest_episodes')} episodes; fingerprint of the windows used "
         f"`{meta.get('dataset_fingerprint')}`, training windows `{meta.get('training_data_fingerprint')}`).",
         f"- Made by: `{meta.get('data_command') or ds.get('data_command')}`",
-        f"- {ds.get('episodes')} episodes ({per}); {ds.get('windows')} windows (stride {ds.get('stride')}, the last "
-        f"{ds.get('horizon_s')} s before each episode's event"
-        + (f", at most {ds['max_windows']} windows" if ds.get("max_windows") else "") + "), "
-        f"{ds.get('collision_windows')} of them from collision episodes.",
+        (f"- {ds.get('episodes')} episodes ({per}); {ds.get('windows')} windows (stride {ds.get('stride')}, the last "
+         f"{ds.get('horizon_s')} s before each episode's event"
+         + (f", at most {ds['max_windows']} windows" if ds.get("max_windows") else "") + "), "
+         f"{ds.get('collision_windows')} of them from collision episodes."
+         if ds.get("label_rule", "episode") == "episode" else
+         f"- {ds.get('episodes')} episodes ({per}); {ds.get('windows')} windows (stride {ds.get('stride')}) from the "
+         "whole of each episode, labelled by the *online* rule: 1 when a collision follows within "
+         f"{ds.get('horizon_s')} s of the window's last frame (windows after a collision dropped)"
+         + (f", at most {ds['max_windows']} windows" if ds.get("max_windows") else "") + "; "
+         f"{ds.get('collision_windows')} windows labelled 1, {ds.get('collided_episode_windows')} from collision "
+         "episodes."),
         f"- Split by episode: {ds.get('train_episodes')} episodes ({ds.get('train_windows')} windows) for training, "
         f"{ds.get('val_episodes')} episodes ({ds.get('val_windows')} windows) held out for early stopping and the "
         "metrics below.", "",
         "## Training", "",
         f"- Command: `{meta.get('command')}`",
+        *([f"- Started from the weights of `{meta['init_from']['dir']}`, which was trained by "
+           f"`{meta['init_from'].get('command')}`" + (f" (itself started from `{meta['init_from']['init_from']}`)"
+                                                      if meta["init_from"].get("init_from") else "") + "."]
+          if meta.get("init_from") else []),
         f"- Adam lr {tc.get('lr')}, batch {tc.get('batch_size')}, class-balanced BCE (pos_weight "
         f"{_f(hist.get('pos_weight'))}), up to {tc.get('epochs')} epochs with patience {tc.get('patience')}: "
         f"{len(hist.get('epochs', []))} run, best epoch {hist.get('best_epoch')}, {meta.get('trained_s')} s on "
@@ -1044,6 +1061,13 @@ def model_card_markdown(meta: Mapping[str, Any], *, n_params: int, weights_bytes
                       "few episodes has a wide error; `risk-plugin cv` gives mean ± std over folds."]
     else:
         lines.append("None: trained without a validation split (`--val-fraction 0`).")
+    pm = (meta.get("metrics") or {}).get("validation_paper_windows") or {}
+    if m and pm:
+        lines += ["", "The table above uses this model's own (online) windows and labels. The same held-out "
+                      f"episodes cut and labelled as the paper does (the last {ds.get('horizon_s')} s, labelled with "
+                      "the episode outcome), for comparison with models trained that way:", "",
+                  "| metric | value |", "|---|---:|"] + [f"| {label} | {_f(pm.get(key), nd)} |" for key, label, nd in rows]
+        lines += ["", f"{pm.get('n')} windows, {pm.get('positives')} from collision episodes."]
     lines += [
         "", "## Limits", "",
         "- Trained on simulation only: SUMO traffic rendered by pybullet's TinyRenderer (flat-shaded boxes, no "
@@ -1058,8 +1082,12 @@ def model_card_markdown(meta: Mapping[str, Any], *, n_params: int, weights_bytes
         + (f", state columns {','.join(meta.get('state_columns') or [])}" if cfg.uses_state else "")
         + (f", action columns {','.join(meta.get('action_columns') or [])}" if cfg.uses_action else "")
         + " (normalisation statistics are stored in the checkpoint). `predict`/`run` refuse anything else.",
-        "- The label is the episode outcome, given to every window of its last 5 s; early windows of a collision "
-        "episode can be genuinely ambiguous, and a window from more than 5 s before an event was never trained on.",
+        ("- The label is the episode outcome, given to every window of its last 5 s; early windows of a collision "
+         "episode can be genuinely ambiguous, and a window from more than 5 s before an event was never trained on."
+         if ds.get("label_rule", "episode") == "episode" else
+         f"- The label is 'a collision within {ds.get('horizon_s')} s': windows just outside the horizon of a "
+         "collision episode look like those just inside it, so risk rises gradually, not as a step, towards the "
+         "horizon; scenes the dataset does not hold (long waits, many cars) were never trained on."),
         "- Probabilities are as calibrated as the ECE above says, on data like the training data; MC spread "
         "measures model uncertainty, not sensor noise or scenario novelty it was never shown.",
     ]

@@ -144,7 +144,7 @@ def scan_dataset(ds: Dataset, *, batch_size: int = 64, num_workers: int = 0, pro
     ids: list[str] = []
     sums: dict[str, list[np.ndarray]] = {"state": [], "state_sq": [], "action": [], "action_sq": []}
     frames = 0
-    loader = make_loader(ds, batch_size, num_workers=num_workers)
+    loader = make_loader(_without_images(ds), batch_size, num_workers=num_workers)
     for batch in tqdm(loader, desc="scan", disable=not progress, leave=False):
         check_finite(batch, where)
         labels.append(batch["label"].double().numpy().reshape(-1))
@@ -164,6 +164,22 @@ def scan_dataset(ds: Dataset, *, batch_size: int = 64, num_workers: int = 0, pro
 
     return _Scan(np.concatenate(labels), ids, cat("state"), cat("state_sq"), cat("action"), cat("action_sq"),
                  frames)
+
+
+def _without_images(ds: Dataset) -> Dataset:
+    """``ds`` (or a Subset chain over it) reading no images when it can (``with_inputs``).
+
+    Images are uint8, so they can hold no NaN; the scan needs labels, ids, state and action only,
+    and decoding every image doubled the first epoch's cost.
+    """
+    if isinstance(ds, Subset):
+        inner = _without_images(ds.dataset)
+        return ds if inner is ds.dataset else Subset(inner, ds.indices)
+    with_inputs = getattr(ds, "with_inputs", None)
+    inputs = getattr(ds, "inputs", None)
+    if callable(with_inputs) and inputs is not None and "images" in inputs:
+        return with_inputs(k for k in inputs if k != "images")
+    return ds
 
 
 def _mean_std(s: np.ndarray | None, sq: np.ndarray | None, idx: np.ndarray, frames: int) -> tuple[Tensor, Tensor]:
@@ -238,11 +254,14 @@ def _evaluate_loss(model: DPM, loader: DataLoader, loss_fn: torch.nn.Module, bf1
 
 
 def train(model_config: ModelConfig, train_ds: Dataset, val_ds: Dataset | None = None,
-          cfg: TrainConfig | None = None, *, seed: int, progress: bool = True) -> tuple[DPM, TrainHistory]:
-    """Train a fresh DPM; returns ``(model with the best validation epoch's weights, history)``.
+          cfg: TrainConfig | None = None, *, seed: int, progress: bool = True,
+          init_state: dict[str, Tensor] | None = None) -> tuple[DPM, TrainHistory]:
+    """Train a DPM; returns ``(model with the best validation epoch's weights, history)``.
 
     ``val_ds=None``: ``cfg.val_fraction`` of the training episodes are held out for early stopping
-    (0 = no validation: all epochs run and the last weights are kept).
+    (0 = no validation: all epochs run and the last weights are kept). ``init_state``: start from
+    these weights (a ``DPM.state_dict()`` of the same config) instead of a fresh initialisation;
+    its normalisation statistics are kept, because the weights were learned on inputs scaled by them.
     """
     from tqdm.auto import tqdm
 
@@ -274,13 +293,17 @@ def train(model_config: ModelConfig, train_ds: Dataset, val_ds: Dataset | None =
         hist.dataset_fingerprint = str(getattr(base, "fingerprint", "") or "")
 
         model = DPM(model_config)
-        norm: dict[str, Tensor] = {}
-        if model_config.uses_state:
-            norm["state_mean"], norm["state_std"] = _mean_std(scan.state_sum, scan.state_sq, tr_idx, scan.frames)
-        if model_config.uses_action:
-            norm["action_mean"], norm["action_std"] = _mean_std(scan.action_sum, scan.action_sq, tr_idx,
-                                                                scan.frames)
-        model.set_normalization(**norm)
+        if init_state is not None:
+            model.load_state_dict(init_state)
+        else:
+            norm: dict[str, Tensor] = {}
+            if model_config.uses_state:
+                norm["state_mean"], norm["state_std"] = _mean_std(scan.state_sum, scan.state_sq, tr_idx,
+                                                                  scan.frames)
+            if model_config.uses_action:
+                norm["action_mean"], norm["action_std"] = _mean_std(scan.action_sum, scan.action_sq, tr_idx,
+                                                                    scan.frames)
+            model.set_normalization(**norm)
 
         loss_fn = torch.nn.BCEWithLogitsLoss(pos_weight=torch.tensor(hist.pos_weight))
         opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)

@@ -1,9 +1,18 @@
 """5-frame windows cut at read time from a dataset directory, for PyTorch (design.md §1, §4).
 
-Only frames within the last ``horizon_s`` before each episode's event are used (``0 <=
-time_to_event_s <= horizon_s``, the paper's "last 5 s"); they are cut into windows of
-``seq_len`` frames every ``stride`` frames, and every window carries its episode's outcome as
-label, so an episode with N such frames gives ``(N - seq_len) // stride + 1`` windows.
+Two label rules (``label_rule``):
+
+* ``"episode"`` (the paper's, the default): only frames within the last ``horizon_s`` before each
+  episode's event are used (``0 <= time_to_event_s <= horizon_s``, the paper's "last 5 s"); they
+  are cut into windows of ``seq_len`` frames every ``stride`` frames, and every window carries its
+  episode's outcome as label, so an episode with N such frames gives ``(N - seq_len) // stride + 1``
+  windows.
+* ``"online"`` (what the plugin is asked every step): every window of the episode is used, and
+  the label says whether a collision happens within ``horizon_s`` of the window's last frame
+  (collided and ``0 <= time_to_event_s <= horizon_s``). Windows of a collision episode that end
+  after the collision are dropped: there is nothing left to predict. So the net also sees the
+  approach before the horizon and the car that has passed, both labelled "no collision within
+  the horizon" — the windows a model trained by the paper's rule never saw but meets online.
 
 The index (which window is which frames of which file) is built once from the small arrays;
 images are read lazily.  HDF5 handles are opened on first use *in each process* and never
@@ -12,6 +21,7 @@ corrupt file raises :class:`EpisodeFileError` naming it.
 """
 from __future__ import annotations
 
+import copy
 import hashlib
 import json
 import os
@@ -24,7 +34,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from risk_plugin.dataset import read_dataset_json, read_manifest
+from risk_plugin.dataset import LABEL_RULES, read_dataset_json, read_manifest
 from risk_plugin.episode_io import EpisodeFileError, content_sha256, read_episode
 from risk_plugin.errors import UserError
 
@@ -51,7 +61,9 @@ class WindowDataset(Dataset):
 
     Each item: ``images`` uint8 [K, T, 3, H, W] (cameras in the given order), ``state`` float32
     [T, S], ``action`` float32 [T, A] (each only when selected in ``inputs``), ``label`` float32
-    (episode collided), ``time_to_event_s`` float32 (at the window's last frame), ``episode_id``.
+    (by ``label_rule``), ``time_to_event_s`` float32 (at the window's last frame), ``episode_id``.
+    ``episode_collided`` holds each window's episode outcome (equal to ``labels`` under the
+    ``"episode"`` rule).
     """
 
     def __init__(
@@ -63,6 +75,7 @@ class WindowDataset(Dataset):
         seq_len: int = 5,
         stride: int = 1,
         horizon_s: float = 5.0,
+        label_rule: str = "episode",
         episode_ids: Iterable[str] | None = None,
         verify: bool = False,
         max_open_files: int = 64,
@@ -71,6 +84,9 @@ class WindowDataset(Dataset):
             raise UserError(f"seq_len and stride must be >= 1, got {seq_len}, {stride}")
         if not horizon_s > 0:
             raise UserError(f"horizon_s must be > 0, got {horizon_s}")
+        if label_rule not in LABEL_RULES:
+            raise UserError(f"unknown label rule {label_rule!r}; use one of {', '.join(LABEL_RULES)}")
+        self.label_rule = label_rule
         self.data_dir = Path(data_dir)
         info = read_dataset_json(self.data_dir)
         self.cameras = tuple(cameras)
@@ -103,21 +119,34 @@ class WindowDataset(Dataset):
         self.step_length_s: float | None = None
         for e, (row, path) in enumerate(zip(rows, self._paths, strict=True)):
             tte = self._read_index_arrays(path, row, verify=verify)
-            sel = np.flatnonzero((tte >= -TTE_TOL_S) & (tte <= self.horizon_s + TTE_TOL_S))
-            n = len(sel)
-            if n and not np.all(np.diff(sel) == 1):
+            if len(tte) > 1 and not np.all(np.diff(tte) < 0):
                 raise EpisodeFileError(f"episode file {path}: time_to_event_s is not decreasing")
+            if label_rule == "episode":
+                keep = (tte >= -TTE_TOL_S) & (tte <= self.horizon_s + TTE_TOL_S)
+            elif bool(row["collided"]):
+                keep = tte >= -TTE_TOL_S  # frames after the collision predict nothing
+            else:
+                keep = np.ones(len(tte), dtype=bool)
+            sel = np.flatnonzero(keep)  # one contiguous run: tte decreases
+            n = len(sel)
             for start in range(0, n - self.seq_len + 1, self.stride) if n >= self.seq_len else ():
                 index.append((e, int(sel[0]) + start))
                 tte_last.append(float(tte[sel[0] + start + self.seq_len - 1]))
         self._index = np.asarray(index, dtype=np.int64).reshape(-1, 2)
         self.episode_ids: list[str] = [rows[e]["episode_id"] for e, _ in index]
-        self.labels = np.asarray([float(bool(rows[e]["collided"])) for e, _ in index], dtype=np.float32)
+        self.episode_collided = np.asarray([float(bool(rows[e]["collided"])) for e, _ in index], dtype=np.float32)
         self.time_to_event_s = np.asarray(tte_last, dtype=np.float32)
+        if label_rule == "episode":
+            self.labels = self.episode_collided.copy()
+        else:
+            in_horizon = (self.time_to_event_s >= -TTE_TOL_S) & (self.time_to_event_s <= self.horizon_s + TTE_TOL_S)
+            self.labels = (self.episode_collided * in_horizon).astype(np.float32)
         self.episodes: list[str] = [r["episode_id"] for r in rows]
         fp = {"sha256": [r["sha256"] for r in rows], "episode_ids": self.episodes, "cameras": list(self.cameras),
               "inputs": list(self.inputs), "seq_len": self.seq_len, "stride": self.stride,
               "horizon_s": self.horizon_s}
+        if label_rule != "episode":  # fingerprints of datasets made before the rule existed stay valid
+            fp["label_rule"] = label_rule
         self.fingerprint = hashlib.sha256(json.dumps(fp, sort_keys=True).encode()).hexdigest()
 
     # -- index ---------------------------------------------------------------------------------
@@ -175,6 +204,17 @@ class WindowDataset(Dataset):
 
     def __len__(self) -> int:
         return int(self._index.shape[0])
+
+    def with_inputs(self, inputs: Iterable[str]) -> WindowDataset:
+        """The same windows and labels, reading only ``inputs`` (may be empty: labels only).
+
+        Why: a pass over labels and state/action statistics need not decode every image.
+        """
+        wanted = set(inputs)
+        view = copy.copy(self)
+        view.inputs = tuple(k for k in INPUT_KINDS if k in wanted)
+        view._files, view._pid = OrderedDict(), None  # never share (or close) this object's handles
+        return view
 
     # -- lazy per-process handles --------------------------------------------------------------
     def _file(self, e: int) -> Any:

@@ -190,3 +190,34 @@ def test_bad_input_is_one_line_exit_2(data, tiny, tmp_path):
 def test_cli_import_stays_light():
     code = "import sys, risk_plugin.cli; sys.exit(int(any(m in sys.modules for m in ('torch', 'matplotlib'))))"
     assert subprocess.run([sys.executable, "-c", code]).returncode == 0
+
+
+def test_train_online_labels_from_init_weights(trained, data, tiny, tmp_path):
+    """--labels online --init: starts from the given weights (0 epochs would keep them), records the
+    parent, and reports the held-out episodes under both label rules."""
+    parent, _ = trained
+    out = tmp_path / "child"
+    rc, stdout, err = run(["train", "--data", str(data), "--out", str(out), "--cameras", "left", "--stride", "8",
+                           "--config", str(tiny), "--val-fraction", "0.25", "--mc-samples", "4", "--json",
+                           "--no-progress", "--labels", "online", "--init", str(parent), "--lr", "1e-9"])
+    assert rc == 0, err
+    summary = json.loads(stdout)
+    meta = json.loads((out / "model.json").read_text())
+    assert summary["label_rule"] == "online" and meta["dataset"]["label_rule"] == "online"
+    assert meta["init_from"]["dir"] == str(parent.resolve())
+    assert meta["init_from"]["command"] == json.loads((parent / "model.json").read_text())["command"]
+    # the same normalisation and (with lr 1e-9) practically the same weights as the parent
+    from safetensors.numpy import load_file
+
+    a, b = load_file(str(parent / "model.safetensors")), load_file(str(out / "model.safetensors"))
+    assert set(a) == set(b) and all(np.allclose(a[k], b[k], atol=1e-6) for k in a)
+    paper = meta["metrics"]["validation_paper_windows"]
+    assert paper["n"] < meta["metrics"]["validation"]["n"]  # the online rule has more windows per episode
+    card = (out / "MODEL_CARD.md").read_text()
+    assert "online" in card and "Started from the weights" in card
+    # a model of another config cannot be the start
+    bad = tmp_path / "bad.toml"
+    bad.write_text(TINY.replace("filters = 4", "filters = 6"))
+    msg = one_line_error(*run(["train", "--data", str(data), "--out", str(tmp_path / "o"), "--cameras", "left",
+                               "--config", str(bad), "--init", str(parent), "--no-progress"])[::2])
+    assert "--init" in msg and "filters" in msg and not (tmp_path / "o").exists()

@@ -127,3 +127,46 @@ def test_dataloader_with_two_workers_and_pickling(data):
         n += batch["images"].shape[0]
         seen.update(batch["episode_id"])
     assert n == len(ds) and seen == Counter(ds.episode_ids)
+
+
+def test_online_rule_uses_whole_episodes_with_horizon_labels(data):
+    """By hand: every frame of a no-collision episode, the frames up to the collision of a collision
+    episode; label 1 only when the window's last frame is within 5 s before a collision."""
+    rows = read_manifest(data)
+    ds = WindowDataset(data, stride=2, label_rule="online")
+    paper = WindowDataset(data, stride=2)
+    assert ds.fingerprint != paper.fingerprint and ds.label_rule == "online"
+    assert {bool(r["collided"]) for r in rows} == {True, False}
+    for row in rows:
+        with h5py.File(data / row["file"]) as f:
+            t = f["time_s"][()]
+        tte = row["event_time_s"] - t
+        n = int(np.sum(tte >= -1e-6)) if row["collided"] else len(t)
+        mine = [i for i, e in enumerate(ds.episode_ids) if e == row["episode_id"]]
+        assert len(mine) == (n - 5) // 2 + 1
+        first, last = ds[mine[0]], ds[mine[-1]]
+        assert first["time_to_event_s"].item() == pytest.approx(tte[4], abs=1e-4)  # first window ends at frame 5
+        assert last["time_to_event_s"].item() == pytest.approx(tte[4 + 2 * (len(mine) - 1)], abs=1e-4)
+        for i in mine:
+            t_end = float(ds.time_to_event_s[i])
+            expected = float(bool(row["collided"]) and -1e-4 <= t_end <= 5.0 + 1e-4)
+            assert ds.labels[i] == expected and ds.episode_collided[i] == float(row["collided"])
+            assert t_end >= -1e-4 or not row["collided"]  # nothing after a collision
+        if not row["collided"]:
+            assert float(ds.time_to_event_s[mine[-1]]) < 0  # the car that has passed is in the data
+        else:
+            assert float(ds.time_to_event_s[mine[0]]) > 5.0  # so is the approach before the horizon
+            assert ds.labels[mine[0]] == 0.0 and ds.labels[mine[-1]] == 1.0
+    with pytest.raises(UserError, match="label rule"):
+        WindowDataset(data, label_rule="future")
+
+
+def test_with_inputs_reads_no_images_and_keeps_the_windows(data):
+    ds = WindowDataset(data, stride=7)
+    light = ds.with_inputs(["state"])
+    assert len(light) == len(ds) and light.episode_ids == ds.episode_ids
+    item, full = light[3], ds[3]
+    assert "images" not in item and "action" not in item and torch.equal(item["state"], full["state"])
+    assert item["label"] == full["label"] and ds.inputs == ("images", "state", "action")
+    light.close()  # closing the view leaves the original's open files alone
+    assert torch.equal(ds[3]["images"], full["images"])
