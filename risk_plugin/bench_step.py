@@ -4,7 +4,9 @@
   3 cameras, 100 MC passes, a prediction every 20 Hz frame, on the built-in intersection with
   traffic (``intersection_traffic.sumocfg``, demand scaled so 16 vehicles are on the road);
 * ``idle_overhead_ratio`` — wall time with the plugin loaded but nothing equipped over wall time
-  without it, same traffic, interleaved runs.
+  without it, same traffic, interleaved runs; once with an equip rule that can equip nobody, and
+  once (``idle_overhead_ratio_waiting``) with one that is asked about every departure but matches
+  none (a vType absent from the traffic): the case of a big scenario with rare equipped vehicles.
 
 The traffic is warmed up for 60 s before timing; the plugin is attached after the warm-up and
 equips vehicles already driving (up to the count asked for), so every timed step has them all.
@@ -29,7 +31,8 @@ def _traffic_cfg() -> Path:
     return Path(str(resources.files("sumo_nets") / "intersection_traffic.sumocfg"))
 
 
-def _timed(model: Any, bridge: Any, *, equipped: int | None, samples: int, sim_s: float, seed: int) -> dict:
+def _timed(model: Any, bridge: Any, *, equipped: int | None, samples: int, sim_s: float, seed: int,
+           equip: EquipPolicy | None = None) -> dict:
     from risk_plugin.sumo_session import SessionConfig, SumoSession
 
     cfg = SessionConfig(sumocfg=str(_traffic_cfg()), step_length_s=0.05, seed=seed,
@@ -40,7 +43,7 @@ def _timed(model: Any, bridge: Any, *, equipped: int | None, samples: int, sim_s
         plugin = None
         lid = None
         if equipped is not None:
-            equip = EquipPolicy(probability=1.0 if equipped else 0.0, seed=seed, max_equipped=equipped)
+            equip = equip or EquipPolicy(probability=1.0 if equipped else 0.0, seed=seed, max_equipped=equipped)
             plugin = RiskPlugin(s.sim, model=model, model_meta={}, bridge=bridge, equip=equip, log=_NullLog(),
                                 config=PluginConfig(samples=samples, ttc_baseline=False, seed=seed),
                                 step_length_s=0.05)
@@ -76,12 +79,18 @@ def bench_step(*, repeats: int = 3, model_dir: str | None = None, sim_s: float =
                          "equipped": n, "mean_equipped_measured": round(statistics.mean(r["mean_equipped"] for r in runs), 2),
                          "n_samples": 100, "cameras": len(cams), "image_size": model.config.image_size,
                          "every": 1, "sim_s": sim_s, "repeats": repeats})
-        idle, bare = [], []
-        for r in range(max(repeats, 5)):  # interleaved: noise hits both alike
-            idle.append(_timed(model, bridge, equipped=0, samples=100, sim_s=30.0, seed=r)["wall_s"])
-            bare.append(_timed(model, bridge, equipped=None, samples=100, sim_s=30.0, seed=r)["wall_s"])
-        rows.append({"bench": "step", "figure": "idle_overhead_ratio", "unit": "ratio", "equipped": 0,
-                     "n_samples": 100, "value": round(statistics.median(idle) / statistics.median(bare), 4),
-                     "idle_wall_s": round(statistics.median(idle), 4), "bare_wall_s": round(statistics.median(bare), 4),
-                     "sim_s": 30.0, "repeats": max(repeats, 5)})
+        idle, waiting, bare = [], [], []
+        idle_sim_s = 120.0
+        absent = EquipPolicy(vtype="no-such-vtype")
+        for r in range(max(repeats, 5)):  # interleaved: noise hits all alike
+            idle.append(_timed(model, bridge, equipped=0, samples=100, sim_s=idle_sim_s, seed=r)["wall_s"])
+            waiting.append(_timed(model, bridge, equipped=0, samples=100, sim_s=idle_sim_s, seed=r,
+                                  equip=absent)["wall_s"])
+            bare.append(_timed(model, bridge, equipped=None, samples=100, sim_s=idle_sim_s, seed=r)["wall_s"])
+        for figure, walls in (("idle_overhead_ratio", idle), ("idle_overhead_ratio_waiting", waiting)):
+            rows.append({"bench": "step", "figure": figure, "unit": "ratio", "equipped": 0, "n_samples": 100,
+                         "value": round(statistics.median(walls) / statistics.median(bare), 4),
+                         "idle_wall_s": round(statistics.median(walls), 4),
+                         "bare_wall_s": round(statistics.median(bare), 4),
+                         "sim_s": idle_sim_s, "repeats": max(repeats, 5)})
     return rows

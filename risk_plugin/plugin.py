@@ -176,15 +176,21 @@ class RiskPlugin(StepListener):
     def step(self, t: float = 0) -> bool:
         sim = self.sim
         cap = self.equip.max_equipped
-        departed = sim.simulation.getDepartedIDList()
-        if not self._attached:  # attached mid-run: vehicles already driving are candidates too
-            self._attached = True
-            departed = list(dict.fromkeys([*sim.vehicle.getIDList(), *departed]))
-        for vid in departed:
-            if cap is not None and len(self.tracks) >= cap:
-                break
-            if self.equip.equips(vid, sim.vehicle.getTypeID(vid)):
-                self.tracks[vid] = _Track(sensors=Sensors(self.cfg.sensors, seed=_vehicle_seed(self.cfg.seed, vid)))
+        # Every TraCI call costs, even in libsumo: a plugin that can equip nobody asks nothing, and
+        # one with nobody equipped asks only who departed (the idle-overhead figure of bench step).
+        if not self.equip.empty and (cap is None or len(self.tracks) < cap):
+            departed = sim.simulation.getDepartedIDList()
+            if not self._attached:  # attached mid-run: vehicles already driving are candidates too
+                self._attached = True
+                departed = list(dict.fromkeys([*sim.vehicle.getIDList(), *departed]))
+            for vid in departed:
+                if cap is not None and len(self.tracks) >= cap:
+                    break
+                if self.equip.equips(vid, sim.vehicle.getTypeID(vid)):
+                    self.tracks[vid] = _Track(sensors=Sensors(self.cfg.sensors,
+                                                              seed=_vehicle_seed(self.cfg.seed, vid)))
+        if not self.tracks:
+            return True  # idle: nothing equipped, nothing else to do
         for vid in sim.simulation.getArrivedIDList():
             self.tracks.pop(vid, None)
         for vid in sim.simulation.getStartingTeleportIDList():
@@ -192,7 +198,7 @@ class RiskPlugin(StepListener):
                 self.tracks[vid].frames.clear()
                 self.tracks[vid].last_xy = None
         if not self.tracks:
-            return True  # idle: nothing equipped, nothing else to do
+            return True
         now = float(sim.simulation.getTime())
         for c in sim.simulation.getCollisions():
             for vid in (c.collider, c.victim):

@@ -5,6 +5,8 @@ is tested in test_shipped_model.py.)
 """
 from __future__ import annotations
 
+import json
+import shutil
 import subprocess
 import sys
 
@@ -93,6 +95,87 @@ def test_step_length_other_than_20_hz(tmp_path, tiny_model_dir):
     with pytest.raises(UserError, match="does not divide"):
         run(RunConfig(sumocfg=str(coarse), model=str(tiny_model_dir), end_s=2.0, step_length_s=None,
                       plugin=FAST, equip=EquipPolicy(ids=("ab.0",))))
+
+
+class _CountingSim:
+    """A real libsumo handle whose ``simulation``/``vehicle`` calls are counted by name."""
+
+    def __init__(self, sim):
+        self._sim, self.calls = sim, {}
+
+    def __getattr__(self, domain):
+        real = getattr(self._sim, domain)
+        calls = self.calls
+
+        class Domain:
+            def __getattr__(self, name):
+                fn = getattr(real, name)
+
+                def counted(*a, **k):
+                    calls[f"{domain}.{name}"] = calls.get(f"{domain}.{name}", 0) + 1
+                    return fn(*a, **k)
+                return counted
+        return Domain()
+
+
+def test_idle_plugin_asks_sumo_as_little_as_possible(tmp_path, tiny_model_dir):
+    """Nobody equippable: no TraCI call at all. Nobody equipped yet: only who departed (and their
+    types). A vehicle of the wanted type that departs later is still equipped."""
+    from risk_plugin import checkpoint
+    from risk_plugin.cosim import RecordConfig, open_bridge
+    from risk_plugin.plugin import RiskPlugin
+    from risk_plugin.risklog import RiskLog
+    from risk_plugin.sumo_session import SessionConfig, SumoSession
+
+    flows = ('<vType id="car"/><vType id="bus" length="10"/><route id="r1" edges="aj jb"/>'
+             '<flow id="cars" type="car" route="r1" begin="0" end="60" period="2" departSpeed="max"/>'
+             '<vehicle id="bus0" type="bus" route="r1" depart="6" departSpeed="max"/>')
+    cfg = build_tiny_net(tmp_path / "net", flows=flows)
+
+    model, meta = checkpoint.load(tiny_model_dir)
+    seen = {}
+    for name, equip in (("nobody", EquipPolicy()), ("bus", EquipPolicy(vtype="bus"))):
+        with SumoSession(SessionConfig(sumocfg=str(cfg), step_length_s=0.05, seed=0)) as s, \
+                open_bridge(cfg.with_name("t.net.xml"), RecordConfig(cameras=("dash",), image_size=32)) as bridge:
+            log = RiskLog(tmp_path / f"{name}.csv")
+            sim = _CountingSim(s.sim)
+            plugin = RiskPlugin(sim, model=model, model_meta=meta, bridge=bridge, equip=equip,
+                                config=PluginConfig(samples=4, ttc_baseline=False),
+                                log=log, step_length_s=0.05)
+            before_bus = None
+            for i in range(200):  # 10 s; the bus departs at 6 s
+                s.step()
+                plugin.step()
+                if i == 100:
+                    before_bus = dict(sim.calls)
+            seen[name] = (before_bus, dict(sim.calls), set(plugin.tracks))
+            log.close(plugin.collisions)
+    assert seen["nobody"][1] == {} and seen["nobody"][2] == set()
+    before, _, tracks = seen["bus"]
+    assert set(before) == {"simulation.getDepartedIDList", "vehicle.getIDList", "vehicle.getTypeID"}
+    assert before["simulation.getDepartedIDList"] == 101 and before["vehicle.getIDList"] == 1
+    assert tracks == {"bus0"}
+
+
+@pytest.mark.skipif(shutil.which("xvfb-run") is None, reason="needs xvfb-run (apt-get install xvfb) for sumo-gui")
+def test_gui_run_through_traci_matches_libsumo(tmp_path, tiny_model_dir, cli_env):
+    """`run --gui` really drives sumo-gui (on a virtual display) over traci, and the risk it logs
+    is the risk the in-process libsumo run logs for the same scenario and seed."""
+    common = ["run", "--scenario", "from_right", "--delay", "0.5", "--seed", "2", "--model", str(tiny_model_dir),
+              "--samples", "4", "--json"]
+    gui_log, lib_log = tmp_path / "gui.csv", tmp_path / "lib.csv"
+    gui = subprocess.run(["xvfb-run", "-a", sys.executable, "-m", "risk_plugin.cli", *common, "--gui",
+                          "--log", str(gui_log)], capture_output=True, text=True, env=cli_env, timeout=300)
+    assert gui.returncode == 0, gui.stderr
+    lib = _cli(*common, "--log", str(lib_log), env=cli_env)
+    assert lib.returncode == 0, lib.stderr
+    a, b = _rows(gui_log), _rows(lib_log)
+    assert len(a) == len(b) > 50
+    key = lambda r: (r["time_s"], r["vehicle_id"], r["method"])  # noqa: E731
+    for ra, rb in zip(sorted(a, key=key), sorted(b, key=key), strict=True):
+        assert key(ra) == key(rb) and ra["p_mean"] == pytest.approx(rb["p_mean"], abs=1e-4)
+    assert json.loads(gui.stdout)["evaluations"] == json.loads(lib.stdout)["evaluations"]
+    assert subprocess.run(["pgrep", "-f", "sumo-gui"], capture_output=True).returncode != 0  # sumo-gui quit
 
 
 def test_failure_mid_run_keeps_the_log(tmp_path, tiny_model_dir, monkeypatch):
