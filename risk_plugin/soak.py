@@ -2,12 +2,17 @@
 
 ``python -m risk_plugin.soak --sim-s 3600`` runs the plugin on ``intersection_traffic.sumocfg``
 (about 1,100 vehicles/h, a share of them equipped) and prints one JSON line per simulated
-``--every-s`` with the resident memory, pybullet body count and equipped vehicles, then a summary.
+``--every-s`` with the resident memory, the Python heap (allocated blocks, gc-tracked objects) and
+equipped vehicles, then a summary. Why both: RSS also holds native allocator high-water marks
+(torch's CPU allocator, pybullet, malloc arenas) that rise once to the largest batch seen and stay;
+a leak shows as Python objects or RSS that keep growing after that.
 """
 from __future__ import annotations
 
 import argparse
+import gc
 import json
+import sys
 import time
 from importlib import resources
 from pathlib import Path
@@ -34,12 +39,16 @@ def main(argv: list[str] | None = None) -> None:
     t_wall = time.perf_counter()
     next_sample = [0.0]
 
+    max_batch = [0]
+
     def on_frame(now: float, states, images, verdicts) -> None:
+        max_batch[0] = max(max_batch[0], len(verdicts))
         if now + 1e-9 >= next_sample[0]:
             next_sample[0] += args.every_s
             row = {"sim_s": round(now, 2), "wall_s": round(time.perf_counter() - t_wall, 1),
                    "rss_mb": round(proc.memory_info().rss / 2**20, 1), "vehicles": len(states),
-                   "equipped_with_images": len(images)}
+                   "equipped_with_images": len(images), "max_batch": max_batch[0],
+                   "py_blocks": sys.getallocatedblocks(), "py_objects": len(gc.get_objects())}
             samples.append(row)
             print(json.dumps(row), flush=True)
 
@@ -51,7 +60,10 @@ def main(argv: list[str] | None = None) -> None:
                       "equipped_vehicles": res.equipped, "evaluations": res.evaluations,
                       "rss_mb_first": first["rss_mb"], "rss_mb_last": samples[-1]["rss_mb"],
                       "rss_mb_max": max(s["rss_mb"] for s in samples),
-                      "rss_growth_mb": round(samples[-1]["rss_mb"] - first["rss_mb"], 1)}), flush=True)
+                      "rss_growth_mb": round(samples[-1]["rss_mb"] - first["rss_mb"], 1),
+                      "py_objects_first": first["py_objects"], "py_objects_last": samples[-1]["py_objects"],
+                      "py_blocks_first": first["py_blocks"], "py_blocks_last": samples[-1]["py_blocks"],
+                      "max_batch": max_batch[0]}), flush=True)
 
 
 if __name__ == "__main__":

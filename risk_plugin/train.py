@@ -23,6 +23,7 @@ import contextlib
 import copy
 import hashlib
 import math
+import sys
 import time
 from collections.abc import Iterator, Sequence
 from dataclasses import asdict, dataclass, field
@@ -343,7 +344,8 @@ def train(model_config: ModelConfig, train_ds: Dataset, val_ds: Dataset | None =
             row["seconds"] = time.perf_counter() - te
             hist.epochs.append(row)
             if progress:
-                tqdm.write("  ".join(f"{k} {v:.4g}" if isinstance(v, float) else f"{k} {v}" for k, v in row.items()))
+                tqdm.write("  ".join(f"{k} {v:.4g}" if isinstance(v, float) else f"{k} {v}" for k, v in row.items()),
+                           file=sys.stderr)  # stdout may be the --json summary
             if score < best - (cfg.min_delta if val_loader is not None else 0.0):
                 best, bad_epochs, hist.best_epoch = score, 0, epoch
                 best_state = copy.deepcopy(model.state_dict())

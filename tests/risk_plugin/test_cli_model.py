@@ -199,9 +199,10 @@ def test_train_online_labels_from_init_weights(trained, data, tiny, tmp_path):
     out = tmp_path / "child"
     rc, stdout, err = run(["train", "--data", str(data), "--out", str(out), "--cameras", "left", "--stride", "8",
                            "--config", str(tiny), "--val-fraction", "0.25", "--mc-samples", "4", "--json",
-                           "--no-progress", "--labels", "online", "--init", str(parent), "--lr", "1e-9"])
+                           "--labels", "online", "--init", str(parent), "--lr", "1e-9"])
     assert rc == 0, err
-    summary = json.loads(stdout)
+    summary = json.loads(stdout)  # progress bars and per-epoch lines go to stderr, never into the JSON
+    assert "train_loss" in err
     meta = json.loads((out / "model.json").read_text())
     assert summary["label_rule"] == "online" and meta["dataset"]["label_rule"] == "online"
     assert meta["init_from"]["dir"] == str(parent.resolve())

@@ -51,16 +51,31 @@ def test_flag_rises_before_a_crossing_collision(tmp_path, shipped, seed):
 
 @pytest.mark.parametrize("seed", [101, 102])
 def test_risk_stays_low_on_a_headon_miss(tmp_path, shipped, seed):
-    """Within the model's horizon — the 5 s before the closest approach, the only frames it was
-    trained on — it stays calm.  (Before that horizon and after the cars have passed it does
-    flag at times: a known limit of training on the last 5 s only, see the model card.)"""
+    """Over the whole run — the approach long before the closest point, the last 5 s, and after the
+    cars have passed (the shipped model is trained on whole episodes, `--labels online`)."""
     params = sample_params("headon_miss", delay_s=1.0, seed=seed)
     event_s = run_episode(params, seed=seed).event_time_s
     log = tmp_path / "risk.parquet"
     res = run(RunConfig(scenario="headon_miss", delay_s=1.0, seed=seed, plugin=PLUGIN, log=str(log)),
               model=shipped[0], model_meta=shipped[1])
     assert not res.collisions
-    rows = [r for r in _ego_rows(log) if event_s - 5.0 <= r["time_s"] <= event_s]
-    assert len(rows) >= 95  # 20 Hz over 5 s
+    rows = _ego_rows(log)
+    assert len([r for r in rows if event_s - 5.0 <= r["time_s"] <= event_s]) >= 95  # 20 Hz over 5 s
+    assert max(r["time_s"] for r in rows) > event_s + 1.0 and min(r["time_s"] for r in rows) < event_s - 5.0
     share_flagged = sum(r["flagged"] for r in rows) / len(rows)
-    assert share_flagged < 0.05 and not math.isnan(share_flagged)
+    assert share_flagged < 0.03 and not math.isnan(share_flagged)
+
+
+def test_no_flag_before_the_horizon_or_after_a_crossing_car_has_passed(tmp_path, shipped):
+    """A crossing car that misses by 1.5 s: whatever the last 5 s say, the approach before them and
+    the time after the closest point are calm."""
+    seed = 103
+    delay = sample_params("from_right", delay_s=0.0, seed=seed).conflict_delay_s + 1.5
+    event_s = run_episode(sample_params("from_right", delay_s=delay, seed=seed), seed=seed).event_time_s
+    log = tmp_path / "risk.parquet"
+    res = run(RunConfig(scenario="from_right", delay_s=delay, seed=seed, plugin=PLUGIN, log=str(log)),
+              model=shipped[0], model_meta=shipped[1])
+    assert not res.collisions
+    outside = [r for r in _ego_rows(log) if not 0.0 <= event_s - r["time_s"] < 5.0]
+    assert len(outside) > 40
+    assert sum(r["flagged"] for r in outside) / len(outside) < 0.05
