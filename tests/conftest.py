@@ -8,6 +8,44 @@ import pytest
 
 REPO = Path(__file__).resolve().parents[1]
 
+# A model small enough to train in a second on 32x32 images (CLI tests of train/cv/experiment).
+TINY_MODEL_TOML = """
+[model]
+stem_stride = 8
+stem_channels = 4
+filters = 4
+lstm_hidden = 8
+head_hidden = 8
+
+[train]
+epochs = 1
+batch_size = 32
+"""
+
+
+def run_cli(argv: list[str]) -> tuple[int, str, str]:
+    """The CLI in-process (no interpreter start-up per call): exit code, stdout, stderr."""
+    import contextlib
+    import io
+
+    from risk_plugin.cli import main
+
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        try:
+            rc = main(argv)
+        except SystemExit as exc:  # argparse errors
+            rc = int(exc.code or 0)
+    return rc, out.getvalue(), err.getvalue()
+
+
+def one_line_error(rc: int, err: str) -> str:
+    """Assert the bad-input contract (exit 2, one line naming the problem) and return the line."""
+    lines = [line for line in err.splitlines() if line.strip()]
+    assert rc == 2, err
+    assert len(lines) == 1 and lines[0].startswith("risk-plugin"), err
+    return lines[0]
+
 
 @pytest.fixture
 def cli_env() -> dict[str, str]:

@@ -1,8 +1,6 @@
 """`risk-plugin train / cv / predict` on a tiny generated dataset: files, JSON, grouped folds, one-line errors."""
 from __future__ import annotations
 
-import contextlib
-import io
 import json
 import shutil
 import subprocess
@@ -12,40 +10,17 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from risk_plugin.cli import main
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from conftest import TINY_MODEL_TOML as TINY  # noqa: E402
+from conftest import one_line_error, run_cli  # noqa: E402
+
 from risk_plugin.dataset import read_manifest
 
-TINY = """
-[model]
-stem_stride = 8
-stem_channels = 4
-filters = 4
-lstm_hidden = 8
-head_hidden = 8
-
-[train]
-epochs = 1
-batch_size = 32
-"""
 PREDICT_KEYS = {"p_mean", "p_std", "p_q05", "p_q95", "mode", "mu", "sigma", "n_samples", "time_s", "label"}
 
 
-def run(argv: list[str]) -> tuple[int, str, str]:
-    """The CLI in-process (no interpreter start-up per call): exit code, stdout, stderr."""
-    out, err = io.StringIO(), io.StringIO()
-    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
-        try:
-            rc = main(argv)
-        except SystemExit as exc:  # argparse errors
-            rc = int(exc.code or 0)
-    return rc, out.getvalue(), err.getvalue()
 
 
-def one_line_error(rc: int, err: str) -> str:
-    lines = [line for line in err.splitlines() if line.strip()]
-    assert rc == 2, err
-    assert len(lines) == 1 and lines[0].startswith("risk-plugin"), err
-    return lines[0]
 
 
 @pytest.fixture(scope="module")
@@ -69,7 +44,7 @@ def tiny(tmp_path_factory) -> Path:
 @pytest.fixture(scope="module")
 def trained(data, tiny, tmp_path_factory) -> tuple[Path, dict]:
     out = tmp_path_factory.mktemp("model") / "m"
-    rc, stdout, err = run(["train", "--data", str(data), "--out", str(out), "--cameras", "left", "--stride", "8",
+    rc, stdout, err = run_cli(["train", "--data", str(data), "--out", str(out), "--cameras", "left", "--stride", "8",
                            "--config", str(tiny), "--val-fraction", "0.25", "--mc-samples", "10", "--json",
                            "--no-progress"])
     assert rc == 0, err
@@ -101,7 +76,7 @@ def test_predict_prints_summary_and_writes_histogram(trained, data, tmp_path):
     model, _ = trained
     row = next(r for r in read_manifest(data) if r["scenario"] == "from_right")
     t = round(row["event_time_s"] - 1.0, 2)
-    rc, stdout, err = run(["predict", "--episode", str(data / row["file"]), "--time", str(t), "--samples", "200",
+    rc, stdout, err = run_cli(["predict", "--episode", str(data / row["file"]), "--time", str(t), "--samples", "200",
                            "--model", str(model), "--json", "--out", str(tmp_path / "pred")])
     assert rc == 0, err
     s = json.loads(stdout)
@@ -121,19 +96,19 @@ def test_predict_refuses_bad_time_and_incompatible_models(trained, data, tmp_pat
     row = read_manifest(data)[0]
     ep = str(data / row["file"])
     base = ["predict", "--episode", ep, "--samples", "10", "--model", str(model)]
-    assert "a window needs 5" in one_line_error(*run(base + ["--time", "0.1"])[::2])
-    assert "outside episode" in one_line_error(*run(base + ["--time", "1e6"])[::2])
+    assert "a window needs 5" in one_line_error(*run_cli(base + ["--time", "0.1"])[::2])
+    assert "outside episode" in one_line_error(*run_cli(base + ["--time", "1e6"])[::2])
     meta = json.loads((model / "model.json").read_text())
     for name, change, words in (("right", {"cameras": ("right",)}, "cameras"), ("big", {"image_size": 64}, "64x64")):
         cfg = ModelConfig(**{**meta["model_config"], "cameras": tuple(meta["model_config"]["cameras"]), **change})
         checkpoint.save(tmp_path / name, DPM(cfg))
-        msg = one_line_error(*run(["predict", "--episode", ep, "--time", "5", "--model", str(tmp_path / name)])[::2])
+        msg = one_line_error(*run_cli(["predict", "--episode", ep, "--time", "5", "--model", str(tmp_path / name)])[::2])
         assert words in msg
     bad = tmp_path / "corrupt"
     shutil.copytree(model, bad)
     (bad / "model.safetensors").write_bytes(b"not a safetensors file")
-    assert "corrupt" in one_line_error(*run(["predict", "--episode", ep, "--time", "5", "--model", str(bad)])[::2])
-    missing = one_line_error(*run(["predict", "--episode", str(tmp_path / "nope.h5"), "--time", "5",
+    assert "corrupt" in one_line_error(*run_cli(["predict", "--episode", ep, "--time", "5", "--model", str(bad)])[::2])
+    missing = one_line_error(*run_cli(["predict", "--episode", str(tmp_path / "nope.h5"), "--time", "5",
                                    "--model", str(model)])[::2])
     assert "not found" in missing
 
@@ -142,7 +117,7 @@ def test_cv_two_grouped_folds_and_resume(data, tiny, tmp_path):
     out = tmp_path / "cv"
     argv = ["cv", "--data", str(data), "--cameras", "left", "--k", "2", "--stride", "8", "--config", str(tiny),
             "--mc-samples", "5", "--out", str(out), "--json", "--no-progress"]
-    rc, stdout, err = run(argv)
+    rc, stdout, err = run_cli(argv)
     assert rc == 0, err
     s = json.loads(stdout)
     assert len(s["folds"]) == 2 and s["folds_run"] == 2 and s["summary"]["accuracy"]["folds"] == 2
@@ -159,7 +134,7 @@ def test_cv_two_grouped_folds_and_resume(data, tiny, tmp_path):
         with np.load(out / doc["predictions"]) as z:
             assert set(z["episode_ids"].tolist()) == test_eps and len(z["p"]) == doc["n_test"]
     assert tested == all_eps
-    rc, stdout, _ = run(argv)  # resume: nothing left to train
+    rc, stdout, _ = run_cli(argv)  # resume: nothing left to train
     assert rc == 0 and json.loads(stdout)["folds_skipped"] == 2 and json.loads(stdout)["folds_run"] == 0
 
 
@@ -180,8 +155,8 @@ def test_bad_input_is_one_line_exit_2(data, tiny, tmp_path):
         (["cv", "--data", str(data), "--out", str(tmp_path / "o"), "--k", "1"], "--k"),
     ]
     for argv, words in cases:
-        assert words in one_line_error(*run(argv + common)[::2]), argv
-    msg = one_line_error(*run(["train", "--data", str(data), "--out", str(tmp_path / "o"), "--cameras", "left",
+        assert words in one_line_error(*run_cli(argv + common)[::2]), argv
+    msg = one_line_error(*run_cli(["train", "--data", str(data), "--out", str(tmp_path / "o"), "--cameras", "left",
                                "--config", str(bad_cfg)])[::2])
     assert "filterz" in msg
     assert not (tmp_path / "o").exists()  # nothing trained or written
@@ -197,7 +172,7 @@ def test_train_online_labels_from_init_weights(trained, data, tiny, tmp_path):
     parent, and reports the held-out episodes under both label rules."""
     parent, _ = trained
     out = tmp_path / "child"
-    rc, stdout, err = run(["train", "--data", str(data), "--out", str(out), "--cameras", "left", "--stride", "8",
+    rc, stdout, err = run_cli(["train", "--data", str(data), "--out", str(out), "--cameras", "left", "--stride", "8",
                            "--config", str(tiny), "--val-fraction", "0.25", "--mc-samples", "4", "--json",
                            "--labels", "online", "--init", str(parent), "--lr", "1e-9"])
     assert rc == 0, err
@@ -219,6 +194,6 @@ def test_train_online_labels_from_init_weights(trained, data, tiny, tmp_path):
     # a model of another config cannot be the start
     bad = tmp_path / "bad.toml"
     bad.write_text(TINY.replace("filters = 4", "filters = 6"))
-    msg = one_line_error(*run(["train", "--data", str(data), "--out", str(tmp_path / "o"), "--cameras", "left",
+    msg = one_line_error(*run_cli(["train", "--data", str(data), "--out", str(tmp_path / "o"), "--cameras", "left",
                                "--config", str(bad), "--init", str(parent), "--no-progress"])[::2])
     assert "--init" in msg and "filters" in msg and not (tmp_path / "o").exists()

@@ -1,42 +1,21 @@
 """`risk-plugin experiment`: a 2-camera study writes its report, resumes per fold, refuses mixed settings."""
 from __future__ import annotations
 
-import contextlib
-import io
 import json
 import re
 import shutil
+import sys
 from pathlib import Path
 
 import pytest
 from scipy.stats import f_oneway
 
-from risk_plugin.cli import main
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from conftest import TINY_MODEL_TOML as TINY  # noqa: E402
+from conftest import run_cli  # noqa: E402
+
 from risk_plugin.errors import UserError
 from risk_plugin.experiment import anova_of, experiment_markdown, stratified_episode_split, study_groups
-
-TINY = """
-[model]
-stem_stride = 8
-stem_channels = 4
-filters = 4
-lstm_hidden = 8
-head_hidden = 8
-
-[train]
-epochs = 1
-batch_size = 32
-"""
-
-
-def run(argv: list[str]) -> tuple[int, str, str]:
-    out, err = io.StringIO(), io.StringIO()
-    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
-        try:
-            rc = main(argv)
-        except SystemExit as exc:
-            rc = int(exc.code or 0)
-    return rc, out.getvalue(), err.getvalue()
 
 
 @pytest.fixture(scope="module")
@@ -58,7 +37,7 @@ def study(data, tmp_path_factory) -> tuple[list[str], Path, dict]:
     argv = ["experiment", "cameras", "--data", str(data), "--cameras", "left,dash", "--k", "2", "--stride", "8",
             "--config", str(root / "tiny.toml"), "--mc-samples", "5", "--hist-samples", "20,50",
             "--mode-search-windows", "24", "--out", str(out), "--json", "--no-progress"]
-    rc, stdout, err = run(argv)
+    rc, stdout, err = run_cli(argv)
     assert rc == 0, err
     return argv, out, json.loads(stdout)
 
@@ -97,20 +76,20 @@ def test_resume_skips_finished_folds(study, tmp_path):
     out = tmp_path / "copy"
     shutil.copytree(done_out, out)  # the module's study stays as it was for the other tests
     rerun = [str(out) if a == str(done_out) else a for a in argv] + ["--no-figures"]
-    rc, stdout, err = run(rerun)
+    rc, stdout, err = run_cli(rerun)
     assert rc == 0, err
     assert json.loads(stdout)["folds_run"] == 0 and json.loads(stdout)["folds_skipped"] == 6
     done = out / "episodes" / "dash" / "fold_01.json"
     before = json.loads(done.read_text())["metrics"]
     done.unlink()
-    rc, stdout, err = run(rerun)
+    rc, stdout, err = run_cli(rerun)
     assert rc == 0, err
     s = json.loads(stdout)
     assert s["folds_run"] == 1 and s["folds_skipped"] == 5
     after = json.loads(done.read_text())["metrics"]
     assert after["accuracy"] == before["accuracy"] and after["auroc"] == pytest.approx(before["auroc"])  # seeded
     other = [a if a != "5" else "7" for a in rerun]  # --mc-samples 7: another run, not to be mixed in
-    rc, _, err = run(other)
+    rc, _, err = run_cli(other)
     assert rc == 2 and "other settings" in err and "n_samples" in err and len(err.strip().splitlines()) == 1
 
 
@@ -125,7 +104,7 @@ def test_study_groups_and_bad_studies(data, tmp_path):
                         (["experiment", "cameras", "--cameras", "left,right"], "right"),
                         (["experiment", "inputs", "--inputs", "images"], "varies"),
                         (["experiment", "cameras", "--cameras", "left,dash", "--k", "9"], "9-fold")):
-        rc, _, err = run(argv + base)
+        rc, _, err = run_cli(argv + base)
         assert rc == 2 and words in err and len(err.strip().splitlines()) == 1, err
     assert not (tmp_path / "o").exists()
 
