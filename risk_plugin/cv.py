@@ -95,8 +95,10 @@ def summarize_folds(fold_metrics: Sequence[Mapping[str, Any]],
     return out
 
 
-def _val_split(ids: list[str], train_idx: np.ndarray, fraction: float, split: str,
+def val_split(ids: list[str], train_idx: np.ndarray, fraction: float, split: str,
                seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """(fit, validation) of a fold's training windows ``train_idx``, for early stopping: ``fraction``
+    of its episodes (grouped split) or of its windows (random-window split)."""
     if fraction <= 0:
         return train_idx, train_idx[:0]
     if split == "episodes":
@@ -120,7 +122,7 @@ def cross_validate(model_config: ModelConfig, dataset: Dataset, train_cfg: Train
     ids, _ = _ids_and_labels(dataset)
     result = CVResult(split=split, k=k, seed=seed)
     for f, (train_idx, test_idx) in enumerate(folds):
-        tr, va = _val_split(ids, train_idx, train_cfg.val_fraction, split, seed + f)
+        tr, va = val_split(ids, train_idx, train_cfg.val_fraction, split, seed + f)
         val_ds = Subset(dataset, va.tolist()) if len(va) else None
         fold_cfg = train_cfg if val_ds is not None else replace(train_cfg, val_fraction=0.0)
         model, hist = train(model_config, Subset(dataset, tr.tolist()), val_ds, fold_cfg, seed=seed + f,

@@ -340,7 +340,7 @@ def run_folds(out_dir: str | Path, model_cfg: Any, ds: Any, train_cfg: Any, *, k
 
     from risk_plugin import checkpoint
     from risk_plugin.config import to_dict
-    from risk_plugin.cv import _val_split, fold_indices
+    from risk_plugin.cv import fold_indices, val_split
     from risk_plugin.evaluate import compute_metrics, jsonable, predict
     from risk_plugin.train import train
 
@@ -362,7 +362,7 @@ def run_folds(out_dir: str | Path, model_cfg: Any, ds: Any, train_cfg: Any, *, k
             log(f"[{label}] fold {f + 1}/{k}: done before, skipped")
             continue
         t0 = time.perf_counter()
-        tr, va = _val_split(ids, train_idx, train_cfg.val_fraction, split, seed + f)
+        tr, va = val_split(ids, train_idx, train_cfg.val_fraction, split, seed + f)
         val_ds = Subset(ds, va.tolist()) if len(va) else None
         fold_cfg = train_cfg if val_ds is not None else replace(train_cfg, val_fraction=0.0)
         model, hist = train(model_cfg, Subset(ds, tr.tolist()), val_ds, fold_cfg, seed=seed + f, progress=progress)
