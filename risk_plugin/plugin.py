@@ -75,7 +75,8 @@ class PluginConfig:
     flag_threshold: float = 0.5  # risk.flag = p_mean >= this
     react: str = "none"
     react_source: str = "dpm"  # which warning triggers the reaction: the DPM or SUMO's TTC
-    react_quantile_threshold: float = 0.5  # brake when p_q05 >= this ("flagged with confidence")
+    react_quantile_threshold: float = 0.5  # brake when p_q05 >= this ("flagged with confidence"),
+    # then hold the brake while risk.flag stays up (p_mean >= flag_threshold)
     brake_decel_mps2: float = 6.0
     color_by_risk: bool = True
     ttc_baseline: bool = True
@@ -284,16 +285,22 @@ class RiskPlugin(StepListener):
             ttc_flag = False
             if self.cfg.ttc_baseline:
                 ttc_flag = self._log_ttc(now, vid)
-            trigger = (est.p_q05 >= self.cfg.react_quantile_threshold if self.cfg.react_source == "dpm"
-                       else ttc_flag)
+            if self.cfg.react_source == "dpm":
+                # Hysteresis: brake on a confident flag, hold while the vehicle is still flagged.
+                # Releasing as soon as p_q05 dips (it flickers while a crossing car is in front)
+                # would drive the vehicle into the very car it stopped for.
+                trigger, hold = est.p_q05 >= self.cfg.react_quantile_threshold, flagged
+            else:
+                trigger = hold = ttc_flag
             if self.cfg.react == "brake":
-                self._react(vid, trigger, by_id[vid].speed_mps, now)
+                self._react(vid, trigger, hold, by_id[vid].speed_mps, now)
         return dict(zip(ready, estimates, strict=True))
 
-    def _react(self, vid: str, trigger: bool, speed_mps: float, now: float) -> None:
-        """Brake to a stop while the warning lasts, then hand the speed back to SUMO's driver."""
+    def _react(self, vid: str, trigger: bool, hold: bool, speed_mps: float, now: float) -> None:
+        """Brake to a stop on ``trigger``; keep braking while ``hold`` lasts, then hand the speed
+        back to SUMO's driver."""
         tr = self.tracks[vid]
-        if trigger:
+        if trigger or (tr.holding and hold):
             if speed_mps > 0.1:
                 self.sim.vehicle.slowDown(vid, 0.0, speed_mps / self.cfg.brake_decel_mps2)
                 self.brakes.setdefault(vid, now)

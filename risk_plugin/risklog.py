@@ -41,7 +41,11 @@ class RiskLog:
         self.path = path
         self.partial = path.with_name(path.name + ".partial.parquet")
         self._rows: dict[str, list[Any]] = {c: [] for c in COLUMNS}
-        self._writer: Any = None
+        # Opened now, not at the first flush: pyarrow's Parquet and filesystem modules load here,
+        # at start-up (+30 MB RSS once), instead of showing as a memory jump an hour into a run.
+        import pyarrow.parquet as pq
+
+        self._writer: Any = pq.ParquetWriter(self.partial, _schema())
         self._flush_rows = flush_rows
         self.n_rows = 0
 
@@ -54,13 +58,10 @@ class RiskLog:
 
     def flush(self) -> None:
         import pyarrow as pa
-        import pyarrow.parquet as pq
 
         if not self._rows["time_s"]:
             return
         table = pa.table(self._rows, schema=_schema())
-        if self._writer is None:
-            self._writer = pq.ParquetWriter(self.partial, _schema())
         self._writer.write_table(table)
         self._rows = {c: [] for c in COLUMNS}
 

@@ -48,7 +48,8 @@ def main(argv: list[str] | None = None) -> None:
             row = {"sim_s": round(now, 2), "wall_s": round(time.perf_counter() - t_wall, 1),
                    "rss_mb": round(proc.memory_info().rss / 2**20, 1), "vehicles": len(states),
                    "equipped_with_images": len(images), "max_batch": max_batch[0],
-                   "py_blocks": sys.getallocatedblocks(), "py_objects": len(gc.get_objects())}
+                   "py_blocks": sys.getallocatedblocks(), "py_objects": len(gc.get_objects()),
+                   "modules": len(sys.modules)}  # a one-off jump here is a lazy import, not a leak
             samples.append(row)
             print(json.dumps(row), flush=True)
 

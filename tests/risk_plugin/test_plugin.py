@@ -231,3 +231,36 @@ def test_bad_input_before_the_simulation_starts(tmp_path, tiny_model_dir, cli_en
         lines = r.stderr.strip().splitlines()
         assert r.returncode == 2, (args, r.stderr)
         assert len(lines) == 1 and needle in lines[0], (args, r.stderr)
+
+
+def test_brake_reaction_holds_while_flagged_and_releases_after():
+    """Hand-worked sequence: a confident flag brakes; a p_q05 that dips while the vehicle is still
+    flagged keeps the brake on (speed held at 0 once stopped); only a cleared flag releases it."""
+    from risk_plugin.plugin import RiskPlugin, _Track
+
+    calls = []
+
+    class Vehicle:
+        def slowDown(self, vid, speed, duration):
+            calls.append(("slowDown", round(speed, 3), round(duration, 3)))
+
+        def setSpeed(self, vid, speed):
+            calls.append(("setSpeed", speed))
+
+    plugin = RiskPlugin.__new__(RiskPlugin)  # only the reaction's state, no simulator
+    plugin.sim = type("Sim", (), {"vehicle": Vehicle()})()
+    plugin.cfg = PluginConfig(brake_decel_mps2=6.0)
+    plugin.tracks = {"ego": _Track(sensors=None)}
+    plugin.brakes = {}
+    steps = [  # (trigger: p_q05 >= 0.5, hold: p_mean >= 0.5, speed m/s)
+        (False, True, 12.0),   # flagged but not confident: nothing yet
+        (True, True, 12.0),    # confident: brake from 12 m/s at 6 m/s² -> 2 s
+        (False, True, 6.0),    # q05 dips, still flagged: keep braking (from 6 m/s: 1 s)
+        (False, True, 0.0),    # stopped, still flagged: stay stopped
+        (False, False, 0.0),   # flag cleared: hand back to SUMO
+        (False, True, 0.0),    # flagged again without confidence: no new brake
+    ]
+    for i, (trigger, hold, speed) in enumerate(steps):
+        plugin._react("ego", trigger, hold, speed, now=0.05 * i)
+    assert calls == [("slowDown", 0.0, 2.0), ("slowDown", 0.0, 1.0), ("setSpeed", 0.0), ("setSpeed", -1.0)]
+    assert plugin.brakes == {"ego": 0.05} and not plugin.tracks["ego"].holding
