@@ -127,6 +127,8 @@ def _add_plugin_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--react-source", default="dpm", choices=("dpm", "ttc"), help="which warning brakes")
     p.add_argument("--react-quantile", type=float, default=0.5, help="brake when p_q05 >= this")
     p.add_argument("--brake-decel", type=float, default=6.0, help="braking deceleration m/s^2")
+    p.add_argument("--brake-release", type=float, default=2.0,
+                   help="s a braked vehicle waits after its warning clears before it drives on")
     p.add_argument("--ttc-threshold", type=float, default=1.5, help="SSM TTC warning threshold, s")
     p.add_argument("--no-ttc", action="store_true", help="no SSM device baseline")
     p.add_argument("--no-color", action="store_true", help="do not colour vehicles by risk")
@@ -139,6 +141,7 @@ def _plugin_config(args: argparse.Namespace) -> Any:
     return PluginConfig(samples=args.samples, every=args.every, flag_threshold=args.flag_threshold,
                         react=args.react, react_source=args.react_source,
                         react_quantile_threshold=args.react_quantile, brake_decel_mps2=args.brake_decel,
+                        brake_release_s=args.brake_release,
                         ttc_threshold_s=args.ttc_threshold, ttc_baseline=not args.no_ttc,
                         color_by_risk=not args.no_color, seed=args.seed, bf16=args.bf16)
 

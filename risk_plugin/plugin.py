@@ -78,6 +78,7 @@ class PluginConfig:
     react_quantile_threshold: float = 0.5  # brake when p_q05 >= this ("flagged with confidence"),
     # then hold the brake while risk.flag stays up (p_mean >= flag_threshold)
     brake_decel_mps2: float = 6.0
+    brake_release_s: float = 2.0  # a braked vehicle moves again once its warning has been clear this long
     color_by_risk: bool = True
     ttc_baseline: bool = True
     ttc_threshold_s: float = 1.5
@@ -101,6 +102,8 @@ class PluginConfig:
                 raise UserError(f"{name} must be in [0, 1]")
         if not self.brake_decel_mps2 > 0:
             raise UserError("brake deceleration must be > 0")
+        if not self.brake_release_s >= 0:
+            raise UserError("brake release time must be >= 0 s")
 
 
 def frame_every_steps(step_length_s: float) -> int:
@@ -127,6 +130,7 @@ class _Track:
     last_xy: tuple[float, float] | None = None
     flagged: bool = False
     holding: bool = False  # braked by the reaction and held until the warning clears
+    clear_since: float | None = None  # when a held vehicle's warning last cleared
 
 
 ActionFn = Callable[[Any, str, VehicleState], tuple[float, float]]
@@ -297,19 +301,31 @@ class RiskPlugin(StepListener):
         return dict(zip(ready, estimates, strict=True))
 
     def _react(self, vid: str, trigger: bool, hold: bool, speed_mps: float, now: float) -> None:
-        """Brake to a stop on ``trigger``; keep braking while ``hold`` lasts, then hand the speed
-        back to SUMO's driver."""
+        """Brake to a stop on ``trigger``; keep braking while ``hold`` lasts and ``brake_release_s``
+        after it, then hand the speed back to SUMO's driver.
+
+        Why the release delay: a stopped vehicle's risk drops at once (a car at rest does not hit
+        anything), while the car it stopped for is still crossing; letting it go at that moment
+        drives it back into the conflict it avoided.
+        """
         tr = self.tracks[vid]
         if trigger or (tr.holding and hold):
-            if speed_mps > 0.1:
-                self.sim.vehicle.slowDown(vid, 0.0, speed_mps / self.cfg.brake_decel_mps2)
-                self.brakes.setdefault(vid, now)
-            elif tr.holding:
-                self.sim.vehicle.setSpeed(vid, 0.0)
-            tr.holding = tr.holding or speed_mps > 0.1
+            tr.clear_since = None
         elif tr.holding:
-            self.sim.vehicle.setSpeed(vid, -1.0)
-            tr.holding = False
+            if tr.clear_since is None:
+                tr.clear_since = now
+            if now - tr.clear_since >= self.cfg.brake_release_s - 1e-9:
+                self.sim.vehicle.setSpeed(vid, -1.0)
+                tr.holding, tr.clear_since = False, None
+                return
+        else:
+            return
+        if speed_mps > 0.1:
+            self.sim.vehicle.slowDown(vid, 0.0, speed_mps / self.cfg.brake_decel_mps2)
+            self.brakes.setdefault(vid, now)
+            tr.holding = True
+        elif tr.holding:
+            self.sim.vehicle.setSpeed(vid, 0.0)
 
     def _log_ttc(self, now: float, vid: str) -> bool:
         """SUMO's SSM device on the same vehicle, logged as a method of its own."""

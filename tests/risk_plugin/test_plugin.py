@@ -234,8 +234,9 @@ def test_bad_input_before_the_simulation_starts(tmp_path, tiny_model_dir, cli_en
 
 
 def test_brake_reaction_holds_while_flagged_and_releases_after():
-    """Hand-worked sequence: a confident flag brakes; a p_q05 that dips while the vehicle is still
-    flagged keeps the brake on (speed held at 0 once stopped); only a cleared flag releases it."""
+    """Hand-worked sequence at 20 Hz: a confident flag brakes; a p_q05 that dips while the vehicle
+    is still flagged keeps the brake on (speed held at 0 once stopped); a cleared flag releases it
+    only after it has stayed clear for brake_release_s (0.1 s = 2 frames here)."""
     from risk_plugin.plugin import RiskPlugin, _Track
 
     calls = []
@@ -249,18 +250,23 @@ def test_brake_reaction_holds_while_flagged_and_releases_after():
 
     plugin = RiskPlugin.__new__(RiskPlugin)  # only the reaction's state, no simulator
     plugin.sim = type("Sim", (), {"vehicle": Vehicle()})()
-    plugin.cfg = PluginConfig(brake_decel_mps2=6.0)
+    plugin.cfg = PluginConfig(brake_decel_mps2=6.0, brake_release_s=0.1)
     plugin.tracks = {"ego": _Track(sensors=None)}
     plugin.brakes = {}
-    steps = [  # (trigger: p_q05 >= 0.5, hold: p_mean >= 0.5, speed m/s)
+    steps = [  # (trigger: p_q05 >= 0.5, hold: p_mean >= 0.5, speed m/s), frame i at t = 0.05 i
         (False, True, 12.0),   # flagged but not confident: nothing yet
-        (True, True, 12.0),    # confident: brake from 12 m/s at 6 m/s² -> 2 s
+        (True, True, 12.0),    # confident: brake from 12 m/s at 6 m/s² -> over 2 s
         (False, True, 6.0),    # q05 dips, still flagged: keep braking (from 6 m/s: 1 s)
         (False, True, 0.0),    # stopped, still flagged: stay stopped
-        (False, False, 0.0),   # flag cleared: hand back to SUMO
+        (False, False, 0.0),   # flag clears at t = 0.20: still held
+        (False, False, 0.0),   # clear for 0.05 s: still held
+        (False, False, 0.0),   # clear for 0.10 s: hand back to SUMO
         (False, True, 0.0),    # flagged again without confidence: no new brake
     ]
     for i, (trigger, hold, speed) in enumerate(steps):
         plugin._react("ego", trigger, hold, speed, now=0.05 * i)
-    assert calls == [("slowDown", 0.0, 2.0), ("slowDown", 0.0, 1.0), ("setSpeed", 0.0), ("setSpeed", -1.0)]
+    assert calls == [("slowDown", 0.0, 2.0), ("slowDown", 0.0, 1.0), ("setSpeed", 0.0), ("setSpeed", 0.0),
+                     ("setSpeed", 0.0), ("setSpeed", -1.0)]
     assert plugin.brakes == {"ego": 0.05} and not plugin.tracks["ego"].holding
+    with pytest.raises(UserError, match="release"):
+        PluginConfig(brake_release_s=-1.0)
