@@ -908,14 +908,11 @@ def experiment_markdown(r: Mapping[str, Any]) -> str:
                 continue
             lines += [f"### {h['scenario']}: episode {h['episode_id']} ({'collision' if h['collided'] else 'no collision'}), "
                       f"fold {h['fold']}", "", f"![{h['scenario']}]({h['figure']})", "",
-                      "| t (s) | before event (s) | " + " | ".join(f"p_mean ± p_std ({n}) | mode ({n})" for n in st["hist_samples"]) + " |",
+                      "| t (s) | before event (s) | " + _estimate_header(st["hist_samples"]),
                       "|---:|---:|" + "---:|---|" * len(st["hist_samples"])]
             for t in h["times"]:
-                cells = []
-                for n in st["hist_samples"]:
-                    e = t["estimates"][str(n)]
-                    cells += [f"{e['p_mean']:.3f} ± {e['p_std']:.3f}", e["mode"]]
-                lines.append(f"| {t['time_s']:.2f} | {t['time_to_event_s']:.2f} | " + " | ".join(cells) + " |")
+                lines.append(f"| {t['time_s']:.2f} | {t['time_to_event_s']:.2f} | "
+                             + _estimate_cells(t["estimates"], st["hist_samples"]))
             lines.append("")
     if r.get("uncertainty_modes"):
         m0 = r["uncertainty_modes"][0]
@@ -925,18 +922,28 @@ def experiment_markdown(r: Mapping[str, Any]) -> str:
                   "(smallest pass std), the most uncertain (largest std) and the most conflicting (largest Ashman D) "
                   "window, each with a fresh draw of the larger pass count.", "",
                   f"![uncertainty modes]({r['uncertainty_modes_figure']})", "",
-                  "| mode | rule met | episode | before event (s) | label | " +
-                  " | ".join(f"p_mean ± p_std ({n}) | mode ({n})" for n in st["hist_samples"]) + " |",
+                  "| mode | rule met | episode | before event (s) | label | " + _estimate_header(st["hist_samples"]),
                   "|---|---|---|---:|---:|" + "---:|---|" * len(st["hist_samples"])]
         for m in r["uncertainty_modes"]:
-            cells = []
-            for n in st["hist_samples"]:
-                e = m["estimates"][str(n)]
-                cells += [f"{e['p_mean']:.3f} ± {e['p_std']:.3f}", e["mode"]]
             lines.append(f"| {m['mode']} | {'yes' if m['rule_met'] else 'no'} | {m['episode_id']} | "
-                         f"{m['time_to_event_s']:.2f} | {m['label']} | " + " | ".join(cells) + " |")
+                         f"{m['time_to_event_s']:.2f} | {m['label']} | "
+                         + _estimate_cells(m["estimates"], st["hist_samples"]))
         lines.append("")
     return "\n".join(lines) + "\n"
+
+
+def _estimate_header(hist_samples: Sequence[int]) -> str:
+    """The right-hand header cells of a table with one (p_mean ± p_std, mode) pair per pass count."""
+    return " | ".join(f"p_mean ± p_std ({n}) | mode ({n})" for n in hist_samples) + " |"
+
+
+def _estimate_cells(estimates: Mapping[str, Mapping[str, Any]], hist_samples: Sequence[int]) -> str:
+    """The matching row cells, from ``estimates`` keyed by the pass count as a string."""
+    cells: list[str] = []
+    for n in hist_samples:
+        e = estimates[str(n)]
+        cells += [f"{e['p_mean']:.3f} ± {e['p_std']:.3f}", e["mode"]]
+    return " | ".join(cells) + " |"
 
 
 # -- cv -----------------------------------------------------------------------------------------------
