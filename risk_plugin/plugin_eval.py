@@ -18,6 +18,7 @@ import json
 import statistics
 import tempfile
 from collections import defaultdict
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -25,7 +26,7 @@ CROSSING_MISS_EXTRA_DELAY_S = 1.5
 HEADON_MISS_DELAYS_S = (0.0, 1.0, 2.0)
 
 
-def cases(seeds: list[int]) -> list[tuple[str, float, int, str]]:
+def cases(seeds: Sequence[int]) -> list[tuple[str, float, int, str]]:
     """(scenario, delay, seed, intended outcome) for every seed."""
     from risk_plugin.scenarios import sample_params
 
@@ -94,20 +95,14 @@ def summarize(records: list[dict[str, Any]]) -> list[dict[str, Any]]:
     return out
 
 
-def _seeds(text: str) -> list[int]:
-    if "-" in text:
-        a, b = text.split("-", 1)
-        return list(range(int(a), int(b) + 1))
-    return [int(s) for s in text.split(",")]
-
-
 def main(argv: list[str] | None = None) -> None:
     from risk_plugin.checkpoint import load
+    from risk_plugin.cli import _int_range
     from risk_plugin.shipped import resolve_model_dir
 
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("models", nargs="*", help="model directories (default: the shipped model)")
-    ap.add_argument("--seeds", type=_seeds, default=_seeds("101-104"), help="e.g. 101-104 or 1,5,9")
+    ap.add_argument("--seeds", type=_int_range, default=_int_range("101-104"), help="e.g. 101-104 or 1,5,9")
     ap.add_argument("--samples", type=int, default=30, help="MC passes per prediction")
     args = ap.parse_args(argv)
     records = []
