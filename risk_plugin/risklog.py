@@ -70,13 +70,12 @@ class RiskLog:
         import pyarrow as pa
         import pyarrow.parquet as pq
 
+        if self._writer is None:  # closed before: the final log is written
+            return self.path
         self.flush()
-        if self._writer is not None:
-            self._writer.close()
-            self._writer = None
-            table = pq.read_table(self.partial)
-        else:
-            table = _schema().empty_table()
+        self._writer.close()
+        self._writer = None
+        table = pq.read_table(self.partial)
         times = table.column("time_s").to_numpy()
         vids = table.column("vehicle_id").to_pylist()
         t_coll = np.array([collisions.get(v, math.nan) for v in vids], dtype=np.float64)
