@@ -1062,8 +1062,12 @@ def model_card_markdown(meta: Mapping[str, Any], *, n_params: int, weights_bytes
         "",
         f"## Validation metrics (held-out episodes, MC mean of {n_mc} passes, threshold 0.5)", "",
     ]
+    def metric_table(metrics: Mapping[str, Any]) -> list[str]:
+        return ["| metric | value |", "|---|---:|"] + [f"| {label} | {_f(metrics.get(key), nd)} |"
+                                                     for key, label, nd in rows]
+
     if m:
-        lines += ["| metric | value |", "|---|---:|"] + [f"| {label} | {_f(m.get(key), nd)} |" for key, label, nd in rows]
+        lines += metric_table(m)
         lines += ["", f"{m.get('n')} windows, {m.get('positives')} from collision episodes. A single held-out split of "
                       "few episodes has a wide error; `risk-plugin cv` gives mean ± std over folds."]
     else:
@@ -1072,8 +1076,7 @@ def model_card_markdown(meta: Mapping[str, Any], *, n_params: int, weights_bytes
     if m and pm:
         lines += ["", "The table above uses this model's own (online) windows and labels. The same held-out "
                       f"episodes cut and labelled as the paper does (the last {ds.get('horizon_s')} s, labelled with "
-                      "the episode outcome), for comparison with models trained that way:", "",
-                  "| metric | value |", "|---|---:|"] + [f"| {label} | {_f(pm.get(key), nd)} |" for key, label, nd in rows]
+                      "the episode outcome), for comparison with models trained that way:", ""] + metric_table(pm)
         lines += ["", f"{pm.get('n')} windows, {pm.get('positives')} from collision episodes."]
     lines += [
         "", "## Limits", "",
