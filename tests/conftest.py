@@ -28,7 +28,7 @@ def run_cli(argv: list[str]) -> tuple[int, str, str]:
     import contextlib
     import io
 
-    from risk_plugin.cli import main
+    from risk_plugin.cli.main import main
 
     out, err = io.StringIO(), io.StringIO()
     with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
@@ -57,7 +57,7 @@ def cli_env() -> dict[str, str]:
 
 @pytest.fixture
 def cli_cmd() -> list[str]:
-    return [sys.executable, "-m", "risk_plugin.cli"]
+    return [sys.executable, "-m", "risk_plugin.cli.main"]
 
 
 def build_tiny_net(directory: Path, *, step_length_s: float = 0.05, flows: str | None = None) -> Path:
@@ -65,7 +65,7 @@ def build_tiny_net(directory: Path, *, step_length_s: float = 0.05, flows: str |
     .sumocfg with a little traffic; returns the .sumocfg path."""
     import subprocess
 
-    from risk_plugin.sumo_session import sumo_binary
+    from risk_plugin.sim.session import sumo_binary
 
     directory.mkdir(parents=True, exist_ok=True)
     (directory / "t.nod.xml").write_text(
@@ -92,8 +92,8 @@ def build_tiny_net(directory: Path, *, step_length_s: float = 0.05, flows: str |
 @pytest.fixture
 def tiny_model_dir(tmp_path: Path) -> Path:
     """An untrained, tiny DPM checkpoint (dash camera, 32x32) for plumbing tests of the plugin."""
-    from risk_plugin import checkpoint
-    from risk_plugin.model import DPM, ModelConfig
+    from risk_plugin.model import checkpoint
+    from risk_plugin.model.dpm import DPM, ModelConfig
 
     cfg = ModelConfig(cameras=("dash",), image_size=32, state_dim=5 + 5, action_dim=2, stem_stride=8,
                       filters=4, stem_channels=4, lstm_hidden=8, head_hidden=8)

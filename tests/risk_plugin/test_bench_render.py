@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import json
 
-from risk_plugin.bench_render import SyntheticTraffic, bench_render, default_net_path, soak
+from risk_plugin.bench.render import SyntheticTraffic, bench_render, default_net_path, soak
 
 
 def test_bench_render_figures() -> None:

@@ -8,9 +8,9 @@ import pytest
 import torch
 
 from risk_plugin import __version__
-from risk_plugin.checkpoint import check_compatible, load, read_meta, save
 from risk_plugin.errors import UserError
-from risk_plugin.model import DPM, ModelConfig, mc_predict
+from risk_plugin.model.checkpoint import check_compatible, load, read_meta, save
+from risk_plugin.model.dpm import DPM, ModelConfig, mc_predict
 
 CFG = ModelConfig(cameras=("left", "dash"), image_size=32, state_dim=3, action_dim=2, stem_channels=4,
                   stem_stride=4, filters=4, lstm_hidden=6, head_hidden=8)

@@ -14,7 +14,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from conftest import TINY_MODEL_TOML as TINY  # noqa: E402
 from conftest import one_line_error, run_cli  # noqa: E402
 
-from risk_plugin.dataset import read_manifest
+from risk_plugin.data.dataset import read_manifest
 
 PREDICT_KEYS = {"p_mean", "p_std", "p_q05", "p_q95", "mode", "mu", "sigma", "n_samples", "time_s", "label"}
 
@@ -25,8 +25,8 @@ PREDICT_KEYS = {"p_mean", "p_std", "p_q05", "p_q95", "mode", "mu", "sigma", "n_s
 
 @pytest.fixture(scope="module")
 def data(tmp_path_factory) -> Path:
-    from risk_plugin.cosim import RecordConfig
-    from risk_plugin.generate import GenerateConfig, generate
+    from risk_plugin.data.generate import GenerateConfig, generate
+    from risk_plugin.data.record_scenario import RecordConfig
 
     out = tmp_path_factory.mktemp("cli_model") / "data"
     generate(GenerateConfig(episodes=8, seed=3, record=RecordConfig(cameras=("left",), image_size=32)), out=out,
@@ -89,8 +89,8 @@ def test_predict_prints_summary_and_writes_histogram(trained, data, tmp_path):
 
 
 def test_predict_refuses_bad_time_and_incompatible_models(trained, data, tmp_path):
-    from risk_plugin import checkpoint
-    from risk_plugin.model import DPM, ModelConfig
+    from risk_plugin.model import checkpoint
+    from risk_plugin.model.dpm import DPM, ModelConfig
 
     model, _ = trained
     row = read_manifest(data)[0]
@@ -163,7 +163,7 @@ def test_bad_input_is_one_line_exit_2(data, tiny, tmp_path):
 
 
 def test_cli_import_stays_light():
-    code = "import sys, risk_plugin.cli; sys.exit(int(any(m in sys.modules for m in ('torch', 'matplotlib'))))"
+    code = "import sys, risk_plugin.cli.main; sys.exit(int(any(m in sys.modules for m in ('torch', 'matplotlib'))))"
     assert subprocess.run([sys.executable, "-c", code]).returncode == 0
 
 

@@ -8,11 +8,11 @@ import numpy as np
 import pytest
 
 from render.camera import MOUNT_FIELDS
-from risk_plugin.cosim import RecordConfig, record_scenario_episode
-from risk_plugin.episode_io import EpisodeFileError, content_sha256, read_episode, write_episode
+from risk_plugin.data.episode_io import EpisodeFileError, content_sha256, read_episode, write_episode
+from risk_plugin.data.record_scenario import RecordConfig, record_scenario_episode
 from risk_plugin.errors import UserError
-from risk_plugin.scenarios import sample_params
-from risk_plugin.sensors import STATE_COLUMNS
+from risk_plugin.sim.scenarios import sample_params
+from risk_plugin.sim.sensors import STATE_COLUMNS
 
 SMALL = RecordConfig(image_size=32)
 

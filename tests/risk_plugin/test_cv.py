@@ -6,10 +6,10 @@ import math
 import numpy as np
 import pytest
 
-from risk_plugin.cv import anova, cross_validate, fold_indices, summarize_folds
 from risk_plugin.errors import UserError
-from risk_plugin.model import ModelConfig
-from risk_plugin.train import SyntheticWindows, TrainConfig
+from risk_plugin.learn.cv import anova, cross_validate, fold_indices, summarize_folds
+from risk_plugin.learn.train import SyntheticWindows, TrainConfig
+from risk_plugin.model.dpm import ModelConfig
 
 
 class Windows:

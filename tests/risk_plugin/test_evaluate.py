@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from risk_plugin.evaluate import (
+from risk_plugin.learn.evaluate import (
     compute_metrics,
     evaluate,
     expected_calibration_error,
@@ -16,8 +16,8 @@ from risk_plugin.evaluate import (
     reliability_diagram,
     time_to_accident,
 )
-from risk_plugin.model import DPM, ModelConfig
-from risk_plugin.train import SyntheticWindows
+from risk_plugin.learn.train import SyntheticWindows
+from risk_plugin.model.dpm import DPM, ModelConfig
 
 
 def test_ece_by_hand() -> None:

@@ -15,13 +15,13 @@ from conftest import TINY_MODEL_TOML as TINY  # noqa: E402
 from conftest import run_cli  # noqa: E402
 
 from risk_plugin.errors import UserError
-from risk_plugin.experiment import anova_of, experiment_markdown, stratified_episode_split, study_groups
+from risk_plugin.learn.experiment import anova_of, experiment_markdown, stratified_episode_split, study_groups
 
 
 @pytest.fixture(scope="module")
 def data(tmp_path_factory) -> Path:
-    from risk_plugin.cosim import RecordConfig
-    from risk_plugin.generate import GenerateConfig, generate
+    from risk_plugin.data.generate import GenerateConfig, generate
+    from risk_plugin.data.record_scenario import RecordConfig
 
     out = tmp_path_factory.mktemp("exp") / "data"
     generate(GenerateConfig(episodes=8, seed=5, record=RecordConfig(cameras=("left", "dash"), image_size=32)),

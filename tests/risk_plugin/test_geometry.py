@@ -6,7 +6,7 @@ import math
 import numpy as np
 import pytest
 
-from risk_plugin.geometry import box_corners, box_distance, boxes_overlap, label_episode
+from risk_plugin.sim.geometry import box_corners, box_distance, boxes_overlap, label_episode
 
 
 def test_corners_of_rotated_box():

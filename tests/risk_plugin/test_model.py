@@ -7,7 +7,7 @@ import torch.nn.functional as F
 
 from risk_plugin.config import from_mapping
 from risk_plugin.errors import UserError
-from risk_plugin.model import DPM, ModelConfig, PeepholeConvLSTMCell, mc_predict
+from risk_plugin.model.dpm import DPM, ModelConfig, PeepholeConvLSTMCell, mc_predict
 
 TINY = dict(cameras=("left", "dash"), image_size=32, state_dim=3, action_dim=2, stem_channels=4,
             stem_stride=4, filters=4, lstm_hidden=6, head_hidden=8)

@@ -14,9 +14,9 @@ import numpy as np
 import pytest
 
 from risk_plugin.errors import UserError
-from risk_plugin.plugin import EquipPolicy, PluginConfig, frame_every_steps, risk_color
-from risk_plugin.risklog import read_log
-from risk_plugin.run import RunConfig, run
+from risk_plugin.plugin.listener import EquipPolicy, PluginConfig, frame_every_steps, risk_color
+from risk_plugin.plugin.risklog import read_log
+from risk_plugin.plugin.run import RunConfig, run
 
 sys.path.insert(0, str(__import__("pathlib").Path(__file__).resolve().parents[1]))
 from conftest import build_tiny_net  # noqa: E402
@@ -121,11 +121,11 @@ class _CountingSim:
 def test_idle_plugin_asks_sumo_as_little_as_possible(tmp_path, tiny_model_dir):
     """Nobody equippable: no TraCI call at all. Nobody equipped yet: only who departed (and their
     types). A vehicle of the wanted type that departs later is still equipped."""
-    from risk_plugin import checkpoint
-    from risk_plugin.cosim import RecordConfig, open_bridge
-    from risk_plugin.plugin import RiskPlugin
-    from risk_plugin.risklog import RiskLog
-    from risk_plugin.sumo_session import SessionConfig, SumoSession
+    from risk_plugin.data.record_scenario import RecordConfig, open_bridge
+    from risk_plugin.model import checkpoint
+    from risk_plugin.plugin.listener import RiskPlugin
+    from risk_plugin.plugin.risklog import RiskLog
+    from risk_plugin.sim.session import SessionConfig, SumoSession
 
     flows = ('<vType id="car"/><vType id="bus" length="10"/><route id="r1" edges="aj jb"/>'
              '<flow id="cars" type="car" route="r1" begin="0" end="60" period="2" departSpeed="max"/>'
@@ -164,7 +164,7 @@ def test_gui_run_through_traci_matches_libsumo(tmp_path, tiny_model_dir, cli_env
     common = ["run", "--scenario", "from_right", "--delay", "0.5", "--seed", "2", "--model", str(tiny_model_dir),
               "--samples", "4", "--json"]
     gui_log, lib_log = tmp_path / "gui.csv", tmp_path / "lib.csv"
-    gui = subprocess.run(["xvfb-run", "-a", sys.executable, "-m", "risk_plugin.cli", *common, "--gui",
+    gui = subprocess.run(["xvfb-run", "-a", sys.executable, "-m", "risk_plugin.cli.main", *common, "--gui",
                           "--log", str(gui_log)], capture_output=True, text=True, env=cli_env, timeout=300)
     assert gui.returncode == 0, gui.stderr
     lib = _cli(*common, "--log", str(lib_log), env=cli_env)
@@ -179,7 +179,7 @@ def test_gui_run_through_traci_matches_libsumo(tmp_path, tiny_model_dir, cli_env
 
 
 def test_failure_mid_run_keeps_the_log(tmp_path, tiny_model_dir, monkeypatch):
-    import risk_plugin.model as model_mod
+    import risk_plugin.model.dpm as model_mod
 
     calls = {"n": 0}
     real = model_mod.mc_predict
@@ -204,7 +204,7 @@ def test_failure_mid_run_keeps_the_log(tmp_path, tiny_model_dir, monkeypatch):
 
 
 def _cli(*args, env):
-    return subprocess.run([sys.executable, "-m", "risk_plugin.cli", *args], capture_output=True, text=True,
+    return subprocess.run([sys.executable, "-m", "risk_plugin.cli.main", *args], capture_output=True, text=True,
                           env=env, timeout=120)
 
 
@@ -237,7 +237,7 @@ def test_brake_reaction_holds_while_flagged_and_releases_after():
     """Hand-worked sequence at 20 Hz: a confident flag brakes; a p_q05 that dips while the vehicle
     is still flagged keeps the brake on (speed held at 0 once stopped); a cleared flag releases it
     only after it has stayed clear for brake_release_s (0.1 s = 2 frames here)."""
-    from risk_plugin.plugin import RiskPlugin, _Track
+    from risk_plugin.plugin.listener import RiskPlugin, _Track
 
     calls = []
 

@@ -3,9 +3,9 @@ from __future__ import annotations
 
 import pytest
 
-from risk_plugin.cli import _int_range
-from risk_plugin.plugin_eval import CROSSING_MISS_EXTRA_DELAY_S, cases, summarize
-from risk_plugin.scenarios import sample_params
+from risk_plugin.cli.main import _int_range
+from risk_plugin.plugin.evaluation import CROSSING_MISS_EXTRA_DELAY_S, cases, summarize
+from risk_plugin.sim.scenarios import sample_params
 
 
 def test_cases_per_seed():

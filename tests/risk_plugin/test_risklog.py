@@ -6,7 +6,7 @@ import math
 import numpy as np
 import pytest
 
-from risk_plugin.risklog import RiskLog, read_log, score_log
+from risk_plugin.plugin.risklog import RiskLog, read_log, score_log
 
 
 def _row(t, vid, p, flagged, method="dpm"):

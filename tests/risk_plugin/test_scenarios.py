@@ -6,9 +6,9 @@ import dataclasses
 import numpy as np
 import pytest
 
-from risk_plugin.episode import run_episode
 from risk_plugin.errors import UserError
-from risk_plugin.scenarios import (
+from risk_plugin.sim.episode import run_episode
+from risk_plugin.sim.scenarios import (
     _RANGES,
     SCENARIOS,
     distance_after,

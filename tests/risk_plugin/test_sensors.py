@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from render.poses import VehicleState, centre_to_front, yaw_to_sumo_angle
-from risk_plugin.sensors import STATE_COLUMNS, SensorConfig, Sensors, true_state
+from risk_plugin.sim.sensors import STATE_COLUMNS, SensorConfig, Sensors, true_state
 
 DT = 0.05
 

@@ -5,13 +5,13 @@ import math
 
 import pytest
 
-from risk_plugin.checkpoint import load
-from risk_plugin.episode import run_episode
-from risk_plugin.plugin import PluginConfig
-from risk_plugin.risklog import read_log
-from risk_plugin.run import RunConfig, run
-from risk_plugin.scenarios import sample_params
-from risk_plugin.shipped import shipped_model_dir
+from risk_plugin.model.checkpoint import load
+from risk_plugin.model.shipped import shipped_model_dir
+from risk_plugin.plugin.listener import PluginConfig
+from risk_plugin.plugin.risklog import read_log
+from risk_plugin.plugin.run import RunConfig, run
+from risk_plugin.sim.episode import run_episode
+from risk_plugin.sim.scenarios import sample_params
 
 PLUGIN = PluginConfig(samples=30, ttc_baseline=False, seed=0)
 

@@ -4,8 +4,8 @@ from __future__ import annotations
 import pytest
 
 from risk_plugin.errors import UserError
-from risk_plugin.scenarios import default_net_file
-from risk_plugin.sumo_session import SessionConfig, SumoSession
+from risk_plugin.sim.scenarios import default_net_file
+from risk_plugin.sim.session import SessionConfig, SumoSession
 
 
 def _libsumo_loaded() -> bool:

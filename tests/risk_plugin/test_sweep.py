@@ -4,8 +4,8 @@ from __future__ import annotations
 import pytest
 
 from risk_plugin.errors import UserError
-from risk_plugin.plugin import PluginConfig
-from risk_plugin.sweep import SweepConfig, summary_table, sweep
+from risk_plugin.plugin.listener import PluginConfig
+from risk_plugin.plugin.sweep import SweepConfig, summary_table, sweep
 
 
 def test_sweep_resumes_and_counts(tmp_path, tiny_model_dir):

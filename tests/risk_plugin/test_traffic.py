@@ -9,12 +9,10 @@ import h5py
 import numpy as np
 import pytest
 
-from risk_plugin.cosim import RecordConfig
-from risk_plugin.dataset import check_dataset, read_dataset_json, read_manifest
-from risk_plugin.episode_io import content_sha256
-from risk_plugin.errors import UserError
-from risk_plugin.sumo_session import sumo_binary
-from risk_plugin.traffic import (
+from risk_plugin.data.dataset import check_dataset, read_dataset_json, read_manifest
+from risk_plugin.data.episode_io import content_sha256
+from risk_plugin.data.record_scenario import RecordConfig
+from risk_plugin.data.record_traffic import (
     TrafficConfig,
     TrafficRun,
     is_careless,
@@ -23,7 +21,9 @@ from risk_plugin.traffic import (
     read_sumocfg,
     step_plan,
 )
-from risk_plugin.windows import WindowDataset
+from risk_plugin.data.windows import WindowDataset
+from risk_plugin.errors import UserError
+from risk_plugin.sim.session import sumo_binary
 
 SMALL = RecordConfig(image_size=32)
 
@@ -140,7 +140,7 @@ def test_careless_run_records_labelled_episodes(net_dir, tmp_path, cli_cmd, cli_
 
 
 def test_without_careless_drivers_nobody_collides(net_dir, tmp_path):
-    from risk_plugin.generate import GenerateConfig, generate
+    from risk_plugin.data.generate import GenerateConfig, generate
 
     cfg = TrafficConfig(sumocfg=str(net_dir / "tiny.sumocfg"), equip_probability=0.5, end_s=45.0, max_episodes=8)
     generate(GenerateConfig(seed=0, scenarios=(), record=SMALL, traffic=cfg), out=tmp_path / "d", workers=1,
@@ -191,8 +191,8 @@ def test_sumocfg_refusals_are_one_line(net_dir, tmp_path, cli_cmd, cli_env):
 
 def test_traffic_resume_redoes_whole_runs(net_dir, tmp_path):
     """A run counts as finished only with all its episodes; a partial one is redone whole."""
-    from risk_plugin.dataset import write_manifest
-    from risk_plugin.generate import GenerateConfig, generate
+    from risk_plugin.data.dataset import write_manifest
+    from risk_plugin.data.generate import GenerateConfig, generate
 
     cfg = GenerateConfig(seed=2, scenarios=(), record=SMALL, traffic=TrafficConfig(
         sumocfg=str(net_dir / "tiny.sumocfg"), equip_probability=0.5, careless_share=1.0, end_s=25.0,

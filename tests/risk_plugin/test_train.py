@@ -8,8 +8,8 @@ from torch.utils.data import DataLoader, Dataset
 
 from risk_plugin.config import from_mapping
 from risk_plugin.errors import UserError
-from risk_plugin.model import ModelConfig, mc_predict
-from risk_plugin.train import SyntheticWindows, TrainConfig, split_by_episode, train
+from risk_plugin.learn.train import SyntheticWindows, TrainConfig, split_by_episode, train
+from risk_plugin.model.dpm import ModelConfig, mc_predict
 
 MODEL = ModelConfig(cameras=("dash",), image_size=32, state_dim=3, action_dim=2, stem_channels=4,
                     stem_stride=4, filters=4, lstm_hidden=6, head_hidden=8)

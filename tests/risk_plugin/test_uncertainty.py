@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from risk_plugin.uncertainty import ModeRule, RiskEstimate, summarize, summarize_arrays
+from risk_plugin.model.uncertainty import ModeRule, RiskEstimate, summarize, summarize_arrays
 
 
 def _rng() -> np.random.Generator:

@@ -10,11 +10,11 @@ import pytest
 import torch
 from torch.utils.data import DataLoader
 
-from risk_plugin.cosim import RecordConfig
-from risk_plugin.dataset import read_manifest
+from risk_plugin.data.dataset import read_manifest
+from risk_plugin.data.generate import GenerateConfig, generate
+from risk_plugin.data.record_scenario import RecordConfig
+from risk_plugin.data.windows import WindowDataset, parse_inputs
 from risk_plugin.errors import UserError
-from risk_plugin.generate import GenerateConfig, generate
-from risk_plugin.windows import WindowDataset, parse_inputs
 
 
 @pytest.fixture(scope="module")

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import sumolib
 
-from risk_plugin.sumo_session import sumo_binary
+from risk_plugin.sim.session import sumo_binary
 
 NETS = Path(__file__).resolve().parents[2] / "sumo_nets"
 

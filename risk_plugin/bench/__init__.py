@@ -1,0 +1,1 @@
+"""Benchmarks and soaks (``risk-plugin bench ...``)."""

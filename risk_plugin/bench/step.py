@@ -1,0 +1,96 @@
+"""``risk-plugin bench step``: the plugin's speed inside SUMO.
+
+* ``realtime_factor`` — simulated seconds per wall second with 1, 4 and 16 equipped vehicles,
+  3 cameras, 100 MC passes, a prediction every 20 Hz frame, on the built-in intersection with
+  traffic (``intersection_traffic.sumocfg``, demand scaled so 16 vehicles are on the road);
+* ``idle_overhead_ratio`` — wall time with the plugin loaded but nothing equipped over wall time
+  without it, same traffic, interleaved runs; once with an equip rule that can equip nobody, and
+  once (``idle_overhead_ratio_waiting``) with one that is asked about every departure but matches
+  none (a vType absent from the traffic): the case of a big scenario with rare equipped vehicles.
+
+The traffic is warmed up for 60 s before timing; the plugin is attached after the warm-up and
+equips vehicles already driving (up to the count asked for), so every timed step has them all.
+"""
+from __future__ import annotations
+
+import statistics
+import time
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+from risk_plugin.plugin.listener import EquipPolicy, PluginConfig, RiskPlugin
+
+
+class _NullLog:
+    def append(self, **row: Any) -> None:
+        pass
+
+
+def _traffic_cfg() -> Path:
+    return Path(str(resources.files("sumo_nets") / "intersection_traffic.sumocfg"))
+
+
+def _timed(model: Any, bridge: Any, *, equipped: int | None, samples: int, sim_s: float, seed: int,
+           equip: EquipPolicy | None = None) -> dict:
+    from risk_plugin.sim.session import SessionConfig, SumoSession
+
+    cfg = SessionConfig(sumocfg=str(_traffic_cfg()), step_length_s=0.05, seed=seed,
+                        extra_args=("--scale", "3", "--end", "100000"))
+    with SumoSession(cfg) as s:
+        for _ in range(int(60 / 0.05)):
+            s.step()
+        plugin = None
+        lid = None
+        if equipped is not None:
+            equip = equip or EquipPolicy(probability=1.0 if equipped else 0.0, seed=seed, max_equipped=equipped)
+            plugin = RiskPlugin(s.sim, model=model, model_meta={}, bridge=bridge, equip=equip, log=_NullLog(),
+                                config=PluginConfig(samples=samples, ttc_baseline=False, seed=seed),
+                                step_length_s=0.05)
+            lid = s.sim.addStepListener(plugin)
+        n = int(round(sim_s / 0.05))
+        counts = []
+        t0 = time.perf_counter()
+        for _ in range(n):
+            s.step()
+            if plugin is not None:
+                counts.append(sum(1 for v in plugin.tracks if len(plugin.tracks[v].frames)))
+        wall = time.perf_counter() - t0
+        if lid is not None:
+            s.sim.removeStepListener(lid)
+    return {"wall_s": wall, "sim_s": n * 0.05, "mean_equipped": statistics.mean(counts) if counts else 0.0}
+
+
+def bench_step(*, repeats: int = 3, model_dir: str | None = None, sim_s: float = 10.0) -> list[dict]:
+    from risk_plugin.data.record_scenario import RecordConfig, open_bridge
+    from risk_plugin.model.checkpoint import load
+    from risk_plugin.model.shipped import resolve_model_dir
+
+    model, _ = load(resolve_model_dir(model_dir))
+    cams = tuple(model.config.cameras)
+    net = Path(str(resources.files("sumo_nets") / "intersection.net.xml"))
+    rows: list[dict] = []
+    with open_bridge(net, RecordConfig(cameras=cams, image_size=int(model.config.image_size))) as bridge:
+        _timed(model, bridge, equipped=1, samples=100, sim_s=1.0, seed=0)  # warm-up
+        for n in (1, 4, 16):
+            runs = [_timed(model, bridge, equipped=n, samples=100, sim_s=sim_s, seed=r) for r in range(repeats)]
+            rtf = statistics.median(r["sim_s"] / r["wall_s"] for r in runs)
+            rows.append({"bench": "step", "figure": "realtime_factor", "value": round(rtf, 3), "unit": "sim_s/wall_s",
+                         "equipped": n, "mean_equipped_measured": round(statistics.mean(r["mean_equipped"] for r in runs), 2),
+                         "n_samples": 100, "cameras": len(cams), "image_size": model.config.image_size,
+                         "every": 1, "sim_s": sim_s, "repeats": repeats})
+        idle, waiting, bare = [], [], []
+        idle_sim_s = 120.0
+        absent = EquipPolicy(vtype="no-such-vtype")
+        for r in range(max(repeats, 5)):  # interleaved: noise hits all alike
+            idle.append(_timed(model, bridge, equipped=0, samples=100, sim_s=idle_sim_s, seed=r)["wall_s"])
+            waiting.append(_timed(model, bridge, equipped=0, samples=100, sim_s=idle_sim_s, seed=r,
+                                  equip=absent)["wall_s"])
+            bare.append(_timed(model, bridge, equipped=None, samples=100, sim_s=idle_sim_s, seed=r)["wall_s"])
+        for figure, walls in (("idle_overhead_ratio", idle), ("idle_overhead_ratio_waiting", waiting)):
+            rows.append({"bench": "step", "figure": figure, "unit": "ratio", "equipped": 0, "n_samples": 100,
+                         "value": round(statistics.median(walls) / statistics.median(bare), 4),
+                         "idle_wall_s": round(statistics.median(walls), 4),
+                         "bare_wall_s": round(statistics.median(bare), 4),
+                         "sim_s": idle_sim_s, "repeats": max(repeats, 5)})
+    return rows

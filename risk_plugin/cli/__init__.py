@@ -1,0 +1,1 @@
+"""The ``risk-plugin`` command line."""

@@ -1,0 +1,532 @@
+"""CLI entry points ``risk-plugin train``, ``cv``, ``experiment cameras|inputs`` and ``predict``.
+
+``add_train(sub)``, ``add_cv(sub)``, ``add_experiment(sub)`` and ``add_predict(sub)`` each add one
+subparser to the main CLI; their ``func(args) -> int`` raises :class:`UserError` on bad input (one
+line, exit code 2). torch and everything heavy load only when a command runs, so ``--help`` is fast.
+
+Configuration precedence: ModelConfig/TrainConfig defaults < ``--config FILE.toml`` (tables
+``[model]`` and ``[train]``, unknown keys are an error) < command-line flags. The image size and the
+state/action widths always come from the data.
+"""
+from __future__ import annotations
+
+import argparse
+import functools
+import json
+import shlex
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any
+
+from risk_plugin.errors import UserError
+
+DEFAULT_CAMERAS = ("left", "dash", "right")
+FROM_DATA = ("image_size", "state_dim", "action_dim")
+MODEL_FLAGS: tuple[tuple[str, type, str], ...] = (
+    ("filters", int, "ConvLSTM filters per camera"),
+    ("stem_stride", int, "patchify stem down-sampling (image size must be divisible by it)"),
+    ("stem_channels", int, "stem output channels per camera"),
+    ("layers", int, "stacked ConvLSTM layers"),
+    ("kernel", int, "ConvLSTM kernel size (odd)"),
+    ("dropout", float, "Gal dropout rate (inputs, recurrent, outputs)"),
+    ("lstm_hidden", int, "state/action LSTM width"),
+    ("head_hidden", int, "fusion head width"),
+)
+
+
+# -- argument types ---------------------------------------------------------------------------
+def _int_at_least(low: int) -> Callable[[str], int]:
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+        if value < low:
+            raise argparse.ArgumentTypeError(f"must be >= {low}, got {value}")
+        return value
+
+    parse.__name__ = f"integer >= {low}"
+    return parse
+
+
+def _positive_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not (value > 0 and value != float("inf")):
+        raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text}")
+    return value
+
+
+def _int_list(text: str) -> tuple[int, ...]:
+    try:
+        values = tuple(int(x) for x in text.split(",") if x.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a comma-separated list of integers: {text!r}") from None
+    if not values or min(values) < 2:
+        raise argparse.ArgumentTypeError(f"need pass counts >= 2, got {text!r}")
+    return values
+
+
+def _csv(text: str) -> tuple[str, ...]:
+    return tuple(p.strip() for p in text.split(",") if p.strip())
+
+
+def _print_json(obj: Any) -> None:
+    from risk_plugin.learn.evaluate import jsonable
+
+    print(json.dumps(jsonable(obj), default=str), flush=True)
+
+
+def _guarded(func: Callable[[argparse.Namespace], int]) -> Callable[[argparse.Namespace], int]:
+    """Turn a broken episode file into a one-line UserError (exit 2) instead of a traceback."""
+    @functools.wraps(func)
+    def run(args: argparse.Namespace) -> int:
+        from risk_plugin.data.episode_io import EpisodeFileError
+
+        try:
+            return func(args)
+        except EpisodeFileError as exc:
+            raise UserError(str(exc)) from None
+
+    return run
+
+
+def command_line(args: argparse.Namespace, head: list[str]) -> str:
+    """The command as typed (from ``sys.argv`` when this process is that command), else rebuilt from ``args``.
+
+    Rebuilt: ``head`` + every option whose value differs from its default, so the string reproduces
+    the run (this is what in-process callers such as tests get).
+    """
+    if sys.argv[1:1 + len(head) - 1] == head[1:]:
+        return shlex.join(["risk-plugin", *sys.argv[1:]])
+    argv = list(head)
+    parser: argparse.ArgumentParser | None = getattr(args, "_parser", None)
+    for action in parser._actions if parser is not None else ():
+        if not action.option_strings or action.dest in ("help", "_parser"):
+            continue
+        value = getattr(args, action.dest, None)
+        if value is None or value == action.default:
+            continue
+        flag = action.option_strings[-1]
+        if action.nargs == 0:
+            argv.append(flag)
+        else:
+            argv += [flag, ",".join(map(str, value)) if isinstance(value, tuple | list) else str(value)]
+    return shlex.join(argv)
+
+
+# -- shared options ---------------------------------------------------------------------------
+def _add_data_args(p: argparse.ArgumentParser, *, inputs_help: str | None) -> None:
+    g = p.add_argument_group("data")
+    g.add_argument("--data", required=True, help="dataset directory made by `risk-plugin generate`")
+    g.add_argument("--cameras", default=None, help="comma list, model camera order (default left,dash,right)")
+    if inputs_help is not None:
+        g.add_argument("--inputs", default=None, help=inputs_help)
+    g.add_argument("--stride", type=_int_at_least(1), default=1,
+                   help="a window every S frames (1: every frame; larger is cheaper, windows overlap less)")
+    g.add_argument("--horizon", type=_positive_float, default=5.0, help="seconds before the event that are used")
+    g.add_argument("--max-windows", type=_int_at_least(1), default=None,
+                   help="use a seeded random subset of at most N windows")
+    g.add_argument("--seed", type=_int_at_least(0), default=0, help="seeds splits, initialisation, dropout masks")
+
+
+def _add_model_train_args(p: argparse.ArgumentParser, *, mc_default: int) -> None:
+    p.add_argument("--config", default=None, help="TOML (or JSON) with [model] and [train] tables; flags win")
+    m = p.add_argument_group("model (default: ModelConfig)")
+    for name, typ, text in MODEL_FLAGS:
+        m.add_argument(f"--{name.replace('_', '-')}", type=typ, default=None, help=text)
+    t = p.add_argument_group("training (default: TrainConfig)")
+    t.add_argument("--epochs", type=_int_at_least(1), default=None, help="most epochs (early stopping on validation)")
+    t.add_argument("--batch-size", type=_int_at_least(1), default=None)
+    t.add_argument("--lr", type=_positive_float, default=None, help="Adam learning rate")
+    t.add_argument("--patience", type=_int_at_least(0), default=None, help="early-stopping patience in epochs")
+    t.add_argument("--val-fraction", type=float, default=None,
+                   help="share of the training episodes held out for early stopping (0: none)")
+    t.add_argument("--bf16", action="store_true", default=None, help="bfloat16 autocast (fast with AMX)")
+    t.add_argument("--threads", type=_int_at_least(0), default=None,
+                   help="torch CPU threads (0: torch's default, all cores; 1 on a busy shared machine)")
+    t.add_argument("--workers", type=_int_at_least(0), default=None, help="DataLoader worker processes")
+    p.add_argument("--mc-samples", type=_int_at_least(0), default=mc_default,
+                   help="MC-dropout passes for the reported metrics (0: deterministic net)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars on stderr")
+    p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
+
+
+@dataclass(frozen=True)
+class _Resolved:
+    cameras: tuple[str, ...]
+    inputs: str
+    model: Any
+    train: Any
+
+
+def _read_config(path: str) -> tuple[dict[str, Any], dict[str, Any]]:
+    import tomllib
+
+    p = Path(path)
+    if not p.is_file():
+        raise UserError(f"config file not found: {p}")
+    try:
+        doc = tomllib.loads(p.read_text()) if p.suffix != ".json" else json.loads(p.read_text())
+    except (tomllib.TOMLDecodeError, json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise UserError(f"config file {p} is malformed: {exc}") from None
+    if not isinstance(doc, dict):
+        raise UserError(f"config file {p} must hold [model] and/or [train] tables")
+    unknown = sorted(set(doc) - {"model", "train"})
+    if unknown or not all(isinstance(doc.get(k, {}), dict) for k in ("model", "train")):
+        raise UserError(f"config file {p}: unknown or malformed table(s) {', '.join(unknown) or 'model/train'}; "
+                        f"allowed: [model], [train]")
+    model, train = dict(doc.get("model", {})), dict(doc.get("train", {}))
+    given = [k for k in FROM_DATA if k in model]
+    if given:
+        raise UserError(f"config file {p}: model.{', model.'.join(given)} come(s) from the data; remove it")
+    return model, train
+
+
+def _resolve(args: argparse.Namespace, *, default_inputs: str, fixed_inputs: str | None = None) -> _Resolved:
+    """Cameras, inputs, base ModelConfig and TrainConfig from defaults < --config < flags."""
+    from risk_plugin.config import from_mapping
+    from risk_plugin.learn.train import TrainConfig
+    from risk_plugin.model.dpm import INPUTS, ModelConfig
+
+    mfile, tfile = _read_config(args.config) if args.config else ({}, {})
+    file_cams, file_inputs = mfile.pop("cameras", None), mfile.pop("inputs", None)
+    cameras = _csv(args.cameras) if args.cameras else tuple(file_cams or DEFAULT_CAMERAS)
+    if not cameras or len(set(cameras)) != len(cameras):
+        raise UserError(f"--cameras must be a non-empty comma list of distinct names, got {args.cameras!r}")
+    inputs = fixed_inputs or getattr(args, "inputs", None) or file_inputs or default_inputs
+    if inputs not in INPUTS:
+        raise UserError(f"--inputs must be one of {', '.join(INPUTS)}, got {inputs!r}")
+    for name, _, _ in MODEL_FLAGS:
+        if getattr(args, name) is not None:
+            mfile[name] = getattr(args, name)
+    model = from_mapping(ModelConfig, {**mfile, "cameras": list(cameras), "inputs": inputs}, where="model config")
+    for dest, key in (("epochs", "epochs"), ("batch_size", "batch_size"), ("lr", "lr"), ("patience", "patience"),
+                      ("val_fraction", "val_fraction"), ("bf16", "bf16"), ("threads", "threads"),
+                      ("workers", "num_workers")):
+        if getattr(args, dest) is not None:
+            tfile[key] = getattr(args, dest)
+    train = from_mapping(TrainConfig, tfile, where="train config")
+    return _Resolved(cameras, inputs, model, train)
+
+
+def _apply_threads(train: Any) -> None:
+    import torch
+
+    if train.threads:
+        torch.set_num_threads(train.threads)
+
+
+def _log(args: argparse.Namespace) -> Callable[[str], None]:
+    def log(msg: str) -> None:
+        if not args.no_progress or not args.json:
+            print(msg, file=sys.stderr, flush=True)
+
+    return log
+
+
+# -- train ------------------------------------------------------------------------------------
+def add_train(sub: argparse._SubParsersAction) -> None:
+    from risk_plugin.data.dataset import LABEL_RULES
+
+    p = sub.add_parser("train", help="train one DPM; writes model.safetensors + model.json + MODEL_CARD.md",
+                       description="Train one Deep Predictive Model on a dataset. A share of the *episodes* "
+                                   "(never single windows) is held out for early stopping and the reported "
+                                   "validation metrics.")
+    _add_data_args(p, inputs_help="images | images+state | images+state+action (default images+state+action)")
+    p.add_argument("--out", required=True, help="model directory to write")
+    p.add_argument("--labels", default="episode", choices=LABEL_RULES,
+                   help="episode: the paper's (the last --horizon s of each episode, labelled with its outcome); "
+                        "online: every window, labelled 1 when a collision follows within --horizon s "
+                        "(what the plugin asks every step)")
+    p.add_argument("--init", default=None, metavar="MODEL",
+                   help="start from this model directory's weights (same model config, cameras and inputs)")
+    _add_model_train_args(p, mc_default=100)
+    p.set_defaults(func=cmd_train, _parser=p)
+
+
+def _init_from(path: str, mcfg: Any, ds: Any) -> tuple[dict[str, Any], dict[str, Any]]:
+    """(state_dict, provenance) of ``--init``; a one-line error when it cannot start this training."""
+    from dataclasses import asdict
+
+    from risk_plugin.model import checkpoint
+
+    model, meta = checkpoint.load(path)
+    theirs, ours = asdict(meta["model_config"]), asdict(mcfg)
+    diff = [f"{k} {theirs[k]!r} (this run: {ours[k]!r})" for k in ours if theirs.get(k) != ours[k]]
+    if diff:
+        raise UserError(f"--init {path}: its model config differs: {'; '.join(diff[:4])}")
+    for key in ("state_columns", "action_columns"):
+        if list(meta.get(key) or []) != list(getattr(ds, key, ()) or []) and meta.get(key) is not None:
+            raise UserError(f"--init {path}: its {key.replace('_', ' ')} differ from the dataset's")
+    prov = {"dir": str(Path(path).resolve()), "command": meta.get("command"),
+            "data_command": meta.get("data_command"), "training_data_fingerprint": meta.get("training_data_fingerprint"),
+            "init_from": (meta.get("init_from") or {}).get("dir")}
+    return model.state_dict(), prov
+
+
+@_guarded
+def cmd_train(args: argparse.Namespace) -> int:
+    from torch.utils.data import Subset
+
+    from risk_plugin.config import to_dict
+    from risk_plugin.learn import experiment as ex
+    from risk_plugin.learn.evaluate import evaluate, jsonable
+    from risk_plugin.learn.train import train
+    from risk_plugin.model import checkpoint
+    from risk_plugin.model.dpm import count_parameters
+
+    t0 = time.perf_counter()
+    res = _resolve(args, default_inputs="images+state+action")
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise UserError(f"--out {out} exists and is not a directory")
+    _apply_threads(res.train)
+    command = command_line(args, ["risk-plugin", "train"])
+    ds = ex.open_windows(args.data, res.cameras, res.inputs, seq_len=res.model.seq_len, stride=args.stride,
+                         horizon_s=args.horizon, max_windows=args.max_windows, seed=args.seed, label_rule=args.labels)
+    mcfg = ex.model_for(res.model, ds, res.cameras, res.inputs)
+    init_state, init_prov = _init_from(args.init, mcfg, ds) if args.init else (None, None)
+    facts = ex.dataset_facts(ds, args.data, stride=args.stride, horizon_s=args.horizon, max_windows=args.max_windows)
+    if res.train.val_fraction > 0:
+        tr, va = ex.stratified_episode_split(ds.episode_ids, ds.labels, res.train.val_fraction, seed=args.seed)
+    else:
+        tr, va = list(range(len(ds))), []
+    val_ds = Subset(ds, list(map(int, va))) if len(va) else None
+    fit_cfg = res.train if val_ds is not None else replace(res.train, val_fraction=0.0)
+    model, hist = train(mcfg, Subset(ds, list(map(int, tr))), val_ds, fit_cfg, seed=args.seed,
+                        progress=not args.no_progress, init_state=init_state)
+    t_train = time.perf_counter() - t0
+    metrics = paper_metrics = None
+    ids = [str(e) for e in ds.episode_ids]
+    if val_ds is not None:
+        metrics = evaluate(model, val_ds, n_samples=args.mc_samples, seed=args.seed, bf16=res.train.bf16,
+                           num_workers=res.train.num_workers)
+        if args.labels != "episode":  # the same held-out episodes, cut and labelled as the paper does
+            from risk_plugin.data.windows import WindowDataset
+
+            paper_val = WindowDataset(args.data, cameras=res.cameras, inputs=res.inputs, seq_len=res.model.seq_len,
+                                      stride=args.stride, horizon_s=args.horizon, label_rule="episode",
+                                      episode_ids=sorted({ids[int(i)] for i in va}))
+            paper_metrics = evaluate(model, paper_val, n_samples=args.mc_samples, seed=args.seed,
+                                     bf16=res.train.bf16, num_workers=res.train.num_workers)
+    facts.update({"train_windows": len(tr), "val_windows": len(va),
+                  "train_episodes": len({ids[int(i)] for i in tr}), "val_episodes": len({ids[int(i)] for i in va})})
+    meta = {
+        "training_data_fingerprint": hist.fingerprint, "dataset_fingerprint": str(ds.fingerprint),
+        "dataset_dir": facts["dir"], "dataset": facts, "state_columns": facts["state_columns"],
+        "action_columns": facts["action_columns"], "train_config": to_dict(res.train), "seed": args.seed,
+        "command": command, "data_command": facts["data_command"],
+        "metrics": {"validation": metrics, "mc_samples": args.mc_samples,
+                    **({"validation_paper_windows": paper_metrics} if paper_metrics else {})},
+        "history": hist.to_dict(), **({"init_from": init_prov} if init_prov else {}),
+        "hardware": ex.hardware_info(), "trained_s": round(t_train, 1),
+    }
+    checkpoint.save(out, model, jsonable(meta))
+    weights_bytes = (out / checkpoint.WEIGHTS).stat().st_size
+    doc = checkpoint.read_meta(out)
+    (out / "MODEL_CARD.md").write_text(ex.model_card_markdown(doc, n_params=count_parameters(model),
+                                                              weights_bytes=weights_bytes))
+    summary = {
+        "out": str(out), "files": [str(out / checkpoint.WEIGHTS), str(out / checkpoint.META), str(out / "MODEL_CARD.md")],
+        "cameras": list(mcfg.cameras), "inputs": mcfg.inputs, "image_size": mcfg.image_size,
+        "windows": len(ds), "train_windows": len(tr), "val_windows": len(va),
+        "train_episodes": facts["train_episodes"], "val_episodes": facts["val_episodes"],
+        "epochs_run": len(hist.epochs), "best_epoch": hist.best_epoch, "stopped_early": hist.stopped_early,
+        "seconds_per_epoch": (sum(r["seconds"] for r in hist.epochs) / len(hist.epochs)) if hist.epochs else None,
+        "train_s": t_train, "wall_s": time.perf_counter() - t0, "parameters": count_parameters(model),
+        "weights_bytes": weights_bytes, "training_data_fingerprint": hist.fingerprint,
+        "metrics": {k: v for k, v in (metrics or {}).items() if k != "reliability"} or None,
+        "label_rule": args.labels,
+        **({"metrics_paper_windows": {k: v for k, v in paper_metrics.items() if k != "reliability"}}
+           if paper_metrics else {}),
+    }
+    if args.json:
+        _print_json(summary)
+    else:
+        m = summary["metrics"] or {}
+        print(f"model written to {out}: {summary['epochs_run']} epochs (best {summary['best_epoch']}), "
+              f"{summary['train_windows']} training windows, {t_train:.0f} s")
+        if m:
+            print(f"validation ({summary['val_episodes']} episodes, {args.mc_samples} MC passes): "
+                  f"accuracy {m['accuracy']:.4f} MCC {m['mcc']:.4f} AUROC {m['auroc'] or float('nan'):.4f} "
+                  f"ECE {m['ece']:.4f}")
+        if paper_metrics:
+            m = paper_metrics
+            print(f"  the same episodes, paper windows (last {args.horizon:g} s, episode outcome): "
+                  f"accuracy {m['accuracy']:.4f} MCC {m['mcc']:.4f} AUROC {m['auroc'] or float('nan'):.4f} "
+                  f"ECE {m['ece']:.4f}")
+    return 0
+
+
+# -- cv ---------------------------------------------------------------------------------------
+def add_cv(sub: argparse._SubParsersAction) -> None:
+    from risk_plugin.learn.experiment import SPLITS
+
+    p = sub.add_parser("cv", help="k-fold cross-validation: per-fold and mean ± std tables (Markdown + JSON)",
+                       description="k-fold cross-validation of one configuration, resumable: finished folds in "
+                                   "--out are kept and skipped on a rerun with the same settings.")
+    _add_data_args(p, inputs_help="images | images+state | images+state+action (default images+state+action)")
+    p.add_argument("--k", type=_int_at_least(2), default=10, help="folds (default 10)")
+    p.add_argument("--split", default="episodes", choices=SPLITS,
+                   help="episodes: grouped by episode (default); random-windows: the paper's leaky split")
+    p.add_argument("--out", required=True, help="directory for fold results, cv.json and cv.md")
+    _add_model_train_args(p, mc_default=100)
+    p.set_defaults(func=cmd_cv, _parser=p)
+
+
+@_guarded
+def cmd_cv(args: argparse.Namespace) -> int:
+    from risk_plugin.learn import experiment as ex
+
+    res = _resolve(args, default_inputs="images+state+action")
+    _apply_threads(res.train)
+    result = ex.run_cv(data_dir=args.data, cameras=res.cameras, inputs=res.inputs, model=res.model, train=res.train,
+                       k=args.k, split=args.split, seed=args.seed, n_samples=args.mc_samples, stride=args.stride,
+                       horizon_s=args.horizon, max_windows=args.max_windows, out=args.out,
+                       command=command_line(args, ["risk-plugin", "cv"]), progress=not args.no_progress,
+                       log=_log(args))
+    if args.json:
+        _print_json({"out": args.out, "markdown": str(Path(args.out) / "cv.md"), "json": str(Path(args.out) / "cv.json"),
+                     "split": result["split"], "k": result["k"], "summary": result["summary"],
+                     "folds": result["folds"], "folds_run": result["folds_run"],
+                     "folds_skipped": result["folds_skipped"], "wall_s": result["wall_s"]})
+    else:
+        print((Path(args.out) / "cv.md").read_text())
+    return 0
+
+
+# -- experiment -------------------------------------------------------------------------------
+def add_experiment(sub: argparse._SubParsersAction) -> None:
+    from risk_plugin.learn.experiment import SPLIT_CHOICES, STUDIES
+
+    p = sub.add_parser("experiment", help="the paper's camera / input studies: k-fold, ANOVA, report.md",
+                       description="cameras: one model per camera + one on all of them (images only by "
+                                   "default, as the paper); inputs: images, images+state, images+state+action "
+                                   "on all cameras. Resumable per fold.")
+    p.add_argument("study", choices=STUDIES, help="which study")
+    _add_data_args(p, inputs_help="cameras study only: inputs of every model (default images, as the paper)")
+    p.add_argument("--k", type=_int_at_least(2), default=10, help="folds per configuration (default 10)")
+    p.add_argument("--split", default="episodes", choices=SPLIT_CHOICES,
+                   help="episodes (grouped, default), random-windows (the paper's), or both side by side")
+    p.add_argument("--out", required=True, help="directory for fold results, figures, results.json, report.md")
+    p.add_argument("--hist-samples", type=_int_list, default=(200, 1000),
+                   help="MC pass counts of the histogram figures (default 200,1000)")
+    p.add_argument("--mode-search-windows", type=_int_at_least(1), default=1000,
+                   help="held-out windows searched for the uncertainty-mode examples")
+    p.add_argument("--no-figures", action="store_true", help="tables only (no PNGs, no histograms)")
+    _add_model_train_args(p, mc_default=100)
+    p.set_defaults(func=cmd_experiment, _parser=p)
+
+
+@_guarded
+def cmd_experiment(args: argparse.Namespace) -> int:
+    from risk_plugin.learn import experiment as ex
+
+    if args.study == "inputs" and args.inputs is not None:
+        raise UserError("--inputs is what the inputs study varies; leave it out")
+    res = _resolve(args, default_inputs="images", fixed_inputs="images+state+action" if args.study == "inputs" else None)
+    if args.study == "cameras" and len(res.cameras) < 2:
+        raise UserError(f"the camera study compares cameras: give at least 2 (got {','.join(res.cameras)})")
+    _apply_threads(res.train)
+    splits = ex.SPLITS if args.split == "both" else (args.split,)
+    cfg = ex.ExperimentConfig(study=args.study, data_dir=args.data, cameras=res.cameras, inputs=res.inputs,
+                              model=res.model, train=res.train, splits=splits, k=args.k, seed=args.seed,
+                              n_samples=args.mc_samples, stride=args.stride, horizon_s=args.horizon,
+                              max_windows=args.max_windows, hist_samples=tuple(args.hist_samples),
+                              mode_search_windows=args.mode_search_windows, figures=not args.no_figures)
+    r = ex.run_experiment(cfg, args.out, command=command_line(args, ["risk-plugin", "experiment", args.study]),
+                          progress=not args.no_progress, log=_log(args))
+    brief = {split: {"anova": e["anova"],
+                     "groups": {g: {m: v["summary"].get(m) for m in ("accuracy", "mcc", "auroc", "average_precision",
+                                                                     "ece", "mtta_s")}
+                                for g, v in e["groups"].items()}}
+             for split, e in r["splits"].items()}
+    if args.json:
+        _print_json({"study": args.study, "out": args.out, "report": str(Path(args.out) / "report.md"),
+                     "results": str(Path(args.out) / "results.json"), "splits": brief,
+                     "folds_run": r["folds_run"], "folds_skipped": r["folds_skipped"], "wall_s": r["wall_s"]})
+    else:
+        for split, e in brief.items():
+            print(f"split {split}:")
+            for g, s in e["groups"].items():
+                acc, mcc = s["accuracy"], s["mcc"]
+                print(f"  {g:<24} accuracy {acc['mean']:.4f} ± {acc['std']:.4f}  MCC {mcc['mean']:.4f} ± {mcc['std']:.4f}")
+            a = e["anova"]["accuracy"]
+            print(f"  ANOVA accuracy: F={a.get('F')} p={a.get('p')}")
+        print(f"report: {Path(args.out) / 'report.md'}")
+    return 0
+
+
+# -- predict ----------------------------------------------------------------------------------
+def add_predict(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("predict", help="MC-dropout prediction for the window ending at a time of an episode",
+                       description="Runs --samples stochastic passes on the 5-frame window that ends at the frame "
+                                   "nearest --time; prints the summary and writes the histogram PNG into --out.")
+    p.add_argument("--episode", required=True, help="episode file (DATA/episodes/<id>.h5)")
+    p.add_argument("--time", type=float, required=True, help="simulation time in s of the window's last frame")
+    p.add_argument("--samples", type=_int_at_least(1), default=1000, help="stochastic forward passes (default 1000)")
+    p.add_argument("--model", default=None, help="model directory (model.safetensors + model.json); "
+                   "default: the shipped model")
+    p.add_argument("--seed", type=_int_at_least(0), default=0, help="seeds the dropout masks")
+    p.add_argument("--bf16", action="store_true", help="bfloat16 autocast")
+    p.add_argument("--out", default=None, help="directory for the histogram PNG (none written without it)")
+    p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
+    p.set_defaults(func=cmd_predict)
+
+
+@_guarded
+def cmd_predict(args: argparse.Namespace) -> int:
+    from risk_plugin.data.episode_io import read_episode
+    from risk_plugin.learn import experiment as ex
+    from risk_plugin.model import checkpoint
+    from risk_plugin.model.dpm import mc_predict
+    from risk_plugin.model.shipped import resolve_model_dir
+    from risk_plugin.model.uncertainty import RiskEstimate
+
+    model_dir = resolve_model_dir(args.model)
+    meta = checkpoint.read_meta(model_dir)
+    record = read_episode(args.episode)
+    ex.check_episode(meta, record)
+    cfg = meta["model_config"]
+    frame = ex.frame_at(record, args.time, cfg.seq_len)
+    model, meta = checkpoint.load(model_dir)
+    t0 = time.perf_counter()
+    probs = mc_predict(model, ex.episode_window(record, frame, cfg), args.samples, seed=args.seed,
+                       bf16=args.bf16, max_rows=8192)[:, 0].numpy()
+    latency = time.perf_counter() - t0
+    est = RiskEstimate.from_samples(probs)
+    tte = float(record.time_to_event_s[frame])
+    t = float(record.time_s[frame])
+    summary: dict[str, Any] = {
+        "episode": str(args.episode), "episode_id": record.episode_id, "requested_time_s": args.time,
+        "time_s": round(t, 4), "frame": frame, "n_samples": est.n_samples,
+        "p_mean": est.p_mean, "p_std": est.p_std, "p_q05": est.p_q05, "p_q95": est.p_q95,
+        "mu": est.mu, "sigma": est.sigma, "mode": est.mode, "ashman_d": est.ashman_d,
+        "label": int(bool(record.collided)), "collided": bool(record.collided), "time_to_event_s": round(tte, 4),
+        "in_horizon": bool(0.0 <= tte <= float((meta.get("dataset") or {}).get("horizon_s") or 5.0) + 1e-4), "model": str(model_dir), "seconds": round(latency, 4),
+        "histogram": None,
+    }
+    if args.out is not None:
+        from risk_plugin.learn.figures import histogram_png
+
+        out = Path(args.out)
+        if out.exists() and not out.is_dir():
+            raise UserError(f"--out {out} exists and is not a directory")
+        what = "collision" if record.collided else "no collision"
+        path = histogram_png(probs, out / f"{record.episode_id}_t{t:.2f}_n{args.samples}.png",
+                             title=f"{record.episode_id} at t={t:.2f} s ({tte:.2f} s before the event; {what})",
+                             note=f"p_mean {est.p_mean:.3f}  p_std {est.p_std:.3f}  mode {est.mode}")
+        summary["histogram"] = str(path)
+    if args.json:
+        _print_json(summary)
+    else:
+        print(f"{record.episode_id} t={t:.2f} s: p_mean {est.p_mean:.4f} p_std {est.p_std:.4f} "
+              f"[q05 {est.p_q05:.4f}, q95 {est.p_q95:.4f}] mode {est.mode} ({est.n_samples} passes)"
+              + (f"; histogram {summary['histogram']}" if summary["histogram"] else ""))
+    return 0

@@ -1,0 +1,1 @@
+"""Episode files, recording (scenarios and traffic), datasets, windows, generation."""

@@ -1,0 +1,331 @@
+"""The dataset directory (design.md §4): ``dataset.json``, ``manifest.parquet``, ``episodes/<id>.h5``.
+
+The manifest is the record of what is *finished*: a row is added only after its episode file was
+renamed into place, and the manifest itself is replaced atomically (tmp + ``os.replace``), so a
+reader — or a resumed run — never sees a half-written row or file.  Rows are sorted by
+``episode_id`` so two runs with the same seed produce equal manifests whatever the finishing order.
+
+``check_dataset`` re-verifies every file against its row (schema, shapes, checksum, size) and
+flags files the manifest does not know; ``dataset_stats`` summarises counts, balance and sizes.
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from risk_plugin.data.episode_io import EpisodeFileError, content_sha256, read_episode
+from risk_plugin.errors import UserError
+
+# How windows are cut and labelled for training (risk_plugin.data.windows explains both); here, not
+# there, so the CLI can offer the choice without importing torch.
+LABEL_RULES = ("episode", "online")
+
+DATASET_FORMAT = "risk-plugin-dataset"
+DATASET_FORMAT_VERSION = 1
+DATASET_JSON = "dataset.json"
+MANIFEST = "manifest.parquet"
+EPISODES_DIR = "episodes"
+TMP_MARK = ".tmp-"
+
+# (name, pyarrow type name, nullable); the order is the manifest's column order.
+MANIFEST_FIELDS: tuple[tuple[str, str, bool], ...] = (
+    ("episode_id", "string", False),
+    ("file", "string", False),
+    ("source", "string", False),
+    ("scenario", "string", False),
+    ("seed", "int64", False),
+    ("parameters", "string", False),
+    ("delay_s", "float64", True),
+    ("collided", "bool", False),
+    ("event_time_s", "float64", False),
+    ("min_distance_m", "float64", False),
+    ("n_frames", "int64", False),
+    ("sha256", "string", False),
+    ("bytes", "int64", False),
+)
+MANIFEST_COLUMNS: tuple[str, ...] = tuple(name for name, _, _ in MANIFEST_FIELDS)
+
+
+def manifest_schema() -> Any:
+    import pyarrow as pa
+
+    types = {"string": pa.string(), "int64": pa.int64(), "float64": pa.float64(), "bool": pa.bool_()}
+    return pa.schema([pa.field(n, types[t], nullable=nullable) for n, t, nullable in MANIFEST_FIELDS])
+
+
+def episode_file(episode_id: str) -> str:
+    """The manifest's ``file`` value: relative to the dataset directory, so a dataset can move."""
+    return f"{EPISODES_DIR}/{episode_id}.h5"
+
+
+def is_dataset_dir(data_dir: str | os.PathLike[str]) -> bool:
+    return (Path(data_dir) / DATASET_JSON).is_file()
+
+
+def _atomic_write_bytes(path: Path, payload: bytes) -> None:
+    tmp = path.with_name(f"{path.name}{TMP_MARK}{os.getpid()}")
+    try:
+        with open(tmp, "wb") as fh:
+            fh.write(payload)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+# -- dataset.json -----------------------------------------------------------------------------
+def write_dataset_json(data_dir: str | os.PathLike[str], info: dict[str, Any]) -> Path:
+    path = Path(data_dir) / DATASET_JSON
+    path.parent.mkdir(parents=True, exist_ok=True)
+    body = {"format": DATASET_FORMAT, "format_version": DATASET_FORMAT_VERSION, **info}
+    _atomic_write_bytes(path, (json.dumps(body, indent=2, sort_keys=True) + "\n").encode())
+    return path
+
+
+def read_dataset_json(data_dir: str | os.PathLike[str]) -> dict[str, Any]:
+    path = Path(data_dir) / DATASET_JSON
+    if not path.is_file():
+        raise UserError(f"{data_dir} is not a dataset (no {DATASET_JSON})")
+    try:
+        info = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        raise UserError(f"{path} is unreadable: {exc}") from None
+    if not isinstance(info, dict) or info.get("format") != DATASET_FORMAT:
+        raise UserError(f"{path} is not a risk-plugin dataset description")
+    return info
+
+
+def software_versions() -> dict[str, str | None]:
+    """Versions that decide the bytes of a dataset; read from package metadata (no simulator starts)."""
+    from importlib import metadata
+
+    from risk_plugin import __version__
+
+    def version(dist: str) -> str | None:
+        try:
+            return metadata.version(dist)
+        except metadata.PackageNotFoundError:
+            return None
+
+    return {
+        "risk_plugin": __version__,
+        "sumo": version("eclipse-sumo") or version("libsumo"),
+        "libsumo": version("libsumo"),
+        "pybullet": version("pybullet"),
+        "torch": version("torch"),
+        "h5py": version("h5py"),
+        "numpy": version("numpy"),
+    }
+
+
+# -- manifest ---------------------------------------------------------------------------------
+def _normalise_row(row: dict[str, Any]) -> dict[str, Any]:
+    missing = [c for c in MANIFEST_COLUMNS if c not in row]
+    if missing:
+        raise ValueError(f"manifest row {row.get('episode_id')!r} lacks {missing}")
+    out = {c: row[c] for c in MANIFEST_COLUMNS}
+    if not isinstance(out["parameters"], str):
+        out["parameters"] = json.dumps(out["parameters"], sort_keys=True, default=str)
+    return out
+
+
+def write_manifest(data_dir: str | os.PathLike[str], rows: Iterable[dict[str, Any]]) -> Path:
+    """Replace the manifest atomically with ``rows`` sorted by ``episode_id``."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    ordered = sorted((_normalise_row(r) for r in rows), key=lambda r: r["episode_id"])
+    ids = [r["episode_id"] for r in ordered]
+    if len(set(ids)) != len(ids):
+        raise ValueError("duplicate episode ids in the manifest")
+    table = pa.Table.from_pylist(ordered, schema=manifest_schema())
+    path = Path(data_dir) / MANIFEST
+    tmp = path.with_name(f"{path.name}{TMP_MARK}{os.getpid()}")
+    try:
+        pq.write_table(table, tmp)
+        with open(tmp, "rb+") as fh:
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    return path
+
+
+def read_manifest(data_dir: str | os.PathLike[str]) -> list[dict[str, Any]]:
+    """Rows of the manifest (sorted by episode id); empty when there is none yet."""
+    import pyarrow.parquet as pq
+
+    path = Path(data_dir) / MANIFEST
+    if not path.exists():
+        return []
+    try:
+        table = pq.read_table(path)
+    except Exception as exc:  # pyarrow raises ArrowInvalid / OSError for a damaged file
+        raise UserError(f"manifest {path} is unreadable: {exc}") from None
+    missing = [c for c in MANIFEST_COLUMNS if c not in table.column_names]
+    if missing:
+        raise UserError(f"manifest {path} lacks columns {missing}")
+    return sorted(table.select(list(MANIFEST_COLUMNS)).to_pylist(), key=lambda r: r["episode_id"])
+
+
+# -- verification -----------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Expectation:
+    """What every episode of one dataset must look like (from ``dataset.json``)."""
+
+    cameras: tuple[str, ...]
+    image_size: int | None
+    step_length_s: float | None
+
+    @classmethod
+    def from_info(cls, info: dict[str, Any]) -> Expectation:
+        record = info.get("config", {}).get("record", {})
+        cams = tuple(record.get("cameras", ()))
+        return cls(cameras=cams, image_size=record.get("image_size"), step_length_s=info.get("step_length_s"))
+
+
+def episode_problem(path: Path, row: dict[str, Any], expect: Expectation) -> str | None:
+    """Why the file at ``path`` does not match its manifest ``row``; ``None`` when it does."""
+    if not path.is_file():
+        return "missing (listed in the manifest, no file)"
+    size = path.stat().st_size
+    try:
+        rec = read_episode(path)
+    except EpisodeFileError as exc:
+        return str(exc).replace(f" {path}", "", 1)
+    T = rec.n_frames
+    problems: list[str] = []
+    if rec.episode_id != row["episode_id"]:
+        problems.append(f"episode_id attribute {rec.episode_id!r} differs from the manifest's")
+    if T != row["n_frames"]:
+        problems.append(f"{T} frames, the manifest says {row['n_frames']}")
+    if T == 0:
+        problems.append("no frames")
+    for name, arr, cols in (("state", rec.state, rec.state_columns), ("state_true", rec.state_true, rec.state_true_columns),
+                            ("action", rec.action, rec.action_columns)):
+        if arr.ndim != 2 or arr.shape[0] != T or arr.shape[1] != len(cols):
+            problems.append(f"{name} has shape {arr.shape}, expected ({T}, {len(cols)})")
+    for name, arr in (("time_s", rec.time_s), ("time_to_event_s", rec.time_to_event_s)):
+        if arr.shape != (T,):
+            problems.append(f"{name} has shape {arr.shape}, expected ({T},)")
+    if expect.cameras and tuple(rec.cameras) != expect.cameras:
+        problems.append(f"cameras {list(rec.cameras)}, the dataset has {list(expect.cameras)}")
+    for cam, img in rec.images.items():
+        hw = (expect.image_size, expect.image_size) if expect.image_size else img.shape[1:3]
+        if img.dtype.name != "uint8" or img.shape != (T, *hw, 3):
+            problems.append(f"images/{cam} is {img.dtype}{list(img.shape)}, expected uint8{[T, *hw, 3]}")
+    if expect.step_length_s is not None and not math.isclose(rec.step_length_s, expect.step_length_s, abs_tol=1e-9):
+        problems.append(f"step length {rec.step_length_s} s, the dataset records {expect.step_length_s} s")
+    if bool(rec.collided) != bool(row["collided"]):
+        problems.append("collided attribute differs from the manifest's")
+    if problems:
+        return "; ".join(problems)
+    digest = content_sha256(rec.arrays())
+    if digest != row["sha256"]:
+        return f"checksum mismatch (sha256 {digest[:12]}…, manifest {row['sha256'][:12]}…)"
+    if size != row["bytes"]:
+        return f"{size} bytes, the manifest says {row['bytes']}"
+    return None
+
+
+@dataclass
+class CheckReport:
+    n_rows: int = 0
+    n_ok: int = 0
+    bad: list[tuple[str, str]] = field(default_factory=list)  # (file relative to DATA, reason)
+
+    @property
+    def ok(self) -> bool:
+        return not self.bad
+
+
+def check_dataset(data_dir: str | os.PathLike[str]) -> CheckReport:
+    """Verify every manifest row's file and flag files the manifest does not list."""
+    data = Path(data_dir)
+    info = read_dataset_json(data)
+    expect = Expectation.from_info(info)
+    rows = read_manifest(data)
+    report = CheckReport(n_rows=len(rows))
+    listed: set[str] = set()
+    for row in rows:
+        listed.add(row["file"])
+        expected_file = episode_file(row["episode_id"])
+        if row["file"] != expected_file:
+            report.bad.append((row["file"], f"manifest file name should be {expected_file}"))
+            continue
+        problem = episode_problem(data / row["file"], row, expect)
+        if problem is None:
+            report.n_ok += 1
+        else:
+            report.bad.append((row["file"], problem))
+    ep_dir = data / EPISODES_DIR
+    if ep_dir.is_dir():
+        for p in sorted(ep_dir.iterdir()):
+            rel = f"{EPISODES_DIR}/{p.name}"
+            if rel in listed:
+                continue
+            reason = ("leftover temporary file of an interrupted write" if TMP_MARK in p.name
+                      else "not in the manifest")
+            report.bad.append((rel, reason))
+    return report
+
+
+# -- stats ------------------------------------------------------------------------------------
+def dataset_stats(data_dir: str | os.PathLike[str]) -> dict[str, Any]:
+    """Counts per scenario, collided share, frames and sizes (bytes per frame vs raw uint8)."""
+    info = read_dataset_json(data_dir)
+    rows = read_manifest(data_dir)
+    expect = Expectation.from_info(info)
+    per: dict[str, dict[str, Any]] = {}
+    for r in rows:
+        s = per.setdefault(r["scenario"], {"episodes": 0, "collided": 0, "frames": 0, "bytes": 0})
+        s["episodes"] += 1
+        s["collided"] += int(bool(r["collided"]))
+        s["frames"] += int(r["n_frames"])
+        s["bytes"] += int(r["bytes"])
+    for s in per.values():
+        s["collided_share"] = round(s["collided"] / s["episodes"], 4) if s["episodes"] else None
+    n = len(rows)
+    frames = sum(int(r["n_frames"]) for r in rows)
+    size = sum(int(r["bytes"]) for r in rows)
+    collided = sum(int(bool(r["collided"])) for r in rows)
+    raw = len(expect.cameras) * (expect.image_size or 0) ** 2 * 3
+    bpf = size / frames if frames else None
+    return {
+        "data_dir": str(data_dir),
+        "episodes": n,
+        "collided": collided,
+        "collided_share": round(collided / n, 4) if n else None,
+        "frames": frames,
+        "bytes": size,
+        "bytes_per_frame": round(bpf, 1) if bpf is not None else None,
+        "raw_bytes_per_frame": raw,
+        "compression_ratio": round(raw / bpf, 3) if bpf and raw else None,
+        "cameras": list(expect.cameras),
+        "image_size": expect.image_size,
+        "step_length_s": expect.step_length_s,
+        "per_scenario": dict(sorted(per.items())),
+    }
+
+
+def format_stats(stats: dict[str, Any]) -> str:
+    lines = [f"{'scenario':<22}{'episodes':>9}{'collided':>9}{'share':>7}{'frames':>9}{'MB':>9}"]
+    for name, s in stats["per_scenario"].items():
+        share = "-" if s["collided_share"] is None else f"{s['collided_share']:.2f}"
+        lines.append(f"{name:<22}{s['episodes']:>9}{s['collided']:>9}{share:>7}{s['frames']:>9}{s['bytes'] / 1e6:>9.2f}")
+    share = "-" if stats["collided_share"] is None else f"{stats['collided_share']:.2f}"
+    lines.append(f"{'total':<22}{stats['episodes']:>9}{stats['collided']:>9}{share:>7}{stats['frames']:>9}"
+                 f"{stats['bytes'] / 1e6:>9.2f}")
+    if stats["bytes_per_frame"] is not None:
+        lines.append(f"bytes/frame {stats['bytes_per_frame']:.0f} (all arrays, compressed) vs raw uint8 images "
+                     f"{stats['raw_bytes_per_frame']} ({len(stats['cameras'])}×{stats['image_size']}²×3): "
+                     f"ratio {stats['compression_ratio']}")
+    return "\n".join(lines)

@@ -1,0 +1,493 @@
+"""Labelled dataset generation: a deterministic plan, one task per episode, Ray when parallel.
+
+The plan (:func:`plan_episodes`) fixes every episode's scenario, delay and seed from the run's
+seed alone, so the dataset is the same whatever the number of workers, the finishing order or
+how often the run was killed and resumed.  Each task runs one co-simulated episode (its own
+libsumo — one per process — and a pybullet bridge reused within the worker process), writes
+``episodes/<id>.h5`` itself (tmp + rename) and returns only the small manifest row; the main
+process appends rows as tasks finish and rewrites the manifest atomically every
+``flush_interval_s``, so a kill loses the episodes in flight plus at most that interval's rows
+(their files are deleted and redone by ``--resume``).
+
+``workers=1`` runs in-process without Ray; ``workers>1`` starts a local Ray instance;
+``address`` joins an existing cluster (``DATA`` must then be on a filesystem all nodes share).
+"""
+from __future__ import annotations
+
+import json
+import os
+import sys
+import time
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from risk_plugin.config import to_dict
+from risk_plugin.data.dataset import (
+    EPISODES_DIR,
+    TMP_MARK,
+    Expectation,
+    episode_file,
+    episode_problem,
+    read_dataset_json,
+    read_manifest,
+    software_versions,
+    write_dataset_json,
+    write_manifest,
+)
+from risk_plugin.data.record_scenario import RecordConfig
+from risk_plugin.data.record_traffic import TrafficConfig, TrafficRunSpec
+from risk_plugin.errors import UserError
+from risk_plugin.sim.scenarios import CROSSING, SCENARIOS, validate_scenario
+
+STEP_LENGTH_S = 0.05
+NEAR_HALF_WIDTH_S = 0.4  # crossing: "near" delays within conflict_delay ± this collide (docs/scenarios.md)
+FAR_MIN_S, FAR_MAX_S = 0.9, 2.0  # crossing: "far" delays this far from the conflict delay miss
+HEADON_DELAY_S = (0.0, 3.0)
+
+
+@dataclass(frozen=True, kw_only=True)
+class GenerateConfig:
+    """Everything that decides a dataset's content (saved in dataset.json, compared on --resume).
+
+    Worker count and cluster address are deliberately absent: they change speed, not content.
+    """
+
+    episodes: int = 100
+    seed: int = 0
+    scenarios: tuple[str, ...] = SCENARIOS
+    record: RecordConfig = field(default_factory=RecordConfig)
+    traffic: TrafficConfig | None = None  # set: record a user's sumocfg instead of the scenarios
+
+    def __post_init__(self) -> None:
+        if not (isinstance(self.seed, int) and self.seed >= 0):
+            raise UserError(f"--seed must be an integer >= 0, got {self.seed}")
+        if self.traffic is None:
+            if self.episodes < 1:
+                raise UserError(f"--episodes must be >= 1, got {self.episodes}")
+            if not self.scenarios or len(set(self.scenarios)) != len(self.scenarios):
+                raise UserError("--scenarios must name distinct scenarios")
+            for s in self.scenarios:
+                validate_scenario(s)
+
+
+@dataclass(frozen=True)
+class EpisodeSpec:
+    """One planned scenario episode: a picklable task."""
+
+    episode_id: str
+    index: int
+    scenario: str
+    delay_s: float
+    seed: int
+    near_conflict: bool | None  # crossing scenarios: delay drawn near the conflict delay
+
+    @property
+    def task_id(self) -> str:
+        return self.episode_id
+
+
+Task = EpisodeSpec | TrafficRunSpec
+
+
+def plan_episodes(n: int, *, seed: int, scenarios: Iterable[str] = SCENARIOS) -> list[EpisodeSpec]:
+    """The deterministic plan: scenarios round-robin, per-episode seed and delay from (seed, index).
+
+    Crossing scenarios: half the delays uniform within the conflict delay ± 0.4 s (collide), half
+    0.9–2.0 s away from it (miss; mirrored to the late side where the early side would be < 0).
+    The conflict delay comes from :func:`sample_params` with the episode seed (deterministic).
+    Head-on scenarios: any delay in [0, 3] s (their outcome does not depend on it).
+    """
+    from risk_plugin.sim.scenarios import sample_params
+
+    names = tuple(scenarios)
+    if n < 0 or not names:
+        raise UserError("need n >= 0 episodes over at least one scenario")
+    specs = []
+    for i in range(n):
+        scenario = validate_scenario(names[i % len(names)])
+        rng = np.random.default_rng(np.random.SeedSequence(int(seed), spawn_key=(i,)))
+        ep_seed = int(rng.integers(0, 2**31 - 1))
+        near: bool | None = None
+        if scenario in CROSSING:
+            cd = sample_params(scenario, delay_s=0.0, seed=ep_seed).conflict_delay_s
+            assert cd is not None
+            near = bool(rng.random() < 0.5)
+            if near:
+                delay = cd + rng.uniform(-NEAR_HALF_WIDTH_S, NEAR_HALF_WIDTH_S)
+            else:
+                off = rng.uniform(FAR_MIN_S, FAR_MAX_S)
+                delay = cd - off if rng.random() < 0.5 else cd + off
+                if delay < 0:
+                    delay = cd + off
+            delay = max(delay, 0.0)
+        else:
+            delay = rng.uniform(*HEADON_DELAY_S)
+        specs.append(EpisodeSpec(episode_id=f"{scenario}-{i:06d}", index=i, scenario=scenario,
+                                 delay_s=round(float(delay), 4), seed=ep_seed, near_conflict=near))
+    return specs
+
+
+def plan_balance(specs: Iterable[EpisodeSpec]) -> dict[str, Any]:
+    """Expected outcome counts of a plan (near crossing and head-on collision are expected to collide)."""
+    per: dict[str, dict[str, int]] = {}
+    for s in specs:
+        d = per.setdefault(s.scenario, {"episodes": 0, "expected_collisions": 0})
+        d["episodes"] += 1
+        d["expected_collisions"] += int(s.scenario == "headon_collision" or bool(s.near_conflict))
+    n = sum(d["episodes"] for d in per.values())
+    hits = sum(d["expected_collisions"] for d in per.values())
+    return {"episodes": n, "expected_collided_share": round(hits / n, 4) if n else None, "per_scenario": per}
+
+
+def plan_tasks(config: GenerateConfig) -> list[Task]:
+    if config.traffic is not None:
+        from risk_plugin.data.record_traffic import plan_runs
+
+        return list(plan_runs(config.traffic, seed=config.seed))
+    return list(plan_episodes(config.episodes, seed=config.seed, scenarios=config.scenarios))
+
+
+# -- the worker side --------------------------------------------------------------------------
+_WORKER_BRIDGES: dict[tuple[str, RecordConfig], Any] = {}  # per worker process: one pybullet world per net
+
+
+def _worker_bridge(net_file: str | Path, record: RecordConfig) -> Any:
+    """This process's bridge for ``net_file`` (created on first use; reuse is byte-identical)."""
+    from risk_plugin.data.record_scenario import open_bridge
+
+    key = (str(net_file), record)
+    if key not in _WORKER_BRIDGES:
+        _WORKER_BRIDGES[key] = open_bridge(net_file, record)
+    return _WORKER_BRIDGES[key]
+
+
+def close_worker_bridges() -> None:
+    while _WORKER_BRIDGES:
+        _, br = _WORKER_BRIDGES.popitem()
+        br.close()
+
+
+def _row(record: Any, written: dict[str, Any], *, delay_s: float | None) -> dict[str, Any]:
+    meta = record.meta
+    return {
+        "episode_id": record.episode_id,
+        "file": episode_file(record.episode_id),
+        "source": meta["source"],
+        "scenario": meta["scenario"],
+        "seed": int(meta["seed"]),
+        "parameters": json.dumps(meta["parameters"], sort_keys=True, default=str),
+        "delay_s": delay_s,
+        "collided": bool(record.collided),
+        "event_time_s": float(record.event_time_s),
+        "min_distance_m": float(meta["min_distance_m"]),
+        "n_frames": record.n_frames,
+        "sha256": written["sha256"],
+        "bytes": int(written["bytes"]),
+    }
+
+
+def run_task(task: Task, config: GenerateConfig, out_dir: str) -> dict[str, Any]:
+    """Run one task in this process, write its episode file(s), return the manifest rows."""
+    from risk_plugin.data.episode_io import write_episode
+
+    t0 = time.perf_counter()
+    ep_dir = Path(out_dir) / EPISODES_DIR
+    rows: list[dict[str, Any]] = []
+    info: dict[str, Any] = {}
+    if isinstance(task, EpisodeSpec):
+        from risk_plugin.data.record_scenario import record_scenario_episode
+        from risk_plugin.sim.scenarios import default_net_file, sample_params
+
+        params = sample_params(task.scenario, delay_s=task.delay_s, seed=task.seed)
+        rec = record_scenario_episode(params, seed=task.seed, episode_id=task.episode_id, config=config.record,
+                                      bridge=_worker_bridge(default_net_file(), config.record))
+        rows.append(_row(rec, write_episode(ep_dir / f"{rec.episode_id}.h5", rec), delay_s=task.delay_s))
+    else:
+        from risk_plugin.data.record_traffic import TrafficRun, read_sumocfg
+
+        assert config.traffic is not None
+        net = read_sumocfg(config.traffic.sumocfg).net_file
+        run = TrafficRun(config.traffic, config.record, task, bridge=_worker_bridge(net, config.record))
+        for rec in run:
+            rows.append(_row(rec, write_episode(ep_dir / f"{rec.episode_id}.h5", rec), delay_s=None))
+        for r in rows:  # lets --resume tell a complete run from a partial one
+            p = json.loads(r["parameters"])
+            p["run_episodes"] = len(rows)
+            r["parameters"] = json.dumps(p, sort_keys=True)
+        info = {"run": task.run, "stats": vars(run.stats)}
+    return {"task_id": task.task_id, "rows": rows, "frames": sum(r["n_frames"] for r in rows),
+            "wall_s": time.perf_counter() - t0, "info": info}
+
+
+# -- the driver side --------------------------------------------------------------------------
+def dataset_info(config: GenerateConfig) -> dict[str, Any]:
+    """dataset.json body: resolved config, versions, camera rig, columns, step length."""
+    from render.camera import CAMERA_NAMES
+    from risk_plugin.data.record_scenario import state_columns
+    from risk_plugin.sim.episode import ACTION_COLUMNS
+
+    info: dict[str, Any] = {
+        "config": to_dict(config),
+        "versions": software_versions(),
+        "camera_rig": {"cameras": list(config.record.cameras), "all_cameras": list(CAMERA_NAMES),
+                       "camera": to_dict(config.record.bridge_config().camera)},
+        "step_length_s": STEP_LENGTH_S,
+        "state_columns": list(state_columns(config.record.cameras)),
+        "action_columns": list(ACTION_COLUMNS),
+        "source": "sumocfg" if config.traffic is not None else "scenario",
+    }
+    if config.traffic is not None:
+        from risk_plugin.data.record_traffic import describe
+
+        info["traffic"] = describe(config.traffic)
+    else:
+        info["plan"] = plan_balance(plan_episodes(config.episodes, seed=config.seed, scenarios=config.scenarios))
+    return info
+
+
+def _task_done(task: Task, kept: dict[str, dict[str, Any]]) -> bool:
+    if isinstance(task, EpisodeSpec):
+        return task.episode_id in kept
+    mine = [r for eid, r in kept.items() if eid.startswith(task.task_id + "-")]
+    return bool(mine) and all(json.loads(r["parameters"]).get("run_episodes") == len(mine) for r in mine)
+
+
+def _task_rows(task: Task, kept: dict[str, dict[str, Any]]) -> list[str]:
+    if isinstance(task, EpisodeSpec):
+        return [task.episode_id] if task.episode_id in kept else []
+    return [eid for eid in kept if eid.startswith(task.task_id + "-")]
+
+
+def _prepare_resume(out: Path, config: GenerateConfig, info: dict[str, Any], tasks: list[Task],
+                    log: Any) -> dict[str, dict[str, Any]]:
+    """Keep verified finished episodes, delete everything else under episodes/, return the kept rows."""
+    saved = read_dataset_json(out)
+    if saved.get("config") != info["config"]:
+        diff = sorted(k for k in set(saved.get("config", {})) | set(info["config"])
+                      if saved.get("config", {}).get(k) != info["config"].get(k))
+        raise UserError(f"--resume: {out} was generated with a different config (differs in {', '.join(diff)})")
+    if saved.get("traffic", {}).get("sumocfg_sha256") != info.get("traffic", {}).get("sumocfg_sha256"):
+        raise UserError(f"--resume: the sumocfg's inputs changed since {out} was generated")
+    if saved.get("versions") != info["versions"]:
+        log(f"warning: software versions differ from the run being resumed: {saved.get('versions')} "
+            f"vs {info['versions']}")
+    expect = Expectation.from_info(info)
+    kept: dict[str, dict[str, Any]] = {}
+    for row in read_manifest(out):
+        if row["file"] == episode_file(row["episode_id"]) and episode_problem(out / row["file"], row, expect) is None:
+            kept[row["episode_id"]] = row
+    # a traffic run counts only when all its episodes survived; otherwise it is redone whole
+    keep_ids: set[str] = set()
+    for task in tasks:
+        if _task_done(task, kept):
+            keep_ids.update(_task_rows(task, kept))
+    kept = {eid: r for eid, r in kept.items() if eid in keep_ids}
+    keep_files = {r["file"] for r in kept.values()}
+    removed = 0
+    ep_dir = out / EPISODES_DIR
+    if ep_dir.is_dir():
+        for p in ep_dir.iterdir():
+            if f"{EPISODES_DIR}/{p.name}" not in keep_files:
+                p.unlink()
+                removed += 1
+    for p in out.iterdir():
+        if TMP_MARK in p.name and p.is_file():
+            p.unlink()
+    log(f"resume: {len(kept)} finished episodes kept, {removed} partial or unlisted files removed")
+    return kept
+
+
+def _one_line(exc: BaseException) -> str:
+    cause = getattr(exc, "cause", None) or exc  # Ray wraps the worker's exception
+    text = str(cause).strip().splitlines()
+    return f"{type(cause).__name__}: {text[0] if text else ''}"
+
+
+def generate(
+    config: GenerateConfig,
+    *,
+    out: str | os.PathLike[str],
+    workers: int = 1,
+    address: str | None = None,
+    resume: bool = False,
+    progress: bool = True,
+    flush_interval_s: float = 1.0,
+    log: Any = None,
+) -> dict[str, Any]:
+    """Generate (or, with ``resume``, complete) the dataset in ``out``; returns a summary dict."""
+    say = log or (lambda msg: print(msg, file=sys.stderr, flush=True))
+    if workers < 1:
+        raise UserError(f"--workers must be >= 1, got {workers}")
+    out = Path(out).resolve()
+    if out.exists() and not out.is_dir():
+        raise UserError(f"--out {out} exists and is not a directory")
+    if address is not None:
+        _check_reachable(address)  # before anything is written
+    t_start = time.perf_counter()
+    info = dataset_info(config)
+    tasks = plan_tasks(config)
+    nonempty = out.is_dir() and any(out.iterdir())
+    kept: dict[str, dict[str, Any]] = {}
+    if nonempty and not resume:
+        raise UserError(f"{out} is not empty; pass --resume to complete the run there, or choose a new --out")
+    if nonempty:
+        kept = _prepare_resume(out, config, info, tasks, say)
+    (out / EPISODES_DIR).mkdir(parents=True, exist_ok=True)
+    write_dataset_json(out, info)
+    write_manifest(out, kept.values())
+    todo = [t for t in tasks if not _task_done(t, kept)]
+    if "plan" in info:
+        b = info["plan"]
+        say(f"plan: {b['episodes']} episodes over {', '.join(config.scenarios)}; expected collided share "
+            f"{b['expected_collided_share']}; {len(todo)} to run")
+    rows = dict(kept)
+    frames = 0
+    task_infos: list[dict[str, Any]] = []
+    pbar = _progress(total=len(tasks), initial=len(tasks) - len(todo), enabled=progress,
+                     unit="ep" if config.traffic is None else "run")
+    last_flush = [time.perf_counter()]
+
+    def accept(result: dict[str, Any]) -> None:
+        nonlocal frames
+        for r in result["rows"]:
+            rows[r["episode_id"]] = r
+        frames += result["frames"]
+        if result["info"]:
+            task_infos.append(result["info"])
+        pbar.update(1)
+        if pbar.format_dict.get("elapsed"):
+            pbar.set_postfix_str(f"{frames / pbar.format_dict['elapsed']:.0f} frames/s", refresh=False)
+        if time.perf_counter() - last_flush[0] >= flush_interval_s:
+            write_manifest(out, rows.values())
+            last_flush[0] = time.perf_counter()
+
+    t_run = time.perf_counter()
+    startup_s = 0.0
+    try:
+        if todo and workers == 1 and address is None:
+            try:
+                for task in todo:
+                    accept(run_task(task, config, str(out)))
+            finally:
+                close_worker_bridges()
+        elif todo:
+            startup_s = _run_on_ray(todo, config, out, workers=workers, address=address, accept=accept)
+    finally:
+        write_manifest(out, rows.values())
+        pbar.close()
+    _remove_leftovers(out, {r["file"] for r in rows.values()})  # e.g. of a worker that crashed and was retried
+    run_s = time.perf_counter() - t_run - startup_s  # episodes' time, without starting Ray
+    final = read_manifest(out)
+    n_new = len(final) - len(kept)
+    collided = sum(int(bool(r["collided"])) for r in final)
+    per: dict[str, dict[str, int]] = {}
+    for r in final:
+        d = per.setdefault(r["scenario"], {"episodes": 0, "collided": 0})
+        d["episodes"] += 1
+        d["collided"] += int(bool(r["collided"]))
+    summary = {
+        "out": str(out), "episodes": len(final), "new_episodes": n_new, "kept_episodes": len(kept),
+        "collided": collided, "collided_share": round(collided / len(final), 4) if final else None,
+        "per_scenario": per, "new_frames": frames, "run_s": round(run_s, 3), "ray_start_s": round(startup_s, 3),
+        "total_s": round(time.perf_counter() - t_start, 3),
+        "episodes_per_s": round(n_new / run_s, 4) if run_s > 0 and n_new else None,
+        "frames_per_s": round(frames / run_s, 2) if run_s > 0 and frames else None,
+        "workers": workers, "address": address,
+    }
+    if config.traffic is not None:
+        summary["runs"] = sorted(task_infos, key=lambda i: i["run"])
+    return summary
+
+
+def _remove_leftovers(out: Path, listed: set[str]) -> None:
+    for p in (out / EPISODES_DIR).iterdir():
+        if TMP_MARK in p.name and f"{EPISODES_DIR}/{p.name}" not in listed:
+            p.unlink(missing_ok=True)
+
+
+def _progress(*, total: int, initial: int, enabled: bool, unit: str) -> Any:
+    from tqdm import tqdm
+
+    return tqdm(total=total, initial=initial, unit=unit, file=sys.stderr, disable=not enabled,
+                dynamic_ncols=True, smoothing=0.1)
+
+
+def _check_reachable(address: str) -> None:
+    """Fail in seconds, in one line, on a cluster address nobody listens at (Ray itself retries for minutes)."""
+    import socket
+
+    target = address.removeprefix("ray://")
+    host, sep, port = target.rpartition(":")
+    if not sep or not port.isdigit():
+        return  # "auto" and other forms Ray resolves itself
+    try:
+        socket.create_connection((host or "127.0.0.1", int(port)), timeout=5).close()
+    except OSError as exc:
+        raise UserError(f"cannot reach the Ray cluster at {address}: {exc}") from None
+
+
+def _run_on_ray(todo: list[Task], config: GenerateConfig, out: Path, *, workers: int, address: str | None,
+                accept: Any) -> float:
+    """Submit the tasks to Ray (at most 2 per CPU in flight), hand each result to ``accept``.
+
+    Returns the seconds spent starting (or joining) and stopping Ray, not counted as episode time.
+    """
+    import ray
+
+    t0 = time.perf_counter()
+    started = False
+    if not ray.is_initialized():
+        kwargs: dict[str, Any] = {"include_dashboard": False, "log_to_driver": False, "configure_logging": False}
+        if address is None:
+            ray.init(address="local", num_cpus=workers, **kwargs)
+        else:
+            try:
+                ray.init(address=address, **kwargs)
+            except (ConnectionError, ValueError, RuntimeError) as exc:
+                raise UserError(f"cannot connect to the Ray cluster at {address}: {exc}") from None
+        started = True
+    startup_s = time.perf_counter() - t0
+    try:
+        remote = ray.remote(num_cpus=1, max_retries=2)(run_task)
+        cfg_ref = ray.put(config)
+        window = max(2, 2 * (workers if address is None else int(ray.cluster_resources().get("CPU", workers))))
+        queue = list(todo)
+        pending: dict[Any, Task] = {}
+        try:
+            while queue or pending:
+                while queue and len(pending) < window:
+                    task = queue.pop(0)
+                    pending[remote.remote(task, cfg_ref, str(out))] = task
+                ready, _ = ray.wait(list(pending), num_returns=1, timeout=1.0)
+                for ref in ready:
+                    task = pending.pop(ref)
+                    try:
+                        result = ray.get(ref)
+                    except Exception as exc:
+                        raise UserError(f"task {task.task_id} failed: {_one_line(exc)}") from None
+                    accept(result)
+        finally:
+            for ref in pending:
+                ray.cancel(ref, force=True)
+    finally:
+        if started:
+            t1 = time.perf_counter()
+            ray.shutdown()
+            startup_s += time.perf_counter() - t1
+    return startup_s
+
+
+def format_summary(summary: dict[str, Any]) -> str:
+    lines = [f"{summary['out']}: {summary['episodes']} episodes ({summary['new_episodes']} new, "
+             f"{summary['kept_episodes']} kept), collided share {summary['collided_share']}"]
+    for name, d in sorted(summary["per_scenario"].items()):
+        lines.append(f"  {name:<20} {d['episodes']:>6} episodes {d['collided']:>6} collided")
+    if summary["episodes_per_s"]:
+        lines.append(f"  {summary['episodes_per_s']} episodes/s, {summary['frames_per_s']} frames/s "
+                     f"with {summary['workers']} worker(s)")
+    return "\n".join(lines)
+

@@ -1,0 +1,1 @@
+"""Training, evaluation, cross-validation, studies, reports and figures."""

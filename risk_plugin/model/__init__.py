@@ -1,0 +1,1 @@
+"""The DPM, its checkpoints, MC-dropout uncertainty and the shipped model."""

@@ -1,0 +1,1 @@
+"""The step listener, run, risk log, sweeps, the demo and plugin evaluation."""

@@ -1,0 +1,1 @@
+"""SUMO: the session, sumocfg reading, scenarios, geometry and labels, sensors, equipment, the frame loop."""
