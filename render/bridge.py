@@ -15,7 +15,6 @@ from __future__ import annotations
 
 from collections.abc import Iterable
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 
@@ -23,7 +22,7 @@ from render.camera import CameraConfig, CameraMount, CameraRig, camera_mounts
 from render.errors import RenderError
 from render.pool import BodyPool, PoolConfig
 from render.poses import VehicleState
-from render.scene import NetGeometry, SceneStyle, build_scene, load_net_geometry
+from render.scene import NetGeometry, NetLayout, SceneStyle, build_scene, net_geometry
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -46,15 +45,15 @@ class BridgeConfig:
 class Bridge:
     """One pybullet world for one SUMO net; see the module docstring. Use as a context manager."""
 
-    def __init__(self, net_path: str | Path, config: BridgeConfig | None = None) -> None:
+    def __init__(self, net: NetLayout, config: BridgeConfig | None = None) -> None:
         from render._pybullet import load
 
         pybullet = load()
 
         self._p = pybullet
         self.config = config or BridgeConfig()
-        geometry = load_net_geometry(net_path, self.config.style)  # fails before any client exists
-        self.net_path = str(net_path)
+        geometry = net_geometry(net, self.config.style)  # fails before any client exists
+        self.net_path = net.path
         self.origin_xy: tuple[float, float] = geometry.centre_xy
         self._ground_z = self.config.style.road_z_m
         self._client: int | None = pybullet.connect(pybullet.DIRECT)

@@ -1,6 +1,8 @@
 """Static pybullet scene built once from any SUMO net: ground, road surface, lane markings.
 
-Geometry is computed with numpy in SUMO network coordinates (:func:`load_net_geometry`) and
+Geometry is computed with numpy in SUMO network coordinates from a :class:`NetLayout` — lanes
+and junction outlines as plain arrays, read from a ``.net.xml`` by ``risk_plugin.sim.net`` (render
+itself reads no SUMO files and imports nothing of SUMO) — by :func:`net_geometry`, and
 turned into a handful of pybullet bodies (:func:`build_scene`), one triangle mesh per colour,
 because TinyRenderer's cost per frame grows with the number of bodies and shapes it visits.
 The origin shift for float precision is *not* applied here: the bridge translates the geometry
@@ -241,44 +243,31 @@ def _ground(boundary: tuple[float, float, float, float], style: SceneStyle) -> M
     return Mesh(GROUND, np.column_stack([xy, np.zeros(len(xy))]), tris.astype(np.int64), style.ground_rgba)
 
 
-def _is_sidewalk(lane) -> bool:  # sumolib Lane
-    allowed = getattr(lane, "_allowed", None)
-    return bool(allowed) and set(allowed) <= {"pedestrian", "wheelchair"}
+@dataclass(frozen=True)
+class LaneLayout:
+    """One lane of a net: its centre line and what the scene draws around it."""
+
+    shape: np.ndarray  # N×2 centre line, net coordinates
+    width_m: float
+    index: int  # 0 = rightmost lane of its edge
+    n_lanes: int  # lanes of its edge
+    function: str  # the edge's SUMO function: "" for a road, "internal", "walkingarea", ...
+    sidewalk: bool  # only pedestrians may use it
+    two_way: bool  # its edge has an opposite road edge: the left border is a centre line
 
 
-def _has_opposite(edge) -> bool:  # sumolib Edge
-    """Two-way road: an edge runs from this edge's end back to its start (its leftmost border is a centre line)."""
-    if edge.getBidi() is not None:
-        return False
-    frm, to = edge.getFromNode(), edge.getToNode()
-    return any(o.getToNode() is frm and o.getFunction() == "" for o in to.getOutgoing())
+@dataclass(frozen=True)
+class NetLayout:
+    """What the scene needs of a SUMO net: every lane (internal ones too) and junction outlines."""
+
+    path: str
+    lanes: tuple[LaneLayout, ...]
+    junctions: tuple[np.ndarray, ...]  # polygons (M×2) of the junction shapes with >= 3 points
 
 
-def _read_net(path: Path):  # -> sumolib Net
-    if not path.is_file():
-        raise RenderError(f"SUMO net file not found: {path}")
-    import sumolib
-
-    try:
-        net = sumolib.net.readNet(str(path), withInternal=True)
-    except Exception as exc:  # sumolib raises SAX, Key and Value errors for broken files
-        msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-        raise RenderError(f"cannot read SUMO net file {path}: {msg}") from None
-    if not any(e.getFunction() == "" for e in net.getEdges(withInternal=True)):
-        raise RenderError(f"SUMO net file {path} contains no road edges (is it a .net.xml?)")
-    return net
-
-
-def load_net_geometry(path: str | Path, style: SceneStyle | None = None) -> NetGeometry:
-    """Read a SUMO net and compute its static scene meshes (net coordinates).
-
-    Raises :class:`RenderError` with a one-line message naming the file when it is missing,
-    not XML, or not a SUMO network.
-    """
+def net_geometry(layout: NetLayout, style: SceneStyle | None = None) -> NetGeometry:
+    """The static scene meshes of a net (net coordinates); a RenderError when it has no lanes."""
     style = style or SceneStyle()
-    path = Path(path)
-    net = _read_net(path)
-
     road = _MeshBuilder(ROAD, style.road_z_m, style.road_rgba)
     sidewalk = _MeshBuilder(SIDEWALK, style.road_z_m, style.sidewalk_rgba)
     marking = _MeshBuilder(MARKING, style.marking_z_m, style.marking_rgba)
@@ -287,43 +276,36 @@ def load_net_geometry(path: str | Path, style: SceneStyle | None = None) -> NetG
 
     xs: list[float] = []
     ys: list[float] = []
-    for edge in net.getEdges(withInternal=True):
-        function = edge.getFunction()
-        lanes = edge.getLanes()
-        for lane in lanes:
-            shape = np.asarray(lane.getShape(), dtype=np.float64).reshape(-1, 2)
-            if len(shape) < 2:
-                continue
-            xs.extend(shape[:, 0])
-            ys.extend(shape[:, 1])
-            half = 0.5 * lane.getWidth()
-            target = sidewalk if (function == "walkingarea" or _is_sidewalk(lane)) else road
-            target.add(*polyline_strip(shape, half))
-            if function != "" or target is sidewalk:
-                continue  # no markings inside junctions or on footpaths
-            inner = half - style.marking_inset_m
-            idx = lane.getIndex()
-            if idx == 0:  # right road edge: solid
-                marking.add(*polyline_strip(shape, hw, -inner))
-            else:  # divider between lanes of one direction: dashed, drawn by the right-hand lane's neighbour
-                for dash in dashes(shape, style.dash_on_m, style.dash_off_m):
-                    marking.add(*polyline_strip(dash, hw, -half))
-            if idx == len(lanes) - 1:  # left border: centre line of a two-way road, else an edge line
-                (centre if _has_opposite(edge) else marking).add(*polyline_strip(shape, hw, inner))
+    for lane in layout.lanes:
+        shape = lane.shape
+        if len(shape) < 2:
+            continue
+        xs.extend(shape[:, 0])
+        ys.extend(shape[:, 1])
+        half = 0.5 * lane.width_m
+        target = sidewalk if (lane.function == "walkingarea" or lane.sidewalk) else road
+        target.add(*polyline_strip(shape, half))
+        if lane.function != "" or target is sidewalk:
+            continue  # no markings inside junctions or on footpaths
+        inner = half - style.marking_inset_m
+        if lane.index == 0:  # right road edge: solid
+            marking.add(*polyline_strip(shape, hw, -inner))
+        else:  # divider between lanes of one direction: dashed, drawn by the right-hand lane's neighbour
+            for dash in dashes(shape, style.dash_on_m, style.dash_off_m):
+                marking.add(*polyline_strip(dash, hw, -half))
+        if lane.index == lane.n_lanes - 1:  # left border: centre line of a two-way road, else an edge line
+            (centre if lane.two_way else marking).add(*polyline_strip(shape, hw, inner))
 
-    for node in net.getNodes():
-        shape = node.getShape()
-        if shape and len(shape) >= 3:
-            pts = np.asarray(shape, dtype=np.float64).reshape(-1, 2)[:, :2]
-            xs.extend(pts[:, 0])
-            ys.extend(pts[:, 1])
-            road.add(*triangulate_polygon(pts))
+    for pts in layout.junctions:
+        xs.extend(pts[:, 0])
+        ys.extend(pts[:, 1])
+        road.add(*triangulate_polygon(pts))
 
     if not xs:
-        raise RenderError(f"SUMO net file {path} has no lane geometry")
+        raise RenderError(f"SUMO net file {layout.path} has no lane geometry")
     boundary = (float(min(xs)), float(min(ys)), float(max(xs)), float(max(ys)))
     meshes = [_ground(boundary, style)] + [b.build() for b in (road, sidewalk, marking, centre)]
-    return NetGeometry(str(path), boundary, tuple(m for m in meshes if m is not None))
+    return NetGeometry(layout.path, boundary, tuple(m for m in meshes if m is not None))
 
 
 # ------------------------------------------------------------------------------------------ pybullet

@@ -19,7 +19,7 @@ from typing import Any
 
 from risk_plugin.data.dataset import dataset_stats
 from risk_plugin.data.generate import GenerateConfig, generate
-from risk_plugin.data.record_scenario import RecordConfig
+from risk_plugin.sim.frames import RecordConfig
 
 
 def _runs(config: GenerateConfig, root: Path, *, workers: int, repeats: int) -> list[dict[str, Any]]:

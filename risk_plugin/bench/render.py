@@ -23,6 +23,7 @@ import numpy as np
 from render.bridge import Bridge, BridgeConfig
 from render.camera import CameraConfig
 from render.poses import VehicleState, centre_to_front, yaw_to_sumo_angle
+from risk_plugin.sim.net import read_net_layout
 
 EGO_ID = "ego"
 
@@ -139,7 +140,7 @@ def _bench_one(image_size: int, n_vehicles: int, *, repeats: int, iters: int, ne
     cfg = BridgeConfig(camera=cam, range_m=1000.0)  # every synthetic vehicle is mirrored
     traffic = SyntheticTraffic(net, n_vehicles, seed=0)
     dt = 0.05
-    with Bridge(net, cfg) as bridge:
+    with Bridge(read_net_layout(net), cfg) as bridge:
         client, rig = bridge.client_id, bridge.rig
 
         def ours() -> float:
@@ -211,7 +212,7 @@ def soak(n_steps: int, *, vehicles: int = 30, render_every: int = 1, image_size:
     dt = 0.05
     rss: dict[str, float] = {}
     t0 = time.perf_counter()
-    with Bridge(net, cfg) as bridge:
+    with Bridge(read_net_layout(net), cfg) as bridge:
         bridge.sync(traffic.states(), [EGO_ID])
         bodies_start = bodies_max = bridge.n_bodies
         rss["start"] = proc.memory_info().rss / 2**20

@@ -21,8 +21,9 @@ from pathlib import Path
 def main(argv: list[str] | None = None) -> None:
     import psutil
 
-    from risk_plugin.plugin.listener import EquipPolicy, PluginConfig
+    from risk_plugin.plugin.config import PluginConfig
     from risk_plugin.plugin.run import RunConfig, run
+    from risk_plugin.sim.equip import EquipPolicy
 
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--sim-s", type=float, default=3600.0)

@@ -19,7 +19,9 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
-from risk_plugin.plugin.listener import EquipPolicy, PluginConfig, RiskPlugin
+from risk_plugin.plugin.config import PluginConfig
+from risk_plugin.plugin.listener import RiskPlugin
+from risk_plugin.sim.equip import EquipPolicy
 
 
 class _NullLog:
@@ -62,9 +64,9 @@ def _timed(model: Any, bridge: Any, *, equipped: int | None, samples: int, sim_s
 
 
 def bench_step(*, repeats: int = 3, model_dir: str | None = None, sim_s: float = 10.0) -> list[dict]:
-    from risk_plugin.data.record_scenario import RecordConfig, open_bridge
     from risk_plugin.model.checkpoint import load
     from risk_plugin.model.shipped import resolve_model_dir
+    from risk_plugin.sim.frames import RecordConfig, open_bridge
 
     model, _ = load(resolve_model_dir(model_dir))
     cams = tuple(model.config.cameras)

@@ -60,7 +60,7 @@ def add_generate(sub: argparse._SubParsersAction) -> None:
 def config_from_args(args: argparse.Namespace) -> Any:
     """The :class:`GenerateConfig` an argparse namespace asks for (UserError on bad input)."""
     from risk_plugin.data.generate import GenerateConfig
-    from risk_plugin.data.record_scenario import RecordConfig
+    from risk_plugin.sim.frames import RecordConfig
     from risk_plugin.sim.scenarios import SCENARIOS
 
     record = RecordConfig(cameras=_csv(args.cameras), image_size=args.image_size)
@@ -71,7 +71,8 @@ def config_from_args(args: argparse.Namespace) -> Any:
         scenarios = _csv(args.scenarios) if args.scenarios is not None else SCENARIOS
         return GenerateConfig(episodes=100 if args.episodes is None else args.episodes, seed=args.seed,
                               scenarios=scenarios, record=record)
-    from risk_plugin.data.record_traffic import TrafficConfig, read_sumocfg
+    from risk_plugin.data.record_traffic import TrafficConfig
+    from risk_plugin.sim.sumocfg import read_sumocfg
 
     if args.scenarios is not None:
         raise UserError("--scenarios and --sumocfg exclude each other")
@@ -87,7 +88,7 @@ def config_from_args(args: argparse.Namespace) -> Any:
         runs=1 if args.runs is None else args.runs,
         resample=bool(args.resample),
     )
-    from risk_plugin.data.record_traffic import step_plan
+    from risk_plugin.sim.sumocfg import step_plan
 
     step_plan(cfg.step_length_s, resample=traffic.resample)  # refuses an impossible resample now
     return GenerateConfig(episodes=traffic.max_episodes, seed=args.seed, scenarios=(), record=record,

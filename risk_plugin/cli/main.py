@@ -86,7 +86,8 @@ def _simulate_rendered(args: argparse.Namespace, params: Any) -> dict[str, Any]:
     from pathlib import Path
 
     from risk_plugin.data.episode_io import write_episode
-    from risk_plugin.data.record_scenario import RecordConfig, record_scenario_episode
+    from risk_plugin.data.record_scenario import record_scenario_episode
+    from risk_plugin.sim.frames import RecordConfig
 
     config = RecordConfig(cameras=tuple(c.strip() for c in args.cameras.split(",") if c.strip()),
                           image_size=args.image_size, renderer=args.renderer)
@@ -136,7 +137,7 @@ def _add_plugin_args(p: argparse.ArgumentParser) -> None:
 
 
 def _plugin_config(args: argparse.Namespace) -> Any:
-    from risk_plugin.plugin.listener import PluginConfig
+    from risk_plugin.plugin.config import PluginConfig
 
     return PluginConfig(samples=args.samples, every=args.every, flag_threshold=args.flag_threshold,
                         react=args.react, react_source=args.react_source,
@@ -166,8 +167,8 @@ def _add_run(sub: argparse._SubParsersAction) -> None:
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
-    from risk_plugin.plugin.listener import EquipPolicy
     from risk_plugin.plugin.run import RunConfig, run
+    from risk_plugin.sim.equip import EquipPolicy
 
     if args.scenario is not None:
         from risk_plugin.sim.scenarios import validate_scenario

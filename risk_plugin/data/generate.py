@@ -38,9 +38,9 @@ from risk_plugin.data.dataset import (
     write_dataset_json,
     write_manifest,
 )
-from risk_plugin.data.record_scenario import RecordConfig
 from risk_plugin.data.record_traffic import TrafficConfig, TrafficRunSpec
 from risk_plugin.errors import UserError
+from risk_plugin.sim.frames import RecordConfig
 from risk_plugin.sim.scenarios import CROSSING, SCENARIOS, validate_scenario
 
 STEP_LENGTH_S = 0.05
@@ -157,7 +157,7 @@ _WORKER_BRIDGES: dict[tuple[str, RecordConfig], Any] = {}  # per worker process:
 
 def _worker_bridge(net_file: str | Path, record: RecordConfig) -> Any:
     """This process's bridge for ``net_file`` (created on first use; reuse is byte-identical)."""
-    from risk_plugin.data.record_scenario import open_bridge
+    from risk_plugin.sim.frames import open_bridge
 
     key = (str(net_file), record)
     if key not in _WORKER_BRIDGES:
@@ -207,7 +207,8 @@ def run_task(task: Task, config: GenerateConfig, out_dir: str) -> dict[str, Any]
                                       bridge=_worker_bridge(default_net_file(), config.record))
         rows.append(_row(rec, write_episode(ep_dir / f"{rec.episode_id}.h5", rec), delay_s=task.delay_s))
     else:
-        from risk_plugin.data.record_traffic import TrafficRun, read_sumocfg
+        from risk_plugin.data.record_traffic import TrafficRun
+        from risk_plugin.sim.sumocfg import read_sumocfg
 
         assert config.traffic is not None
         net = read_sumocfg(config.traffic.sumocfg).net_file
@@ -227,8 +228,7 @@ def run_task(task: Task, config: GenerateConfig, out_dir: str) -> dict[str, Any]
 def dataset_info(config: GenerateConfig) -> dict[str, Any]:
     """dataset.json body: resolved config, versions, camera rig, columns, step length."""
     from render.camera import CAMERA_NAMES
-    from risk_plugin.data.record_scenario import state_columns
-    from risk_plugin.sim.episode import ACTION_COLUMNS
+    from risk_plugin.sim.frames import ACTION_COLUMNS, state_columns
 
     info: dict[str, Any] = {
         "config": to_dict(config),

@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from risk_plugin.plugin.listener import PluginConfig
+from risk_plugin.plugin.config import PluginConfig
 from risk_plugin.plugin.risklog import read_log
 from risk_plugin.plugin.sweep import SweepConfig, markdown, summary_table, sweep
 

@@ -46,7 +46,7 @@ def _share(rows: list[dict[str, Any]]) -> float | None:
 
 def evaluate_run(model: Any, meta: dict[str, Any], scenario: str, delay_s: float, seed: int, *,
                  samples: int) -> dict[str, Any]:
-    from risk_plugin.plugin.listener import PluginConfig
+    from risk_plugin.plugin.config import PluginConfig
     from risk_plugin.plugin.risklog import read_log
     from risk_plugin.plugin.run import RunConfig, run
     from risk_plugin.sim.episode import run_episode

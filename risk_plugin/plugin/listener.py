@@ -2,118 +2,34 @@
 
 Each step (libsumo or traci alike, registered with ``sim.addStepListener``):
 
-1. new departures are equipped like a SUMO device (ids, vType, or a seeded probability);
-2. every ``frame_every`` SUMO steps (so frames are 20 Hz whatever the step length) each equipped
-   vehicle's sensors are read and, when a prediction is due within the next five frames, its
-   cameras are rendered into its 5-frame buffer;
+1. new departures are equipped like a SUMO device (:class:`~risk_plugin.sim.equip.EquipPolicy`);
+2. the one frame loop (:class:`~risk_plugin.sim.frames.FrameLoop`, the code that records the
+   training data) ticks: ground truth every step; every 20 Hz frame each equipped vehicle's
+   sensors are read and, when a prediction is due within the next five frames, its cameras are
+   rendered and its action computed into its 5-frame buffer;
 3. every ``every``-th frame, all vehicles with a full, consecutive buffer go through
    ``mc_predict`` in one batch;
 4. the verdict goes back into SUMO (``risk.p``, ``risk.std``, ``risk.mode``, ``risk.flag``, colour,
    optional braking) and into the risk log.
 
-Ground truth (SUMO collisions plus the box check) is collected on the way for the log.
+Ground truth (SUMO collisions plus the box check) is the frame loop's, for the log.
 """
 from __future__ import annotations
 
-import hashlib
 import math
 import time
 from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 from traci.step import StepListener
 
 from render.poses import VehicleState
-from risk_plugin.errors import UserError
-from risk_plugin.sim.geometry import boxes_overlap
-from risk_plugin.sim.sensors import SensorConfig, Sensors
-from risk_plugin.sim.session import snapshot
-
-MODEL_STEP_S = 0.05
-REACTIONS = ("none", "brake")
-SOURCES = ("dpm", "ttc")
-
-
-@dataclass(frozen=True, kw_only=True)
-class EquipPolicy:
-    """Which vehicles carry the plugin: listed ids, a vType, or each with ``probability`` (seeded)."""
-
-    ids: tuple[str, ...] = ()
-    vtype: str | None = None
-    probability: float = 0.0
-    seed: int = 0
-    max_equipped: int | None = None  # at most this many equipped vehicles at once
-
-    def __post_init__(self) -> None:
-        if not (0.0 <= self.probability <= 1.0):
-            raise UserError(f"equip probability must be in [0, 1], got {self.probability}")
-        if self.max_equipped is not None and self.max_equipped < 0:
-            raise UserError(f"max equipped must be >= 0, got {self.max_equipped}")
-
-    def equips(self, vehicle_id: str, type_id: str) -> bool:
-        if vehicle_id in self.ids or (self.vtype is not None and type_id == self.vtype):
-            return True
-        if self.probability <= 0.0:
-            return False
-        # A hash of (seed, id), not a shared RNG stream: the decision for one vehicle does not
-        # depend on which vehicles departed before it.
-        digest = hashlib.sha256(f"{self.seed}:{vehicle_id}".encode()).digest()
-        return int.from_bytes(digest[:8], "little") / 2.0**64 < self.probability
-
-    @property
-    def empty(self) -> bool:
-        return not self.ids and self.vtype is None and self.probability <= 0.0
-
-
-@dataclass(frozen=True, kw_only=True)
-class PluginConfig:
-    samples: int = 100
-    every: int = 1  # predict every k-th 20 Hz frame
-    flag_threshold: float = 0.5  # risk.flag = p_mean >= this
-    react: str = "none"
-    react_source: str = "dpm"  # which warning triggers the reaction: the DPM or SUMO's TTC
-    react_quantile_threshold: float = 0.5  # brake when p_q05 >= this ("flagged with confidence"),
-    # then hold the brake while risk.flag stays up (p_mean >= flag_threshold)
-    brake_decel_mps2: float = 6.0
-    brake_release_s: float = 2.0  # a braked vehicle moves again once its warning has been clear this long
-    color_by_risk: bool = True
-    ttc_baseline: bool = True
-    ttc_threshold_s: float = 1.5
-    seed: int = 0
-    bf16: bool = False
-    sensors: SensorConfig = field(default_factory=SensorConfig)
-
-    def __post_init__(self) -> None:
-        if self.samples < 0:
-            raise UserError(f"--samples must be >= 0, got {self.samples}")
-        if self.every < 1:
-            raise UserError(f"--every must be >= 1, got {self.every}")
-        if self.react not in REACTIONS:
-            raise UserError(f"--react must be one of {', '.join(REACTIONS)}, got {self.react!r}")
-        if self.react_source not in SOURCES:
-            raise UserError(f"--react-source must be one of {', '.join(SOURCES)}")
-        if self.react_source == "ttc" and not self.ttc_baseline:
-            raise UserError("--react-source ttc needs the TTC baseline (SSM device)")
-        for name in ("flag_threshold", "react_quantile_threshold"):
-            if not 0.0 <= getattr(self, name) <= 1.0:
-                raise UserError(f"{name} must be in [0, 1]")
-        if not self.brake_decel_mps2 > 0:
-            raise UserError("brake deceleration must be > 0")
-        if not self.brake_release_s >= 0:
-            raise UserError("brake release time must be >= 0 s")
-
-
-def frame_every_steps(step_length_s: float) -> int:
-    """SUMO steps per 20 Hz model frame; a step that does not divide 0.05 s is refused."""
-    ratio = MODEL_STEP_S / step_length_s
-    k = int(round(ratio))
-    if k < 1 or abs(ratio - k) > 1e-6:
-        raise UserError(f"SUMO step length {step_length_s:g} s does not divide the model's {MODEL_STEP_S} s "
-                        "frame period; run with --step-length 0.05 (the default) or a divisor of it")
-    return k
+from risk_plugin.plugin.config import PluginConfig
+from risk_plugin.sim.equip import EquipPolicy, sensor_seed
+from risk_plugin.sim.frames import ActionFn, FrameLoop, RecordConfig, sumo_action
 
 
 def risk_color(p: float) -> tuple[int, int, int, int]:
@@ -124,26 +40,16 @@ def risk_color(p: float) -> tuple[int, int, int, int]:
 
 @dataclass
 class _Track:
-    sensors: Sensors
+    """The plugin's own state of an equipped vehicle: its window of frames and its reaction."""
+
     frames: deque = field(default_factory=lambda: deque(maxlen=5))
-    render_color: tuple[int, int, int, int] | None = None
-    last_xy: tuple[float, float] | None = None
     flagged: bool = False
     holding: bool = False  # braked by the reaction and held until the warning clears
     clear_since: float | None = None  # when a held vehicle's warning last cleared
 
 
-ActionFn = Callable[[Any, str, VehicleState], tuple[float, float]]
 # (time, all vehicle states, {equipped id: camera images}, {equipped id: RiskEstimate}) per frame
 FrameHook = Callable[[float, list[VehicleState], dict[str, dict[str, np.ndarray]], dict[str, Any]], None]
-
-
-def sumo_action(sim: Any, vid: str, s: VehicleState) -> tuple[float, float]:
-    """(commanded speed, accelerator 0..1) of an ordinary SUMO driver: its desired speed on this
-    lane, and its acceleration as a share of its maximum (SUMO has no pedal)."""
-    desired = float(sim.vehicle.getAllowedSpeed(vid)) * float(sim.vehicle.getSpeedFactor(vid))
-    amax = float(sim.vehicle.getAccel(vid))
-    return desired, min(max(s.accel_mps2 / amax, 0.0), 1.0) if amax > 0 else 0.0
 
 
 class RiskPlugin(StepListener):
@@ -156,18 +62,17 @@ class RiskPlugin(StepListener):
         self.sim = sim
         self.model = model
         self.meta = model_meta
-        self.bridge = bridge
         self.cfg = config
         self.equip = equip
         self.log = log
-        self.action_fn = action_fn
-        self.frame_every = frame_every_steps(step_length_s)
         self.cameras = tuple(model.config.cameras)
         self.seq_len = int(model.config.seq_len)
+        record = RecordConfig(cameras=self.cameras, image_size=int(model.config.image_size), sensors=config.sensors)
+        self.frames = FrameLoop(sim, record=record, step_length_s=step_length_s, action_fn=action_fn,
+                                bridge=bridge, cameras=self.cameras)
         self.tracks: dict[str, _Track] = {}
-        self.collisions: dict[str, float] = {}
-        self._step = 0
-        self._frame = 0
+        self.collisions: dict[str, float] = {}  # vehicle id -> first collision (SUMO or boxes)
+        self._frame = 0  # frames served since the plugin started: the phase of --every, the MC seed
         self._attached = False
         self.evaluations = 0
         self.predict_s = 0.0
@@ -192,64 +97,43 @@ class RiskPlugin(StepListener):
                 if cap is not None and len(self.tracks) >= cap:
                     break
                 if self.equip.equips(vid, sim.vehicle.getTypeID(vid)):
-                    self.tracks[vid] = _Track(sensors=Sensors(self.cfg.sensors,
-                                                              seed=_vehicle_seed(self.cfg.seed, vid)))
+                    self.tracks[vid] = _Track()
+                    self.frames.spawn(vid, sensor_seed=sensor_seed(self.cfg.seed, vid))
         if not self.tracks:
             return True  # idle: nothing equipped, nothing else to do
         for vid in sim.simulation.getArrivedIDList():
-            self.tracks.pop(vid, None)
+            if self.tracks.pop(vid, None) is not None:
+                self._note_collision(vid, self.frames.remove(vid))
         for vid in sim.simulation.getStartingTeleportIDList():
             if vid in self.tracks:  # a teleport breaks the frame sequence: start afresh
                 self.tracks[vid].frames.clear()
-                self.tracks[vid].last_xy = None
         if not self.tracks:
             return True
-        now = float(sim.simulation.getTime())
-        for c in sim.simulation.getCollisions():
-            for vid in (c.collider, c.victim):
-                if vid in self.tracks:
-                    self.collisions.setdefault(vid, now)
-        self._step += 1
-        if (self._step - 1) % self.frame_every:
+        frame = self._frame
+        phase = frame % self.cfg.every
+        frames_until_due = (self.cfg.every - 1 - phase) % self.cfg.every
+        tick = self.frames.tick(observe=frames_until_due < self.seq_len)
+        assert tick is not None
+        for vid in self.tracks:
+            self._note_collision(vid, self.frames.contact(vid))
+        if tick.frame is None:
             return True
-        self._on_frame(now)
+        self._frame += 1
+        for vid, vf in tick.vehicles.items():
+            if vf.images is not None:
+                stacked = np.stack([vf.images[c].transpose(2, 0, 1) for c in self.cameras])  # K,3,H,W
+                self.tracks[vid].frames.append((frame, stacked, vf.state_row, np.asarray(vf.action, dtype=np.float32)))
+        due = phase == self.cfg.every - 1 if self.cfg.every > 1 else True
+        by_id = {s.vehicle_id: s for s in tick.states}
+        verdicts = self._predict(tick.time_s, list(tick.vehicles), frame, by_id) if due else {}
+        if self.on_frame is not None:
+            rendered = {vid: vf.images for vid, vf in tick.vehicles.items() if vf.images is not None}
+            self.on_frame(tick.time_s, tick.states, rendered, verdicts)
         return True
 
-    # -- one 20 Hz frame -------------------------------------------------------------------
-    def _on_frame(self, now: float) -> None:
-        frame = self._frame
-        self._frame += 1
-        states = snapshot(self.sim)
-        by_id = {s.vehicle_id: s for s in states}
-        present = [v for v in self.tracks if v in by_id]
-        for vid in present:
-            tr = self.tracks[vid]
-            if tr.render_color is None:  # remember the colour before the plugin paints it
-                tr.render_color = by_id[vid].color
-        render_states = [replace(s, color=self.tracks[s.vehicle_id].render_color) if s.vehicle_id in self.tracks
-                         else s for s in states]
-        self._check_geometry(now, present, by_id, states)
-        phase = frame % self.cfg.every
-        due = phase == self.cfg.every - 1 if self.cfg.every > 1 else True
-        frames_until_due = (self.cfg.every - 1 - phase) % self.cfg.every
-        need_render = frames_until_due < self.seq_len
-        if need_render and present:
-            self.bridge.sync(render_states, present)
-        dt = MODEL_STEP_S
-        rendered: dict[str, dict[str, np.ndarray]] = {}
-        for vid in present:
-            tr, s = self.tracks[vid], by_id[vid]
-            est, _ = tr.sensors.read(s, dt)
-            if need_render:
-                imgs = rendered[vid] = self.bridge.render(vid)
-                mounts = _mount_row(self.bridge, vid, self.cameras)
-                stacked = np.stack([imgs[c].transpose(2, 0, 1) for c in self.cameras])  # K,3,H,W
-                action = self.action_fn(self.sim, vid, s)
-                tr.frames.append((frame, stacked, np.concatenate([est, mounts]).astype(np.float32),
-                                  np.asarray(action, dtype=np.float32)))
-        verdicts = self._predict(now, present, frame, by_id) if due else {}
-        if self.on_frame is not None:
-            self.on_frame(now, render_states, rendered, verdicts)
+    def _note_collision(self, vid: str, contact: Any) -> None:
+        if contact is not None and contact.hit_t is not None:
+            self.collisions.setdefault(vid, contact.hit_t)
 
     def _predict(self, now: float, present: list[str], frame: int,
                  by_id: dict[str, VehicleState]) -> dict[str, Any]:
@@ -337,41 +221,8 @@ class RiskPlugin(StepListener):
                         mode="certain", flagged=flagged, n_samples=0, latency_ms=0.0)
         return flagged
 
-    def _check_geometry(self, now: float, present: list[str], by_id: dict[str, VehicleState],
-                        states: list[VehicleState]) -> None:
-        """The box check beside SUMO's collision list (SUMO misses grazes and wrong-way cars)."""
-        if not present:
-            return
-        xy = np.array([s.centre_xy for s in states])
-        for vid in present:
-            if vid in self.collisions:
-                continue
-            e = by_id[vid]
-            near = np.flatnonzero(np.linalg.norm(xy - np.array(e.centre_xy), axis=1) < 12.0)
-            eb = _box(e)
-            for i in near:
-                o = states[i]
-                if o.vehicle_id != vid and boxes_overlap(eb, _box(o)):
-                    self.collisions[vid] = now
-                    break
-
     def close(self) -> None:
-        pass
-
-
-def _box(s: VehicleState) -> tuple[float, float, float, float, float]:
-    cx, cy = s.centre_xy
-    return (cx, cy, s.yaw_rad, s.length_m, s.width_m)
-
-
-def _mount_row(bridge: Any, vid: str, cameras: tuple[str, ...]) -> np.ndarray:
-    from render.camera import mount_vector
-
-    mounts = bridge.camera_mounts(vid)
-    return mount_vector({c: mounts[c] for c in cameras})
-
-
-def _vehicle_seed(seed: int, vid: str) -> int:
-    return int.from_bytes(hashlib.sha256(f"sensors:{seed}:{vid}".encode()).digest()[:8], "little")
-
-
+        """Stop tracking everyone; the ground truth gathered so far stays in ``collisions``."""
+        for vid in list(self.tracks):
+            self.tracks.pop(vid)
+            self._note_collision(vid, self.frames.remove(vid))

@@ -6,15 +6,17 @@ and still writes the risk log gathered so far.
 """
 from __future__ import annotations
 
-import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from risk_plugin.errors import UserError
-from risk_plugin.plugin.listener import EquipPolicy, PluginConfig, RiskPlugin, frame_every_steps
+from risk_plugin.plugin.config import PluginConfig
+from risk_plugin.plugin.listener import RiskPlugin
 from risk_plugin.plugin.risklog import RiskLog, read_log, score_log
+from risk_plugin.sim.equip import EquipPolicy
+from risk_plugin.sim.frames import frame_every_steps
 
 SSM_ARGS = ("--device.ssm.probability", "1", "--device.ssm.measures", "TTC DRAC PET",
             "--device.ssm.range", "60", "--device.ssm.thresholds", "4.0 3.0 2.0")
@@ -82,7 +84,8 @@ def run(config: RunConfig, *, model: Any = None, model_meta: dict[str, Any] | No
     """Run the plugin to the end (``end_s``, the scenario's end, or no vehicles left)."""
     import tempfile
 
-    from risk_plugin.data.record_scenario import RecordConfig, open_bridge
+    from risk_plugin.sim.episode import scenario_action
+    from risk_plugin.sim.frames import RecordConfig, open_bridge
     from risk_plugin.sim.scenarios import EGO_ID, ScenarioDriver, default_net_file, sample_params
     from risk_plugin.sim.session import SessionConfig, SumoSession
 
@@ -108,7 +111,7 @@ def run(config: RunConfig, *, model: Any = None, model_meta: dict[str, Any] | No
             equip = EquipPolicy(ids=(EGO_ID,))
         end_s = config.end_s if config.end_s is not None else params.max_duration_s
     else:
-        from risk_plugin.data.record_traffic import read_sumocfg
+        from risk_plugin.sim.sumocfg import read_sumocfg
 
         net = read_sumocfg(config.sumocfg).net_file
         session_cfg = SessionConfig(sumocfg=config.sumocfg, step_length_s=config.step_length_s, seed=config.seed,
@@ -133,7 +136,7 @@ def run(config: RunConfig, *, model: Any = None, model_meta: dict[str, Any] | No
             sim = session.sim
             dt = session.step_length_s
             frame_every_steps(dt)
-            action_fn = _scenario_action(driver) if driver is not None else None
+            action_fn = scenario_action(driver) if driver is not None else None
             kwargs: dict[str, Any] = {"action_fn": action_fn} if action_fn is not None else {}
             if on_frame is not None:
                 kwargs["on_frame"] = on_frame
@@ -150,6 +153,8 @@ def run(config: RunConfig, *, model: Any = None, model_meta: dict[str, Any] | No
     finally:
         if own_bridge:
             bridge.close()
+        if plugin is not None:
+            plugin.close()  # the ground truth of vehicles still driving joins the collisions
         collisions = plugin.collisions if plugin is not None else {}
         written = log.close(collisions)
     wall = time.perf_counter() - t_wall
@@ -209,15 +214,3 @@ def _first_flags(log_path: Path) -> dict[str, float]:
         if method == "dpm" and flagged and vid not in out:
             out[vid] = float(time_s)
     return out
-
-
-def _scenario_action(driver: Any) -> Any:
-    def action(sim: Any, vid: str, s: Any) -> tuple[float, float]:
-        t = float(sim.simulation.getTime())
-        return driver.action(t - 0.05, s.speed_mps)
-
-    return action
-
-
-def _fmt(x: Any) -> str:
-    return "–" if x is None or (isinstance(x, float) and math.isnan(x)) else (f"{x:.3f}" if isinstance(x, float) else str(x))

@@ -16,7 +16,7 @@ from pathlib import Path
 from typing import Any
 
 from risk_plugin.errors import UserError
-from risk_plugin.plugin.listener import PluginConfig
+from risk_plugin.plugin.config import PluginConfig
 from risk_plugin.sim.scenarios import SCENARIOS, validate_delay, validate_scenario
 
 VARIANTS = ("none", "dpm", "ttc")

@@ -1,13 +1,13 @@
-"""One co-simulation episode of a built-in scenario: SUMO steps, geometry labels, ego records.
+"""One episode of a built-in scenario: the scenario driver steps SUMO, the frame loop labels it.
 
-``run_episode`` is the loop; an optional ``observer`` (the rendering/sensor glue) is called
-after each step with the snapshot so it can add camera images and sensor estimates.
+``run_episode`` drives SUMO with the :class:`~risk_plugin.sim.scenarios.ScenarioDriver` and calls
+the one :class:`~risk_plugin.sim.frames.FrameLoop` after every step: it tracks the ego's box
+distance to the nearest other vehicle (the label) and, given a ``record`` config, the ego's
+Kalman estimate, camera images and action per 20 Hz frame (what ``generate`` writes).
 """
 from __future__ import annotations
 
-import math
 import time
-from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -15,19 +15,21 @@ from typing import Any
 import numpy as np
 
 from render.poses import VehicleState
-from risk_plugin.sim.geometry import Box, box_distance, boxes_overlap, label_episode
+from risk_plugin.sim.frames import ACTION_COLUMNS, ActionFn, FrameLoop, RecordConfig, VehicleFrame
+from risk_plugin.sim.geometry import label_episode
 from risk_plugin.sim.scenarios import EGO_ID, ScenarioDriver, ScenarioParams, default_net_file
 from risk_plugin.sim.session import SessionConfig, SumoSession
 
 TRUE_STATE_COLUMNS = ("x_m", "y_m", "heading_rad", "speed_mps", "accel_mps2")
-ACTION_COLUMNS = ("commanded_speed_mps", "accelerator")
-
-Observer = Callable[[float, list[VehicleState]], None]
+__all__ = ["ACTION_COLUMNS", "TRUE_STATE_COLUMNS", "EpisodeResult", "run_episode", "scenario_action"]
 
 
-def state_box(s: VehicleState) -> Box:
-    cx, cy = s.centre_xy
-    return (cx, cy, s.yaw_rad, s.length_m, s.width_m)
+def scenario_action(driver: ScenarioDriver) -> ActionFn:
+    """The ego's action in a scenario: what the driver commanded for the step just taken."""
+    def action(sim: Any, vehicle_id: str, state: VehicleState, t_s: float) -> tuple[float, float]:
+        return driver.action(t_s - 0.05, state.speed_mps)
+
+    return action
 
 
 @dataclass
@@ -47,6 +49,7 @@ class EpisodeResult:
     time_to_event_s: np.ndarray
     sumo_collision_time_s: float | None
     loop_wall_s: float = 0.0  # wall time of the stepping loop alone (no SUMO start-up)
+    frames: list[VehicleFrame] = field(repr=False, default_factory=list)  # the ego's, with a record config
     trajectories: list[tuple[float, VehicleState]] = field(repr=False, default_factory=list)
 
     @property
@@ -73,61 +76,61 @@ def run_episode(
     seed: int,
     backend: str = "libsumo",
     net_file: str | Path | None = None,
-    observer: Observer | None = None,
+    record: RecordConfig | None = None,
+    bridge: Any = None,
     keep_trajectories: bool = False,
 ) -> EpisodeResult:
-    """Run one scenario episode in its own SUMO session and label it from box geometry."""
+    """Run one scenario episode in its own SUMO session and label it from box geometry.
+
+    With ``record``, the ego's frames (Kalman estimate, camera images when a ``bridge`` is given,
+    action) are kept in ``frames``; the sensors are seeded with ``seed``.
+    """
     config = SessionConfig(net_file=str(net_file or default_net_file()), step_length_s=0.05,
                            seed=seed, backend=backend)
     driver = ScenarioDriver(params)
+    action_fn = scenario_action(driver)
     times: list[float] = []
     true_rows: list[tuple[float, ...]] = []
     actions: list[tuple[float, float]] = []
     dists: list[float] = []
     overlaps: list[bool] = []
+    frames: list[VehicleFrame] = []
     trajectories: list[tuple[float, VehicleState]] = []
-    sumo_collision: float | None = None
     with SumoSession(config) as session:
         sim = session.sim
         dt = session.step_length_s
         driver.setup(sim)
-        best_d, best_t = math.inf, 0.0
-        first_overlap: float | None = None
+        loop = FrameLoop(sim, record=record, step_length_s=dt, action_fn=action_fn, bridge=bridge)
+        loop.spawn(EGO_ID, sensor_seed=seed)
+        contact = loop.contact(EGO_ID)
         n_max = int(round(params.max_duration_s / dt))
         loop_start = time.perf_counter()
         for _ in range(n_max):
-            t_next = session.time_s + dt
-            driver.before_step(sim, t_next)
+            driver.before_step(sim, session.time_s + dt)
             session.step()
-            t = session.time_s
-            if sumo_collision is None and any(EGO_ID in pair for pair in session.collisions()):
-                sumo_collision = t
-            states = session.snapshot()
-            ego = next((s for s in states if s.vehicle_id == EGO_ID), None)
+            tick = loop.tick()
+            assert tick is not None  # the ego stays tracked
+            t = tick.time_s
+            ego = next((s for s in tick.states if s.vehicle_id == EGO_ID), None)
             if ego is None:  # the ego left the network: nothing more to record
                 break
-            ego_box = state_box(ego)
-            others = [s for s in states if s.vehicle_id != EGO_ID]
-            d = min((box_distance(ego_box, state_box(o)) for o in others), default=math.inf)
-            hit = any(boxes_overlap(ego_box, state_box(o)) for o in others)
+            d, hit = contact.distance_m, contact.distance_m == 0.0
+            frame = tick.vehicles.get(EGO_ID)
             times.append(t)
             true_rows.append((ego.centre_xy[0], ego.centre_xy[1], ego.yaw_rad, ego.speed_mps, ego.accel_mps2))
-            actions.append(driver.action(t - dt, ego.speed_mps))
+            actions.append(frame.action if frame is not None and frame.action is not None
+                           else action_fn(sim, EGO_ID, ego, t))
             dists.append(d)
             overlaps.append(hit)
+            if frame is not None:
+                frames.append(frame)
             if keep_trajectories:
-                trajectories.extend((t, s) for s in states)
-            if observer is not None:
-                observer(t, states)
-            if hit and first_overlap is None:
-                first_overlap = t
-            if d < best_d:
-                best_d, best_t = d, t
-            event = first_overlap if first_overlap is not None else best_t
+                trajectories.extend((t, s) for s in tick.states)
+            event = contact.overlap_t if contact.overlap_t is not None else contact.closest_t
             # Stop once the event is ``margin_s`` behind us and, for a miss, the cars are parting.
-            if t >= event + params.margin_s and (first_overlap is not None or d > best_d + 1.0):
+            if t >= event + params.margin_s and (contact.overlap_t is not None or d > contact.closest_m + 1.0):
                 break
-            if not others and t > params.delay_s + params.margin_s:
+            if len(tick.states) < 2 and t > params.delay_s + params.margin_s:
                 break  # the foe has left: the closest approach is behind us
         loop_wall_s = time.perf_counter() - loop_start
     collided, event_time, min_d, tte = label_episode(times, dists, overlaps)
@@ -139,6 +142,6 @@ def run_episode(
         time_s=np.asarray(times[:n]), state_true=np.asarray(true_rows[:n], dtype=np.float64),
         action=np.asarray(actions[:n], dtype=np.float64), min_distance_per_step_m=np.asarray(dists[:n]),
         collided=collided, event_time_s=event_time, min_distance_m=min_d, time_to_event_s=tte[:n],
-        sumo_collision_time_s=sumo_collision, loop_wall_s=loop_wall_s,
+        sumo_collision_time_s=contact.sumo_hit_t, loop_wall_s=loop_wall_s, frames=frames[:n],
         trajectories=[(t, s) for t, s in trajectories if t <= event_time + params.margin_s + 1e-9],
     )

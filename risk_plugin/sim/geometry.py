@@ -9,6 +9,8 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from render.poses import VehicleState
+
 Box = tuple[float, float, float, float, float]
 
 
@@ -77,3 +79,52 @@ def label_episode(
     idx = int(np.argmax(o)) if collided else int(np.argmin(d))
     event_time = float(t[idx])
     return collided, event_time, float(d.min()), event_time - t
+
+
+def state_box(state: VehicleState) -> Box:
+    """The footprint box of a SUMO vehicle state (centre, heading, length, width)."""
+    cx, cy = state.centre_xy
+    return (cx, cy, state.yaw_rad, state.length_m, state.width_m)
+
+
+def _radius(state: VehicleState) -> float:
+    return 0.5 * math.hypot(state.length_m, state.width_m)
+
+
+class NearestSearch:
+    """The one pair search: each vehicle's exact box distance to its nearest other vehicle.
+
+    Built once per step over every vehicle. Candidates are visited by a lower bound (centre
+    distance minus both bounding radii), so only the few nearby vehicles get the exact
+    separating-axis computation; the result equals the minimum of :func:`box_distance` over all
+    of them (0 when overlapping).
+    """
+
+    def __init__(self, states: Sequence[VehicleState]) -> None:
+        self.states = list(states)
+        self._index = {s.vehicle_id: i for i, s in enumerate(self.states)}
+        self._centres = np.array([s.centre_xy for s in self.states], dtype=np.float64).reshape(-1, 2)
+        self._radii = np.array([_radius(s) for s in self.states], dtype=np.float64)
+        self._boxes: dict[int, Box] = {}
+
+    def _box(self, i: int) -> Box:
+        box = self._boxes.get(i)
+        if box is None:
+            box = self._boxes[i] = state_box(self.states[i])
+        return box
+
+    def nearest(self, vehicle_id: str) -> tuple[float, str | None]:
+        """(distance in m, id) of the nearest other vehicle; (inf, None) when it is alone."""
+        me = self._index[vehicle_id]
+        if len(self.states) < 2:
+            return math.inf, None
+        lower = np.hypot(*(self._centres - self._centres[me]).T) - self._radii - self._radii[me]
+        lower[me] = math.inf
+        best, who = math.inf, None
+        for i in np.argsort(lower, kind="stable"):
+            if lower[i] > best or i == me:
+                break
+            d = box_distance(self._box(me), self._box(int(i)))
+            if d < best:
+                best, who = d, self.states[i].vehicle_id
+        return best, who

@@ -13,6 +13,7 @@ from render.bridge import Bridge, BridgeConfig
 from render.camera import CameraConfig
 from render.errors import RenderError
 from render.pool import PoolConfig
+from risk_plugin.sim.net import read_net_layout
 
 SMALL = BridgeConfig(camera=CameraConfig(width_px=32, height_px=32))
 BLUE = (0, 0, 255, 255)
@@ -20,7 +21,7 @@ BLUE = (0, 0, 255, 255)
 
 @pytest.fixture(scope="module")
 def bridge(net_path: Path):
-    with Bridge(net_path, SMALL) as br:
+    with Bridge(read_net_layout(net_path), SMALL) as br:
         yield br
 
 
@@ -83,7 +84,7 @@ def test_same_scene_gives_identical_bytes(net_path: Path, bridge: Bridge, ego, m
     bridge.sync(states, ["ego"])
     first = bridge.render("ego")
     again = bridge.render("ego")
-    with Bridge(net_path, SMALL) as other:
+    with Bridge(read_net_layout(net_path), SMALL) as other:
         other.sync(list(reversed(states)), ["ego"])
         fresh = other.render("ego")
     for name in first:
@@ -92,7 +93,7 @@ def test_same_scene_gives_identical_bytes(net_path: Path, bridge: Bridge, ego, m
 
 def test_range_filter(net_path: Path, ego, make_vehicle) -> None:
     cfg = BridgeConfig(camera=SMALL.camera, range_m=50.0)
-    with Bridge(net_path, cfg) as br:
+    with Bridge(read_net_layout(net_path), cfg) as br:
         near = make_vehicle("near", 170.0, 151.75, 270.0)  # 40 m from the ego
         far = make_vehicle("far", 200.0, 151.75, 270.0)  # 70 m
         assert br.sync([ego, near, far], ["ego"]) == {"ego", "near"}
@@ -104,7 +105,7 @@ def test_range_filter(net_path: Path, ego, make_vehicle) -> None:
 
 def test_full_pool_drops_farthest(net_path: Path, ego, make_vehicle) -> None:
     cfg = BridgeConfig(camera=SMALL.camera, pool=PoolConfig(max_bodies=3))
-    with Bridge(net_path, cfg) as br:
+    with Bridge(read_net_layout(net_path), cfg) as br:
         others = [make_vehicle(f"v{d}", 130.0 - d, 148.25, 90.0) for d in (40, 10, 30, 20)]
         assert br.sync([ego, *others], ["ego"]) == {"ego", "v10", "v20"}
         assert br.dropped == 2
@@ -112,7 +113,7 @@ def test_full_pool_drops_farthest(net_path: Path, ego, make_vehicle) -> None:
 
 def test_body_count_bounded_under_churn(net_path: Path, ego, make_vehicle) -> None:
     sizes = [(4.5, 1.8, 1.5), (7.1, 2.4, 2.4), (2.2, 0.9, 1.5)]
-    with Bridge(net_path, SMALL) as br:
+    with Bridge(read_net_layout(net_path), SMALL) as br:
         counts = []
         for step in range(400):  # ids enter and leave; some steps nobody but the ego is around
             ids = [i for i in range(step, step + 8) if (i * 7 + step) % 5 != 0]
@@ -127,8 +128,8 @@ def test_body_count_bounded_under_churn(net_path: Path, ego, make_vehicle) -> No
 
 
 def test_several_bridges_are_independent(net_path: Path, ego, make_vehicle, count_pixels) -> None:
-    a = Bridge(net_path, SMALL)
-    b = Bridge(net_path, SMALL)
+    a = Bridge(read_net_layout(net_path), SMALL)
+    b = Bridge(read_net_layout(net_path), SMALL)
     try:
         assert a.client_id != b.client_id
         a.sync([ego, make_vehicle("lead", 145.0, 148.25, 90.0)], ["ego"])
@@ -160,9 +161,10 @@ def test_egl_renders_or_fails_clearly(net_path: Path) -> None:
         from render.camera import CameraConfig
         from render.errors import RenderError
         from render.poses import VehicleState
+        from risk_plugin.sim.net import read_net_layout
         try:
             cfg = BridgeConfig(camera=CameraConfig(width_px=16, height_px=16, renderer="egl"))
-            with Bridge({str(net_path)!r}, cfg) as br:
+            with Bridge(read_net_layout({str(net_path)!r}), cfg) as br:
                 br.sync([VehicleState("e", 132.0, 148.25, 90.0, 4.0, 2.0, 1.5, 0.0, 0.0, (255, 0, 0, 255))], ["e"])
                 img = br.render("e")["right"].astype(int)
                 green = int(np.sum((img[..., 1] > img[..., 0] + 20) & (img[..., 1] > img[..., 2] + 20)))

@@ -8,7 +8,6 @@ import pytest
 
 from render.bridge import Bridge, BridgeConfig
 from render.camera import CameraConfig
-from render.errors import RenderError
 from render.scene import (
     CENTRE_LINE,
     GROUND,
@@ -16,10 +15,11 @@ from render.scene import (
     ROAD,
     SceneStyle,
     dashes,
-    load_net_geometry,
     polyline_strip,
     triangulate_polygon,
 )
+from risk_plugin.errors import UserError
+from risk_plugin.sim.net import load_net_geometry, read_net_layout
 
 # A one-way, two-lane, 100 m road (no opposite direction) written by hand, as netconvert would.
 ONE_WAY_NET = """<?xml version="1.0" encoding="UTF-8"?>
@@ -101,7 +101,7 @@ def test_any_net_one_way_two_lanes(tmp_path: Path, make_vehicle) -> None:
     # two solid 100 m edge lines plus the divider's dashes: 3 m long at 3, 12, ..., 93 m (11 of them)
     assert len(dashes(np.array([[0.0, 0.0], [100.0, 0.0]]), 3.0, 6.0)) == 11
     assert _area(g.mesh(MARKING)) == pytest.approx(0.15 * (200.0 + 11 * 3.0), rel=1e-6)
-    with Bridge(path, BridgeConfig(camera=CameraConfig(width_px=32, height_px=32))) as br:
+    with Bridge(read_net_layout(path), BridgeConfig(camera=CameraConfig(width_px=32, height_px=32))) as br:
         assert br.origin_xy == pytest.approx((50.0, -3.2))
         br.sync([make_vehicle("ego", 20.0, -4.8, 90.0)], ["ego"])
         img = br.render("ego")["dash"]
@@ -110,11 +110,11 @@ def test_any_net_one_way_two_lanes(tmp_path: Path, make_vehicle) -> None:
 
 def test_missing_net_names_file(tmp_path: Path) -> None:
     path = tmp_path / "nope.net.xml"
-    with pytest.raises(RenderError, match="not found") as err:
+    with pytest.raises(UserError, match="not found") as err:
         load_net_geometry(path)
     assert str(path) in str(err.value) and "\n" not in str(err.value)
-    with pytest.raises(RenderError):
-        Bridge(path)
+    with pytest.raises(UserError):
+        Bridge(read_net_layout(path))
 
 
 @pytest.mark.parametrize(
@@ -124,11 +124,10 @@ def test_missing_net_names_file(tmp_path: Path) -> None:
 def test_malformed_net_names_file(tmp_path: Path, text: str) -> None:
     path = tmp_path / "bad.net.xml"
     path.write_text(text)
-    with pytest.raises(RenderError) as err:
+    with pytest.raises(UserError) as err:
         load_net_geometry(path)
     msg = str(err.value)
     assert str(path) in msg and "\n" not in msg
-    assert isinstance(err.value, ValueError)
 
 
 def _palette_pixel(px: np.ndarray, palette: list[np.ndarray]) -> bool:
@@ -146,7 +145,7 @@ def test_empty_world_shows_only_road_and_ground(net_path: Path, make_vehicle, co
     style = SceneStyle()
     palette = [np.array(c[:3]) * 255.0 for c in
                (style.ground_rgba, style.road_rgba, style.marking_rgba, style.centre_line_rgba, style.sidewalk_rgba)]
-    with Bridge(net_path, BridgeConfig(camera=CameraConfig(width_px=32, height_px=32))) as br:
+    with Bridge(read_net_layout(net_path), BridgeConfig(camera=CameraConfig(width_px=32, height_px=32))) as br:
         ego = make_vehicle("ego", 130.0, 148.25, 90.0)  # red, but hidden in its own cameras
         br.sync([ego], ["ego"])
         images = br.render("ego")

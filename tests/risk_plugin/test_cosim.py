@@ -9,8 +9,9 @@ import pytest
 
 from render.camera import MOUNT_FIELDS
 from risk_plugin.data.episode_io import EpisodeFileError, content_sha256, read_episode, write_episode
-from risk_plugin.data.record_scenario import RecordConfig, record_scenario_episode
+from risk_plugin.data.record_scenario import record_scenario_episode
 from risk_plugin.errors import UserError
+from risk_plugin.sim.frames import RecordConfig
 from risk_plugin.sim.scenarios import sample_params
 from risk_plugin.sim.sensors import STATE_COLUMNS
 

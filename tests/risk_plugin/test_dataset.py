@@ -12,9 +12,9 @@ import pytest
 from risk_plugin.data.dataset import check_dataset, dataset_stats, read_manifest, write_manifest
 from risk_plugin.data.episode_io import EpisodeFileError
 from risk_plugin.data.generate import GenerateConfig, generate
-from risk_plugin.data.record_scenario import RecordConfig
 from risk_plugin.data.windows import WindowDataset
 from risk_plugin.errors import UserError
+from risk_plugin.sim.frames import RecordConfig
 
 
 @pytest.fixture(scope="module")

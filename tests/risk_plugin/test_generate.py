@@ -13,8 +13,8 @@ import pytest
 
 from risk_plugin.data.dataset import MANIFEST_COLUMNS, check_dataset, read_dataset_json, read_manifest
 from risk_plugin.data.generate import GenerateConfig, generate, plan_balance, plan_episodes
-from risk_plugin.data.record_scenario import RecordConfig
 from risk_plugin.errors import UserError
+from risk_plugin.sim.frames import RecordConfig
 from risk_plugin.sim.scenarios import CROSSING, SCENARIOS, sample_params
 
 SMALL = RecordConfig(image_size=32)

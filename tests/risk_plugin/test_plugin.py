@@ -14,9 +14,12 @@ import numpy as np
 import pytest
 
 from risk_plugin.errors import UserError
-from risk_plugin.plugin.listener import EquipPolicy, PluginConfig, frame_every_steps, risk_color
+from risk_plugin.plugin.config import PluginConfig
+from risk_plugin.plugin.listener import risk_color
 from risk_plugin.plugin.risklog import read_log
 from risk_plugin.plugin.run import RunConfig, run
+from risk_plugin.sim.equip import EquipPolicy
+from risk_plugin.sim.frames import frame_every_steps
 
 sys.path.insert(0, str(__import__("pathlib").Path(__file__).resolve().parents[1]))
 from conftest import build_tiny_net  # noqa: E402
@@ -121,10 +124,10 @@ class _CountingSim:
 def test_idle_plugin_asks_sumo_as_little_as_possible(tmp_path, tiny_model_dir):
     """Nobody equippable: no TraCI call at all. Nobody equipped yet: only who departed (and their
     types). A vehicle of the wanted type that departs later is still equipped."""
-    from risk_plugin.data.record_scenario import RecordConfig, open_bridge
     from risk_plugin.model import checkpoint
     from risk_plugin.plugin.listener import RiskPlugin
     from risk_plugin.plugin.risklog import RiskLog
+    from risk_plugin.sim.frames import RecordConfig, open_bridge
     from risk_plugin.sim.session import SessionConfig, SumoSession
 
     flows = ('<vType id="car"/><vType id="bus" length="10"/><route id="r1" edges="aj jb"/>'
@@ -251,7 +254,7 @@ def test_brake_reaction_holds_while_flagged_and_releases_after():
     plugin = RiskPlugin.__new__(RiskPlugin)  # only the reaction's state, no simulator
     plugin.sim = type("Sim", (), {"vehicle": Vehicle()})()
     plugin.cfg = PluginConfig(brake_decel_mps2=6.0, brake_release_s=0.1)
-    plugin.tracks = {"ego": _Track(sensors=None)}
+    plugin.tracks = {"ego": _Track()}
     plugin.brakes = {}
     steps = [  # (trigger: p_q05 >= 0.5, hold: p_mean >= 0.5, speed m/s), frame i at t = 0.05 i
         (False, True, 12.0),   # flagged but not confident: nothing yet

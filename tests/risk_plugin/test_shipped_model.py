@@ -7,7 +7,7 @@ import pytest
 
 from risk_plugin.model.checkpoint import load
 from risk_plugin.model.shipped import shipped_model_dir
-from risk_plugin.plugin.listener import PluginConfig
+from risk_plugin.plugin.config import PluginConfig
 from risk_plugin.plugin.risklog import read_log
 from risk_plugin.plugin.run import RunConfig, run
 from risk_plugin.sim.episode import run_episode

@@ -4,7 +4,7 @@ from __future__ import annotations
 import pytest
 
 from risk_plugin.errors import UserError
-from risk_plugin.plugin.listener import PluginConfig
+from risk_plugin.plugin.config import PluginConfig
 from risk_plugin.plugin.sweep import SweepConfig, summary_table, sweep
 
 

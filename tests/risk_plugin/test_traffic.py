@@ -11,7 +11,6 @@ import pytest
 
 from risk_plugin.data.dataset import check_dataset, read_dataset_json, read_manifest
 from risk_plugin.data.episode_io import content_sha256
-from risk_plugin.data.record_scenario import RecordConfig
 from risk_plugin.data.record_traffic import (
     TrafficConfig,
     TrafficRun,
@@ -23,6 +22,7 @@ from risk_plugin.data.record_traffic import (
 )
 from risk_plugin.data.windows import WindowDataset
 from risk_plugin.errors import UserError
+from risk_plugin.sim.frames import RecordConfig
 from risk_plugin.sim.session import sumo_binary
 
 SMALL = RecordConfig(image_size=32)

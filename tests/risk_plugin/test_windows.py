@@ -12,9 +12,9 @@ from torch.utils.data import DataLoader
 
 from risk_plugin.data.dataset import read_manifest
 from risk_plugin.data.generate import GenerateConfig, generate
-from risk_plugin.data.record_scenario import RecordConfig
 from risk_plugin.data.windows import WindowDataset, parse_inputs
 from risk_plugin.errors import UserError
+from risk_plugin.sim.frames import RecordConfig
 
 
 @pytest.fixture(scope="module")

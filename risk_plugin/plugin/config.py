@@ -1,0 +1,48 @@
+"""What the plugin does with a prediction: passes, thresholds, the reaction, the TTC baseline."""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from risk_plugin.errors import UserError
+from risk_plugin.sim.sensors import SensorConfig
+
+REACTIONS = ("none", "brake")
+SOURCES = ("dpm", "ttc")
+
+
+@dataclass(frozen=True, kw_only=True)
+class PluginConfig:
+    samples: int = 100
+    every: int = 1  # predict every k-th 20 Hz frame
+    flag_threshold: float = 0.5  # risk.flag = p_mean >= this
+    react: str = "none"
+    react_source: str = "dpm"  # which warning triggers the reaction: the DPM or SUMO's TTC
+    react_quantile_threshold: float = 0.5  # brake when p_q05 >= this ("flagged with confidence"),
+    # then hold the brake while risk.flag stays up (p_mean >= flag_threshold)
+    brake_decel_mps2: float = 6.0
+    brake_release_s: float = 2.0  # a braked vehicle moves again once its warning has been clear this long
+    color_by_risk: bool = True
+    ttc_baseline: bool = True
+    ttc_threshold_s: float = 1.5
+    seed: int = 0
+    bf16: bool = False
+    sensors: SensorConfig = field(default_factory=SensorConfig)
+
+    def __post_init__(self) -> None:
+        if self.samples < 0:
+            raise UserError(f"--samples must be >= 0, got {self.samples}")
+        if self.every < 1:
+            raise UserError(f"--every must be >= 1, got {self.every}")
+        if self.react not in REACTIONS:
+            raise UserError(f"--react must be one of {', '.join(REACTIONS)}, got {self.react!r}")
+        if self.react_source not in SOURCES:
+            raise UserError(f"--react-source must be one of {', '.join(SOURCES)}")
+        if self.react_source == "ttc" and not self.ttc_baseline:
+            raise UserError("--react-source ttc needs the TTC baseline (SSM device)")
+        for name in ("flag_threshold", "react_quantile_threshold"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise UserError(f"{name} must be in [0, 1]")
+        if not self.brake_decel_mps2 > 0:
+            raise UserError("brake deceleration must be > 0")
+        if not self.brake_release_s >= 0:
+            raise UserError("brake release time must be >= 0 s")

@@ -1,0 +1,267 @@
+"""The one frame loop: what every equipped vehicle senses, and the ground truth, from SUMO.
+
+Recording a scenario episode, recording traffic and serving the plugin all drive SUMO their own
+way (a scenario driver, a sumocfg to its end, a step listener), but each calls
+:meth:`FrameLoop.tick` once after every SUMO step, so what the model is trained on and what it is
+served are computed by the same code:
+
+* every tick: SUMO's collision list and one snapshot of all vehicles; for each tracked
+  (equipped) vehicle its nearest other vehicle by box distance (:class:`~risk_plugin.sim.geometry.NearestSearch`,
+  the one pair search) and its :class:`Contact` (closest approach, first overlap, first SUMO
+  collision);
+* every 20 Hz frame (every ``frame_every``-th SUMO step, counted from t = 0): each tracked
+  vehicle's Kalman sensors are read; when the caller asks to *observe*, the pybullet bridge is
+  synced and each tracked vehicle's cameras rendered, and its action is computed by the
+  ``action_fn`` (:func:`sumo_action` for an ordinary SUMO driver).
+
+A loop with nothing tracked asks SUMO nothing (the plugin's idle overhead). Which vehicles are
+tracked is the caller's decision (``spawn`` / ``remove``), through :class:`~risk_plugin.sim.equip.EquipPolicy`.
+"""
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from render.bridge import Bridge, BridgeConfig
+from render.camera import CAMERA_NAMES, CameraConfig, camera_mounts, mount_columns, mount_vector
+from render.errors import RenderError
+from render.poses import VehicleState
+from risk_plugin.errors import UserError
+from risk_plugin.sim.geometry import NearestSearch
+from risk_plugin.sim.sensors import STATE_COLUMNS, SensorConfig, Sensors
+from risk_plugin.sim.session import snapshot
+
+FRAME_PERIOD_S = 0.05  # the model's 20 Hz
+ACTION_COLUMNS = ("commanded_speed_mps", "accelerator")
+
+# (sim, vehicle id, its state now, frame time) -> (commanded speed m/s, accelerator 0..1)
+ActionFn = Callable[[Any, str, VehicleState, float], tuple[float, float]]
+
+
+@dataclass(frozen=True, kw_only=True)
+class RecordConfig:
+    """What an equipped vehicle senses: cameras, image size, sensor noise, render range."""
+
+    cameras: tuple[str, ...] = CAMERA_NAMES
+    image_size: int = 64
+    sensors: SensorConfig = field(default_factory=SensorConfig)
+    range_m: float = 100.0
+    renderer: str = "tiny"
+
+    def __post_init__(self) -> None:
+        unknown = [c for c in self.cameras if c not in CAMERA_NAMES]
+        if unknown or not self.cameras:
+            raise UserError(f"unknown camera(s) {unknown or '(none)'}; choose from {', '.join(CAMERA_NAMES)}")
+        if not (8 <= self.image_size <= 512):
+            raise UserError(f"image size must be between 8 and 512 pixels, got {self.image_size}")
+
+    def camera_config(self) -> CameraConfig:
+        return CameraConfig(cameras=tuple(self.cameras), width_px=self.image_size, height_px=self.image_size,
+                            renderer=self.renderer)
+
+    def bridge_config(self) -> BridgeConfig:
+        return BridgeConfig(camera=self.camera_config(), range_m=self.range_m)
+
+
+def state_columns(cameras: tuple[str, ...]) -> tuple[str, ...]:
+    """The recorded/served state: the Kalman estimate, then each camera's mount in the vehicle frame."""
+    return (*STATE_COLUMNS, *mount_columns(tuple(cameras)))
+
+
+def open_bridge(net_file: str | Path, config: RecordConfig) -> Bridge:
+    from risk_plugin.sim.net import read_net_layout
+
+    layout = read_net_layout(net_file)
+    try:
+        return Bridge(layout, config.bridge_config())
+    except RenderError as exc:
+        raise UserError(str(exc)) from None
+
+
+def frame_every_steps(step_length_s: float) -> int:
+    """SUMO steps per 20 Hz frame; a step that does not divide 0.05 s is refused."""
+    ratio = FRAME_PERIOD_S / step_length_s
+    k = int(round(ratio))
+    if k < 1 or abs(ratio - k) > 1e-6:
+        raise UserError(f"SUMO step length {step_length_s:g} s does not divide the model's {FRAME_PERIOD_S} s "
+                        "frame period; run with --step-length 0.05 (the default) or a divisor of it")
+    return k
+
+
+def sumo_action(sim: Any, vehicle_id: str, state: VehicleState, t_s: float) -> tuple[float, float]:
+    """(commanded speed, accelerator 0..1) of an ordinary SUMO driver: its desired speed on this
+    lane, and its acceleration as a share of its maximum (SUMO has no pedal)."""
+    desired = float(sim.vehicle.getAllowedSpeed(vehicle_id)) * float(sim.vehicle.getSpeedFactor(vehicle_id))
+    amax = float(sim.vehicle.getAccel(vehicle_id))
+    return desired, min(max(state.accel_mps2 / amax, 0.0), 1.0) if amax > 0 else 0.0
+
+
+@dataclass
+class Contact:
+    """Ground truth of one tracked vehicle so far (box geometry beside SUMO's collision list)."""
+
+    distance_m: float = math.inf  # to the nearest other vehicle at the last tick
+    closest_m: float = math.inf
+    closest_t: float | None = None
+    closest_with: str | None = None
+    overlap_t: float | None = None  # first box overlap
+    sumo_hit_t: float | None = None  # first collision SUMO reported
+    hit_with: str | None = None
+
+    @property
+    def hit_t(self) -> float | None:
+        """The first collision by either account (SUMO misses grazes and wrong-way cars)."""
+        hits = [t for t in (self.overlap_t, self.sumo_hit_t) if t is not None]
+        return min(hits) if hits else None
+
+
+@dataclass(frozen=True)
+class VehicleFrame:
+    """What one tracked vehicle senses in one 20 Hz frame."""
+
+    vehicle_id: str
+    time_s: float
+    state: VehicleState  # SUMO's exact state (with the colour it is rendered in)
+    estimate: np.ndarray  # Kalman estimate, STATE_COLUMNS
+    truth: np.ndarray  # the exact values, STATE_COLUMNS
+    mounts: np.ndarray  # camera mounts in the vehicle frame (mount_columns order)
+    images: dict[str, np.ndarray] | None = None  # camera -> H×W×3 uint8, when observed with a bridge
+    action: tuple[float, float] | None = None  # when observed
+
+    @property
+    def state_row(self) -> np.ndarray:
+        """The model's state input: estimate then mounts, float32."""
+        return np.concatenate([self.estimate, self.mounts]).astype(np.float32)
+
+
+@dataclass
+class Tick:
+    """One SUMO step as the loop saw it."""
+
+    time_s: float
+    states: list[VehicleState]  # every vehicle, tracked ones in the colour they are rendered in
+    frame: int | None  # 20 Hz frame index (t / 0.05) when this step is a frame, else None
+    vehicles: dict[str, VehicleFrame] = field(default_factory=dict)  # tracked and present, on frames
+
+
+@dataclass
+class _Tracked:
+    sensors: Sensors | None
+    contact: Contact = field(default_factory=Contact)
+    render_color: tuple[int, int, int, int] | None = None
+    mounts: np.ndarray | None = None
+    last_read_t: float | None = None
+
+
+class FrameLoop:
+    """See the module docstring. ``bridge=None`` senses without rendering (images stay None);
+    ``record=None`` tracks ground truth only (no sensors, no frames: labels without recording)."""
+
+    def __init__(self, sim: Any, *, record: RecordConfig | None, step_length_s: float,
+                 action_fn: ActionFn = sumo_action, bridge: Bridge | None = None,
+                 cameras: tuple[str, ...] | None = None) -> None:
+        self.sim = sim
+        self.record = record
+        self.bridge = bridge
+        self.cameras = tuple(cameras or (record.cameras if record is not None else ()))
+        self.action_fn = action_fn
+        self.step_length_s = float(step_length_s)
+        self.frame_every = frame_every_steps(self.step_length_s)
+        self._camera_config = record.camera_config() if record is not None else None
+        self._tracked: dict[str, _Tracked] = {}
+
+    # -- who is tracked ------------------------------------------------------------------------
+    def spawn(self, vehicle_id: str, *, sensor_seed: int = 0) -> None:
+        sensors = Sensors(self.record.sensors, seed=sensor_seed) if self.record is not None else None
+        self._tracked[vehicle_id] = _Tracked(sensors=sensors)
+
+    def remove(self, vehicle_id: str) -> Contact | None:
+        tr = self._tracked.pop(vehicle_id, None)
+        return tr.contact if tr is not None else None
+
+    def __contains__(self, vehicle_id: object) -> bool:
+        return vehicle_id in self._tracked
+
+    def __len__(self) -> int:
+        return len(self._tracked)
+
+    @property
+    def tracked(self) -> list[str]:
+        return list(self._tracked)
+
+    def contact(self, vehicle_id: str) -> Contact:
+        return self._tracked[vehicle_id].contact
+
+    # -- one SUMO step -------------------------------------------------------------------------
+    def tick(self, *, observe: bool | Iterable[str] = True) -> Tick | None:
+        """Call after every SUMO step. ``observe``: render and compute the action on this frame
+        for all tracked vehicles (True), none (False) or the listed ones. None when nothing is tracked."""
+        if not self._tracked:
+            return None
+        sim = self.sim
+        t = float(sim.simulation.getTime())
+        for c in sim.simulation.getCollisions():
+            for me, other in ((c.collider, c.victim), (c.victim, c.collider)):
+                tr = self._tracked.get(me)
+                if tr is not None and tr.contact.sumo_hit_t is None:
+                    tr.contact.sumo_hit_t = t
+                    tr.contact.hit_with = tr.contact.hit_with or other
+        states = snapshot(sim)
+        for i, s in enumerate(states):
+            tr = self._tracked.get(s.vehicle_id)
+            if tr is not None:
+                if tr.render_color is None:  # remember the colour before anyone paints it by risk
+                    tr.render_color = s.color
+                states[i] = replace(s, color=tr.render_color)
+        by_id = {s.vehicle_id: s for s in states}
+        present = [v for v in self._tracked if v in by_id]
+        self._update_contacts(t, states, present)
+        step = int(round(t / self.step_length_s))
+        tick = Tick(time_s=t, states=states, frame=step // self.frame_every if step % self.frame_every == 0 else None)
+        if tick.frame is None or not present or self.record is None:
+            return tick
+        watch = set(present) if observe is True else (set() if observe is False else set(observe) & set(present))
+        if watch and self.bridge is not None:
+            self.bridge.sync(states, [v for v in present if v in watch])
+        for vid in present:
+            tick.vehicles[vid] = self._sense(vid, by_id[vid], t, observe=vid in watch)
+        return tick
+
+    def _update_contacts(self, t: float, states: list[VehicleState], present: list[str]) -> None:
+        if not present:
+            return
+        search = NearestSearch(states)
+        for vid in present:
+            c = self._tracked[vid].contact
+            d, who = search.nearest(vid)
+            c.distance_m = d
+            if d < c.closest_m:
+                c.closest_m, c.closest_t, c.closest_with = d, t, who
+            if d == 0.0 and c.overlap_t is None:
+                c.overlap_t = t
+                c.hit_with = c.hit_with or who
+
+    def _sense(self, vid: str, s: VehicleState, t: float, *, observe: bool) -> VehicleFrame:
+        tr = self._tracked[vid]
+        assert tr.sensors is not None and self._camera_config is not None
+        # Frames are 20 Hz by construction: the filter advances whole frame periods (more than one
+        # only when the vehicle was out of the network, e.g. teleporting).
+        dt = FRAME_PERIOD_S if tr.last_read_t is None else \
+            FRAME_PERIOD_S * max(1, round((t - tr.last_read_t) / FRAME_PERIOD_S))
+        estimate, truth = tr.sensors.read(s, dt)
+        tr.last_read_t = t
+        if tr.mounts is None:  # the rig is fixed to the vehicle: its mounts never change
+            m = camera_mounts(s.length_m, s.width_m, s.height_m, self._camera_config)
+            tr.mounts = mount_vector({c: m[c] for c in self.cameras})
+        images = action = None
+        if observe:
+            if self.bridge is not None:
+                images = self.bridge.render(vid)
+            action = self.action_fn(self.sim, vid, s, t)
+        return VehicleFrame(vehicle_id=vid, time_s=t, state=s, estimate=estimate, truth=truth, mounts=tr.mounts,
+                            images=images, action=action)
