@@ -1,7 +1,7 @@
 """The dataset directory (design.md §4): ``dataset.json``, ``manifest.parquet``, ``episodes/<id>.h5``.
 
 The manifest is the record of what is *finished*: a row is added only after its episode file was
-renamed into place, and the manifest itself is replaced atomically (tmp + ``os.replace``), so a
+renamed into place, and the manifest itself is replaced atomically (:mod:`risk_plugin.files`), so a
 reader — or a resumed run — never sees a half-written row or file.  Rows are sorted by
 ``episode_id`` so two runs with the same seed produce equal manifests whatever the finishing order.
 
@@ -20,6 +20,7 @@ from typing import Any
 
 from risk_plugin.data.episode_io import EpisodeFileError, content_sha256, read_episode
 from risk_plugin.errors import UserError
+from risk_plugin.files import TMP_MARK, atomic_path, atomic_write_bytes
 
 # How windows are cut and labelled for training (risk_plugin.data.windows explains both); here, not
 # there, so the CLI can offer the choice without importing torch.
@@ -30,7 +31,6 @@ DATASET_FORMAT_VERSION = 1
 DATASET_JSON = "dataset.json"
 MANIFEST = "manifest.parquet"
 EPISODES_DIR = "episodes"
-TMP_MARK = ".tmp-"
 
 # (name, pyarrow type name, nullable); the order is the manifest's column order.
 MANIFEST_FIELDS: tuple[tuple[str, str, bool], ...] = (
@@ -67,25 +67,12 @@ def is_dataset_dir(data_dir: str | os.PathLike[str]) -> bool:
     return (Path(data_dir) / DATASET_JSON).is_file()
 
 
-def _atomic_write_bytes(path: Path, payload: bytes) -> None:
-    tmp = path.with_name(f"{path.name}{TMP_MARK}{os.getpid()}")
-    try:
-        with open(tmp, "wb") as fh:
-            fh.write(payload)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-
-
 # -- dataset.json -----------------------------------------------------------------------------
 def write_dataset_json(data_dir: str | os.PathLike[str], info: dict[str, Any]) -> Path:
     path = Path(data_dir) / DATASET_JSON
     path.parent.mkdir(parents=True, exist_ok=True)
     body = {"format": DATASET_FORMAT, "format_version": DATASET_FORMAT_VERSION, **info}
-    _atomic_write_bytes(path, (json.dumps(body, indent=2, sort_keys=True) + "\n").encode())
+    atomic_write_bytes(path, (json.dumps(body, indent=2, sort_keys=True) + "\n").encode())
     return path
 
 
@@ -147,15 +134,8 @@ def write_manifest(data_dir: str | os.PathLike[str], rows: Iterable[dict[str, An
         raise ValueError("duplicate episode ids in the manifest")
     table = pa.Table.from_pylist(ordered, schema=manifest_schema())
     path = Path(data_dir) / MANIFEST
-    tmp = path.with_name(f"{path.name}{TMP_MARK}{os.getpid()}")
-    try:
+    with atomic_path(path) as tmp:
         pq.write_table(table, tmp)
-        with open(tmp, "rb+") as fh:
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
     return path
 
 

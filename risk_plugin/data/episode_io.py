@@ -78,47 +78,44 @@ def content_sha256(arrays: dict[str, np.ndarray]) -> str:
 
 
 def write_episode(path: str | os.PathLike[str], record: EpisodeRecord, *, compression: int = 4) -> dict[str, Any]:
-    """Write to ``<path>.tmp-<pid>`` and rename when complete; returns ``{sha256, bytes}``."""
+    """Write atomically (:func:`risk_plugin.files.atomic_path`); returns ``{sha256, bytes}``."""
     import h5py
+
+    from risk_plugin.files import atomic_path
 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f"{path.name}.tmp-{os.getpid()}")
     arrays = record.arrays()
     T = record.n_frames
     for name, a in arrays.items():
         if a.shape[0] != T:
             raise ValueError(f"episode {record.episode_id}: {name} has {a.shape[0]} rows, time_s has {T}")
-    try:
-        with h5py.File(tmp, "w") as f:
-            f.attrs.update({
-                "schema_version": SCHEMA_VERSION,
-                "episode_id": record.episode_id,
-                "collided": bool(record.collided),
-                "event_time_s": float(record.event_time_s),
-                "step_length_s": float(record.step_length_s),
-                "cameras": json.dumps(list(record.cameras)),
-                "meta": json.dumps(record.meta, default=str),
-            })
-            for name, a in arrays.items():
-                if name.startswith("images/"):
-                    f.create_dataset(name, data=a, chunks=(1, *a.shape[1:]) if T else None,
-                                     compression="gzip", compression_opts=compression, shuffle=True)
-                else:
-                    f.create_dataset(name, data=a)
-            for name, cols in (("state", record.state_columns), ("state_true", record.state_true_columns),
-                               ("action", record.action_columns)):
-                f[name].attrs["columns"] = json.dumps(list(cols))
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
+    with atomic_path(path) as tmp, h5py.File(tmp, "w") as f:
+        f.attrs.update({
+            "schema_version": SCHEMA_VERSION,
+            "episode_id": record.episode_id,
+            "collided": bool(record.collided),
+            "event_time_s": float(record.event_time_s),
+            "step_length_s": float(record.step_length_s),
+            "cameras": json.dumps(list(record.cameras)),
+            "meta": json.dumps(record.meta, default=str),
+        })
+        for name, a in arrays.items():
+            if name.startswith("images/"):
+                f.create_dataset(name, data=a, chunks=(1, *a.shape[1:]) if T else None,
+                                 compression="gzip", compression_opts=compression, shuffle=True)
+            else:
+                f.create_dataset(name, data=a)
+        for name, cols in (("state", record.state_columns), ("state_true", record.state_true_columns),
+                           ("action", record.action_columns)):
+            f[name].attrs["columns"] = json.dumps(list(cols))
     return {"sha256": content_sha256(arrays), "bytes": path.stat().st_size}
 
 
 def read_episode(path: str | os.PathLike[str], *, images: bool = True) -> EpisodeRecord:
     """Read a whole episode; any defect raises :class:`EpisodeFileError` naming the file."""
     import h5py
+
 
     path = Path(path)
     if not path.is_file():

@@ -7,8 +7,6 @@ training-data fingerprint, metrics and the project version, so a directory is se
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -18,6 +16,7 @@ import torch
 from risk_plugin import __version__
 from risk_plugin.config import from_mapping, to_dict
 from risk_plugin.errors import UserError
+from risk_plugin.files import atomic_write_bytes
 from risk_plugin.model.dpm import DPM, ModelConfig
 
 WEIGHTS = "model.safetensors"
@@ -46,17 +45,6 @@ def _fields_for(name: str, cfg: ModelConfig) -> str:
             return ", ".join(f"{f} {','.join(v) if isinstance(v := getattr(cfg, f), tuple) else v}"
                              for f in fields)
     return "the model config"
-
-
-def _atomic_write(path: Path, data: bytes) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def save(directory: str | Path, model: DPM, meta: Mapping[str, Any] | None = None) -> Path:
@@ -94,8 +82,8 @@ def save(directory: str | Path, model: DPM, meta: Mapping[str, Any] | None = Non
         text = json.dumps(doc, indent=2, sort_keys=False, allow_nan=False)
     except (TypeError, ValueError) as exc:
         raise ValueError(f"checkpoint meta is not JSON-able: {exc}") from None
-    _atomic_write(directory / WEIGHTS, st_save(tensors, metadata={"format": FORMAT}))
-    _atomic_write(directory / META, (text + "\n").encode())
+    atomic_write_bytes(directory / WEIGHTS, st_save(tensors, metadata={"format": FORMAT}))
+    atomic_write_bytes(directory / META, (text + "\n").encode())
     return directory
 
 

@@ -83,14 +83,15 @@ class RiskLog:
         ttc = np.where(later, t_coll - times, np.nan)
         table = table.append_column("collided_later", pa.array(later, pa.bool_()))
         table = table.append_column("time_to_collision_s", pa.array(ttc, pa.float64()))
-        tmp = self.path.with_name(self.path.name + ".tmp")
-        if self.path.suffix == ".csv":
-            import pyarrow.csv as pcsv
+        from risk_plugin.files import atomic_path
 
-            pcsv.write_csv(table, tmp)
-        else:
-            pq.write_table(table, tmp)
-        os.replace(tmp, self.path)
+        with atomic_path(self.path) as tmp:
+            if self.path.suffix == ".csv":
+                import pyarrow.csv as pcsv
+
+                pcsv.write_csv(table, tmp)
+            else:
+                pq.write_table(table, tmp)
         self.partial.unlink(missing_ok=True)
         return self.path
 
