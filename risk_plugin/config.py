@@ -1,11 +1,9 @@
-"""Frozen-dataclass configs that reject unknown keys, load from TOML/JSON, and serialise back."""
+"""Frozen-dataclass configs built from mappings (unknown keys are an error) and serialised back to JSON-ready dicts."""
 from __future__ import annotations
 
 import dataclasses
 import json
-import tomllib
 import typing
-from pathlib import Path
 from typing import Any, TypeVar
 
 from risk_plugin.errors import UserError
@@ -34,21 +32,6 @@ def from_mapping(cls: type[T], data: dict[str, Any], *, where: str = "config") -
         return cls(**kwargs)
     except (TypeError, ValueError) as exc:
         raise UserError(f"{where}: {exc}") from None
-
-
-def load_config(cls: type[T], path: str | Path) -> T:
-    """Load ``cls`` from a .toml or .json file."""
-    path = Path(path)
-    if not path.is_file():
-        raise UserError(f"config file not found: {path}")
-    try:
-        if path.suffix == ".toml":
-            data = tomllib.loads(path.read_text())
-        else:
-            data = json.loads(path.read_text())
-    except (tomllib.TOMLDecodeError, json.JSONDecodeError) as exc:
-        raise UserError(f"config file {path} is malformed: {exc}") from None
-    return from_mapping(cls, data, where=str(path))
 
 
 def to_dict(obj: Any) -> dict[str, Any]:

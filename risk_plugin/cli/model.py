@@ -15,9 +15,8 @@ import functools
 import json
 import shlex
 import sys
-import time
 from collections.abc import Callable
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -250,114 +249,29 @@ def add_train(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=cmd_train, _parser=p)
 
 
-def _init_from(path: str, mcfg: Any, ds: Any) -> tuple[dict[str, Any], dict[str, Any]]:
-    """(state_dict, provenance) of ``--init``; a one-line error when it cannot start this training."""
-    from dataclasses import asdict
-
-    from risk_plugin.model import checkpoint
-
-    model, meta = checkpoint.load(path)
-    theirs, ours = asdict(meta["model_config"]), asdict(mcfg)
-    diff = [f"{k} {theirs[k]!r} (this run: {ours[k]!r})" for k in ours if theirs.get(k) != ours[k]]
-    if diff:
-        raise UserError(f"--init {path}: its model config differs: {'; '.join(diff[:4])}")
-    for key in ("state_columns", "action_columns"):
-        if list(meta.get(key) or []) != list(getattr(ds, key, ()) or []) and meta.get(key) is not None:
-            raise UserError(f"--init {path}: its {key.replace('_', ' ')} differ from the dataset's")
-    prov = {"dir": str(Path(path).resolve()), "command": meta.get("command"),
-            "data_command": meta.get("data_command"), "training_data_fingerprint": meta.get("training_data_fingerprint"),
-            "init_from": (meta.get("init_from") or {}).get("dir")}
-    return model.state_dict(), prov
-
-
 @_guarded
 def cmd_train(args: argparse.Namespace) -> int:
-    from torch.utils.data import Subset
+    from risk_plugin.learn.train_pipeline import TrainRequest, train_model
 
-    from risk_plugin.config import to_dict
-    from risk_plugin.learn import experiment as ex
-    from risk_plugin.learn.evaluate import evaluate, jsonable
-    from risk_plugin.learn.train import train
-    from risk_plugin.model import checkpoint
-    from risk_plugin.model.dpm import count_parameters
-
-    t0 = time.perf_counter()
     res = _resolve(args, default_inputs="images+state+action")
-    out = Path(args.out)
-    if out.exists() and not out.is_dir():
-        raise UserError(f"--out {out} exists and is not a directory")
     _apply_threads(res.train)
-    command = command_line(args, ["risk-plugin", "train"])
-    ds = ex.open_windows(args.data, res.cameras, res.inputs, seq_len=res.model.seq_len, stride=args.stride,
-                         horizon_s=args.horizon, max_windows=args.max_windows, seed=args.seed, label_rule=args.labels)
-    mcfg = ex.model_for(res.model, ds, res.cameras, res.inputs)
-    init_state, init_prov = _init_from(args.init, mcfg, ds) if args.init else (None, None)
-    facts = ex.dataset_facts(ds, args.data, stride=args.stride, horizon_s=args.horizon, max_windows=args.max_windows)
-    if res.train.val_fraction > 0:
-        tr, va = ex.stratified_episode_split(ds.episode_ids, ds.labels, res.train.val_fraction, seed=args.seed)
-    else:
-        tr, va = list(range(len(ds))), []
-    val_ds = Subset(ds, list(map(int, va))) if len(va) else None
-    fit_cfg = res.train if val_ds is not None else replace(res.train, val_fraction=0.0)
-    model, hist = train(mcfg, Subset(ds, list(map(int, tr))), val_ds, fit_cfg, seed=args.seed,
-                        progress=not args.no_progress, init_state=init_state)
-    t_train = time.perf_counter() - t0
-    metrics = paper_metrics = None
-    ids = [str(e) for e in ds.episode_ids]
-    if val_ds is not None:
-        metrics = evaluate(model, val_ds, n_samples=args.mc_samples, seed=args.seed, bf16=res.train.bf16,
-                           num_workers=res.train.num_workers)
-        if args.labels != "episode":  # the same held-out episodes, cut and labelled as the paper does
-            from risk_plugin.data.windows import WindowDataset
-
-            paper_val = WindowDataset(args.data, cameras=res.cameras, inputs=res.inputs, seq_len=res.model.seq_len,
-                                      stride=args.stride, horizon_s=args.horizon, label_rule="episode",
-                                      episode_ids=sorted({ids[int(i)] for i in va}))
-            paper_metrics = evaluate(model, paper_val, n_samples=args.mc_samples, seed=args.seed,
-                                     bf16=res.train.bf16, num_workers=res.train.num_workers)
-    facts.update({"train_windows": len(tr), "val_windows": len(va),
-                  "train_episodes": len({ids[int(i)] for i in tr}), "val_episodes": len({ids[int(i)] for i in va})})
-    meta = {
-        "training_data_fingerprint": hist.fingerprint, "dataset_fingerprint": str(ds.fingerprint),
-        "dataset_dir": facts["dir"], "dataset": facts, "state_columns": facts["state_columns"],
-        "action_columns": facts["action_columns"], "train_config": to_dict(res.train), "seed": args.seed,
-        "command": command, "data_command": facts["data_command"],
-        "metrics": {"validation": metrics, "mc_samples": args.mc_samples,
-                    **({"validation_paper_windows": paper_metrics} if paper_metrics else {})},
-        "history": hist.to_dict(), **({"init_from": init_prov} if init_prov else {}),
-        "hardware": ex.hardware_info(), "trained_s": round(t_train, 1),
-    }
-    checkpoint.save(out, model, jsonable(meta))
-    weights_bytes = (out / checkpoint.WEIGHTS).stat().st_size
-    doc = checkpoint.read_meta(out)
-    (out / "MODEL_CARD.md").write_text(ex.model_card_markdown(doc, n_params=count_parameters(model),
-                                                              weights_bytes=weights_bytes))
-    summary = {
-        "out": str(out), "files": [str(out / checkpoint.WEIGHTS), str(out / checkpoint.META), str(out / "MODEL_CARD.md")],
-        "cameras": list(mcfg.cameras), "inputs": mcfg.inputs, "image_size": mcfg.image_size,
-        "windows": len(ds), "train_windows": len(tr), "val_windows": len(va),
-        "train_episodes": facts["train_episodes"], "val_episodes": facts["val_episodes"],
-        "epochs_run": len(hist.epochs), "best_epoch": hist.best_epoch, "stopped_early": hist.stopped_early,
-        "seconds_per_epoch": (sum(r["seconds"] for r in hist.epochs) / len(hist.epochs)) if hist.epochs else None,
-        "train_s": t_train, "wall_s": time.perf_counter() - t0, "parameters": count_parameters(model),
-        "weights_bytes": weights_bytes, "training_data_fingerprint": hist.fingerprint,
-        "metrics": {k: v for k, v in (metrics or {}).items() if k != "reliability"} or None,
-        "label_rule": args.labels,
-        **({"metrics_paper_windows": {k: v for k, v in paper_metrics.items() if k != "reliability"}}
-           if paper_metrics else {}),
-    }
+    req = TrainRequest(data_dir=args.data, out=args.out, model=res.model, train=res.train, seed=args.seed,
+                       stride=args.stride, horizon_s=args.horizon, max_windows=args.max_windows,
+                       label_rule=args.labels, mc_samples=args.mc_samples, init_dir=args.init,
+                       command=command_line(args, ["risk-plugin", "train"]))
+    result = train_model(req, progress=not args.no_progress)
     if args.json:
-        _print_json(summary)
+        _print_json(result.to_dict())
     else:
-        m = summary["metrics"] or {}
-        print(f"model written to {out}: {summary['epochs_run']} epochs (best {summary['best_epoch']}), "
-              f"{summary['train_windows']} training windows, {t_train:.0f} s")
+        m = result.metrics or {}
+        print(f"model written to {result.out}: {len(result.history.epochs)} epochs (best {result.history.best_epoch}), "
+              f"{result.train_windows} training windows, {result.train_s:.0f} s")
         if m:
-            print(f"validation ({summary['val_episodes']} episodes, {args.mc_samples} MC passes): "
+            print(f"validation ({result.val_episodes} episodes, {args.mc_samples} MC passes): "
                   f"accuracy {m['accuracy']:.4f} MCC {m['mcc']:.4f} AUROC {m['auroc'] or float('nan'):.4f} "
                   f"ECE {m['ece']:.4f}")
-        if paper_metrics:
-            m = paper_metrics
+        if result.paper_metrics:
+            m = result.paper_metrics
             print(f"  the same episodes, paper windows (last {args.horizon:g} s, episode outcome): "
                   f"accuracy {m['accuracy']:.4f} MCC {m['mcc']:.4f} AUROC {m['auroc'] or float('nan'):.4f} "
                   f"ECE {m['ece']:.4f}")
@@ -366,7 +280,7 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 # -- cv ---------------------------------------------------------------------------------------
 def add_cv(sub: argparse._SubParsersAction) -> None:
-    from risk_plugin.learn.experiment import SPLITS
+    from risk_plugin.learn.splits import SPLITS
 
     p = sub.add_parser("cv", help="k-fold cross-validation: per-fold and mean ± std tables (Markdown + JSON)",
                        description="k-fold cross-validation of one configuration, resumable: finished folds in "
@@ -382,11 +296,11 @@ def add_cv(sub: argparse._SubParsersAction) -> None:
 
 @_guarded
 def cmd_cv(args: argparse.Namespace) -> int:
-    from risk_plugin.learn import experiment as ex
+    from risk_plugin.learn.cv import run_cv
 
     res = _resolve(args, default_inputs="images+state+action")
     _apply_threads(res.train)
-    result = ex.run_cv(data_dir=args.data, cameras=res.cameras, inputs=res.inputs, model=res.model, train=res.train,
+    result = run_cv(data_dir=args.data, cameras=res.cameras, inputs=res.inputs, model=res.model, train=res.train,
                        k=args.k, split=args.split, seed=args.seed, n_samples=args.mc_samples, stride=args.stride,
                        horizon_s=args.horizon, max_windows=args.max_windows, out=args.out,
                        command=command_line(args, ["risk-plugin", "cv"]), progress=not args.no_progress,
@@ -403,7 +317,8 @@ def cmd_cv(args: argparse.Namespace) -> int:
 
 # -- experiment -------------------------------------------------------------------------------
 def add_experiment(sub: argparse._SubParsersAction) -> None:
-    from risk_plugin.learn.experiment import SPLIT_CHOICES, STUDIES
+    from risk_plugin.learn.splits import SPLIT_CHOICES
+    from risk_plugin.learn.studies import STUDIES
 
     p = sub.add_parser("experiment", help="the paper's camera / input studies: k-fold, ANOVA, report.md",
                        description="cameras: one model per camera + one on all of them (images only by "
@@ -426,7 +341,8 @@ def add_experiment(sub: argparse._SubParsersAction) -> None:
 
 @_guarded
 def cmd_experiment(args: argparse.Namespace) -> int:
-    from risk_plugin.learn import experiment as ex
+    from risk_plugin.learn.splits import SPLITS
+    from risk_plugin.learn.studies import ExperimentConfig, run_experiment
 
     if args.study == "inputs" and args.inputs is not None:
         raise UserError("--inputs is what the inputs study varies; leave it out")
@@ -434,13 +350,13 @@ def cmd_experiment(args: argparse.Namespace) -> int:
     if args.study == "cameras" and len(res.cameras) < 2:
         raise UserError(f"the camera study compares cameras: give at least 2 (got {','.join(res.cameras)})")
     _apply_threads(res.train)
-    splits = ex.SPLITS if args.split == "both" else (args.split,)
-    cfg = ex.ExperimentConfig(study=args.study, data_dir=args.data, cameras=res.cameras, inputs=res.inputs,
+    splits = SPLITS if args.split == "both" else (args.split,)
+    cfg = ExperimentConfig(study=args.study, data_dir=args.data, cameras=res.cameras, inputs=res.inputs,
                               model=res.model, train=res.train, splits=splits, k=args.k, seed=args.seed,
                               n_samples=args.mc_samples, stride=args.stride, horizon_s=args.horizon,
                               max_windows=args.max_windows, hist_samples=tuple(args.hist_samples),
                               mode_search_windows=args.mode_search_windows, figures=not args.no_figures)
-    r = ex.run_experiment(cfg, args.out, command=command_line(args, ["risk-plugin", "experiment", args.study]),
+    r = run_experiment(cfg, args.out, command=command_line(args, ["risk-plugin", "experiment", args.study]),
                           progress=not args.no_progress, log=_log(args))
     brief = {split: {"anova": e["anova"],
                      "groups": {g: {m: v["summary"].get(m) for m in ("accuracy", "mcc", "auroc", "average_precision",
@@ -482,51 +398,15 @@ def add_predict(sub: argparse._SubParsersAction) -> None:
 
 @_guarded
 def cmd_predict(args: argparse.Namespace) -> int:
-    from risk_plugin.data.episode_io import read_episode
-    from risk_plugin.learn import experiment as ex
-    from risk_plugin.model import checkpoint
-    from risk_plugin.model.dpm import mc_predict
-    from risk_plugin.model.shipped import resolve_model_dir
-    from risk_plugin.model.uncertainty import RiskEstimate
+    from risk_plugin.learn.episode_predict import predict_episode_window
 
-    model_dir = resolve_model_dir(args.model)
-    meta = checkpoint.read_meta(model_dir)
-    record = read_episode(args.episode)
-    ex.check_episode(meta, record)
-    cfg = meta["model_config"]
-    frame = ex.frame_at(record, args.time, cfg.seq_len)
-    model, meta = checkpoint.load(model_dir)
-    t0 = time.perf_counter()
-    probs = mc_predict(model, ex.episode_window(record, frame, cfg), args.samples, seed=args.seed,
-                       bf16=args.bf16, max_rows=8192)[:, 0].numpy()
-    latency = time.perf_counter() - t0
-    est = RiskEstimate.from_samples(probs)
-    tte = float(record.time_to_event_s[frame])
-    t = float(record.time_s[frame])
-    summary: dict[str, Any] = {
-        "episode": str(args.episode), "episode_id": record.episode_id, "requested_time_s": args.time,
-        "time_s": round(t, 4), "frame": frame, "n_samples": est.n_samples,
-        "p_mean": est.p_mean, "p_std": est.p_std, "p_q05": est.p_q05, "p_q95": est.p_q95,
-        "mu": est.mu, "sigma": est.sigma, "mode": est.mode, "ashman_d": est.ashman_d,
-        "label": int(bool(record.collided)), "collided": bool(record.collided), "time_to_event_s": round(tte, 4),
-        "in_horizon": bool(0.0 <= tte <= float((meta.get("dataset") or {}).get("horizon_s") or 5.0) + 1e-4), "model": str(model_dir), "seconds": round(latency, 4),
-        "histogram": None,
-    }
-    if args.out is not None:
-        from risk_plugin.learn.figures import histogram_png
-
-        out = Path(args.out)
-        if out.exists() and not out.is_dir():
-            raise UserError(f"--out {out} exists and is not a directory")
-        what = "collision" if record.collided else "no collision"
-        path = histogram_png(probs, out / f"{record.episode_id}_t{t:.2f}_n{args.samples}.png",
-                             title=f"{record.episode_id} at t={t:.2f} s ({tte:.2f} s before the event; {what})",
-                             note=f"p_mean {est.p_mean:.3f}  p_std {est.p_std:.3f}  mode {est.mode}")
-        summary["histogram"] = str(path)
+    pred = predict_episode_window(args.episode, args.time, model=args.model, samples=args.samples, seed=args.seed,
+                                  bf16=args.bf16, out=args.out)
     if args.json:
-        _print_json(summary)
+        _print_json(pred.to_dict())
     else:
-        print(f"{record.episode_id} t={t:.2f} s: p_mean {est.p_mean:.4f} p_std {est.p_std:.4f} "
+        est = pred.estimate
+        print(f"{pred.episode_id} t={pred.time_s:.2f} s: p_mean {est.p_mean:.4f} p_std {est.p_std:.4f} "
               f"[q05 {est.p_q05:.4f}, q95 {est.p_q95:.4f}] mode {est.mode} ({est.n_samples} passes)"
-              + (f"; histogram {summary['histogram']}" if summary["histogram"] else ""))
+              + (f"; histogram {pred.histogram}" if pred.histogram is not None else ""))
     return 0

@@ -35,6 +35,7 @@ from torch import Tensor
 from torch.utils.data import DataLoader, Dataset, Subset
 
 from risk_plugin.errors import UserError
+from risk_plugin.learn.splits import hold_out_episodes
 from risk_plugin.model.dpm import DPM, ModelConfig
 
 
@@ -199,18 +200,6 @@ def fingerprint(episode_ids: Sequence[str], labels: np.ndarray) -> str:
     return h.hexdigest()[:16]
 
 
-def split_by_episode(episode_ids: Sequence[str], fraction: float, *, seed: int) -> tuple[np.ndarray, np.ndarray]:
-    """(train, holdout) window indices with ``fraction`` of the *episodes* held out (at least one)."""
-    uniq = sorted(set(episode_ids))
-    if len(uniq) < 2:
-        raise UserError(f"need at least 2 episodes to hold out a validation split, got {len(uniq)}")
-    rng = np.random.default_rng(seed)
-    n_hold = min(max(1, round(fraction * len(uniq))), len(uniq) - 1)
-    held = set(rng.permutation(uniq)[:n_hold].tolist())
-    mask = np.array([e in held for e in episode_ids])
-    return np.flatnonzero(~mask), np.flatnonzero(mask)
-
-
 @contextlib.contextmanager
 def _deterministic(seed: int, threads: int) -> Iterator[None]:
     """Seeded, deterministic torch for the duration; the caller's RNG and settings are restored."""
@@ -274,7 +263,7 @@ def train(model_config: ModelConfig, train_ds: Dataset, val_ds: Dataset | None =
                             progress=progress)
         all_idx = np.arange(len(scan.labels))
         if val_ds is None and cfg.val_fraction > 0:
-            tr_idx, va_idx = split_by_episode(scan.episode_ids, cfg.val_fraction, seed=seed)
+            tr_idx, va_idx = hold_out_episodes(scan.episode_ids, cfg.val_fraction, seed=seed)
             fit_ds: Dataset = Subset(train_ds, tr_idx.tolist())
             val_part: Dataset | None = Subset(train_ds, va_idx.tolist())
         else:
@@ -359,63 +348,3 @@ def train(model_config: ModelConfig, train_ds: Dataset, val_ds: Dataset | None =
     model.eval()
     hist.seconds = time.perf_counter() - t0
     return model, hist
-
-
-# -- a toy dataset with the window contract ------------------------------------------------------------
-class SyntheticWindows(Dataset):
-    """Separable toy windows with the WindowDataset item contract, for tests and smoke runs.
-
-    Each episode shows a bright square on a dark, noisy background in every camera. In collision
-    episodes it moves towards the image centre and arrives there at the event; otherwise it moves
-    along the border. Windows are the last ``windows_per_episode`` 5-frame windows before the event
-    (``time_to_event_s`` counts down to 0 at ``step_s`` per window). Deterministic in ``seed``.
-    """
-
-    def __init__(self, *, episodes: int = 16, windows_per_episode: int = 6, cameras: int = 1,
-                 image_size: int = 32, seq_len: int = 5, state_dim: int = 3, action_dim: int = 2,
-                 step_s: float = 0.05, seed: int = 0):
-        rng = np.random.default_rng(seed)
-        s, frames = image_size, windows_per_episode + seq_len - 1
-        self.seq_len = seq_len
-        items = []
-        for e in range(episodes):
-            collide = e % 2 == 0
-            eid = f"syn{seed}-{e:03d}"
-            side = rng.uniform(0, 2 * np.pi)
-            speed = rng.uniform(0.8, 1.2)
-            video = rng.integers(0, 40, size=(cameras, frames, 3, s, s), dtype=np.uint8)
-            centres = []
-            for f in range(frames):
-                left = (frames - 1 - f) / max(frames - 1, 1)  # 1 at the first frame, 0 at the event
-                if collide:
-                    r = 0.42 * s * left * speed
-                    ang = side
-                else:
-                    r = 0.42 * s
-                    ang = side + (1 - left) * 1.2 * speed
-                centres.append((s / 2 + r * np.cos(ang), s / 2 + r * np.sin(ang)))
-            half = max(1, s // 12)
-            for f, (cx, cy) in enumerate(centres):
-                x0, y0 = int(round(cx)) - half, int(round(cy)) - half
-                video[:, f, :, max(y0, 0):max(y0 + 2 * half, 0), max(x0, 0):max(x0 + 2 * half, 0)] = 230
-            state = rng.normal(0, 1, size=(frames, state_dim)).astype(np.float32) * 2 + 10
-            action = rng.normal(0, 1, size=(frames, action_dim)).astype(np.float32)
-            for w in range(windows_per_episode):
-                sl = slice(w, w + seq_len)
-                items.append({
-                    "images": torch.from_numpy(np.ascontiguousarray(video[:, sl])),
-                    "state": torch.from_numpy(state[sl].copy()),
-                    "action": torch.from_numpy(action[sl].copy()),
-                    "label": torch.tensor(1.0 if collide else 0.0),
-                    "time_to_event_s": torch.tensor((windows_per_episode - 1 - w) * step_s, dtype=torch.float32),
-                    "episode_id": eid,
-                })
-        self.items = items
-        self.episode_ids = [it["episode_id"] for it in items]
-        self.labels = np.array([float(it["label"]) for it in items])
-
-    def __len__(self) -> int:
-        return len(self.items)
-
-    def __getitem__(self, i: int) -> dict[str, Any]:
-        return self.items[i]

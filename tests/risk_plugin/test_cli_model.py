@@ -10,17 +10,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from conftest import TINY_MODEL_TOML as TINY  # noqa: E402
-from conftest import one_line_error, run_cli  # noqa: E402
-
 from risk_plugin.data.dataset import read_manifest
+from tests.helpers import TINY_MODEL_TOML as TINY
+from tests.helpers import one_line_error, run_cli
 
 PREDICT_KEYS = {"p_mean", "p_std", "p_q05", "p_q95", "mode", "mu", "sigma", "n_samples", "time_s", "label"}
-
-
-
-
 
 
 @pytest.fixture(scope="module")

@@ -16,8 +16,8 @@ from risk_plugin.learn.evaluate import (
     reliability_diagram,
     time_to_accident,
 )
-from risk_plugin.learn.train import SyntheticWindows
 from risk_plugin.model.dpm import DPM, ModelConfig
+from tests.helpers import SyntheticWindows
 
 
 def test_ece_by_hand() -> None:

@@ -4,18 +4,16 @@ from __future__ import annotations
 import json
 import re
 import shutil
-import sys
 from pathlib import Path
 
 import pytest
 from scipy.stats import f_oneway
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from conftest import TINY_MODEL_TOML as TINY  # noqa: E402
-from conftest import run_cli  # noqa: E402
-
-from risk_plugin.errors import UserError
-from risk_plugin.learn.experiment import anova_of, experiment_markdown, stratified_episode_split, study_groups
+from risk_plugin.learn.fold_stats import anova_of
+from risk_plugin.learn.reports import experiment_markdown
+from risk_plugin.learn.studies import study_groups
+from tests.helpers import TINY_MODEL_TOML as TINY
+from tests.helpers import run_cli
 
 
 @pytest.fixture(scope="module")
@@ -116,17 +114,6 @@ def test_anova_of_fold_docs_by_hand():
     assert a["F"] == pytest.approx(27.0) and a["p"] == pytest.approx(f_oneway([1, 2, 3], [4, 5, 6], [7, 8, 9]).pvalue)
     const = anova_of({g: [{"metrics": {"accuracy": 0.5}}] * 2 for g in "ab"}, "accuracy")
     assert const["F"] is None  # undefined, not NaN in JSON
-
-
-def test_stratified_episode_split_holds_out_both_classes():
-    ids = [f"e{e}" for e in range(6) for _ in range(3)]
-    labels = [float(e < 2) for e in range(6) for _ in range(3)]
-    tr, va = stratified_episode_split(ids, labels, 0.25, seed=0)
-    held = {ids[i] for i in va}
-    assert {labels[i] for i in va} == {0.0, 1.0} and not held & {ids[i] for i in tr}
-    assert len(tr) + len(va) == len(ids)
-    with pytest.raises(UserError):
-        stratified_episode_split(["e0"] * 3, [1.0] * 3, 0.5, seed=0)
 
 
 def test_markdown_without_figures_still_has_tables(study):

@@ -8,8 +8,10 @@ from torch.utils.data import DataLoader, Dataset
 
 from risk_plugin.config import from_mapping
 from risk_plugin.errors import UserError
-from risk_plugin.learn.train import SyntheticWindows, TrainConfig, split_by_episode, train
+from risk_plugin.learn.splits import hold_out_episodes
+from risk_plugin.learn.train import TrainConfig, train
 from risk_plugin.model.dpm import ModelConfig, mc_predict
+from tests.helpers import SyntheticWindows
 
 MODEL = ModelConfig(cameras=("dash",), image_size=32, state_dim=3, action_dim=2, stem_channels=4,
                     stem_stride=4, filters=4, lstm_hidden=6, head_hidden=8)
@@ -87,9 +89,9 @@ def test_nan_input_is_a_clear_error() -> None:
         train(MODEL, ds, None, TrainConfig(epochs=1, threads=1), seed=0, progress=False)
 
 
-def test_split_by_episode_and_config() -> None:
+def test_episode_hold_out_and_config() -> None:
     ids = [f"e{i // 3}" for i in range(30)]
-    tr, va = split_by_episode(ids, 0.2, seed=0)
+    tr, va = hold_out_episodes(ids, 0.2, seed=0)
     assert len(va) == 6 and not {ids[i] for i in tr} & {ids[i] for i in va}
     with pytest.raises(UserError, match="unknown key"):
         from_mapping(TrainConfig, {"epoch": 3})

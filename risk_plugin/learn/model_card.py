@@ -1,0 +1,113 @@
+"""``MODEL_CARD.md`` of a trained checkpoint, written from its ``model.json``.
+
+What the model is, what data it saw (and the command that recreates that data), how it was
+trained, its validation metrics and where it breaks. ``risk-plugin train`` writes it next to the
+checkpoint; the shipped model's card is this text with a measured section appended by hand.
+"""
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any
+
+from risk_plugin.learn.markdown_format import fmt_number
+
+
+def model_card_markdown(meta: Mapping[str, Any], *, n_params: int, weights_bytes: int) -> str:
+    """``MODEL_CARD.md`` of a trained checkpoint: what it is, what it saw, how good, where it breaks."""
+    cfg = meta["model_config"]
+    ds = meta.get("dataset", {})
+    tc = meta.get("train_config", {})
+    hist = meta.get("history", {})
+    m = (meta.get("metrics") or {}).get("validation") or {}
+    n_mc = (meta.get("metrics") or {}).get("mc_samples")
+    hw = meta.get("hardware", {})
+    per = ", ".join(f"{s}: {v['episodes']} ({v['collided']} collided)" for s, v in ds.get("per_scenario", {}).items())
+    rows = [("accuracy", "accuracy", 4), ("mcc", "MCC", 4), ("auroc", "AUROC", 4), ("average_precision", "AP", 4),
+            ("brier", "Brier", 4), ("ece", "ECE (15 bins)", 4), ("mtta_s", "mTTA (s)", 2),
+            ("tta_r80_s", "TTA at 80 % episode recall (s)", 2), ("episode_recall", "collision episodes detected", 3),
+            ("mean_p_std", "mean MC std", 4)]
+    lines = [
+        f"# Model card: DPM ({','.join(cfg.cameras)}; {cfg.inputs})", "",
+        f"risk-plugin {meta.get('project_version')} (torch {meta.get('torch_version')}). Files: `model.safetensors` "
+        f"({weights_bytes / 1024:.0f} KiB, {n_params} parameters) + `model.json`.", "",
+        "## What it is", "",
+        "The Deep Predictive Model of Strickland et al. (2018): one peephole ConvLSTM branch per camera "
+        f"({', '.join(cfg.cameras)}, {cfg.image_size}x{cfg.image_size} RGB, patchify stem stride {cfg.stem_stride}, "
+        f"{cfg.filters} filters x {cfg.layers} layer(s))"
+        + (f", an LSTM branch for {'state and action' if cfg.uses_action else 'state'} ({cfg.lstm_hidden} units)"
+           if cfg.uses_state else "")
+        + f", fused into a collision probability for a window of {cfg.seq_len} frames at 20 Hz. Gal dropout "
+        f"(rate {cfg.dropout}) on inputs, recurrent connections and outputs, fixed over the time steps of a pass: "
+        "run it with many stochastic passes (`mc_predict`, e.g. 100-1000) and read the mean, spread and mode "
+        "(certain / uncertain / conflicting).", "",
+        "## Training data", "",
+        f"- Dataset `{ds.get('dir')}` ({ds.get('manifest_episodes')} episodes; fingerprint of the windows used "
+        f"`{meta.get('dataset_fingerprint')}`, training windows `{meta.get('training_data_fingerprint')}`).",
+        f"- Made by: `{meta.get('data_command') or ds.get('data_command')}`",
+        (f"- {ds.get('episodes')} episodes ({per}); {ds.get('windows')} windows (stride {ds.get('stride')}, the last "
+         f"{ds.get('horizon_s')} s before each episode's event"
+         + (f", at most {ds['max_windows']} windows" if ds.get("max_windows") else "") + "), "
+         f"{ds.get('collision_windows')} of them from collision episodes."
+         if ds.get("label_rule", "episode") == "episode" else
+         f"- {ds.get('episodes')} episodes ({per}); {ds.get('windows')} windows (stride {ds.get('stride')}) from the "
+         "whole of each episode, labelled by the *online* rule: 1 when a collision follows within "
+         f"{ds.get('horizon_s')} s of the window's last frame (windows after a collision dropped)"
+         + (f", at most {ds['max_windows']} windows" if ds.get("max_windows") else "") + "; "
+         f"{ds.get('collision_windows')} windows labelled 1, {ds.get('collided_episode_windows')} from collision "
+         "episodes."),
+        f"- Split by episode: {ds.get('train_episodes')} episodes ({ds.get('train_windows')} windows) for training, "
+        f"{ds.get('val_episodes')} episodes ({ds.get('val_windows')} windows) held out for early stopping and the "
+        "metrics below.", "",
+        "## Training", "",
+        f"- Command: `{meta.get('command')}`",
+        *([f"- Started from the weights of `{meta['init_from']['dir']}`, which was trained by "
+           f"`{meta['init_from'].get('command')}`" + (f" (itself started from `{meta['init_from']['init_from']}`)"
+                                                      if meta["init_from"].get("init_from") else "") + "."]
+          if meta.get("init_from") else []),
+        f"- Adam lr {tc.get('lr')}, batch {tc.get('batch_size')}, class-balanced BCE (pos_weight "
+        f"{fmt_number(hist.get('pos_weight'))}), up to {tc.get('epochs')} epochs with patience {tc.get('patience')}: "
+        f"{len(hist.get('epochs', []))} run, best epoch {hist.get('best_epoch')}, {meta.get('trained_s')} s on "
+        f"{hw.get('cpu') or hw.get('platform')} ({hw.get('torch_threads')} torch threads), seed {meta.get('seed')}.",
+        "",
+        f"## Validation metrics (held-out episodes, MC mean of {n_mc} passes, threshold 0.5)", "",
+    ]
+    def metric_table(metrics: Mapping[str, Any]) -> list[str]:
+        return ["| metric | value |", "|---|---:|"] + [f"| {label} | {fmt_number(metrics.get(key), nd)} |"
+                                                     for key, label, nd in rows]
+
+    if m:
+        lines += metric_table(m)
+        lines += ["", f"{m.get('n')} windows, {m.get('positives')} from collision episodes. A single held-out split of "
+                      "few episodes has a wide error; `risk-plugin cv` gives mean ± std over folds."]
+    else:
+        lines.append("None: trained without a validation split (`--val-fraction 0`).")
+    pm = (meta.get("metrics") or {}).get("validation_paper_windows") or {}
+    if m and pm:
+        lines += ["", "The table above uses this model's own (online) windows and labels. The same held-out "
+                      f"episodes cut and labelled as the paper does (the last {ds.get('horizon_s')} s, labelled with "
+                      "the episode outcome), for comparison with models trained that way:", ""] + metric_table(pm)
+        lines += ["", f"{pm.get('n')} windows, {pm.get('positives')} from collision episodes."]
+    lines += [
+        "", "## Limits", "",
+        "- Trained on simulation only: SUMO traffic rendered by pybullet's TinyRenderer (flat-shaded boxes, no "
+        "textures, weather or lighting changes). Real camera images are out of distribution.",
+        "- It has seen only what the dataset holds"
+        + (" — the four two-car intersection scenarios (foe from the right, from the left, head-on miss, head-on "
+           "collision)" if ds.get("per_scenario") and set(ds["per_scenario"]) <= {"from_right", "from_left",
+                                                                                 "headon_miss", "headon_collision"}
+           else "") + "; other geometries, more vehicles, pedestrians or other speeds are extrapolation.",
+        f"- Inputs must match: cameras {','.join(cfg.cameras)} in this order at {cfg.image_size}x{cfg.image_size}, "
+        f"{cfg.seq_len} frames at 20 Hz"
+        + (f", state columns {','.join(meta.get('state_columns') or [])}" if cfg.uses_state else "")
+        + (f", action columns {','.join(meta.get('action_columns') or [])}" if cfg.uses_action else "")
+        + " (normalisation statistics are stored in the checkpoint). `predict`/`run` refuse anything else.",
+        ("- The label is the episode outcome, given to every window of its last 5 s; early windows of a collision "
+         "episode can be genuinely ambiguous, and a window from more than 5 s before an event was never trained on."
+         if ds.get("label_rule", "episode") == "episode" else
+         f"- The label is 'a collision within {ds.get('horizon_s')} s': windows just outside the horizon of a "
+         "collision episode look like those just inside it, so risk rises gradually, not as a step, towards the "
+         "horizon; scenes the dataset does not hold (long waits, many cars) were never trained on."),
+        "- Probabilities are as calibrated as the ECE above says, on data like the training data; MC spread "
+        "measures model uncertainty, not sensor noise or scenario novelty it was never shown.",
+    ]
+    return "\n".join(lines) + "\n"

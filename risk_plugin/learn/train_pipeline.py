@@ -1,0 +1,181 @@
+"""``risk-plugin train``: one model from a dataset to a checkpoint directory with its model card.
+
+The steps: open the windows (``window_data``), fit the ModelConfig to the data, optionally start
+from another checkpoint's weights, hold out a share of the *episodes* per class
+(``splits.hold_out_episodes``) for early stopping and the reported validation metrics, train,
+evaluate (with online labels, also on the same held-out episodes cut and labelled as the paper
+does), and write ``model.safetensors`` + ``model.json`` (provenance, metrics, history) +
+``MODEL_CARD.md``.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from risk_plugin.errors import UserError
+from risk_plugin.learn.model_card import model_card_markdown
+from risk_plugin.learn.provenance import dataset_facts, hardware_info
+from risk_plugin.learn.splits import hold_out_episodes
+from risk_plugin.learn.window_data import model_for, open_windows
+
+if TYPE_CHECKING:
+    from risk_plugin.learn.train import TrainConfig, TrainHistory
+    from risk_plugin.model.dpm import ModelConfig
+
+MODEL_CARD = "MODEL_CARD.md"
+
+
+@dataclass(frozen=True)
+class TrainRequest:
+    """What to train on, how, and where the checkpoint goes.
+
+    ``model`` is the base ModelConfig: its cameras and inputs choose the windows, and the image size
+    and state/action widths are replaced by the data's. ``seed`` seeds the ``max_windows`` subset,
+    the validation hold-out, the initialisation, the dropout masks and the MC passes of the metrics.
+    ``init_dir``: start from that model directory's weights. ``command`` is recorded in the checkpoint.
+    """
+
+    data_dir: str
+    out: str
+    model: ModelConfig
+    train: TrainConfig
+    seed: int = 0
+    stride: int = 1
+    horizon_s: float = 5.0
+    max_windows: int | None = None
+    label_rule: str = "episode"
+    mc_samples: int = 100
+    init_dir: str | None = None
+    command: str = ""
+
+
+@dataclass(frozen=True)
+class TrainResult:
+    """What ``train_model`` wrote and measured."""
+
+    out: Path
+    model_config: ModelConfig  # as trained: with the data's image size and state/action widths
+    label_rule: str
+    windows: int
+    train_windows: int
+    val_windows: int
+    train_episodes: int
+    val_episodes: int
+    history: TrainHistory
+    metrics: dict[str, Any] | None  # validation; None without a validation split
+    paper_metrics: dict[str, Any] | None  # the validation episodes under the paper's windows (online labels only)
+    train_s: float
+    wall_s: float
+    parameters: int
+    weights_bytes: int
+
+    def to_dict(self) -> dict[str, Any]:
+        """The ``--json`` summary (metrics without their reliability bins)."""
+        from risk_plugin.model import checkpoint
+
+        hist = self.history
+        return {
+            "out": str(self.out),
+            "files": [str(self.out / checkpoint.WEIGHTS), str(self.out / checkpoint.META), str(self.out / MODEL_CARD)],
+            "cameras": list(self.model_config.cameras), "inputs": self.model_config.inputs,
+            "image_size": self.model_config.image_size,
+            "windows": self.windows, "train_windows": self.train_windows, "val_windows": self.val_windows,
+            "train_episodes": self.train_episodes, "val_episodes": self.val_episodes,
+            "epochs_run": len(hist.epochs), "best_epoch": hist.best_epoch, "stopped_early": hist.stopped_early,
+            "seconds_per_epoch": (sum(r["seconds"] for r in hist.epochs) / len(hist.epochs)) if hist.epochs else None,
+            "train_s": self.train_s, "wall_s": self.wall_s, "parameters": self.parameters,
+            "weights_bytes": self.weights_bytes, "training_data_fingerprint": hist.fingerprint,
+            "metrics": {k: v for k, v in (self.metrics or {}).items() if k != "reliability"} or None,
+            "label_rule": self.label_rule,
+            **({"metrics_paper_windows": {k: v for k, v in self.paper_metrics.items() if k != "reliability"}}
+               if self.paper_metrics else {}),
+        }
+
+
+def init_weights_from(path: str, mcfg: Any, ds: Any) -> tuple[dict[str, Any], dict[str, Any]]:
+    """(state_dict, provenance) of ``--init``; a one-line error when it cannot start this training."""
+    from dataclasses import asdict
+
+    from risk_plugin.model import checkpoint
+
+    model, meta = checkpoint.load(path)
+    theirs, ours = asdict(meta["model_config"]), asdict(mcfg)
+    diff = [f"{k} {theirs[k]!r} (this run: {ours[k]!r})" for k in ours if theirs.get(k) != ours[k]]
+    if diff:
+        raise UserError(f"--init {path}: its model config differs: {'; '.join(diff[:4])}")
+    for key in ("state_columns", "action_columns"):
+        if list(meta.get(key) or []) != list(getattr(ds, key, ()) or []) and meta.get(key) is not None:
+            raise UserError(f"--init {path}: its {key.replace('_', ' ')} differ from the dataset's")
+    prov = {"dir": str(Path(path).resolve()), "command": meta.get("command"),
+            "data_command": meta.get("data_command"), "training_data_fingerprint": meta.get("training_data_fingerprint"),
+            "init_from": (meta.get("init_from") or {}).get("dir")}
+    return model.state_dict(), prov
+
+
+def train_model(req: TrainRequest, *, progress: bool = True) -> TrainResult:
+    """Train, evaluate and save one model as ``req`` says; UserError (nothing written) on bad input."""
+    from torch.utils.data import Subset
+
+    from risk_plugin.config import to_dict
+    from risk_plugin.learn.evaluate import evaluate, jsonable
+    from risk_plugin.learn.train import train
+    from risk_plugin.model import checkpoint
+    from risk_plugin.model.dpm import count_parameters
+
+    t0 = time.perf_counter()
+    out = Path(req.out)
+    if out.exists() and not out.is_dir():
+        raise UserError(f"--out {out} exists and is not a directory")
+    cameras, inputs = req.model.cameras, req.model.inputs
+    ds = open_windows(req.data_dir, cameras, inputs, seq_len=req.model.seq_len, stride=req.stride,
+                      horizon_s=req.horizon_s, max_windows=req.max_windows, seed=req.seed, label_rule=req.label_rule)
+    mcfg = model_for(req.model, ds, cameras, inputs)
+    init_state, init_prov = init_weights_from(req.init_dir, mcfg, ds) if req.init_dir else (None, None)
+    facts = dataset_facts(ds, req.data_dir, stride=req.stride, horizon_s=req.horizon_s, max_windows=req.max_windows)
+    if req.train.val_fraction > 0:
+        tr, va = hold_out_episodes(ds.episode_ids, req.train.val_fraction, seed=req.seed, labels=ds.labels)
+    else:
+        tr, va = list(range(len(ds))), []
+    val_ds = Subset(ds, list(map(int, va))) if len(va) else None
+    fit_cfg = req.train if val_ds is not None else replace(req.train, val_fraction=0.0)
+    model, hist = train(mcfg, Subset(ds, list(map(int, tr))), val_ds, fit_cfg, seed=req.seed,
+                        progress=progress, init_state=init_state)
+    t_train = time.perf_counter() - t0
+    metrics = paper_metrics = None
+    ids = [str(e) for e in ds.episode_ids]
+    if val_ds is not None:
+        metrics = evaluate(model, val_ds, n_samples=req.mc_samples, seed=req.seed, bf16=req.train.bf16,
+                           num_workers=req.train.num_workers)
+        if req.label_rule != "episode":  # the same held-out episodes, cut and labelled as the paper does
+            from risk_plugin.data.windows import WindowDataset
+
+            paper_val = WindowDataset(req.data_dir, cameras=cameras, inputs=inputs, seq_len=req.model.seq_len,
+                                      stride=req.stride, horizon_s=req.horizon_s, label_rule="episode",
+                                      episode_ids=sorted({ids[int(i)] for i in va}))
+            paper_metrics = evaluate(model, paper_val, n_samples=req.mc_samples, seed=req.seed,
+                                     bf16=req.train.bf16, num_workers=req.train.num_workers)
+    facts.update({"train_windows": len(tr), "val_windows": len(va),
+                  "train_episodes": len({ids[int(i)] for i in tr}), "val_episodes": len({ids[int(i)] for i in va})})
+    meta = {
+        "training_data_fingerprint": hist.fingerprint, "dataset_fingerprint": str(ds.fingerprint),
+        "dataset_dir": facts["dir"], "dataset": facts, "state_columns": facts["state_columns"],
+        "action_columns": facts["action_columns"], "train_config": to_dict(req.train), "seed": req.seed,
+        "command": req.command, "data_command": facts["data_command"],
+        "metrics": {"validation": metrics, "mc_samples": req.mc_samples,
+                    **({"validation_paper_windows": paper_metrics} if paper_metrics else {})},
+        "history": hist.to_dict(), **({"init_from": init_prov} if init_prov else {}),
+        "hardware": hardware_info(), "trained_s": round(t_train, 1),
+    }
+    checkpoint.save(out, model, jsonable(meta))
+    weights_bytes = (out / checkpoint.WEIGHTS).stat().st_size
+    n_params = count_parameters(model)
+    # the card is written from model.json as saved, so it shows exactly what the checkpoint records
+    (out / MODEL_CARD).write_text(model_card_markdown(checkpoint.read_meta(out), n_params=n_params,
+                                                      weights_bytes=weights_bytes))
+    return TrainResult(
+        out=out, model_config=mcfg, label_rule=req.label_rule, windows=len(ds), train_windows=len(tr),
+        val_windows=len(va), train_episodes=facts["train_episodes"], val_episodes=facts["val_episodes"],
+        history=hist, metrics=metrics, paper_metrics=paper_metrics, train_s=t_train,
+        wall_s=time.perf_counter() - t0, parameters=n_params, weights_bytes=weights_bytes)

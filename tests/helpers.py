@@ -1,0 +1,110 @@
+"""Helpers shared by test modules: a toy window dataset and the in-process CLI runner.
+
+Imported as ``from tests.helpers import ...`` (pytest's importlib mode makes ``tests`` a namespace
+package rooted here, so no ``sys.path`` edits are needed). Fixtures stay in ``conftest.py``; this
+file holds plain objects a test module imports by name.
+"""
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import torch
+from torch.utils.data import Dataset
+
+# A model small enough to train in a second on 32x32 images (CLI tests of train/cv/experiment).
+TINY_MODEL_TOML = """
+[model]
+stem_stride = 8
+stem_channels = 4
+filters = 4
+lstm_hidden = 8
+head_hidden = 8
+
+[train]
+epochs = 1
+batch_size = 32
+"""
+
+
+def run_cli(argv: list[str]) -> tuple[int, str, str]:
+    """The CLI in-process (no interpreter start-up per call): exit code, stdout, stderr."""
+    import contextlib
+    import io
+
+    from risk_plugin.cli.main import main
+
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        try:
+            rc = main(argv)
+        except SystemExit as exc:  # argparse errors
+            rc = int(exc.code or 0)
+    return rc, out.getvalue(), err.getvalue()
+
+
+def one_line_error(rc: int, err: str) -> str:
+    """Assert the bad-input contract (exit 2, one line naming the problem) and return the line."""
+    lines = [line for line in err.splitlines() if line.strip()]
+    assert rc == 2, err
+    assert len(lines) == 1 and lines[0].startswith("risk-plugin"), err
+    return lines[0]
+
+
+class SyntheticWindows(Dataset):
+    """Separable toy windows with the WindowDataset item contract (see ``risk_plugin.learn.train``).
+
+    Each episode shows a bright square on a dark, noisy background in every camera. In collision
+    episodes it moves towards the image centre and arrives there at the event; otherwise it moves
+    along the border. Windows are the last ``windows_per_episode`` 5-frame windows before the event
+    (``time_to_event_s`` counts down to 0 at ``step_s`` per window). Deterministic in ``seed``.
+    """
+
+    def __init__(self, *, episodes: int = 16, windows_per_episode: int = 6, cameras: int = 1,
+                 image_size: int = 32, seq_len: int = 5, state_dim: int = 3, action_dim: int = 2,
+                 step_s: float = 0.05, seed: int = 0):
+        rng = np.random.default_rng(seed)
+        s, frames = image_size, windows_per_episode + seq_len - 1
+        self.seq_len = seq_len
+        items = []
+        for e in range(episodes):
+            collide = e % 2 == 0
+            eid = f"syn{seed}-{e:03d}"
+            side = rng.uniform(0, 2 * np.pi)
+            speed = rng.uniform(0.8, 1.2)
+            video = rng.integers(0, 40, size=(cameras, frames, 3, s, s), dtype=np.uint8)
+            centres = []
+            for f in range(frames):
+                left = (frames - 1 - f) / max(frames - 1, 1)  # 1 at the first frame, 0 at the event
+                if collide:
+                    r = 0.42 * s * left * speed
+                    ang = side
+                else:
+                    r = 0.42 * s
+                    ang = side + (1 - left) * 1.2 * speed
+                centres.append((s / 2 + r * np.cos(ang), s / 2 + r * np.sin(ang)))
+            half = max(1, s // 12)
+            for f, (cx, cy) in enumerate(centres):
+                x0, y0 = int(round(cx)) - half, int(round(cy)) - half
+                video[:, f, :, max(y0, 0):max(y0 + 2 * half, 0), max(x0, 0):max(x0 + 2 * half, 0)] = 230
+            state = rng.normal(0, 1, size=(frames, state_dim)).astype(np.float32) * 2 + 10
+            action = rng.normal(0, 1, size=(frames, action_dim)).astype(np.float32)
+            for w in range(windows_per_episode):
+                sl = slice(w, w + seq_len)
+                items.append({
+                    "images": torch.from_numpy(np.ascontiguousarray(video[:, sl])),
+                    "state": torch.from_numpy(state[sl].copy()),
+                    "action": torch.from_numpy(action[sl].copy()),
+                    "label": torch.tensor(1.0 if collide else 0.0),
+                    "time_to_event_s": torch.tensor((windows_per_episode - 1 - w) * step_s, dtype=torch.float32),
+                    "episode_id": eid,
+                })
+        self.items = items
+        self.episode_ids = [it["episode_id"] for it in items]
+        self.labels = np.array([float(it["label"]) for it in items])
+
+    def __len__(self) -> int:
+        return len(self.items)
+
+    def __getitem__(self, i: int) -> dict[str, Any]:
+        return self.items[i]
