@@ -1,4 +1,4 @@
-"""Pure pose maths between SUMO and pybullet (design.md §4 'Coordinates').
+"""Pure pose maths between SUMO and pybullet (docs/architecture.md §3 'Coordinates').
 
 SUMO reports the front-bumper centre and an angle in degrees clockwise from north; pybullet is
 z-up with yaw counter-clockwise from +x.  ``yaw = radians(90 - angle)`` and

@@ -1,4 +1,4 @@
-"""Helpers shared by test modules: a toy window dataset and the in-process CLI runner.
+"""Helpers shared by test modules: the in-process CLI runner, a tiny SUMO net, a toy window dataset.
 
 Imported as ``from tests.helpers import ...`` (pytest's importlib mode makes ``tests`` a namespace
 package rooted here, so no ``sys.path`` edits are needed). Fixtures stay in ``conftest.py``; this
@@ -6,6 +6,7 @@ file holds plain objects a test module imports by name.
 """
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -108,3 +109,32 @@ class SyntheticWindows(Dataset):
 
     def __getitem__(self, i: int) -> dict[str, Any]:
         return self.items[i]
+
+
+def build_tiny_net(directory: Path, *, step_length_s: float = 0.05, flows: str | None = None) -> Path:
+    """A T-junction the project has never seen (skewed arms, two lanes on the main road) and a
+    .sumocfg with a little traffic; returns the .sumocfg path."""
+    import subprocess
+
+    from risk_plugin.sim.session import sumo_binary
+
+    directory.mkdir(parents=True, exist_ok=True)
+    (directory / "t.nod.xml").write_text(
+        '<nodes><node id="a" x="0" y="0"/><node id="j" x="80" y="10" type="priority"/>'
+        '<node id="b" x="170" y="0"/><node id="c" x="95" y="-90"/></nodes>')
+    (directory / "t.edg.xml").write_text(
+        '<edges><edge id="aj" from="a" to="j" numLanes="2" speed="13.9"/><edge id="ja" from="j" to="a" numLanes="2" speed="13.9"/>'
+        '<edge id="jb" from="j" to="b" numLanes="2" speed="13.9"/><edge id="bj" from="b" to="j" numLanes="2" speed="13.9"/>'
+        '<edge id="cj" from="c" to="j" numLanes="1" speed="10"/><edge id="jc" from="j" to="c" numLanes="1" speed="10"/></edges>')
+    netconvert = Path(sumo_binary(gui=False)).with_name("netconvert")
+    subprocess.run([str(netconvert), "-n", "t.nod.xml", "-e", "t.edg.xml", "-o", "t.net.xml", "--no-turnarounds"],
+                   cwd=directory, check=True, capture_output=True)
+    flows = flows or (
+        '<flow id="ab" begin="0" end="600" period="4" from="aj" to="jb" departSpeed="max"/>'
+        '<flow id="ba" begin="1" end="600" period="5" from="bj" to="ja" departSpeed="max"/>'
+        '<flow id="cb" begin="2" end="600" period="7" from="cj" to="jb" departSpeed="max"/>')
+    (directory / "t.rou.xml").write_text(f"<routes>{flows}</routes>")
+    (directory / "t.sumocfg").write_text(
+        '<configuration><input><net-file value="t.net.xml"/><route-files value="t.rou.xml"/></input>'
+        f'<time><step-length value="{step_length_s}"/></time></configuration>')
+    return directory / "t.sumocfg"

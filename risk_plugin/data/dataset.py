@@ -1,4 +1,4 @@
-"""The dataset directory (design.md §4): ``dataset.json``, ``manifest.parquet``, ``episodes/<id>.h5``.
+"""The dataset directory (docs/architecture.md §3): ``dataset.json``, ``manifest.parquet``, ``episodes/<id>.h5``.
 
 The manifest is the record of what is *finished*: a row is added only after its episode file was
 renamed into place, and the manifest itself is replaced atomically (:mod:`risk_plugin.files`), so a

@@ -1,4 +1,4 @@
-"""Episode files (design.md §4): one HDF5 file per episode, written atomically, checksummed.
+"""Episode files (docs/architecture.md §3): one HDF5 file per episode, written atomically, checksummed.
 
 Layout: attrs ``schema_version, episode_id, collided, event_time_s, step_length_s, cameras`` (+
 ``source``, ``seed``, ``parameters`` as JSON); datasets ``time_s [T]``, ``images/<camera>

@@ -1,4 +1,4 @@
-"""5-frame windows cut at read time from a dataset directory, for PyTorch (design.md §1, §4).
+"""5-frame windows cut at read time from a dataset directory, for PyTorch (docs/architecture.md §3).
 
 Two label rules (``label_rule``):
 

@@ -1,4 +1,4 @@
-"""The risk log (design.md §4): one row per equipped vehicle per evaluated step, per method.
+"""The risk log (docs/architecture.md §3): one row per equipped vehicle per evaluated step, per method.
 
 Rows stream into ``<log>.partial.parquet`` row groups while the simulation runs (a crash keeps
 what was written); :meth:`RiskLog.close` adds the ground truth known at the end (collisions that

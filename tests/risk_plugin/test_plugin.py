@@ -20,9 +20,7 @@ from risk_plugin.plugin.risklog import read_log
 from risk_plugin.plugin.run import RunConfig, run
 from risk_plugin.sim.equip import EquipPolicy
 from risk_plugin.sim.frames import frame_every_steps
-
-sys.path.insert(0, str(__import__("pathlib").Path(__file__).resolve().parents[1]))
-from conftest import build_tiny_net  # noqa: E402
+from tests.helpers import build_tiny_net
 
 FAST = PluginConfig(samples=8, ttc_baseline=True)
 

@@ -1,0 +1,139 @@
+"""The one frame loop: the pair search against brute force and hand-placed boxes, frames at 20 Hz
+whatever the SUMO step, and recording and serving seeing the very same inputs."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from render.poses import VehicleState, centre_to_front
+from risk_plugin.sim.frames import FRAME_PERIOD_S, FrameLoop, RecordConfig, open_bridge, sumo_action
+from risk_plugin.sim.geometry import NearestSearch, box_distance, state_box
+from risk_plugin.sim.session import SessionConfig, SumoSession
+
+
+def _car(vid: str, cx: float, cy: float, angle_deg: float = 90.0, length: float = 4.0, width: float = 2.0):
+    fx, fy = centre_to_front(cx, cy, angle_deg, length)
+    return VehicleState(vid, fx, fy, angle_deg, length, width, 1.5, 0.0, 0.0, (255, 0, 0, 255))
+
+
+def test_nearest_search_by_hand():
+    """Three eastbound 4 m × 2 m cars on one line: centres 0, 10 and 14.5 m → gaps 6 m and 0.5 m;
+    a fourth car overlapping the first by 1 m gives distance 0."""
+    cars = [_car("a", 0, 0), _car("b", 10, 0), _car("c", 14.5, 0), _car("d", 0, 1.0)]
+    s = NearestSearch(cars)
+    assert s.nearest("a") == (0.0, "d")
+    d, who = s.nearest("b")
+    assert who == "c" and d == pytest.approx(0.5)
+    assert s.nearest("c") == (pytest.approx(0.5), "b")
+    assert NearestSearch([cars[0]]).nearest("a") == (math.inf, None)
+
+
+def test_nearest_search_equals_brute_force():
+    rng = np.random.default_rng(0)
+    cars = [_car(f"v{i}", *rng.uniform(0, 60, 2), rng.uniform(0, 360), rng.uniform(3, 12), rng.uniform(1.6, 2.6))
+            for i in range(60)]
+    s = NearestSearch(cars)
+    for me in cars:
+        want = min(box_distance(state_box(me), state_box(o)) for o in cars if o is not me)
+        d, who = s.nearest(me.vehicle_id)
+        assert d == want
+        assert box_distance(state_box(me), state_box(next(o for o in cars if o.vehicle_id == who))) == want
+
+
+def test_loop_asks_nothing_when_nothing_is_tracked_and_frames_every_kth_step(tmp_path):
+    """At a 0.025 s SUMO step the frames are the steps at t = 0.05, 0.10, ... (every 2nd), and the
+    Kalman filter advances exactly one frame period per frame."""
+    from tests.helpers import build_tiny_net
+
+    cfg = build_tiny_net(tmp_path, step_length_s=0.025)
+
+    class NoCalls:
+        def __getattr__(self, name):
+            raise AssertionError(f"asked SUMO for {name}")
+
+    assert FrameLoop(NoCalls(), record=None, step_length_s=0.025).tick() is None
+    with SumoSession(SessionConfig(sumocfg=str(cfg), step_length_s=None, seed=0)) as s:
+        loop = FrameLoop(s.sim, record=RecordConfig(cameras=("dash",), image_size=16), step_length_s=0.025)
+        frames, first = [], None
+        for _ in range(200):
+            s.step()
+            if first is None and "ab.0" in s.sim.vehicle.getIDList():
+                loop.spawn("ab.0", sensor_seed=1)
+                first = s.time_s
+            tick = loop.tick(observe=False)
+            if tick is not None and "ab.0" in tick.vehicles:
+                frames.append(tick.vehicles["ab.0"])
+                assert tick.frame == round(tick.time_s / FRAME_PERIOD_S)
+    times = np.array([f.time_s for f in frames])
+    assert len(times) > 50 and np.allclose(np.diff(times), FRAME_PERIOD_S)
+    assert np.allclose(times / FRAME_PERIOD_S, np.round(times / FRAME_PERIOD_S))
+    assert all(f.images is None and f.action is None for f in frames)  # not observed
+
+
+def test_recording_and_serving_see_the_same_inputs(tmp_path, tiny_model_dir):
+    """The same vehicle of the same SUMO run, recorded as a traffic episode and served by the
+    plugin: identical images, Kalman state and action in every frame (one code path)."""
+    from risk_plugin.data.record_traffic import TrafficConfig, TrafficRun, TrafficRunSpec
+    from risk_plugin.model import checkpoint
+    from risk_plugin.plugin.config import PluginConfig
+    from risk_plugin.plugin.listener import RiskPlugin
+    from risk_plugin.plugin.risklog import RiskLog
+    from risk_plugin.sim.equip import EquipPolicy
+    from tests.helpers import build_tiny_net
+
+    cfg = build_tiny_net(tmp_path, step_length_s=0.05)
+    record = RecordConfig(cameras=("dash",), image_size=32)
+    traffic = TrafficConfig(sumocfg=str(cfg), equip_ids=("ab.1",), end_s=25.0, max_episodes=1)
+    episodes = list(TrafficRun(traffic, record, TrafficRunSpec(run=0, seed=5, id_prefix="t")))
+    assert len(episodes) == 1
+    ep = episodes[0]
+
+    model, meta = checkpoint.load(tiny_model_dir)
+    served = {}
+    with SumoSession(SessionConfig(sumocfg=str(cfg), step_length_s=0.05, seed=5)) as s, \
+            open_bridge(cfg.with_name("t.net.xml"), record) as bridge:
+        log = RiskLog(tmp_path / "r.csv")
+        plugin = RiskPlugin(s.sim, model=model, model_meta=meta, bridge=bridge, equip=EquipPolicy(ids=("ab.1",)),
+                            config=PluginConfig(samples=2, ttc_baseline=False, seed=5), log=log,
+                            step_length_s=0.05)
+        while s.time_s < 25.0 - 1e-9:
+            s.step()
+            plugin.step()
+            tr = plugin.tracks.get("ab.1")
+            if tr is not None and tr.frames:
+                _, images, state_row, action = tr.frames[-1]
+                served[round(s.time_s, 6)] = (images, state_row, action)
+        log.close(plugin.collisions)
+    assert len(served) >= 50
+    n = 0
+    for i, t in enumerate(ep.time_s):
+        if round(float(t), 6) not in served:
+            continue
+        images, state_row, action = served[round(float(t), 6)]
+        assert np.array_equal(images[0], ep.images["dash"][i].transpose(2, 0, 1))
+        assert np.array_equal(state_row, ep.state[i])
+        assert np.array_equal(action, ep.action[i])
+        n += 1
+    assert n >= 50
+
+
+def test_sumo_action_is_desired_speed_and_accelerator_share(tmp_path):
+    """On a 13.9 m/s road with speedFactor 1 (sigma 0 deviation), the commanded speed is 13.9 m/s;
+    the accelerator is the acceleration as a share of the vType's accel (2.6 m/s² by default)."""
+    from tests.helpers import build_tiny_net
+
+    cfg = build_tiny_net(tmp_path, flows='<vType id="c" speedDev="0" accel="2.6"/>'
+                                         '<trip id="v" type="c" depart="0" from="aj" to="jb"/>')
+    with SumoSession(SessionConfig(sumocfg=str(cfg), step_length_s=0.05, seed=0)) as s:
+        seen = []
+        for _ in range(40):
+            s.step()
+            if "v" in s.sim.vehicle.getIDList():
+                st = next(x for x in s.snapshot() if x.vehicle_id == "v")
+                seen.append((sumo_action(s.sim, "v", st, s.time_s), st.accel_mps2))
+    assert len(seen) > 20 and {round(a[0], 6) for a, _ in seen} == {13.9}
+    assert any(0 < pedal < 1 for (_, pedal), _ in seen)  # it really accelerated part-throttle
+    for (_, pedal), accel in seen:
+        assert pedal == pytest.approx(min(max(accel / 2.6, 0.0), 1.0))
