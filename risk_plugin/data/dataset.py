@@ -63,10 +63,6 @@ def episode_file(episode_id: str) -> str:
     return f"{EPISODES_DIR}/{episode_id}.h5"
 
 
-def is_dataset_dir(data_dir: str | os.PathLike[str]) -> bool:
-    return (Path(data_dir) / DATASET_JSON).is_file()
-
-
 # -- dataset.json -----------------------------------------------------------------------------
 def write_dataset_json(data_dir: str | os.PathLike[str], info: dict[str, Any]) -> Path:
     path = Path(data_dir) / DATASET_JSON

@@ -1,16 +1,16 @@
 """JSON result files of folds, studies and cv runs: atomic writes, one-line errors on a broken read.
 
 Why atomic: a resumable run treats a fold's JSON as the mark that the fold is complete, so a file
-must never be seen half-written (it is written to a temporary name, then renamed over the target).
+must never be seen half-written (:mod:`risk_plugin.files`).
 """
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 from typing import Any
 
 from risk_plugin.errors import UserError
+from risk_plugin.files import atomic_write_text
 
 
 def write_json(path: Path, obj: Any) -> None:
@@ -18,9 +18,7 @@ def write_json(path: Path, obj: Any) -> None:
     from risk_plugin.learn.evaluate import jsonable
 
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    tmp.write_text(json.dumps(jsonable(obj), indent=1, allow_nan=False) + "\n")
-    os.replace(tmp, path)
+    atomic_write_text(path, json.dumps(jsonable(obj), indent=1, allow_nan=False) + "\n")
 
 
 def read_json(path: Path) -> Any:
