@@ -7,51 +7,59 @@ Heavy modules load only when a command runs.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 from typing import Any
 
+from risk_plugin.cli.args import Lazy, add_command, csv_list, default_of, field_default, option, print_json
 from risk_plugin.errors import UserError
 
 TRAFFIC_ONLY = ("equip_probability", "equip_ids", "equip_vtype", "careless_share", "end", "runs", "resample")
 
 
-def _csv(text: str) -> tuple[str, ...]:
-    return tuple(p.strip() for p in text.split(",") if p.strip())
-
-
-def _print_json(obj: Any) -> None:
-    print(json.dumps(obj, default=str), flush=True)
+def _traffic_default(name: str) -> Any:
+    return default_of(f"TrafficConfig.{name}")
 
 
 # -- generate ---------------------------------------------------------------------------------
 def add_generate(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("generate", help="generate a labelled dataset (episodes/*.h5 + manifest.parquet)",
-                       description="Generate a labelled dataset from the built-in scenarios or from any "
-                                   ".sumocfg. Same --seed gives the same dataset whatever --workers.")
+    p = add_command(sub, "generate", help="generate a labelled dataset (episodes/*.h5 + manifest.parquet)",
+                    description="Generate a labelled dataset from the built-in scenarios or from any "
+                                ".sumocfg. Same --seed gives the same dataset whatever --workers.")
     p.add_argument("--out", required=True, help="dataset directory (must be empty or absent unless --resume)")
-    p.add_argument("--episodes", type=int, default=None,
-                   help="scenario episodes (default 100); with --sumocfg: the most episodes per run (default 50)")
-    p.add_argument("--seed", type=int, default=0, help="seeds the plan, SUMO, sensors (>= 0)")
-    p.add_argument("--workers", type=int, default=1, help="1: in-process; more: a local Ray instance")
-    p.add_argument("--address", default=None, help="an existing Ray cluster (DATA must be on a shared filesystem)")
+    option(p, "--episodes", type=int, default=None, field=("GenerateConfig.episodes", "TrafficConfig.max_episodes"),
+           default_text=Lazy(lambda: f"{field_default('GenerateConfig.episodes')}; with --sumocfg: "
+                                     f"{field_default('TrafficConfig.max_episodes')} per run", text=str),
+           help="scenario episodes; with --sumocfg: the most episodes per run")
+    option(p, "--seed", type=int, field="GenerateConfig.seed", help="seeds the plan, SUMO, sensors (>= 0)")
+    option(p, "--workers", type=int, default=default_of("risk_plugin.data.generate:generate.workers"),
+           help="1: in-process; more: a local Ray instance")
+    option(p, "--address", default=None, default_text="none: a local Ray",
+           help="an existing Ray cluster (DATA must be on a shared filesystem)")
     p.add_argument("--resume", action="store_true", help="complete a killed run in --out (same config)")
-    p.add_argument("--cameras", default="left,dash,right", help="comma list of left,dash,right")
-    p.add_argument("--image-size", type=int, default=64, help="square image size in pixels")
-    p.add_argument("--scenarios", default=None, help="comma list of built-in scenarios (default: all four)")
+    option(p, "--cameras", field="RecordConfig.cameras", convert=",".join, help="comma list of left,dash,right")
+    option(p, "--image-size", type=int, field="RecordConfig.image_size", help="square image size in pixels")
+    option(p, "--scenarios", default=None, field="GenerateConfig.scenarios",
+           default_text=default_of("GenerateConfig.scenarios"), help="comma list of built-in scenarios")
     g = p.add_argument_group("any SUMO traffic (--sumocfg)")
-    g.add_argument("--sumocfg", default=None, help="record equipped vehicles of this SUMO scenario instead")
-    g.add_argument("--equip-probability", type=float, default=None, help="share of vehicles equipped (seeded)")
-    g.add_argument("--equip-ids", default=None, help="comma list of vehicle ids always equipped")
-    g.add_argument("--equip-vtype", default=None, help="vehicle type whose vehicles are always equipped")
-    g.add_argument("--careless-share", type=float, default=None,
-                   help="share of drivers ignoring right of way (SUMO junction model), so collisions occur")
-    g.add_argument("--end", type=float, default=None, help="stop each SUMO run at this time, s (default 300)")
-    g.add_argument("--runs", type=int, default=None, help="independent SUMO runs (seeds), one task each (default 1)")
-    g.add_argument("--resample", action="store_true", default=None,
-                   help="keep the cfg's step length when it divides 0.05 s and record every k-th step "
-                        "(default: run SUMO at 0.05 s)")
+    option(g, "--sumocfg", default=None, field="TrafficConfig.sumocfg", default_text="none: the built-in scenarios",
+           help="record equipped vehicles of this SUMO scenario instead")
+    option(g, "--equip-probability", type=float, default=None, field="TrafficConfig.equip_probability",
+           default_text=_traffic_default("equip_probability"), help="share of vehicles equipped (seeded)")
+    option(g, "--equip-ids", default=None, field="TrafficConfig.equip_ids", default_text=_traffic_default("equip_ids"),
+           help="comma list of vehicle ids always equipped")
+    option(g, "--equip-vtype", default=None, field="TrafficConfig.equip_vtype",
+           default_text=_traffic_default("equip_vtype"), help="vehicle type whose vehicles are always equipped")
+    option(g, "--careless-share", type=float, default=None, field="TrafficConfig.careless_share",
+           default_text=_traffic_default("careless_share"),
+           help="share of drivers ignoring right of way (SUMO junction model), so collisions occur")
+    option(g, "--end", type=float, default=None, field="TrafficConfig.end_s", default_text=_traffic_default("end_s"),
+           help="stop each SUMO run at this time, s")
+    option(g, "--runs", type=int, default=None, field="TrafficConfig.runs", default_text=_traffic_default("runs"),
+           help="independent SUMO runs (seeds), one task each")
+    option(g, "--resample", action="store_true", default=None, field="TrafficConfig.resample",
+           help="keep the cfg's step length when it divides 0.05 s and record every k-th step "
+                "(default: run SUMO at 0.05 s)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     p.set_defaults(func=cmd_generate)
@@ -61,31 +69,34 @@ def config_from_args(args: argparse.Namespace) -> Any:
     """The :class:`GenerateConfig` an argparse namespace asks for (UserError on bad input)."""
     from risk_plugin.data.generate import GenerateConfig
     from risk_plugin.sim.frames import RecordConfig
-    from risk_plugin.sim.scenarios import SCENARIOS
 
-    record = RecordConfig(cameras=_csv(args.cameras), image_size=args.image_size)
+    record = RecordConfig(cameras=csv_list(args.cameras), image_size=args.image_size)
     if args.sumocfg is None:
         given = [f"--{n.replace('_', '-')}" for n in TRAFFIC_ONLY if getattr(args, n) is not None]
         if given:
             raise UserError(f"{', '.join(given)} need(s) --sumocfg")
-        scenarios = _csv(args.scenarios) if args.scenarios is not None else SCENARIOS
-        return GenerateConfig(episodes=100 if args.episodes is None else args.episodes, seed=args.seed,
-                              scenarios=scenarios, record=record)
+        scenarios = csv_list(args.scenarios) if args.scenarios is not None else field_default("GenerateConfig.scenarios")
+        episodes = field_default("GenerateConfig.episodes") if args.episodes is None else args.episodes
+        return GenerateConfig(episodes=episodes, seed=args.seed, scenarios=scenarios, record=record)
     from risk_plugin.data.record_traffic import TrafficConfig
     from risk_plugin.sim.sumocfg import read_sumocfg
 
     if args.scenarios is not None:
         raise UserError("--scenarios and --sumocfg exclude each other")
     cfg = read_sumocfg(args.sumocfg)  # fails early, in one line
+
+    def given_or_default(value: Any, name: str) -> Any:
+        return field_default(f"TrafficConfig.{name}") if value is None else value
+
     traffic = TrafficConfig(
         sumocfg=str(cfg.path),
-        equip_probability=args.equip_probability or 0.0,
-        equip_ids=_csv(args.equip_ids) if args.equip_ids else (),
+        equip_probability=args.equip_probability or field_default("TrafficConfig.equip_probability"),
+        equip_ids=csv_list(args.equip_ids) if args.equip_ids else field_default("TrafficConfig.equip_ids"),
         equip_vtype=args.equip_vtype,
-        careless_share=args.careless_share or 0.0,
-        end_s=300.0 if args.end is None else args.end,
-        max_episodes=50 if args.episodes is None else args.episodes,
-        runs=1 if args.runs is None else args.runs,
+        careless_share=args.careless_share or field_default("TrafficConfig.careless_share"),
+        end_s=given_or_default(args.end, "end_s"),
+        max_episodes=given_or_default(args.episodes, "max_episodes"),
+        runs=given_or_default(args.runs, "runs"),
         resample=bool(args.resample),
     )
     from risk_plugin.sim.sumocfg import step_plan
@@ -102,7 +113,7 @@ def cmd_generate(args: argparse.Namespace) -> int:
     summary = generate(config, out=Path(args.out), workers=args.workers, address=args.address, resume=args.resume,
                        progress=not args.no_progress)
     if args.json:
-        _print_json(summary)
+        print_json(summary)
     else:
         print(format_summary(summary))
     return 0
@@ -110,13 +121,13 @@ def cmd_generate(args: argparse.Namespace) -> int:
 
 # -- dataset ----------------------------------------------------------------------------------
 def add_dataset(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("dataset", help="check or summarise a generated dataset")
+    p = add_command(sub, "dataset", help="check or summarise a generated dataset")
     dsub = p.add_subparsers(dest="dataset_command", required=True)
-    c = dsub.add_parser("check", help="verify every episode file against the manifest; exit 1 if any is bad")
+    c = add_command(dsub, "check", help="verify every episode file against the manifest; exit 1 if any is bad")
     c.add_argument("data", help="dataset directory")
     c.add_argument("--json", action="store_true", help="print the report as one JSON object")
     c.set_defaults(func=cmd_dataset_check)
-    s = dsub.add_parser("stats", help="counts per scenario, class balance, sizes")
+    s = add_command(dsub, "stats", help="counts per scenario, class balance, sizes")
     s.add_argument("data", help="dataset directory")
     s.add_argument("--json", action="store_true", help="print the stats as one JSON object")
     s.set_defaults(func=cmd_dataset_stats)
@@ -127,7 +138,7 @@ def cmd_dataset_check(args: argparse.Namespace) -> int:
 
     report = check_dataset(args.data)
     if args.json:
-        _print_json({"data_dir": args.data, "ok": report.ok, "episodes": report.n_rows, "episodes_ok": report.n_ok,
+        print_json({"data_dir": args.data, "ok": report.ok, "episodes": report.n_rows, "episodes_ok": report.n_ok,
                      "bad": [{"file": f, "reason": r} for f, r in report.bad]})
     else:
         for f, reason in report.bad:
@@ -145,7 +156,7 @@ def cmd_dataset_stats(args: argparse.Namespace) -> int:
 
     stats = dataset_stats(args.data)
     if args.json:
-        _print_json(stats)
+        print_json(stats)
     else:
         print(format_stats(stats))
     return 0

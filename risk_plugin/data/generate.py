@@ -39,7 +39,7 @@ from risk_plugin.data.dataset import (
     write_manifest,
 )
 from risk_plugin.data.record_traffic import TrafficConfig, TrafficRunSpec
-from risk_plugin.errors import UserError
+from risk_plugin.errors import FieldError, UserError
 from risk_plugin.sim.frames import RecordConfig
 from risk_plugin.sim.scenarios import CROSSING, SCENARIOS, validate_scenario
 
@@ -64,14 +64,17 @@ class GenerateConfig:
 
     def __post_init__(self) -> None:
         if not (isinstance(self.seed, int) and self.seed >= 0):
-            raise UserError(f"--seed must be an integer >= 0, got {self.seed}")
+            raise FieldError("GenerateConfig", "seed", f"must be an integer >= 0, got {self.seed}")
         if self.traffic is None:
             if self.episodes < 1:
-                raise UserError(f"--episodes must be >= 1, got {self.episodes}")
+                raise FieldError("GenerateConfig", "episodes", f"must be >= 1, got {self.episodes}")
             if not self.scenarios or len(set(self.scenarios)) != len(self.scenarios):
-                raise UserError("--scenarios must name distinct scenarios")
+                raise FieldError("GenerateConfig", "scenarios",
+                                 f"must name distinct scenarios, got {','.join(self.scenarios) or 'none'}")
             for s in self.scenarios:
-                validate_scenario(s)
+                if s not in SCENARIOS:
+                    raise FieldError("GenerateConfig", "scenarios",
+                                     f"names an unknown scenario {s!r}; choose from {', '.join(SCENARIOS)}")
 
 
 @dataclass(frozen=True)

@@ -37,7 +37,7 @@ from typing import Any
 import numpy as np
 
 from risk_plugin.data.episode_io import EpisodeRecord
-from risk_plugin.errors import UserError
+from risk_plugin.errors import FieldError
 from risk_plugin.sim.equip import EquipPolicy, sensor_seed, vehicle_unit
 from risk_plugin.sim.frames import (
     ACTION_COLUMNS,
@@ -74,18 +74,26 @@ class TrafficConfig:
     max_episode_s: float = 60.0
 
     def __post_init__(self) -> None:
+        def bad(name: str, problem: str, also: tuple[str, ...] = ()) -> FieldError:
+            return FieldError("TrafficConfig", name, problem, also)
+
         for name in ("equip_probability", "careless_share"):
             v = getattr(self, name)
             if not (isinstance(v, int | float) and 0.0 <= v <= 1.0):
-                raise UserError(f"{name.replace('_', '-')} must be within [0, 1], got {v}")
+                raise bad(name, f"must be within [0, 1], got {v}")
         if self.equip_probability == 0 and not self.equip_ids and not self.equip_vtype:
-            raise UserError("nothing is equipped: give --equip-probability > 0, --equip-ids or --equip-vtype")
+            raise bad("equip_probability", "nothing is equipped: give {equip_probability} > 0, {equip_ids} or "
+                      "{equip_vtype}", ("equip_ids", "equip_vtype"))
         if not (math.isfinite(self.end_s) and self.end_s > 0):
-            raise UserError(f"--end must be a positive number of seconds, got {self.end_s}")
-        if self.max_episodes < 1 or self.runs < 1:
-            raise UserError("--episodes and --runs must be >= 1")
-        if self.margin_s < 0 or self.max_episode_s <= 0:
-            raise UserError("margin_s must be >= 0 and max_episode_s > 0")
+            raise bad("end_s", f"must be a positive number of seconds, got {self.end_s}")
+        if self.max_episodes < 1:
+            raise bad("max_episodes", f"must be >= 1, got {self.max_episodes}")
+        if self.runs < 1:
+            raise bad("runs", f"must be >= 1, got {self.runs}")
+        if self.margin_s < 0:
+            raise bad("margin_s", f"must be >= 0 s, got {self.margin_s}")
+        if self.max_episode_s <= 0:
+            raise bad("max_episode_s", f"must be > 0 s, got {self.max_episode_s}")
 
 
 def is_equipped(vehicle_id: str, vtype: str, *, seed: int, config: TrafficConfig) -> bool:

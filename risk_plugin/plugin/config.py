@@ -3,7 +3,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from risk_plugin.errors import UserError
+from risk_plugin.errors import FieldError
 from risk_plugin.sim.sensors import SensorConfig
 
 REACTIONS = ("none", "brake")
@@ -29,20 +29,23 @@ class PluginConfig:
     sensors: SensorConfig = field(default_factory=SensorConfig)
 
     def __post_init__(self) -> None:
+        def bad(name: str, problem: str) -> FieldError:
+            return FieldError("PluginConfig", name, problem)
+
         if self.samples < 0:
-            raise UserError(f"--samples must be >= 0, got {self.samples}")
+            raise bad("samples", f"must be >= 0, got {self.samples}")
         if self.every < 1:
-            raise UserError(f"--every must be >= 1, got {self.every}")
+            raise bad("every", f"must be >= 1, got {self.every}")
         if self.react not in REACTIONS:
-            raise UserError(f"--react must be one of {', '.join(REACTIONS)}, got {self.react!r}")
+            raise bad("react", f"must be one of {', '.join(REACTIONS)}, got {self.react!r}")
         if self.react_source not in SOURCES:
-            raise UserError(f"--react-source must be one of {', '.join(SOURCES)}")
+            raise bad("react_source", f"must be one of {', '.join(SOURCES)}, got {self.react_source!r}")
         if self.react_source == "ttc" and not self.ttc_baseline:
-            raise UserError("--react-source ttc needs the TTC baseline (SSM device)")
+            raise bad("react_source", "ttc needs the TTC baseline (SSM device)")
         for name in ("flag_threshold", "react_quantile_threshold"):
             if not 0.0 <= getattr(self, name) <= 1.0:
-                raise UserError(f"{name} must be in [0, 1]")
+                raise bad(name, f"must be in [0, 1], got {getattr(self, name)}")
         if not self.brake_decel_mps2 > 0:
-            raise UserError("brake deceleration must be > 0")
+            raise bad("brake_decel_mps2", f"must be > 0 m/s^2 (brake deceleration), got {self.brake_decel_mps2}")
         if not self.brake_release_s >= 0:
-            raise UserError("brake release time must be >= 0 s")
+            raise bad("brake_release_s", f"must be >= 0 s (brake release time), got {self.brake_release_s}")

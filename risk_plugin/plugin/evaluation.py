@@ -1,8 +1,8 @@
 """A model inside SUMO on the built-in scenarios: how often it flags misses, by episode part, and
 how early (and how steadily) it flags collisions.
 
-``python -m risk_plugin.plugin.evaluation MODEL [MODEL ...] --seeds 101-104 --samples 30`` runs, for each
-model and seed, the plugin (``risk-plugin run --scenario …``, the ego equipped) on: each crossing
+``risk-plugin plugin-eval MODEL [MODEL ...] --seeds 101-104 --samples 30`` (:func:`run_evaluation`) runs,
+for each model and seed, the plugin (``risk-plugin run --scenario …``, the ego equipped) on: each crossing
 scenario at its sampled conflict delay (a collision) and 1.5 s later (a miss), ``headon_miss`` at
 delays 0, 1 and 2 s, and ``headon_collision`` at 1 s. One JSON line per run, then a summary line
 per (model, scenario, outcome) with the share of 20 Hz frames flagged (``p_mean >= 0.5``) over the
@@ -13,30 +13,54 @@ The event is the collision, or the closest approach of the unperturbed episode f
 """
 from __future__ import annotations
 
-import argparse
-import json
 import statistics
 import tempfile
 from collections import defaultdict
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
+
+from risk_plugin.errors import FieldError
+from risk_plugin.sim.scenarios import SCENARIOS
 
 CROSSING_MISS_EXTRA_DELAY_S = 1.5
 HEADON_MISS_DELAYS_S = (0.0, 1.0, 2.0)
 
 
-def cases(seeds: Sequence[int]) -> list[tuple[str, float, int, str]]:
-    """(scenario, delay, seed, intended outcome) for every seed."""
+@dataclass(frozen=True, kw_only=True)
+class PluginEvalConfig:
+    models: tuple[str, ...] = ()  # model directories; none: the shipped model
+    seeds: tuple[int, ...] = (101, 102, 103, 104)
+    samples: int = 30  # MC passes per prediction
+    scenarios: tuple[str, ...] = SCENARIOS  # which scenarios' cases run
+
+    def __post_init__(self) -> None:
+        if not self.seeds or not all(isinstance(s, int) and s >= 0 for s in self.seeds):
+            raise FieldError("PluginEvalConfig", "seeds", f"must be one or more integers >= 0, got {self.seeds}")
+        if not (isinstance(self.samples, int) and self.samples >= 0):
+            raise FieldError("PluginEvalConfig", "samples", f"must be an integer >= 0, got {self.samples}")
+        unknown = [s for s in self.scenarios if s not in SCENARIOS]
+        if unknown or not self.scenarios:
+            raise FieldError("PluginEvalConfig", "scenarios", f"must name scenarios of {', '.join(SCENARIOS)}, "
+                             f"got {','.join(self.scenarios) or 'none'}")
+
+
+def cases(seeds: Sequence[int], scenarios: Sequence[str] = SCENARIOS) -> list[tuple[str, float, int, str]]:
+    """(scenario, delay, seed, intended outcome) for every seed (of the given scenarios only)."""
     from risk_plugin.sim.scenarios import sample_params
 
-    out = []
+    out: list[tuple[str, float, int, str]] = []
     for seed in seeds:
         for scen in ("from_right", "from_left"):
+            if scen not in scenarios:
+                continue
             conflict = sample_params(scen, delay_s=0.0, seed=seed).conflict_delay_s
             out += [(scen, conflict, seed, "collision"), (scen, conflict + CROSSING_MISS_EXTRA_DELAY_S, seed, "miss")]
-        out += [("headon_miss", d, seed, "miss") for d in HEADON_MISS_DELAYS_S]
-        out.append(("headon_collision", 1.0, seed, "collision"))
+        if "headon_miss" in scenarios:
+            out += [("headon_miss", d, seed, "miss") for d in HEADON_MISS_DELAYS_S]
+        if "headon_collision" in scenarios:
+            out.append(("headon_collision", 1.0, seed, "collision"))
     return out
 
 
@@ -95,27 +119,24 @@ def summarize(records: list[dict[str, Any]]) -> list[dict[str, Any]]:
     return out
 
 
-def main(argv: list[str] | None = None) -> None:
-    from risk_plugin.cli.main import _int_range
+def run_evaluation(config: PluginEvalConfig, *,
+                   emit: Callable[[dict[str, Any]], None] | None = None) -> list[dict[str, Any]]:
+    """Every case for every model: ``emit`` gets each run's record as it finishes and then each
+    summary row; returns the summary rows (:func:`summarize`)."""
     from risk_plugin.model.checkpoint import load
     from risk_plugin.model.shipped import resolve_model_dir
 
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("models", nargs="*", help="model directories (default: the shipped model)")
-    ap.add_argument("--seeds", type=_int_range, default=_int_range("101-104"), help="e.g. 101-104 or 1,5,9")
-    ap.add_argument("--samples", type=int, default=30, help="MC passes per prediction")
-    args = ap.parse_args(argv)
+    paths = [resolve_model_dir(m) for m in config.models or (None,)]  # every model is checked first
     records = []
-    for mdir in args.models or [None]:
-        path = resolve_model_dir(mdir)
+    for path in paths:
         model, meta = load(path)
-        for scen, delay, seed, _ in cases(args.seeds):
-            rec = {"model": str(path), **evaluate_run(model, meta, scen, delay, seed, samples=args.samples)}
+        for scen, delay, seed, _ in cases(config.seeds, config.scenarios):
+            rec = {"model": str(path), **evaluate_run(model, meta, scen, delay, seed, samples=config.samples)}
             records.append(rec)
-            print(json.dumps(rec), flush=True)
-    for row in summarize(records):
-        print(json.dumps(row), flush=True)
-
-
-if __name__ == "__main__":
-    main()
+            if emit is not None:
+                emit(rec)
+    rows = summarize(records)
+    for row in rows:
+        if emit is not None:
+            emit(row)
+    return rows

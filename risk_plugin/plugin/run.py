@@ -11,7 +11,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from risk_plugin.errors import UserError
+from risk_plugin.errors import FieldError, UserError
 from risk_plugin.plugin.config import PluginConfig
 from risk_plugin.plugin.listener import RiskPlugin
 from risk_plugin.plugin.risklog import RiskLog, read_log, score_log
@@ -40,11 +40,12 @@ class RunConfig:
 
     def __post_init__(self) -> None:
         if (self.sumocfg is None) == (self.scenario is None):
-            raise UserError("give a .sumocfg or --scenario, not both and not neither")
+            raise FieldError("RunConfig", "sumocfg", "give a .sumocfg ({sumocfg}) or {scenario}, not both and not neither",
+                             also=("scenario",))
         if self.end_s is not None and not self.end_s > 0:
-            raise UserError(f"--end must be > 0 s, got {self.end_s}")
+            raise FieldError("RunConfig", "end_s", f"must be > 0 s, got {self.end_s}")
         if self.log is not None and Path(self.log).suffix not in (".parquet", ".csv"):
-            raise UserError(f"--log must end in .parquet or .csv, got {self.log}")
+            raise FieldError("RunConfig", "log", f"must end in .parquet or .csv, got {self.log}")
 
 
 def load_model_for_run(model_dir: str | None, cameras: tuple[str, ...] | None) -> tuple[Any, dict[str, Any]]:

@@ -9,15 +9,16 @@ brakes (a brake in a run that would not have collided without reaction).
 from __future__ import annotations
 
 import json
+import math
 import os
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
-from risk_plugin.errors import UserError
+from risk_plugin.errors import FieldError, UserError
 from risk_plugin.plugin.config import PluginConfig
-from risk_plugin.sim.scenarios import SCENARIOS, validate_delay, validate_scenario
+from risk_plugin.sim.scenarios import SCENARIOS
 
 VARIANTS = ("none", "dpm", "ttc")
 
@@ -33,12 +34,17 @@ class SweepConfig:
 
     def __post_init__(self) -> None:
         for s in self.scenarios:
-            validate_scenario(s)
+            if s not in SCENARIOS:
+                raise FieldError("SweepConfig", "scenarios",
+                                 f"names an unknown scenario {s!r}; choose from {', '.join(SCENARIOS)}")
         for d in self.delays_s:
-            validate_delay(d)
+            if not (isinstance(d, int | float) and math.isfinite(d) and d >= 0):
+                raise FieldError("SweepConfig", "delays_s", f"must be finite numbers of seconds >= 0, got {d}")
         bad = [v for v in self.variants if v not in VARIANTS]
         if bad or not self.variants:
-            raise UserError(f"unknown sweep variant(s) {bad}; choose from {', '.join(VARIANTS)}")
+            raise FieldError("SweepConfig", "variants", (f"has unknown sweep variant(s) {bad}" if bad else
+                                                         "must name at least one sweep variant")
+                             + f"; choose from {', '.join(VARIANTS)}")
 
     def grid(self) -> list[dict[str, Any]]:
         return [{"scenario": s, "delay_s": float(d), "seed": int(seed), "variant": v}

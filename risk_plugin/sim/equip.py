@@ -10,7 +10,7 @@ from __future__ import annotations
 import hashlib
 from dataclasses import dataclass
 
-from risk_plugin.errors import UserError
+from risk_plugin.errors import FieldError
 
 
 def vehicle_hash64(seed: int, vehicle_id: str, *, salt: str = "") -> int:
@@ -41,9 +41,9 @@ class EquipPolicy:
 
     def __post_init__(self) -> None:
         if not (0.0 <= self.probability <= 1.0):
-            raise UserError(f"equip probability must be in [0, 1], got {self.probability}")
+            raise FieldError("EquipPolicy", "probability", f"must be in [0, 1], got {self.probability}")
         if self.max_equipped is not None and self.max_equipped < 0:
-            raise UserError(f"max equipped must be >= 0, got {self.max_equipped}")
+            raise FieldError("EquipPolicy", "max_equipped", f"must be >= 0, got {self.max_equipped}")
 
     def equips(self, vehicle_id: str, type_id: str) -> bool:
         if vehicle_id in self.ids or (self.vtype is not None and type_id == self.vtype):

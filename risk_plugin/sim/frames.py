@@ -31,7 +31,7 @@ from render.bridge import Bridge, BridgeConfig
 from render.camera import CAMERA_NAMES, CameraConfig, camera_mounts, mount_columns, mount_vector
 from render.errors import RenderError
 from render.poses import VehicleState
-from risk_plugin.errors import UserError
+from risk_plugin.errors import FieldError, UserError
 from risk_plugin.sim.geometry import NearestSearch
 from risk_plugin.sim.sensors import STATE_COLUMNS, SensorConfig, Sensors
 from risk_plugin.sim.session import snapshot
@@ -56,9 +56,11 @@ class RecordConfig:
     def __post_init__(self) -> None:
         unknown = [c for c in self.cameras if c not in CAMERA_NAMES]
         if unknown or not self.cameras:
-            raise UserError(f"unknown camera(s) {unknown or '(none)'}; choose from {', '.join(CAMERA_NAMES)}")
+            raise FieldError("RecordConfig", "cameras", f"has unknown camera(s) {unknown or '(none)'}; "
+                             f"choose from {', '.join(CAMERA_NAMES)}")
         if not (8 <= self.image_size <= 512):
-            raise UserError(f"image size must be between 8 and 512 pixels, got {self.image_size}")
+            raise FieldError("RecordConfig", "image_size",
+                             f"must be an image size of 8 to 512 pixels, got {self.image_size}")
 
     def camera_config(self) -> CameraConfig:
         return CameraConfig(cameras=tuple(self.cameras), width_px=self.image_size, height_px=self.image_size,

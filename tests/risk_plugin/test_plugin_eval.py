@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import pytest
 
-from risk_plugin.cli.main import _int_range
+from risk_plugin.cli.args import int_range
 from risk_plugin.plugin.evaluation import CROSSING_MISS_EXTRA_DELAY_S, cases, summarize
 from risk_plugin.sim.scenarios import sample_params
 
@@ -15,7 +15,7 @@ def test_cases_per_seed():
     assert ("from_right", conflict, 7, "collision") in got
     assert ("from_right", conflict + CROSSING_MISS_EXTRA_DELAY_S, 7, "miss") in got
     assert [c[1] for c in got if c[0] == "headon_miss"] == [0.0, 1.0, 2.0]
-    assert list(_int_range("101-104")) == [101, 102, 103, 104] and list(_int_range("1,5")) == [1, 5]
+    assert list(int_range("101-104")) == [101, 102, 103, 104] and list(int_range("1,5")) == [1, 5]
 
 
 def test_summary_means_by_model_scenario_and_outcome():

@@ -34,6 +34,7 @@ def test_shipped_model_is_small_and_documented(shipped):
     assert "training_data_fingerprint" in meta or "training_data" in meta
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("seed", [101, 102])
 def test_flag_rises_before_a_crossing_collision(tmp_path, shipped, seed):
     p = sample_params("from_right", delay_s=0.0, seed=seed)
@@ -49,6 +50,7 @@ def test_flag_rises_before_a_crossing_collision(tmp_path, shipped, seed):
     assert min(last_second) > 0.5
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("seed", [101, 102])
 def test_risk_stays_low_on_a_headon_miss(tmp_path, shipped, seed):
     """Over the whole run — the approach long before the closest point, the last 5 s, and after the
@@ -66,6 +68,7 @@ def test_risk_stays_low_on_a_headon_miss(tmp_path, shipped, seed):
     assert share_flagged < 0.03 and not math.isnan(share_flagged)
 
 
+@pytest.mark.slow
 def test_no_flag_before_the_horizon_or_after_a_crossing_car_has_passed(tmp_path, shipped):
     """A crossing car that misses by 1.5 s: whatever the last 5 s say, the approach before them and
     the time after the closest point are calm."""
