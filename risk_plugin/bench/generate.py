@@ -60,10 +60,3 @@ def bench_generate(*, repeats: int = 3, episodes: int = 6, image_size: int = 64,
                      "unit": "bytes", "raw_bytes_per_frame": stats["raw_bytes_per_frame"],
                      "compression_ratio": stats["compression_ratio"], "workers": 1, **context})
     return rows
-
-
-if __name__ == "__main__":  # pragma: no cover - `python -m risk_plugin.bench.generate`
-    import json
-
-    for row in bench_generate():
-        print(json.dumps(row), flush=True)

@@ -20,6 +20,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from risk_plugin.cli.args import add_command, csv_list, default_of, int_at_least, option, print_json
 from risk_plugin.errors import UserError
 
 DEFAULT_CAMERAS = ("left", "dash", "right")
@@ -37,20 +38,6 @@ MODEL_FLAGS: tuple[tuple[str, type, str], ...] = (
 
 
 # -- argument types ---------------------------------------------------------------------------
-def _int_at_least(low: int) -> Callable[[str], int]:
-    def parse(text: str) -> int:
-        try:
-            value = int(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
-        if value < low:
-            raise argparse.ArgumentTypeError(f"must be >= {low}, got {value}")
-        return value
-
-    parse.__name__ = f"integer >= {low}"
-    return parse
-
-
 def _positive_float(text: str) -> float:
     try:
         value = float(text)
@@ -69,16 +56,6 @@ def _int_list(text: str) -> tuple[int, ...]:
     if not values or min(values) < 2:
         raise argparse.ArgumentTypeError(f"need pass counts >= 2, got {text!r}")
     return values
-
-
-def _csv(text: str) -> tuple[str, ...]:
-    return tuple(p.strip() for p in text.split(",") if p.strip())
-
-
-def _print_json(obj: Any) -> None:
-    from risk_plugin.learn.evaluate import jsonable
-
-    print(json.dumps(jsonable(obj), default=str), flush=True)
 
 
 def _guarded(func: Callable[[argparse.Namespace], int]) -> Callable[[argparse.Namespace], int]:
@@ -126,31 +103,33 @@ def _add_data_args(p: argparse.ArgumentParser, *, inputs_help: str | None) -> No
     g.add_argument("--cameras", default=None, help="comma list, model camera order (default left,dash,right)")
     if inputs_help is not None:
         g.add_argument("--inputs", default=None, help=inputs_help)
-    g.add_argument("--stride", type=_int_at_least(1), default=1,
+    g.add_argument("--stride", type=int_at_least(1), default=1,
                    help="a window every S frames (1: every frame; larger is cheaper, windows overlap less)")
     g.add_argument("--horizon", type=_positive_float, default=5.0, help="seconds before the event that are used")
-    g.add_argument("--max-windows", type=_int_at_least(1), default=None,
+    g.add_argument("--max-windows", type=int_at_least(1), default=None,
                    help="use a seeded random subset of at most N windows")
-    g.add_argument("--seed", type=_int_at_least(0), default=0, help="seeds splits, initialisation, dropout masks")
+    g.add_argument("--seed", type=int_at_least(0), default=0, help="seeds splits, initialisation, dropout masks")
 
 
 def _add_model_train_args(p: argparse.ArgumentParser, *, mc_default: int) -> None:
     p.add_argument("--config", default=None, help="TOML (or JSON) with [model] and [train] tables; flags win")
     m = p.add_argument_group("model (default: ModelConfig)")
     for name, typ, text in MODEL_FLAGS:
-        m.add_argument(f"--{name.replace('_', '-')}", type=typ, default=None, help=text)
+        option(m, f"--{name.replace('_', '-')}", type=typ, default=None, help=text,
+               default_text=default_of(f"risk_plugin.model.dpm:ModelConfig.{name}"))
     t = p.add_argument_group("training (default: TrainConfig)")
-    t.add_argument("--epochs", type=_int_at_least(1), default=None, help="most epochs (early stopping on validation)")
-    t.add_argument("--batch-size", type=_int_at_least(1), default=None)
-    t.add_argument("--lr", type=_positive_float, default=None, help="Adam learning rate")
-    t.add_argument("--patience", type=_int_at_least(0), default=None, help="early-stopping patience in epochs")
-    t.add_argument("--val-fraction", type=float, default=None,
+    option(t, "--epochs", default_text=default_of("risk_plugin.learn.train:TrainConfig.epochs"), type=int_at_least(1), default=None, help="most epochs (early stopping on validation)")
+    option(t, "--batch-size", default_text=default_of("risk_plugin.learn.train:TrainConfig.batch_size"), type=int_at_least(1), default=None,
+           help="windows per batch")
+    option(t, "--lr", default_text=default_of("risk_plugin.learn.train:TrainConfig.lr"), type=_positive_float, default=None, help="Adam learning rate")
+    option(t, "--patience", default_text=default_of("risk_plugin.learn.train:TrainConfig.patience"), type=int_at_least(0), default=None, help="early-stopping patience in epochs")
+    option(t, "--val-fraction", default_text=default_of("risk_plugin.learn.train:TrainConfig.val_fraction"), type=float, default=None,
                    help="share of the training episodes held out for early stopping (0: none)")
     t.add_argument("--bf16", action="store_true", default=None, help="bfloat16 autocast (fast with AMX)")
-    t.add_argument("--threads", type=_int_at_least(0), default=None,
+    option(t, "--threads", default_text=default_of("risk_plugin.learn.train:TrainConfig.threads"), type=int_at_least(0), default=None,
                    help="torch CPU threads (0: torch's default, all cores; 1 on a busy shared machine)")
-    t.add_argument("--workers", type=_int_at_least(0), default=None, help="DataLoader worker processes")
-    p.add_argument("--mc-samples", type=_int_at_least(0), default=mc_default,
+    option(t, "--workers", default_text=default_of("risk_plugin.learn.train:TrainConfig.num_workers"), type=int_at_least(0), default=None, help="DataLoader worker processes")
+    p.add_argument("--mc-samples", type=int_at_least(0), default=mc_default,
                    help="MC-dropout passes for the reported metrics (0: deterministic net)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars on stderr")
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
@@ -195,7 +174,7 @@ def _resolve(args: argparse.Namespace, *, default_inputs: str, fixed_inputs: str
 
     mfile, tfile = _read_config(args.config) if args.config else ({}, {})
     file_cams, file_inputs = mfile.pop("cameras", None), mfile.pop("inputs", None)
-    cameras = _csv(args.cameras) if args.cameras else tuple(file_cams or DEFAULT_CAMERAS)
+    cameras = csv_list(args.cameras) if args.cameras else tuple(file_cams or DEFAULT_CAMERAS)
     if not cameras or len(set(cameras)) != len(cameras):
         raise UserError(f"--cameras must be a non-empty comma list of distinct names, got {args.cameras!r}")
     inputs = fixed_inputs or getattr(args, "inputs", None) or file_inputs or default_inputs
@@ -233,7 +212,7 @@ def _log(args: argparse.Namespace) -> Callable[[str], None]:
 def add_train(sub: argparse._SubParsersAction) -> None:
     from risk_plugin.data.dataset import LABEL_RULES
 
-    p = sub.add_parser("train", help="train one DPM; writes model.safetensors + model.json + MODEL_CARD.md",
+    p = add_command(sub, "train", help="train one DPM; writes model.safetensors + model.json + MODEL_CARD.md",
                        description="Train one Deep Predictive Model on a dataset. A share of the *episodes* "
                                    "(never single windows) is held out for early stopping and the reported "
                                    "validation metrics.")
@@ -246,7 +225,7 @@ def add_train(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--init", default=None, metavar="MODEL",
                    help="start from this model directory's weights (same model config, cameras and inputs)")
     _add_model_train_args(p, mc_default=100)
-    p.set_defaults(func=cmd_train, _parser=p)
+    p.set_defaults(func=cmd_train)
 
 
 @_guarded
@@ -261,7 +240,7 @@ def cmd_train(args: argparse.Namespace) -> int:
                        command=command_line(args, ["risk-plugin", "train"]))
     result = train_model(req, progress=not args.no_progress)
     if args.json:
-        _print_json(result.to_dict())
+        print_json(result.to_dict())
     else:
         m = result.metrics or {}
         print(f"model written to {result.out}: {len(result.history.epochs)} epochs (best {result.history.best_epoch}), "
@@ -282,16 +261,16 @@ def cmd_train(args: argparse.Namespace) -> int:
 def add_cv(sub: argparse._SubParsersAction) -> None:
     from risk_plugin.learn.splits import SPLITS
 
-    p = sub.add_parser("cv", help="k-fold cross-validation: per-fold and mean ± std tables (Markdown + JSON)",
+    p = add_command(sub, "cv", help="k-fold cross-validation: per-fold and mean ± std tables (Markdown + JSON)",
                        description="k-fold cross-validation of one configuration, resumable: finished folds in "
                                    "--out are kept and skipped on a rerun with the same settings.")
     _add_data_args(p, inputs_help="images | images+state | images+state+action (default images+state+action)")
-    p.add_argument("--k", type=_int_at_least(2), default=10, help="folds (default 10)")
+    p.add_argument("--k", type=int_at_least(2), default=10, help="folds (default 10)")
     p.add_argument("--split", default="episodes", choices=SPLITS,
                    help="episodes: grouped by episode (default); random-windows: the paper's leaky split")
     p.add_argument("--out", required=True, help="directory for fold results, cv.json and cv.md")
     _add_model_train_args(p, mc_default=100)
-    p.set_defaults(func=cmd_cv, _parser=p)
+    p.set_defaults(func=cmd_cv)
 
 
 @_guarded
@@ -306,7 +285,7 @@ def cmd_cv(args: argparse.Namespace) -> int:
                        command=command_line(args, ["risk-plugin", "cv"]), progress=not args.no_progress,
                        log=_log(args))
     if args.json:
-        _print_json({"out": args.out, "markdown": str(Path(args.out) / "cv.md"), "json": str(Path(args.out) / "cv.json"),
+        print_json({"out": args.out, "markdown": str(Path(args.out) / "cv.md"), "json": str(Path(args.out) / "cv.json"),
                      "split": result["split"], "k": result["k"], "summary": result["summary"],
                      "folds": result["folds"], "folds_run": result["folds_run"],
                      "folds_skipped": result["folds_skipped"], "wall_s": result["wall_s"]})
@@ -320,23 +299,23 @@ def add_experiment(sub: argparse._SubParsersAction) -> None:
     from risk_plugin.learn.splits import SPLIT_CHOICES
     from risk_plugin.learn.studies import STUDIES
 
-    p = sub.add_parser("experiment", help="the paper's camera / input studies: k-fold, ANOVA, report.md",
+    p = add_command(sub, "experiment", help="the paper's camera / input studies: k-fold, ANOVA, report.md",
                        description="cameras: one model per camera + one on all of them (images only by "
                                    "default, as the paper); inputs: images, images+state, images+state+action "
                                    "on all cameras. Resumable per fold.")
     p.add_argument("study", choices=STUDIES, help="which study")
     _add_data_args(p, inputs_help="cameras study only: inputs of every model (default images, as the paper)")
-    p.add_argument("--k", type=_int_at_least(2), default=10, help="folds per configuration (default 10)")
+    p.add_argument("--k", type=int_at_least(2), default=10, help="folds per configuration (default 10)")
     p.add_argument("--split", default="episodes", choices=SPLIT_CHOICES,
                    help="episodes (grouped, default), random-windows (the paper's), or both side by side")
     p.add_argument("--out", required=True, help="directory for fold results, figures, results.json, report.md")
     p.add_argument("--hist-samples", type=_int_list, default=(200, 1000),
                    help="MC pass counts of the histogram figures (default 200,1000)")
-    p.add_argument("--mode-search-windows", type=_int_at_least(1), default=1000,
+    p.add_argument("--mode-search-windows", type=int_at_least(1), default=1000,
                    help="held-out windows searched for the uncertainty-mode examples")
     p.add_argument("--no-figures", action="store_true", help="tables only (no PNGs, no histograms)")
     _add_model_train_args(p, mc_default=100)
-    p.set_defaults(func=cmd_experiment, _parser=p)
+    p.set_defaults(func=cmd_experiment)
 
 
 @_guarded
@@ -364,7 +343,7 @@ def cmd_experiment(args: argparse.Namespace) -> int:
                                 for g, v in e["groups"].items()}}
              for split, e in r["splits"].items()}
     if args.json:
-        _print_json({"study": args.study, "out": args.out, "report": str(Path(args.out) / "report.md"),
+        print_json({"study": args.study, "out": args.out, "report": str(Path(args.out) / "report.md"),
                      "results": str(Path(args.out) / "results.json"), "splits": brief,
                      "folds_run": r["folds_run"], "folds_skipped": r["folds_skipped"], "wall_s": r["wall_s"]})
     else:
@@ -381,15 +360,15 @@ def cmd_experiment(args: argparse.Namespace) -> int:
 
 # -- predict ----------------------------------------------------------------------------------
 def add_predict(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("predict", help="MC-dropout prediction for the window ending at a time of an episode",
+    p = add_command(sub, "predict", help="MC-dropout prediction for the window ending at a time of an episode",
                        description="Runs --samples stochastic passes on the 5-frame window that ends at the frame "
                                    "nearest --time; prints the summary and writes the histogram PNG into --out.")
     p.add_argument("--episode", required=True, help="episode file (DATA/episodes/<id>.h5)")
     p.add_argument("--time", type=float, required=True, help="simulation time in s of the window's last frame")
-    p.add_argument("--samples", type=_int_at_least(1), default=1000, help="stochastic forward passes (default 1000)")
+    p.add_argument("--samples", type=int_at_least(1), default=1000, help="stochastic forward passes (default 1000)")
     p.add_argument("--model", default=None, help="model directory (model.safetensors + model.json); "
                    "default: the shipped model")
-    p.add_argument("--seed", type=_int_at_least(0), default=0, help="seeds the dropout masks")
+    p.add_argument("--seed", type=int_at_least(0), default=0, help="seeds the dropout masks")
     p.add_argument("--bf16", action="store_true", help="bfloat16 autocast")
     p.add_argument("--out", default=None, help="directory for the histogram PNG (none written without it)")
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
@@ -403,7 +382,7 @@ def cmd_predict(args: argparse.Namespace) -> int:
     pred = predict_episode_window(args.episode, args.time, model=args.model, samples=args.samples, seed=args.seed,
                                   bf16=args.bf16, out=args.out)
     if args.json:
-        _print_json(pred.to_dict())
+        print_json(pred.to_dict())
     else:
         est = pred.estimate
         print(f"{pred.episode_id} t={pred.time_s:.2f} s: p_mean {est.p_mean:.4f} p_std {est.p_std:.4f} "

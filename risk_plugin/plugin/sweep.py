@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Any
 
 from risk_plugin.errors import FieldError, UserError
+from risk_plugin.files import atomic_write_text
 from risk_plugin.plugin.config import PluginConfig
 from risk_plugin.sim.scenarios import SCENARIOS
 
@@ -87,9 +88,7 @@ def _done(path: Path) -> dict[str, dict[str, Any]]:
             continue
         done[run_key(row)] = row
         good.append(line)
-    tmp = path.with_suffix(".jsonl.tmp")
-    tmp.write_text("".join(g + "\n" for g in good))
-    os.replace(tmp, path)
+    atomic_write_text(path, "".join(g + "\n" for g in good))
     return done
 
 
