@@ -17,13 +17,12 @@ from risk_plugin.data.record_traffic import (
     is_careless,
     is_equipped,
     plan_runs,
-    read_sumocfg,
-    step_plan,
 )
 from risk_plugin.data.windows import WindowDataset
 from risk_plugin.errors import UserError
 from risk_plugin.sim.frames import RecordConfig
 from risk_plugin.sim.session import sumo_binary
+from risk_plugin.sim.sumocfg import read_sumocfg, step_plan
 
 SMALL = RecordConfig(image_size=32)
 
