@@ -97,22 +97,25 @@ def command_line(args: argparse.Namespace, head: list[str]) -> str:
 
 
 # -- shared options ---------------------------------------------------------------------------
-def _add_data_args(p: argparse.ArgumentParser, *, inputs_help: str | None) -> None:
+def _add_data_args(p: argparse.ArgumentParser, *, inputs_help: str | None,
+                   inputs_default: str | None = None) -> None:
     g = p.add_argument_group("data")
     g.add_argument("--data", required=True, help="dataset directory made by `risk-plugin generate`")
-    g.add_argument("--cameras", default=None, help="comma list, model camera order (default left,dash,right)")
+    option(g, "--cameras", default=None, default_text="left,dash,right (or the dataset's)",
+           help="comma list, model camera order")
     if inputs_help is not None:
-        g.add_argument("--inputs", default=None, help=inputs_help)
+        option(g, "--inputs", default=None, default_text=inputs_default, help=inputs_help)
     g.add_argument("--stride", type=int_at_least(1), default=1,
                    help="a window every S frames (1: every frame; larger is cheaper, windows overlap less)")
     g.add_argument("--horizon", type=_positive_float, default=5.0, help="seconds before the event that are used")
-    g.add_argument("--max-windows", type=int_at_least(1), default=None,
-                   help="use a seeded random subset of at most N windows")
+    option(g, "--max-windows", type=int_at_least(1), default=None, default_text="all windows",
+           help="use a seeded random subset of at most N windows")
     g.add_argument("--seed", type=int_at_least(0), default=0, help="seeds splits, initialisation, dropout masks")
 
 
 def _add_model_train_args(p: argparse.ArgumentParser, *, mc_default: int) -> None:
-    p.add_argument("--config", default=None, help="TOML (or JSON) with [model] and [train] tables; flags win")
+    option(p, "--config", default=None, default_text="no file",
+           help="TOML (or JSON) with [model] and [train] tables; flags win")
     m = p.add_argument_group("model (default: ModelConfig)")
     for name, typ, text in MODEL_FLAGS:
         option(m, f"--{name.replace('_', '-')}", type=typ, default=None, help=text,
@@ -216,7 +219,7 @@ def add_train(sub: argparse._SubParsersAction) -> None:
                        description="Train one Deep Predictive Model on a dataset. A share of the *episodes* "
                                    "(never single windows) is held out for early stopping and the reported "
                                    "validation metrics.")
-    _add_data_args(p, inputs_help="images | images+state | images+state+action (default images+state+action)")
+    _add_data_args(p, inputs_help="images | images+state | images+state+action", inputs_default="images+state+action")
     p.add_argument("--out", required=True, help="model directory to write")
     p.add_argument("--labels", default="episode", choices=LABEL_RULES,
                    help="episode: the paper's (the last --horizon s of each episode, labelled with its outcome); "
@@ -264,10 +267,10 @@ def add_cv(sub: argparse._SubParsersAction) -> None:
     p = add_command(sub, "cv", help="k-fold cross-validation: per-fold and mean ± std tables (Markdown + JSON)",
                        description="k-fold cross-validation of one configuration, resumable: finished folds in "
                                    "--out are kept and skipped on a rerun with the same settings.")
-    _add_data_args(p, inputs_help="images | images+state | images+state+action (default images+state+action)")
-    p.add_argument("--k", type=int_at_least(2), default=10, help="folds (default 10)")
+    _add_data_args(p, inputs_help="images | images+state | images+state+action", inputs_default="images+state+action")
+    p.add_argument("--k", type=int_at_least(2), default=10, help="folds")
     p.add_argument("--split", default="episodes", choices=SPLITS,
-                   help="episodes: grouped by episode (default); random-windows: the paper's leaky split")
+                   help="episodes: grouped by episode; random-windows: the paper's leaky split")
     p.add_argument("--out", required=True, help="directory for fold results, cv.json and cv.md")
     _add_model_train_args(p, mc_default=100)
     p.set_defaults(func=cmd_cv)
@@ -304,13 +307,13 @@ def add_experiment(sub: argparse._SubParsersAction) -> None:
                                    "default, as the paper); inputs: images, images+state, images+state+action "
                                    "on all cameras. Resumable per fold.")
     p.add_argument("study", choices=STUDIES, help="which study")
-    _add_data_args(p, inputs_help="cameras study only: inputs of every model (default images, as the paper)")
-    p.add_argument("--k", type=int_at_least(2), default=10, help="folds per configuration (default 10)")
+    _add_data_args(p, inputs_help="cameras study only: inputs of every model (as the paper)", inputs_default="images")
+    p.add_argument("--k", type=int_at_least(2), default=10, help="folds per configuration")
     p.add_argument("--split", default="episodes", choices=SPLIT_CHOICES,
                    help="episodes (grouped, default), random-windows (the paper's), or both side by side")
     p.add_argument("--out", required=True, help="directory for fold results, figures, results.json, report.md")
     p.add_argument("--hist-samples", type=_int_list, default=(200, 1000),
-                   help="MC pass counts of the histogram figures (default 200,1000)")
+                   help="MC pass counts of the histogram figures")
     p.add_argument("--mode-search-windows", type=int_at_least(1), default=1000,
                    help="held-out windows searched for the uncertainty-mode examples")
     p.add_argument("--no-figures", action="store_true", help="tables only (no PNGs, no histograms)")
@@ -365,9 +368,9 @@ def add_predict(sub: argparse._SubParsersAction) -> None:
                                    "nearest --time; prints the summary and writes the histogram PNG into --out.")
     p.add_argument("--episode", required=True, help="episode file (DATA/episodes/<id>.h5)")
     p.add_argument("--time", type=float, required=True, help="simulation time in s of the window's last frame")
-    p.add_argument("--samples", type=int_at_least(1), default=1000, help="stochastic forward passes (default 1000)")
-    p.add_argument("--model", default=None, help="model directory (model.safetensors + model.json); "
-                   "default: the shipped model")
+    p.add_argument("--samples", type=int_at_least(1), default=1000, help="stochastic forward passes")
+    option(p, "--model", default=None, default_text="the shipped model",
+           help="model directory (model.safetensors + model.json)")
     p.add_argument("--seed", type=int_at_least(0), default=0, help="seeds the dropout masks")
     p.add_argument("--bf16", action="store_true", help="bfloat16 autocast")
     p.add_argument("--out", default=None, help="directory for the histogram PNG (none written without it)")
