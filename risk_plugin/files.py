@@ -43,3 +43,50 @@ def atomic_write_bytes(path: str | os.PathLike[str], data: bytes) -> Path:
 
 def atomic_write_text(path: str | os.PathLike[str], text: str) -> Path:
     return atomic_write_bytes(path, text.encode())
+
+
+def _nearest_existing(path: Path) -> Path:
+    p = path
+    while not p.exists() and p != p.parent:
+        p = p.parent
+    return p
+
+
+def _probe(directory: Path, what: str, shown: Path) -> None:
+    """Create and remove a file in ``directory``: the only honest test (root ignores mode bits,
+    read-only mounts do not show in them)."""
+    probe = directory / f".risk-plugin-probe{TMP_MARK}{os.getpid()}"
+    try:
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as exc:
+        from risk_plugin.errors import UserError
+
+        raise UserError(f"{what} {shown} cannot be written ({exc.strerror or exc})") from None
+
+
+def check_output_dir(path: str | os.PathLike[str], *, what: str) -> Path:
+    """Refuse, in one line and before any work, an output directory that cannot be made or written.
+    Nothing is created: a directory that does not exist yet is checked at its nearest ancestor."""
+    from risk_plugin.errors import UserError
+
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise UserError(f"{what} {path} exists and is not a directory")
+    base = _nearest_existing(path.absolute())
+    if not base.is_dir():
+        raise UserError(f"{what} {path} is under {base}, which is a file")
+    _probe(base, what, path)
+    return path
+
+
+def check_output_file(path: str | os.PathLike[str], *, what: str) -> Path:
+    """Refuse, in one line and before any work, an output file that cannot be written: an existing
+    directory at its path, a file where a parent directory should be, a read-only place."""
+    from risk_plugin.errors import UserError
+
+    path = Path(path)
+    if path.is_dir():
+        raise UserError(f"{what} {path} is a directory")
+    check_output_dir(path.parent if str(path.parent) else Path("."), what=f"{what}'s folder")
+    return path

@@ -6,6 +6,7 @@ and still writes the risk log gathered so far.
 """
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -37,6 +38,7 @@ class RunConfig:
     plugin: PluginConfig = field(default_factory=PluginConfig)
     equip: EquipPolicy = field(default_factory=EquipPolicy)
     ssm_file: str | None = None
+    scale: float = 1.0  # SUMO's --scale: the demand of the sumocfg's routes times this
 
     def __post_init__(self) -> None:
         if (self.sumocfg is None) == (self.scenario is None):
@@ -44,6 +46,8 @@ class RunConfig:
                              also=("scenario",))
         if self.end_s is not None and not self.end_s > 0:
             raise FieldError("RunConfig", "end_s", f"must be > 0 s, got {self.end_s}")
+        if not (isinstance(self.scale, int | float) and math.isfinite(self.scale) and self.scale > 0):
+            raise FieldError("RunConfig", "scale", f"must be a finite number > 0, got {self.scale}")
         if self.log is not None and Path(self.log).suffix not in (".parquet", ".csv"):
             raise FieldError("RunConfig", "log", f"must end in .parquet or .csv, got {self.log}")
 
@@ -99,6 +103,8 @@ def run(config: RunConfig, *, model: Any = None, model_meta: dict[str, Any] | No
     if pc.ttc_baseline:  # SUMO's SSM output goes where asked, else into the temporary folder
         ssm_file = config.ssm_file or str(Path(tmpdir.name) / "ssm.xml")
         extra = (*SSM_ARGS, "--device.ssm.file", ssm_file)
+    if config.scale != 1.0:
+        extra = (*extra, "--scale", repr(float(config.scale)))
     driver = None
     equip = config.equip
     if config.scenario is not None:
