@@ -1,7 +1,8 @@
 """A long plugin run with traffic, sampling the process's memory: is it flat?
 
 ``risk-plugin bench soak --sim-s 3600`` (:func:`run_soak`) runs the plugin on
-``intersection_traffic.sumocfg`` (about 1,100 vehicles/h, a share of them equipped) and prints one
+``intersection_traffic.sumocfg`` (about 1,100 vehicles/h, a share of them equipped), on a given
+``--sumocfg`` or on a big generated grid (``--grid N``, :mod:`risk_plugin.bench.grid_traffic`), and prints one
 JSON line per simulated ``--every-s`` with the resident memory, the Python heap (allocated blocks,
 gc-tracked objects) and equipped vehicles, then a summary. Why both: RSS also holds native
 allocator high-water marks (torch's CPU allocator, pybullet, malloc arenas) that rise once to the
@@ -31,6 +32,7 @@ class SoakConfig:
     every: int = 10  # predict every k-th 20 Hz frame
     log: str | None = None  # keep the risk log here (.parquet or .csv)
     model: str | None = None  # None: the shipped model
+    sumocfg: str | None = None  # None: the built-in intersection_traffic.sumocfg
 
     def __post_init__(self) -> None:
         for name in ("sim_s", "every_s"):
@@ -45,7 +47,7 @@ class SoakConfig:
         from risk_plugin.plugin.run import RunConfig
         from risk_plugin.sim.equip import EquipPolicy
 
-        cfg = Path(str(resources.files("sumo_nets") / "intersection_traffic.sumocfg"))
+        cfg = self.sumocfg or str(Path(str(resources.files("sumo_nets") / "intersection_traffic.sumocfg")))
         return RunConfig(sumocfg=str(cfg), end_s=self.sim_s, model=self.model, log=self.log,
                          plugin=PluginConfig(samples=self.samples, every=self.every, seed=0),
                          equip=EquipPolicy(probability=self.equip_probability, seed=0))
@@ -86,7 +88,10 @@ def run_soak(config: SoakConfig, *, emit: Callable[[dict[str, Any]], None] | Non
     if not samples:
         sample(res.simulated_s, 0, 0)
     first = samples[1] if len(samples) > 1 else samples[0]  # after start-up allocations
+    log_bytes = res.log_path.stat().st_size if res.log_path is not None and res.log_path.is_file() else None
     return {"summary": True, "sim_s": res.simulated_s, "wall_s": round(res.wall_s, 1),
+            "realtime_factor": round(res.simulated_s / res.wall_s, 4) if res.wall_s > 0 else None,
+            "vehicles_max": max(s["vehicles"] for s in samples), "log_bytes": log_bytes,
             "equipped_vehicles": res.equipped, "evaluations": res.evaluations,
             "rss_mb_first": first["rss_mb"], "rss_mb_last": samples[-1]["rss_mb"],
             "rss_mb_max": max(s["rss_mb"] for s in samples),

@@ -34,6 +34,7 @@ OWNERS: dict[str, str] = {
     "TrafficConfig": "risk_plugin.data.record_traffic",
     "GenerateConfig": "risk_plugin.data.generate",
     "SoakConfig": "risk_plugin.bench.soak",
+    "GridTrafficConfig": "risk_plugin.bench.grid_traffic",
     "DelaySweepConfig": "risk_plugin.sim.delay_sweep",
     "PluginEvalConfig": "risk_plugin.plugin.evaluation",
 }

@@ -61,15 +61,36 @@ def _add_soak(bsub: argparse._SubParsersAction) -> None:
     option(p, "--log", field=("SoakConfig.log", "RunConfig.log"), help="keep the risk log here (.parquet or .csv)")
     option(p, "--model", field=("SoakConfig.model", "RunConfig.model"), default_text="the shipped model",
            help="model directory")
+    g = p.add_mutually_exclusive_group()
+    option(g, "--sumocfg", field=("SoakConfig.sumocfg", "RunConfig.sumocfg"), default_text="intersection_traffic.sumocfg",
+           help="the traffic to soak in")
+    option(g, "--grid", type=int, default=None, field="GridTrafficConfig.grid", default_text="no grid",
+           help="instead, a netgenerate grid of N×N junctions with randomTrips.py demand (over 1,000 vehicles at "
+                "once at the defaults below), written to --grid-dir")
+    option(p, "--grid-period", type=float, field="GridTrafficConfig.period_s", help="grid: one departure every s")
+    option(p, "--grid-insert-until", type=float, field="GridTrafficConfig.insert_until_s",
+           help="grid: departures stop at this time, s")
+    option(p, "--grid-seed", type=int, field="GridTrafficConfig.seed", help="grid: seeds the net and the trips")
+    option(p, "--grid-dir", default=None, default_text="a temporary folder", help="grid: where its files go")
     p.set_defaults(func=_cmd_soak)
 
 
 def _cmd_soak(args: argparse.Namespace) -> int:
+    import tempfile
+
     from risk_plugin.bench.soak import SoakConfig, run_soak
 
-    cfg = SoakConfig(sim_s=args.sim_s, every_s=args.every_s, equip_probability=args.equip_probability,
-                     samples=args.samples, every=args.every, log=args.log, model=args.model)
-    print_json(run_soak(cfg, emit=print_json))
+    with tempfile.TemporaryDirectory(prefix="risk-plugin-grid-") as tmp:
+        sumocfg = args.sumocfg
+        if args.grid is not None:
+            from risk_plugin.bench.grid_traffic import GridTrafficConfig, build_grid_traffic
+
+            grid = GridTrafficConfig(grid=args.grid, period_s=args.grid_period, insert_until_s=args.grid_insert_until,
+                                     seed=args.grid_seed)
+            sumocfg = str(build_grid_traffic(args.grid_dir or tmp, grid))
+        cfg = SoakConfig(sim_s=args.sim_s, every_s=args.every_s, equip_probability=args.equip_probability,
+                         samples=args.samples, every=args.every, log=args.log, model=args.model, sumocfg=sumocfg)
+        print_json(run_soak(cfg, emit=print_json))
     return 0
 
 
