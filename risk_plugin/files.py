@@ -90,3 +90,25 @@ def check_output_file(path: str | os.PathLike[str], *, what: str) -> Path:
         raise UserError(f"{what} {path} is a directory")
     check_output_dir(path.parent if str(path.parent) else Path("."), what=f"{what}'s folder")
     return path
+
+
+def hidden_temporary_sibling(path: str | os.PathLike[str]) -> Path:
+    """:func:`temporary_sibling` with a leading dot, ``.<name>.tmp-<pid>``: readers of a whole
+    folder (pyarrow datasets, ``pandas.read_parquet(folder)``) skip it."""
+    path = Path(path)
+    return path.with_name(f".{path.name}{TMP_MARK}{os.getpid()}")
+
+
+@contextlib.contextmanager
+def atomic_path_hidden(path: str | os.PathLike[str]) -> Iterator[Path]:
+    """:func:`atomic_path` through a hidden temporary sibling (:func:`hidden_temporary_sibling`), for
+    files that appear one by one in a folder others read while it fills (the risk log's parts)."""
+    tmp = hidden_temporary_sibling(path)
+    try:
+        yield tmp
+        with open(tmp, "rb+") as fh:
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise

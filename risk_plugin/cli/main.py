@@ -163,6 +163,8 @@ def _add_run(sub: argparse._SubParsersAction) -> None:
     option(p, "--log", field="RunConfig.log", help="risk log, .parquet or .csv")
     option(p, "--ssm-file", field="RunConfig.ssm_file", help="also keep SUMO's own SSM output here")
     option(p, "--gui", action="store_true", field="RunConfig.gui", help="sumo-gui through traci, to watch the colours")
+    option(p, "--scale", type=float, field="RunConfig.scale",
+           help="SUMO's --scale: the sumocfg's traffic demand times this (2 doubles every flow)")
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     _add_equip_args(p)
     _add_plugin_args(p, model_field="RunConfig.model")
@@ -183,9 +185,11 @@ def _cmd_run(args: argparse.Namespace) -> int:
     cfg = RunConfig(sumocfg=args.sumocfg, scenario=args.scenario, delay_s=args.delay, seed=args.seed,
                     model=args.model, cameras=cameras, end_s=args.end,
                     step_length_s=None if args.keep_step_length else 0.05, log=args.log, gui=args.gui,
-                    plugin=_plugin_config(args), equip=equip, ssm_file=args.ssm_file)
+                    plugin=_plugin_config(args), equip=equip, ssm_file=args.ssm_file, scale=args.scale)
     result = run(cfg)
     summary = result.summary()
+    for warning in summary.get("warnings", ()):  # an equip rule that matched no vehicle
+        print(f"risk-plugin: warning: {warning}", file=sys.stderr)
     if args.json:
         print_json(summary)
     else:
@@ -202,29 +206,102 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
 
 # -- sweep ------------------------------------------------------------------------------------
+TRAFFIC_SWEEP = "risk_plugin.plugin.sweep:TrafficSweepConfig"
+
+
+class _Given(argparse._StoreAction):
+    """Stores the value like ``store`` and notes that the flag was given (its default stays the
+    config's): ``sweep`` tells a --sumocfg sweep's flags from the scenario sweep's this way."""
+
+    def __call__(self, parser: argparse.ArgumentParser, namespace: argparse.Namespace, values: Any,
+                 option_string: str | None = None) -> None:
+        setattr(namespace, self.dest, values)
+        namespace.given_flags = {*getattr(namespace, "given_flags", ()), self.option_strings[0]}
+
+
 def _add_sweep(sub: argparse._SubParsersAction) -> None:
-    p = add_command(sub, "sweep", help="closed-loop runs of the built-in scenarios x delays x seeds (Ray)")
+    p = add_command(sub, "sweep", conflict_handler="resolve",
+                    help="closed-loop runs of the built-in scenarios x delays x seeds, or of your own "
+                         ".sumocfg files x seeds x demand x equipped shares x flag thresholds (Ray)",
+                    description="Closed-loop runs, each under the reaction variants none (no reaction), dpm "
+                                "(brake on the DPM's confident flag) and ttc (brake on SUMO's TTC warning). "
+                                "One fsync'ed JSON line per finished run in OUT/runs.jsonl: rerunning into the "
+                                "same folder after a kill runs only what is missing.\n\n"
+                                "Built-in scenarios: --scenarios x --delays x --seeds. Your own traffic: "
+                                "--sumocfg FILE ... x --seeds x --scale x --equip-probability x --flag-threshold, "
+                                "--end s per run; a risk log per run in OUT/logs/, the results table in "
+                                "OUT/summary.md and the figures in OUT (see `risk-plugin report`).")
     p.add_argument("--out", required=True, help="folder for runs.jsonl, logs and the summary")
-    option(p, "--scenarios", field="SweepConfig.scenarios", convert=",".join, help="comma list of built-in scenarios")
-    option(p, "--delays", type=float_list, field="SweepConfig.delays_s", help="ego delays in s, e.g. 0,0.5,1")
-    option(p, "--seeds", type=int_range, field="SweepConfig.seeds", help="e.g. 0-9 or 0,3,5")
-    option(p, "--variants", field="SweepConfig.variants", convert=",".join, help="which reactions to compare")
+    option(p, "--sumocfg", nargs="+", metavar="FILE", field="TrafficSweepConfig.sumocfgs", default=None,
+           default_text="none: the built-in scenarios", help="sweep these .sumocfg files")
+    option(p, "--scenarios", action=_Given, field="SweepConfig.scenarios", convert=",".join,
+           help="comma list of built-in scenarios")
+    option(p, "--delays", action=_Given, type=float_list, field="SweepConfig.delays_s",
+           help="ego delays in s, e.g. 0,0.5,1")
+    option(p, "--seeds", type=int_range, field=("SweepConfig.seeds", "TrafficSweepConfig.seeds"),
+           help="e.g. 0-9 or 0,3,5")
+    option(p, "--scale", action=_Given, type=float_list, field="TrafficSweepConfig.scales",
+           default=default_of(f"{TRAFFIC_SWEEP}.scales"), help="with --sumocfg: demand factors (SUMO's --scale), e.g. 0.5,1,2")
+    option(p, "--equip-probability", action=_Given, type=float_list, field="TrafficSweepConfig.equip_probabilities",
+           default=default_of(f"{TRAFFIC_SWEEP}.equip_probabilities"),
+           help="with --sumocfg: shares of departing vehicles that carry the plugin, e.g. 0.25,1")
+    option(p, "--end", action=_Given, type=float, field="TrafficSweepConfig.end_s",
+           default=default_of(f"{TRAFFIC_SWEEP}.end_s"), default_text="when the sumocfg's traffic is over",
+           help="with --sumocfg: simulated seconds per run")
+    option(p, "--variants", field=("SweepConfig.variants", "TrafficSweepConfig.variants"), convert=",".join,
+           help="which reactions to compare (none, dpm, ttc)")
     option(p, "--workers", type=int, default=default_of("risk_plugin.plugin.sweep:sweep.workers"),
            help="Ray workers (1: in-process, no Ray)")
     option(p, "--address", default=None, default_text="none: a local Ray", help="an existing Ray cluster")
     p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     _add_plugin_args(p, model_field="SweepConfig.model")
-    p.set_defaults(func=_cmd_sweep, seed=default_of("PluginConfig.seed"))
+    # A list here (swept with --sumocfg): replaces the plugin's single --flag-threshold.
+    option(p, "--flag-threshold", dest="flag_thresholds", type=float_list,
+           field=("TrafficSweepConfig.flag_thresholds", "PluginConfig.flag_threshold"),
+           default=default_of(f"{TRAFFIC_SWEEP}.flag_thresholds"),
+           help="risk.flag = 1 when p_mean >= this; with --sumocfg a list to sweep, e.g. 0.3,0.5,0.7")
+    p.set_defaults(func=_cmd_sweep, seed=default_of("PluginConfig.seed"),
+                   flag_threshold=default_of("PluginConfig.flag_threshold"))
+
+
+def _sweep_config(args: argparse.Namespace) -> Any:
+    from dataclasses import replace
+
+    from risk_plugin.plugin.sweep import SweepConfig, TrafficSweepConfig
+
+    given = getattr(args, "given_flags", set())
+    plugin = _plugin_config(args)
+    if args.sumocfg is not None:
+        mixed = sorted(given & {"--scenarios", "--delays"})
+        if mixed:
+            raise UserError(f"--sumocfg sweeps your own traffic and {'/'.join(mixed)} the built-in scenarios: "
+                            "give one or the other")
+        return TrafficSweepConfig(sumocfgs=tuple(args.sumocfg), seeds=args.seeds, scales=args.scale,
+                                  equip_probabilities=args.equip_probability, flag_thresholds=args.flag_thresholds,
+                                  variants=csv_list(args.variants), end_s=args.end, model=args.model, plugin=plugin)
+    only = [f for f in ("--scale", "--equip-probability", "--end") if f in given]
+    if only:
+        raise UserError(f"{only[0]} needs --sumocfg (the built-in scenarios bring their own traffic)")
+    if len(args.flag_thresholds) != 1:
+        raise UserError("--flag-threshold takes one value for the built-in scenarios (a list needs --sumocfg), "
+                        f"got {len(args.flag_thresholds)}")
+    return SweepConfig(scenarios=csv_list(args.scenarios), delays_s=args.delays, seeds=args.seeds, model=args.model,
+                       plugin=replace(plugin, flag_threshold=args.flag_thresholds[0]),
+                       variants=csv_list(args.variants))
 
 
 def _cmd_sweep(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from risk_plugin.plugin.sweep import SweepConfig, markdown, summary_table, sweep
+    from risk_plugin.files import check_output_dir
+    from risk_plugin.plugin.sweep import TrafficSweepConfig, markdown, summary_table, sweep
 
-    cfg = SweepConfig(scenarios=csv_list(args.scenarios), delays_s=args.delays, seeds=args.seeds, model=args.model,
-                      plugin=_plugin_config(args), variants=csv_list(args.variants))
+    cfg = _sweep_config(args)
+    traffic = isinstance(cfg, TrafficSweepConfig)
+    check_output_dir(args.out, what="--out")
+    if traffic:
+        cfg.check_files()  # a missing or malformed sumocfg, before any run
     if cfg.model is None:
         from risk_plugin.model.shipped import shipped_model_dir
 
@@ -234,14 +311,63 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
 
         resolve_model_dir(cfg.model)
     rows = sweep(cfg, out=args.out, workers=args.workers, address=args.address, progress=not args.no_progress)
-    table = summary_table(rows)
-    md = markdown(table)
+    figures: list[str] = []
+    if traffic:
+        from risk_plugin.plugin.report import sweep_report
+
+        rep = sweep_report(args.out)
+        table, md, figures = rep["table"], rep["markdown"], rep["figures"]
+    else:
+        table = summary_table(rows)
+        md = markdown(table)
     Path(args.out, "summary.md").write_text(md + "\n")
     if args.json:
-        print_json({"summary": table, "runs": len(rows), "out": args.out})
+        print_json({"summary": table, "runs": len(rows), "out": args.out, **({"figures": figures} if traffic else {})})
     else:
         print(md)
         print(f"runs: {Path(args.out) / 'runs.jsonl'}; summary: {Path(args.out) / 'summary.md'}")
+        if figures:
+            print(f"figures: {', '.join(figures)}")
+    return 0
+
+
+def _add_report(sub: argparse._SubParsersAction) -> None:
+    p = add_command(sub, "report", help="the scores and trade-off figure of a risk log, or the results table and "
+                                        "figures of a sweep folder")
+    p.add_argument("path", metavar="LOG_OR_SWEEP_DIR", help="a risk log (.parquet or .csv) or a sweep's --out folder")
+    option(p, "--out", default=None, default_text="the sweep folder, or the log's folder", help="folder for the figures")
+    option(p, "--ttc-threshold", type=float, field="PluginConfig.ttc_threshold_s",
+           help="the SSM TTC threshold, s, a risk log was written with: its TTC score then gives the trade-off "
+                "over TTC thresholds (a sweep folder's own is read from its sweep.json)")
+    p.add_argument("--json", action="store_true", help="print the report as one JSON object")
+    p.set_defaults(func=_cmd_report)
+
+
+def _cmd_report(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from risk_plugin.files import check_output_dir
+    from risk_plugin.plugin.report import classify, report
+
+    kind = classify(args.path)
+    if args.out is not None:
+        check_output_dir(args.out, what="--out")
+    else:
+        check_output_dir(Path(args.path) if kind == "sweep" else Path(args.path).parent, what="the figures' folder")
+    res = report(args.path, out=args.out, ttc_threshold_s=args.ttc_threshold)
+    if args.json:
+        print_json({k: v for k, v in res.items() if k != "markdown"})
+        return 0
+    if res["kind"] == "log":
+        print(f"{res['log']}: {res['equipped_vehicles']} equipped vehicles, evaluated every {res['eval_interval_s']:g} s")
+    else:
+        print(f"{res['folder']}: {res['kind']}, {res['runs']} runs"
+              + (f" ({res['missing_runs']} not finished)" if res["missing_runs"] else ""))
+    print(res["markdown"])
+    for note in res.get("notes", []):
+        print(f"note: {note}")
+    if res["figures"]:
+        print(f"figures: {', '.join(res['figures'])}")
     return 0
 
 
@@ -283,8 +409,8 @@ from risk_plugin.cli.evaluation import add_delay_sweep, add_plugin_eval  # noqa:
 from risk_plugin.cli.model import add_cv, add_experiment, add_predict, add_train  # noqa: E402
 
 COMMANDS: tuple[Callable[[argparse._SubParsersAction], None], ...] = (
-    _add_simulate, _add_run, _add_sweep, add_bench, _add_demo, add_generate, add_dataset, add_train, add_cv,
-    add_experiment, add_predict, add_delay_sweep, add_plugin_eval)
+    _add_simulate, _add_run, _add_sweep, _add_report, add_bench, _add_demo, add_generate, add_dataset, add_train,
+    add_cv, add_experiment, add_predict, add_delay_sweep, add_plugin_eval)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -298,9 +424,30 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _sigterm_as_interrupt(seen: list[int]) -> Callable[[], None]:
+    """SIGTERM (``kill``, systemd, docker stop) ends a command like Ctrl-C: a KeyboardInterrupt, so
+    ``run`` closes its risk log and SUMO. A second SIGTERM ends the process at once. Returns the
+    function that puts the previous handler back (nothing to do outside the main thread)."""
+    import signal
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        return lambda: None
+
+    def on_sigterm(signum: int, frame: Any) -> None:
+        seen.append(signum)
+        signal.signal(signal.SIGTERM, signal.SIG_DFL)
+        raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGTERM, on_sigterm)
+    return lambda: signal.signal(signal.SIGTERM, previous)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    terminated: list[int] = []
+    restore = _sigterm_as_interrupt(terminated)
     try:
         return int(args.func(args) or 0)
     except FieldError as exc:  # worded with the flag that sets the field
@@ -318,8 +465,13 @@ def main(argv: Sequence[str] | None = None) -> int:
             return EXIT_USAGE
         raise
     except KeyboardInterrupt:
+        if terminated:
+            print("risk-plugin: terminated (SIGTERM)", file=sys.stderr)
+            return 143  # 128 + SIGTERM, as a shell reports a process SIGTERM ended
         print("risk-plugin: interrupted", file=sys.stderr)
         return 130
+    finally:
+        restore()
 
 
 if __name__ == "__main__":  # pragma: no cover

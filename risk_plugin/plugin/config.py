@@ -1,12 +1,23 @@
-"""What the plugin does with a prediction: passes, thresholds, the reaction, the TTC baseline."""
+"""What the plugin does with a prediction: passes, thresholds, the reaction, the TTC baseline.
+
+``samples``: MC-dropout passes per prediction, 0 to ``MAX_SAMPLES``. 0 means the deterministic
+net (no dropout, one pass: a p without spread, so its mode is always "certain"), as ``predict
+--samples 0`` and ``--mc-samples 0`` of train/cv do; it is the fast choice when the uncertainty is
+not wanted. The ceiling exists because the plugin runs the passes of every vehicle due for a
+prediction in one batch: memory grows with passes x vehicles (the shipped model needs ~176 KB per
+pass and vehicle, so 10000 passes are ~1.7 GB per vehicle), while p_mean's Monte-Carlo error is
+already below 0.005 at 10000 passes.
+"""
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 from risk_plugin.errors import FieldError
 from risk_plugin.sim.sensors import SensorConfig
 
 REACTIONS = ("none", "brake")
+MAX_SAMPLES = 10_000  # see the module docstring: memory per vehicle grows with it, accuracy does not need more
 SOURCES = ("dpm", "ttc")
 
 
@@ -34,6 +45,10 @@ class PluginConfig:
 
         if self.samples < 0:
             raise bad("samples", f"must be >= 0, got {self.samples}")
+        if self.samples > MAX_SAMPLES:
+            raise bad("samples", f"must be <= {MAX_SAMPLES}, got {self.samples}: the plugin runs every vehicle's "
+                                 f"passes in one batch{_memory_note(self.samples)}, and {MAX_SAMPLES} passes "
+                                 f"already pin p_mean to +-0.005")
         if self.every < 1:
             raise bad("every", f"must be >= 1, got {self.every}")
         if self.react not in REACTIONS:
@@ -49,3 +64,19 @@ class PluginConfig:
             raise bad("brake_decel_mps2", f"must be > 0 m/s^2 (brake deceleration), got {self.brake_decel_mps2}")
         if not self.brake_release_s >= 0:
             raise bad("brake_release_s", f"must be >= 0 s (brake release time), got {self.brake_release_s}")
+        if not (self.ttc_threshold_s > 0 and math.isfinite(self.ttc_threshold_s)):
+            raise bad("ttc_threshold_s", f"must be a finite number of seconds > 0 (a warning when the time to "
+                                         f"collision falls below it), got {self.ttc_threshold_s}")
+
+
+def _memory_note(samples: int) -> str:
+    """", so N passes need ~X GB per vehicle with the shipped model" (empty when that model is unreadable)."""
+    try:
+        from risk_plugin.model import checkpoint
+        from risk_plugin.model.dpm import mc_memory_bytes
+        from risk_plugin.model.shipped import shipped_model_dir
+
+        cfg = checkpoint.read_meta(shipped_model_dir())["model_config"]
+        return f" ({samples} passes need ~{mc_memory_bytes(cfg, samples) / 1e9:.1f} GB per vehicle with the shipped model)"
+    except Exception:  # only wording: the limit holds without the figure
+        return ""

@@ -1,23 +1,39 @@
 """The risk log (docs/architecture.md §3): one row per equipped vehicle per evaluated step, per method.
 
-Rows stream into ``<log>.partial.parquet`` row groups while the simulation runs (a crash keeps
-what was written); :meth:`RiskLog.close` adds the ground truth known at the end (collisions that
-really happened) and writes the final Parquet or CSV atomically.
+Crash-safe on disk. While the simulation runs, rows are buffered and written as closed Parquet
+files ``<log>.parts/part-000001.parquet``, ``part-000002.parquet``, ... (each written to a hidden
+temporary name and renamed when complete, :func:`risk_plugin.files.atomic_path_hidden`) at least
+every ``flush_s`` (1 s) of wall time or every ``flush_rows`` rows, whichever comes first; so after a
+``kill -9`` every row older than about a second is in a complete part that pyarrow, pandas and
+:func:`read_log` read. Nothing is ever reopened or rewritten while the run goes on (memory and the
+cost of a flush stay flat over hours). :meth:`RiskLog.close` adds the ground truth known at the end
+(collisions that really happened), writes the final Parquet or CSV atomically and removes the parts.
+
+One run writes a log at a time: ``<log>.lock`` holds an exclusive ``flock`` (and the writer's pid)
+while a :class:`RiskLog` is open; a second writer is refused at once. The kernel drops the lock
+when its process dies, so the lock file a killed run leaves behind blocks nobody.
 """
 from __future__ import annotations
 
 import math
 import os
+import re
+import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from risk_plugin.errors import UserError
+
 COLUMNS = ("time_s", "vehicle_id", "method", "p_mean", "p_std", "p_q05", "p_q95", "mode", "flagged",
            "n_samples", "latency_ms")
 TRUTH_COLUMNS = ("collided_later", "time_to_collision_s")
 HORIZON_S = 5.0  # the model's horizon: a warning counts if the collision follows within it
+FLUSH_S = 1.0  # the longest a logged row waits in memory before it is on disk (wall time)
+FLUSH_ROWS = 2000
+_PART = re.compile(r"^part-(\d+)\.parquet$")
 
 
 def _schema() -> Any:
@@ -30,75 +46,271 @@ def _schema() -> Any:
     ])
 
 
-class RiskLog:
-    """Streams rows to disk; ``close(collisions)`` writes the final log with ground truth."""
+def parts_dir(path: str | os.PathLike[str]) -> Path:
+    """Where the rows of the log at ``path`` are while its run goes on: ``<log>.parts/``."""
+    path = Path(path)
+    return path.with_name(path.name + ".parts")
 
-    def __init__(self, path: str | os.PathLike[str], *, flush_rows: int = 2000) -> None:
+
+def lock_path(path: str | os.PathLike[str]) -> Path:
+    path = Path(path)
+    return path.with_name(path.name + ".lock")
+
+
+def _part_name(n: int) -> str:
+    return f"part-{n:06d}.parquet"
+
+
+def _reason(exc: OSError) -> str:
+    return exc.strerror or str(exc) or type(exc).__name__
+
+
+def _lock(lock: Path, log: Path) -> int:
+    """An exclusive flock on ``lock`` (created if missing), with our pid written in it; the fd.
+
+    A holder that finishes unlinks the lock file while still holding it, so a waiter that got the
+    lock of an unlinked file retries on the file now at the path (the usual flock-file protocol)."""
+    import fcntl
+
+    while True:
+        try:
+            fd = os.open(lock, os.O_RDWR | os.O_CREAT, 0o644)
+        except OSError as exc:
+            raise UserError(f"risk log {log}: cannot create its lock file {lock} ({_reason(exc)})") from None
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = os.pread(fd, 32, 0).decode(errors="replace").strip()
+            os.close(fd)
+            who = f" (pid {holder})" if holder.isdigit() else ""
+            raise UserError(f"risk log {log} is being written by another run{who}; it holds {lock}") from None
+        except OSError as exc:
+            os.close(fd)
+            raise UserError(f"risk log {log}: cannot lock {lock} ({_reason(exc)})") from None
+        try:
+            st, now = os.fstat(fd), os.stat(lock)
+            same = (st.st_dev, st.st_ino) == (now.st_dev, now.st_ino)
+        except FileNotFoundError:
+            same = False
+        if same:
+            break
+        os.close(fd)
+    try:
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+    except OSError as exc:
+        _unlock(fd, lock)
+        raise UserError(f"risk log {log}: cannot write its lock file {lock} ({_reason(exc)})") from None
+    return fd
+
+
+def _unlock(fd: int, lock: Path) -> None:
+    try:
+        lock.unlink(missing_ok=True)  # while still holding it: see _lock
+    except OSError:
+        pass
+    os.close(fd)
+
+
+class LogWriteError(UserError):
+    """The risk log could not be written (disk full, folder gone); the message says where the rows
+    written before are."""
+
+
+class RiskLog:
+    """Streams rows to ``<log>.parts/``; ``close(collisions)`` writes the final log with ground truth."""
+
+    def __init__(self, path: str | os.PathLike[str], *, flush_rows: int = FLUSH_ROWS,
+                 flush_s: float = FLUSH_S) -> None:
         path = Path(path)
         if path.suffix not in (".parquet", ".csv"):
             raise ValueError(f"risk log must end in .parquet or .csv, got {path.name}")
-        path.parent.mkdir(parents=True, exist_ok=True)
-        self.path = path
-        self.partial = path.with_name(path.name + ".partial.parquet")
-        self._rows: dict[str, list[Any]] = {c: [] for c in COLUMNS}
         # Opened now, not at the first flush: pyarrow's Parquet and filesystem modules load here,
         # at start-up (+30 MB RSS once), instead of showing as a memory jump an hour into a run.
-        import pyarrow.parquet as pq
+        import pyarrow.parquet  # noqa: F401
 
-        self._writer: Any = pq.ParquetWriter(self.partial, _schema())
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise UserError(f"risk log {path}: cannot create its folder ({_reason(exc)})") from None
+        self.path = path
+        self.parts = parts_dir(path)
+        self._lock_file = lock_path(path)
+        self._lock_fd: int | None = _lock(self._lock_file, path)
+        self._made_parts = not self.parts.is_dir()
+        try:
+            self.parts.mkdir(exist_ok=True)
+        except OSError as exc:
+            self._release()
+            raise UserError(f"risk log {path}: cannot create {self.parts} ({_reason(exc)})") from None
+        self._stale = True  # parts an earlier, unfinished run may have left: removed before our first
+        self._rows: dict[str, list[Any]] = {c: [] for c in COLUMNS}
+        self._oldest: float | None = None  # monotonic time of the oldest row in memory
         self._flush_rows = flush_rows
-        self.n_rows = 0
+        self._flush_s = flush_s
+        self._next_part = 1
+        self.n_rows = 0  # rows appended
+        self.rows_on_disk = 0  # rows in complete parts
+        self._closed = False
+
+    @property
+    def partial(self) -> Path:
+        """The folder the rows stream into while the run goes on (the parts)."""
+        return self.parts
 
     def append(self, **row: Any) -> None:
         for c in COLUMNS:
             self._rows[c].append(row[c])
         self.n_rows += 1
-        if len(self._rows["time_s"]) >= self._flush_rows:
+        if self._oldest is None:
+            self._oldest = time.monotonic()
+        if len(self._rows["time_s"]) >= self._flush_rows or time.monotonic() - self._oldest >= self._flush_s:
+            self.flush()
+
+    def poll(self) -> None:
+        """Flush when the oldest row in memory is ``flush_s`` old: the run calls this every step, so
+        rows reach the disk on time also while nothing new is logged."""
+        if self._oldest is not None and time.monotonic() - self._oldest >= self._flush_s:
             self.flush()
 
     def flush(self) -> None:
+        """Write the rows in memory as the next part. On an error they stay in memory (a later
+        flush or :meth:`close` tries again) and a :class:`LogWriteError` says where the rest is."""
         import pyarrow as pa
+        import pyarrow.parquet as pq
+
+        from risk_plugin.files import atomic_path_hidden
 
         if not self._rows["time_s"]:
             return
         table = pa.table(self._rows, schema=_schema())
-        self._writer.write_table(table)
-        self._rows = {c: [] for c in COLUMNS}
+        part = self.parts / _part_name(self._next_part)
+        try:
+            self._clear_stale()
+            with atomic_path_hidden(part) as tmp:
+                pq.write_table(table, tmp)
+        except OSError as exc:
+            raise self._write_error(f"cannot write {part.name}", exc) from exc
+        # one assignment: a KeyboardInterrupt (SIGTERM) lands before or after all four stores, not between
+        empty: dict[str, list[Any]] = {c: [] for c in COLUMNS}
+        self._next_part, self.rows_on_disk, self._rows, self._oldest = (
+            self._next_part + 1, self.rows_on_disk + table.num_rows, empty, None)
 
     def close(self, collisions: dict[str, float]) -> Path:
         """Finish: ground truth from ``collisions`` (vehicle id → first collision time)."""
         import pyarrow as pa
         import pyarrow.parquet as pq
 
-        if self._writer is None:  # closed before: the final log is written
-            return self.path
-        self.flush()
-        self._writer.close()
-        self._writer = None
-        table = pq.read_table(self.partial)
-        times = table.column("time_s").to_numpy()
-        vids = table.column("vehicle_id").to_pylist()
-        t_coll = np.array([collisions.get(v, math.nan) for v in vids], dtype=np.float64)
-        later = np.nan_to_num(t_coll, nan=-np.inf) >= times - 1e-9
-        ttc = np.where(later, t_coll - times, np.nan)
-        table = table.append_column("collided_later", pa.array(later, pa.bool_()))
-        table = table.append_column("time_to_collision_s", pa.array(ttc, pa.float64()))
         from risk_plugin.files import atomic_path
 
-        with atomic_path(self.path) as tmp:
-            if self.path.suffix == ".csv":
-                import pyarrow.csv as pcsv
+        if self._closed:  # closed before: the final log is written
+            return self.path
+        try:
+            self.flush()
+            try:
+                self._clear_stale()
+            except OSError as exc:
+                raise self._write_error(f"cannot clear {self.parts}", exc) from exc
+            table = self._read_parts()
+            times = table.column("time_s").to_numpy()
+            vids = table.column("vehicle_id").to_pylist()
+            t_coll = np.array([collisions.get(v, math.nan) for v in vids], dtype=np.float64)
+            later = np.nan_to_num(t_coll, nan=-np.inf) >= times - 1e-9
+            ttc = np.where(later, t_coll - times, np.nan)
+            table = table.append_column("collided_later", pa.array(later, pa.bool_()))
+            table = table.append_column("time_to_collision_s", pa.array(ttc, pa.float64()))
+            try:
+                with atomic_path(self.path) as tmp:
+                    if self.path.suffix == ".csv":
+                        import pyarrow.csv as pcsv
 
-                pcsv.write_csv(table, tmp)
-            else:
-                pq.write_table(table, tmp)
-        self.partial.unlink(missing_ok=True)
+                        pcsv.write_csv(table, tmp)
+                    else:
+                        pq.write_table(table, tmp)
+            except OSError as exc:
+                raise self._write_error("cannot write the final log", exc) from exc
+            try:  # the final log is complete: its parts go
+                for n in range(1, self._next_part):
+                    (self.parts / _part_name(n)).unlink(missing_ok=True)
+                self._stale = True  # and what killed writes may have left (hidden temporary parts)
+                self._clear_stale()
+                self.parts.rmdir()
+            except OSError:
+                pass
+        finally:
+            self._closed = True
+            self._release()
         return self.path
+
+    def abandon(self) -> None:
+        """Give the path back without writing a log (a run refused before it logged anything): the
+        lock is released and the empty parts folder removed; an older log there stays as it was."""
+        if self._closed:
+            return
+        self._closed = True
+        if self._next_part == 1 and self._made_parts:
+            try:
+                self.parts.rmdir()
+            except OSError:
+                pass
+        self._release()
+
+    # -- internals --------------------------------------------------------------------------
+    def _release(self) -> None:
+        if self._lock_fd is not None:
+            fd, self._lock_fd = self._lock_fd, None
+            _unlock(fd, self._lock_file)
+
+    def _clear_stale(self) -> None:
+        """Remove the parts of an earlier unfinished run at this path (its rows are replaced, as its
+        final log would be), once, before our first part."""
+        if not self._stale:
+            return
+        for p in self.parts.iterdir():
+            if _PART.match(p.name) or (p.name.startswith(".part-") and ".tmp-" in p.name):
+                p.unlink(missing_ok=True)
+        self._stale = False
+
+    def _read_parts(self) -> Any:
+        import pyarrow as pa
+        import pyarrow.parquet as pq
+
+        tables = [pq.read_table(self.parts / _part_name(n)) for n in range(1, self._next_part)]
+        return pa.concat_tables(tables) if tables else _schema().empty_table()
+
+    def _write_error(self, what: str, exc: OSError) -> LogWriteError:
+        kept = (f"the {self.rows_on_disk} rows written before are in {self.parts} (read_log reads them)"
+                if self.rows_on_disk else "no rows had been written yet")
+        return LogWriteError(f"risk log {self.path}: {what} ({_reason(exc)}); {kept}")
+
+
+def read_parts(folder: str | os.PathLike[str]) -> Any:
+    """The rows of an unfinished log: every complete part in ``folder`` in order (11 columns, no
+    ground truth); an empty table when there is none yet."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    numbered = []
+    for p in Path(folder).iterdir():
+        m = _PART.match(p.name)
+        if m:
+            numbered.append((int(m.group(1)), p))
+    tables = [pq.read_table(p) for _, p in sorted(numbered)]
+    return pa.concat_tables(tables) if tables else _schema().empty_table()
 
 
 def read_log(path: str | os.PathLike[str]) -> Any:
-    """The log as a pyarrow Table (Parquet or CSV)."""
+    """The log as a pyarrow Table (Parquet or CSV). A log whose run has not finished (killed, or
+    still going) has no final file yet: then the rows of its parts, without the ground-truth
+    columns (:func:`read_parts`)."""
     path = Path(path)
+    parts = parts_dir(path)
+    if not path.exists() and parts.is_dir():
+        try:
+            return read_parts(parts)
+        except FileNotFoundError:  # the run finished meanwhile: its final file replaced the parts
+            if not path.exists():
+                raise
     if path.suffix == ".csv":
         import pyarrow.csv as pcsv
 
