@@ -221,14 +221,21 @@ def float_list(text: str) -> tuple[float, ...]:
 
 
 def int_range(text: str) -> tuple[int, ...]:
-    """'0-9' or '0,3,5'."""
+    """'0-9' (both ends included) or '0,3,5'; an empty range ('5-1', '') is refused: it would run nothing."""
     try:
         if "-" in text and "," not in text:
             lo, hi = (int(x) for x in text.split("-", 1))
+            if hi < lo:
+                raise argparse.ArgumentTypeError(
+                    f"{text!r} is an empty range (it ends below its start, so nothing would run); "
+                    f"write it low-high, e.g. {hi}-{lo}")
             return tuple(range(lo, hi + 1))
-        return tuple(int(x) for x in text.split(",") if x.strip())
+        values = tuple(int(x) for x in text.split(",") if x.strip())
     except ValueError:
         raise argparse.ArgumentTypeError(f"seeds must look like 0-9 or 0,3,5, got {text!r}") from None
+    if not values:
+        raise argparse.ArgumentTypeError(f"{text!r} is an empty range: give at least one seed, e.g. 0-9 or 0,3,5")
+    return values
 
 
 def csv_list(text: str) -> tuple[str, ...]:

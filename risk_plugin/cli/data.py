@@ -36,7 +36,9 @@ def add_generate(sub: argparse._SubParsersAction) -> None:
            help="1: in-process; more: a local Ray instance")
     option(p, "--address", default=None, default_text="none: a local Ray",
            help="an existing Ray cluster (DATA must be on a shared filesystem)")
-    p.add_argument("--resume", action="store_true", help="complete a killed run in --out (same config)")
+    p.add_argument("--resume", action="store_true",
+                   help="complete a killed or stopped run in --out (same config); files in episodes/ it did not "
+                        "write are moved to episodes/.unlisted/, never deleted")
     option(p, "--cameras", field="RecordConfig.cameras", convert=",".join, help="comma list of left,dash,right")
     option(p, "--image-size", type=int, field="RecordConfig.image_size", help="square image size in pixels")
     option(p, "--scenarios", default=None, field="GenerateConfig.scenarios",

@@ -101,10 +101,11 @@ def _add_data_args(p: argparse.ArgumentParser, *, inputs_help: str | None,
                    inputs_default: str | None = None) -> None:
     g = p.add_argument_group("data")
     g.add_argument("--data", required=True, help="dataset directory made by `risk-plugin generate`")
-    option(g, "--cameras", default=None, default_text="left,dash,right (or the dataset's)",
-           help="comma list, model camera order")
+    option(g, "--cameras", default=None, default_text="left,dash,right, or the --config file's model.cameras",
+           help="comma list, model camera order (each must be in the dataset)")
     if inputs_help is not None:
-        option(g, "--inputs", default=None, default_text=inputs_default, help=inputs_help)
+        option(g, "--inputs", default=None, default_text=f"{inputs_default}, or the --config file's model.inputs",
+               help=inputs_help)
     g.add_argument("--stride", type=int_at_least(1), default=1,
                    help="a window every S frames (1: every frame; larger is cheaper, windows overlap less)")
     g.add_argument("--horizon", type=_positive_float, default=5.0, help="seconds before the event that are used")
@@ -220,7 +221,8 @@ def add_train(sub: argparse._SubParsersAction) -> None:
                                    "(never single windows) is held out for early stopping and the reported "
                                    "validation metrics.")
     _add_data_args(p, inputs_help="images | images+state | images+state+action", inputs_default="images+state+action")
-    p.add_argument("--out", required=True, help="model directory to write")
+    p.add_argument("--out", required=True, help="model directory to write (refused if it holds a model, unless --force)")
+    p.add_argument("--force", action="store_true", help="replace a model already in --out")
     p.add_argument("--labels", default="episode", choices=LABEL_RULES,
                    help="episode: the paper's (the last --horizon s of each episode, labelled with its outcome); "
                         "online: every window, labelled 1 when a collision follows within --horizon s "
@@ -240,7 +242,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     req = TrainRequest(data_dir=args.data, out=args.out, model=res.model, train=res.train, seed=args.seed,
                        stride=args.stride, horizon_s=args.horizon, max_windows=args.max_windows,
                        label_rule=args.labels, mc_samples=args.mc_samples, init_dir=args.init,
-                       command=command_line(args, ["risk-plugin", "train"]))
+                       command=command_line(args, ["risk-plugin", "train"]), force=args.force)
     result = train_model(req, progress=not args.no_progress)
     if args.json:
         print_json(result.to_dict())
@@ -310,7 +312,7 @@ def add_experiment(sub: argparse._SubParsersAction) -> None:
     _add_data_args(p, inputs_help="cameras study only: inputs of every model (as the paper)", inputs_default="images")
     p.add_argument("--k", type=int_at_least(2), default=10, help="folds per configuration")
     p.add_argument("--split", default="episodes", choices=SPLIT_CHOICES,
-                   help="episodes (grouped, default), random-windows (the paper's), or both side by side")
+                   help="episodes (grouped by episode), random-windows (the paper's leaky split), or both side by side")
     p.add_argument("--out", required=True, help="directory for fold results, figures, results.json, report.md")
     p.add_argument("--hist-samples", type=_int_list, default=(200, 1000),
                    help="MC pass counts of the histogram figures")
@@ -368,7 +370,9 @@ def add_predict(sub: argparse._SubParsersAction) -> None:
                                    "nearest --time; prints the summary and writes the histogram PNG into --out.")
     p.add_argument("--episode", required=True, help="episode file (DATA/episodes/<id>.h5)")
     p.add_argument("--time", type=float, required=True, help="simulation time in s of the window's last frame")
-    p.add_argument("--samples", type=int_at_least(1), default=1000, help="stochastic forward passes")
+    p.add_argument("--samples", type=int_at_least(0), default=1000,
+                   help="MC-dropout passes (0: the deterministic net, one p without spread, as run --samples 0); "
+                        "refused when the model's passes would not fit in the memory available")
     option(p, "--model", default=None, default_text="the shipped model",
            help="model directory (model.safetensors + model.json)")
     p.add_argument("--seed", type=int_at_least(0), default=0, help="seeds the dropout masks")
@@ -389,6 +393,7 @@ def cmd_predict(args: argparse.Namespace) -> int:
     else:
         est = pred.estimate
         print(f"{pred.episode_id} t={pred.time_s:.2f} s: p_mean {est.p_mean:.4f} p_std {est.p_std:.4f} "
-              f"[q05 {est.p_q05:.4f}, q95 {est.p_q95:.4f}] mode {est.mode} ({est.n_samples} passes)"
+              f"[q05 {est.p_q05:.4f}, q95 {est.p_q95:.4f}] mode {est.mode} "
+              f"({f'{est.n_samples} passes' if args.samples else 'the deterministic net'})"
               + (f"; histogram {pred.histogram}" if pred.histogram is not None else ""))
     return 0

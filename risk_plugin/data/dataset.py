@@ -18,9 +18,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from risk_plugin.data.episode_io import EpisodeFileError, content_sha256, read_episode
+from risk_plugin.data.episode_io import EpisodeFileError, content_sha256, one_line, read_episode
 from risk_plugin.errors import UserError
-from risk_plugin.files import TMP_MARK, atomic_path, atomic_write_bytes
+from risk_plugin.files import TMP_MARK, atomic_write_bytes
 
 # How windows are cut and labelled for training (risk_plugin.data.windows explains both); here, not
 # there, so the CLI can offer the choice without importing torch.
@@ -31,6 +31,7 @@ DATASET_FORMAT_VERSION = 1
 DATASET_JSON = "dataset.json"
 MANIFEST = "manifest.parquet"
 EPISODES_DIR = "episodes"
+UNLISTED_DIR = ".unlisted"  # under episodes/: what a resume found there and did not write, moved aside
 
 # (name, pyarrow type name, nullable); the order is the manifest's column order.
 MANIFEST_FIELDS: tuple[tuple[str, str, bool], ...] = (
@@ -79,7 +80,7 @@ def read_dataset_json(data_dir: str | os.PathLike[str]) -> dict[str, Any]:
     try:
         info = json.loads(path.read_text())
     except (OSError, json.JSONDecodeError) as exc:
-        raise UserError(f"{path} is unreadable: {exc}") from None
+        raise UserError(f"{path} is unreadable: {one_line(exc)}") from None
     if not isinstance(info, dict) or info.get("format") != DATASET_FORMAT:
         raise UserError(f"{path} is not a risk-plugin dataset description")
     return info
@@ -130,8 +131,10 @@ def write_manifest(data_dir: str | os.PathLike[str], rows: Iterable[dict[str, An
         raise ValueError("duplicate episode ids in the manifest")
     table = pa.Table.from_pylist(ordered, schema=manifest_schema())
     path = Path(data_dir) / MANIFEST
-    with atomic_path(path) as tmp:
-        pq.write_table(table, tmp)
+    # built in memory, written in one plain write: a full disk is one OSError, the old manifest stays
+    sink = pa.BufferOutputStream()
+    pq.write_table(table, sink)
+    atomic_write_bytes(path, sink.getvalue().to_pybytes())
     return path
 
 
@@ -145,7 +148,7 @@ def read_manifest(data_dir: str | os.PathLike[str]) -> list[dict[str, Any]]:
     try:
         table = pq.read_table(path)
     except Exception as exc:  # pyarrow raises ArrowInvalid / OSError for a damaged file
-        raise UserError(f"manifest {path} is unreadable: {exc}") from None
+        raise UserError(f"manifest {path} is unreadable (damaged or not a parquet file): {one_line(exc)}") from None
     missing = [c for c in MANIFEST_COLUMNS if c not in table.column_names]
     if missing:
         raise UserError(f"manifest {path} lacks columns {missing}")
@@ -212,6 +215,46 @@ def episode_problem(path: Path, row: dict[str, Any], expect: Expectation) -> str
     return None
 
 
+def verify_checksums(data_dir: str | os.PathLike[str], rows: Iterable[dict[str, Any]] | None = None, *,
+                     progress: bool = False) -> float:
+    """Compare each episode's content sha256 with its manifest row (``dataset check``'s checksum test
+    alone); raises :class:`EpisodeFileError` naming the first episode that differs. Returns the seconds.
+
+    The checksum is over the decoded arrays (HDF5-layout independent), so this decodes every image
+    of every episode: about as long as one pass over the data. ``progress``: a bar on stderr.
+    """
+    import sys
+    import time
+
+    from tqdm import tqdm
+
+    t0 = time.perf_counter()
+    data = Path(data_dir)
+    rows = list(read_manifest(data) if rows is None else rows)
+    # closed (its line ended) before an error propagates, so the error starts a line of its own
+    with tqdm(rows, desc="verifying episode checksums", unit="ep", file=sys.stderr, disable=not progress,
+              dynamic_ncols=True) as bar:
+        for row in bar:
+            _verify_one(data, row)
+    return time.perf_counter() - t0
+
+
+def _verify_one(data: Path, row: dict[str, Any]) -> None:
+    """One row's file: present, of its size, of its content checksum (else EpisodeFileError)."""
+    path = data / row["file"]
+    if not path.is_file():
+        raise EpisodeFileError(f"episode file not found: {path}")
+    size = path.stat().st_size
+    if size != row["bytes"]:
+        raise EpisodeFileError(f"episode file {path} has {size} bytes, the manifest says {row['bytes']} "
+                               f"(truncated or replaced)")
+    digest = content_sha256(read_episode(path).arrays())
+    if digest != row["sha256"]:
+        raise EpisodeFileError(f"episode {row['episode_id']} ({path}) does not match its manifest checksum "
+                               f"(sha256 {digest[:12]}…, manifest {row['sha256'][:12]}…): its content changed "
+                               f"after it was generated; `risk-plugin dataset check {data}` lists every such file")
+
+
 @dataclass
 class CheckReport:
     n_rows: int = 0
@@ -246,7 +289,7 @@ def check_dataset(data_dir: str | os.PathLike[str]) -> CheckReport:
     if ep_dir.is_dir():
         for p in sorted(ep_dir.iterdir()):
             rel = f"{EPISODES_DIR}/{p.name}"
-            if rel in listed:
+            if rel in listed or _set_aside(p):
                 continue
             reason = ("leftover temporary file of an interrupted write" if TMP_MARK in p.name
                       else "not in the manifest")
@@ -254,9 +297,49 @@ def check_dataset(data_dir: str | os.PathLike[str]) -> CheckReport:
     return report
 
 
+def _set_aside(p: Path) -> bool:
+    """``episodes/.unlisted/``: files a ``generate --resume`` found there and did not write, moved
+    aside (never deleted); not part of the dataset."""
+    return p.name == UNLISTED_DIR and p.is_dir()
+
+
+def file_problems(data_dir: str | os.PathLike[str], rows: Iterable[dict[str, Any]]) -> dict[str, int]:
+    """What the file system alone shows (no file is opened): listed files that are missing or whose
+    size differs from the manifest's, and files in episodes/ the manifest does not list."""
+    data = Path(data_dir)
+    missing = size_differs = 0
+    listed: set[str] = set()
+    for r in rows:
+        listed.add(r["file"])
+        try:
+            size = (data / r["file"]).stat().st_size
+        except OSError:
+            missing += 1
+            continue
+        size_differs += int(size != r["bytes"])
+    ep_dir = data / EPISODES_DIR
+    unlisted = sum(1 for p in ep_dir.iterdir() if f"{EPISODES_DIR}/{p.name}" not in listed
+                   and not _set_aside(p)) if ep_dir.is_dir() else 0
+    return {"missing": missing, "size_differs": size_differs, "unlisted": unlisted}
+
+
+def file_problems_hint(data_dir: str | os.PathLike[str], problems: dict[str, int]) -> str | None:
+    """One line that says what looks wrong and to run ``dataset check`` (None when nothing does)."""
+    words = [f"{n} {what}" for what, n in (("episode file(s) missing", problems.get("missing", 0)),
+                                           ("file(s) whose size differs from the manifest's", problems.get("size_differs", 0)),
+                                           ("file(s) in episodes/ not in the manifest", problems.get("unlisted", 0)))
+             if n]
+    if not words:
+        return None
+    return (f"hint: these counts are the manifest's, but {'; '.join(words)}; "
+            f"run `risk-plugin dataset check {data_dir}` to verify every file")
+
+
 # -- stats ------------------------------------------------------------------------------------
 def dataset_stats(data_dir: str | os.PathLike[str]) -> dict[str, Any]:
-    """Counts per scenario, collided share, frames and sizes (bytes per frame vs raw uint8)."""
+    """Counts per scenario, collided share, frames and sizes (bytes per frame vs raw uint8), all from
+    the manifest; ``file_problems`` / ``hint``: missing, resized or unlisted files, seen from the file
+    system alone (no content is read: ``check_dataset`` does that)."""
     info = read_dataset_json(data_dir)
     rows = read_manifest(data_dir)
     expect = Expectation.from_info(info)
@@ -289,6 +372,8 @@ def dataset_stats(data_dir: str | os.PathLike[str]) -> dict[str, Any]:
         "image_size": expect.image_size,
         "step_length_s": expect.step_length_s,
         "per_scenario": dict(sorted(per.items())),
+        "file_problems": (problems := file_problems(data_dir, rows)),
+        "hint": file_problems_hint(data_dir, problems),
     }
 
 
@@ -304,4 +389,6 @@ def format_stats(stats: dict[str, Any]) -> str:
         lines.append(f"bytes/frame {stats['bytes_per_frame']:.0f} (all arrays, compressed) vs raw uint8 images "
                      f"{stats['raw_bytes_per_frame']} ({len(stats['cameras'])}×{stats['image_size']}²×3): "
                      f"ratio {stats['compression_ratio']}")
+    if stats.get("hint"):
+        lines.append(stats["hint"])
     return "\n".join(lines)

@@ -10,6 +10,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -19,6 +20,14 @@ import numpy as np
 SCHEMA_VERSION = 1
 ARRAY_NAMES = ("time_s", "state", "state_true", "action", "time_to_event_s")
 REQUIRED_ATTRS = ("schema_version", "episode_id", "collided", "event_time_s", "step_length_s", "cameras")
+
+
+def one_line(text: object) -> str:
+    """``text`` as one printable line: its lines joined by "; ", control and other unprintable
+    characters written as Python escapes (``\\x0e``), so an error from a library that quotes the bad
+    bytes of a damaged file prints as one readable line."""
+    parts = [p.strip() for p in str(text).splitlines() if p.strip()]
+    return "".join(ch if ch.isprintable() else repr(ch)[1:-1] for ch in "; ".join(parts))
 
 
 class EpisodeFileError(ValueError):
@@ -78,7 +87,14 @@ def content_sha256(arrays: dict[str, np.ndarray]) -> str:
 
 
 def write_episode(path: str | os.PathLike[str], record: EpisodeRecord, *, compression: int = 4) -> dict[str, Any]:
-    """Write atomically (:func:`risk_plugin.files.atomic_path`); returns ``{sha256, bytes}``."""
+    """Write atomically (:func:`risk_plugin.files.atomic_path`); returns ``{sha256, bytes}``.
+
+    The HDF5 file is built in memory (h5py's ``core`` driver, no backing store) and written to disk
+    in one plain write. Why: when the disk fills up mid-write, HDF5 itself fails in its close and
+    object destructors (a flood of ignored exceptions, then a segfault); a plain write fails with
+    one ``OSError`` (``ENOSPC``) that callers can report, and the temporary file is removed. The
+    bytes are those HDF5 writes to a file on disk (checked byte for byte).
+    """
     import h5py
 
     from risk_plugin.files import atomic_path
@@ -90,7 +106,8 @@ def write_episode(path: str | os.PathLike[str], record: EpisodeRecord, *, compre
     for name, a in arrays.items():
         if a.shape[0] != T:
             raise ValueError(f"episode {record.episode_id}: {name} has {a.shape[0]} rows, time_s has {T}")
-    with atomic_path(path) as tmp, h5py.File(tmp, "w") as f:
+    # the in-memory file's name is never stored, but two open at once must differ (HDF5 refuses)
+    with h5py.File(f"risk-plugin-{uuid.uuid4().hex}.h5", "w", driver="core", backing_store=False) as f:
         f.attrs.update({
             "schema_version": SCHEMA_VERSION,
             "episode_id": record.episode_id,
@@ -109,6 +126,10 @@ def write_episode(path: str | os.PathLike[str], record: EpisodeRecord, *, compre
         for name, cols in (("state", record.state_columns), ("state_true", record.state_true_columns),
                            ("action", record.action_columns)):
             f[name].attrs["columns"] = json.dumps(list(cols))
+        f.flush()
+        image = f.id.get_file_image()
+    with atomic_path(path) as tmp:
+        tmp.write_bytes(image)
     return {"sha256": content_sha256(arrays), "bytes": path.stat().st_size}
 
 
@@ -136,7 +157,7 @@ def read_episode(path: str | os.PathLike[str], *, images: bool = True) -> Episod
     except EpisodeFileError:
         raise
     except (OSError, KeyError, ValueError, json.JSONDecodeError) as exc:
-        raise EpisodeFileError(f"episode file {path} is unreadable or corrupt: {exc}") from None
+        raise EpisodeFileError(f"episode file {path} is unreadable or corrupt: {one_line(exc)}") from None
     return EpisodeRecord(
         episode_id=str(attrs["episode_id"]), collided=bool(attrs["collided"]),
         event_time_s=float(attrs["event_time_s"]), step_length_s=float(attrs["step_length_s"]),

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import sys
 import time
 from collections.abc import Iterable
@@ -27,8 +28,11 @@ import numpy as np
 
 from risk_plugin.config import to_dict
 from risk_plugin.data.dataset import (
+    DATASET_JSON,
     EPISODES_DIR,
+    MANIFEST,
     TMP_MARK,
+    UNLISTED_DIR,
     Expectation,
     episode_file,
     episode_problem,
@@ -193,10 +197,35 @@ def _row(record: Any, written: dict[str, Any], *, delay_s: float | None) -> dict
     }
 
 
+class WriteFailed(UserError):
+    """Writing a file of the dataset failed (disk full, quota, I/O error); the message names the file
+    and the OS's reason. A plain one-argument exception, so it pickles back from a Ray worker."""
+
+
+def write_reason(exc: OSError) -> str:
+    """``No space left on device`` (+ errno name): the OS's words, one printable line."""
+    import errno as errno_names
+
+    from risk_plugin.data.episode_io import one_line
+
+    name = errno_names.errorcode.get(exc.errno or -1)
+    text = exc.strerror or str(exc) or type(exc).__name__
+    return one_line(f"{text} ({name})" if name else text)
+
+
+def _write_episode(path: Path, record: Any) -> dict[str, Any]:
+    """:func:`~risk_plugin.data.episode_io.write_episode`; an OSError (disk full, ...) becomes
+    :class:`WriteFailed` naming the file (its temporary file is already removed)."""
+    from risk_plugin.data import episode_io
+
+    try:
+        return episode_io.write_episode(path, record)
+    except OSError as exc:
+        raise WriteFailed(f"writing {path} failed: {write_reason(exc)}") from None
+
+
 def run_task(task: Task, config: GenerateConfig, out_dir: str) -> dict[str, Any]:
     """Run one task in this process, write its episode file(s), return the manifest rows."""
-    from risk_plugin.data.episode_io import write_episode
-
     t0 = time.perf_counter()
     ep_dir = Path(out_dir) / EPISODES_DIR
     rows: list[dict[str, Any]] = []
@@ -208,7 +237,7 @@ def run_task(task: Task, config: GenerateConfig, out_dir: str) -> dict[str, Any]
         params = sample_params(task.scenario, delay_s=task.delay_s, seed=task.seed)
         rec = record_scenario_episode(params, seed=task.seed, episode_id=task.episode_id, config=config.record,
                                       bridge=_worker_bridge(default_net_file(), config.record))
-        rows.append(_row(rec, write_episode(ep_dir / f"{rec.episode_id}.h5", rec), delay_s=task.delay_s))
+        rows.append(_row(rec, _write_episode(ep_dir / f"{rec.episode_id}.h5", rec), delay_s=task.delay_s))
     else:
         from risk_plugin.data.record_traffic import TrafficRun
         from risk_plugin.sim.sumocfg import read_sumocfg
@@ -217,7 +246,7 @@ def run_task(task: Task, config: GenerateConfig, out_dir: str) -> dict[str, Any]
         net = read_sumocfg(config.traffic.sumocfg).net_file
         run = TrafficRun(config.traffic, config.record, task, bridge=_worker_bridge(net, config.record))
         for rec in run:
-            rows.append(_row(rec, write_episode(ep_dir / f"{rec.episode_id}.h5", rec), delay_s=None))
+            rows.append(_row(rec, _write_episode(ep_dir / f"{rec.episode_id}.h5", rec), delay_s=None))
         for r in rows:  # lets --resume tell a complete run from a partial one
             p = json.loads(r["parameters"])
             p["run_episodes"] = len(rows)
@@ -265,9 +294,64 @@ def _task_rows(task: Task, kept: dict[str, dict[str, Any]]) -> list[str]:
     return [eid for eid in kept if eid.startswith(task.task_id + "-")]
 
 
+_OUR_TMP = re.compile(re.escape(TMP_MARK) + r"\d+$")  # <name>.tmp-<pid> of risk_plugin.files
+
+
+def _our_temporary(name: str) -> bool:
+    return bool(_OUR_TMP.search(name))
+
+
+def _task_of_file(name: str, tasks: list[Task]) -> Task | None:
+    """The planned task whose episode file ``name`` would be (None: no task of this plan writes it)."""
+    if not name.endswith(".h5"):
+        return None
+    stem = name.removesuffix(".h5")
+    for task in tasks:
+        if stem == task.task_id if isinstance(task, EpisodeSpec) else stem.startswith(task.task_id + "-"):
+            return task
+    return None
+
+
+def _written_by_plan(path: Path, tasks: list[Task]) -> bool:
+    """Whether ``path`` (an unlisted file) is an episode this very plan wrote: its name, its episode_id
+    attribute, its source and seed all those of a planned task. Such files are ours, finished after
+    the manifest was last written by a killed run; deleting them loses nothing (they are redone
+    identically). Anything else is not ours."""
+    import h5py
+
+    task = _task_of_file(path.name, tasks)
+    if task is None or not path.is_file():
+        return False
+    try:
+        with h5py.File(path, "r") as f:
+            episode_id, meta = str(f.attrs["episode_id"]), json.loads(f.attrs.get("meta", "{}"))
+    except Exception:  # unreadable: we never leave a damaged file under a final name
+        return False
+    source = "scenario" if isinstance(task, EpisodeSpec) else "sumocfg"
+    return (episode_id == path.name.removesuffix(".h5") and meta.get("source") == source
+            and meta.get("seed") == task.seed)
+
+
+def _move_aside(path: Path, ep_dir: Path) -> Path:
+    """Move ``path`` into ``episodes/.unlisted/`` (never over a file already there)."""
+    aside = ep_dir / UNLISTED_DIR
+    aside.mkdir(exist_ok=True)
+    target = aside / path.name
+    n = 1
+    while target.exists():
+        target = aside / f"{path.name}.{n}"
+        n += 1
+    path.rename(target)
+    return target
+
+
 def _prepare_resume(out: Path, config: GenerateConfig, info: dict[str, Any], tasks: list[Task],
                     log: Any) -> dict[str, dict[str, Any]]:
-    """Keep verified finished episodes, delete everything else under episodes/, return the kept rows."""
+    """Keep verified finished episodes; delete what this dataset wrote and cannot keep (files its
+    manifest lists that fail verification or belong to an unfinished traffic run, our temporary
+    files, episodes of this plan finished after the manifest was last written); move anything else
+    in episodes/ (a file this dataset did not write) aside into ``episodes/.unlisted/``, never
+    deleting it. Returns the kept rows."""
     saved = read_dataset_json(out)
     if saved.get("config") != info["config"]:
         diff = sorted(k for k in set(saved.get("config", {})) | set(info["config"])
@@ -280,7 +364,8 @@ def _prepare_resume(out: Path, config: GenerateConfig, info: dict[str, Any], tas
             f"vs {info['versions']}")
     expect = Expectation.from_info(info)
     kept: dict[str, dict[str, Any]] = {}
-    for row in read_manifest(out):
+    manifest = read_manifest(out)
+    for row in manifest:
         if row["file"] == episode_file(row["episode_id"]) and episode_problem(out / row["file"], row, expect) is None:
             kept[row["episode_id"]] = row
     # a traffic run counts only when all its episodes survived; otherwise it is redone whole
@@ -290,24 +375,46 @@ def _prepare_resume(out: Path, config: GenerateConfig, info: dict[str, Any], tas
             keep_ids.update(_task_rows(task, kept))
     kept = {eid: r for eid, r in kept.items() if eid in keep_ids}
     keep_files = {r["file"] for r in kept.values()}
+    listed = {r["file"] for r in manifest}
     removed = 0
+    moved: list[str] = []
     ep_dir = out / EPISODES_DIR
     if ep_dir.is_dir():
-        for p in ep_dir.iterdir():
-            if f"{EPISODES_DIR}/{p.name}" not in keep_files:
+        for p in sorted(ep_dir.iterdir()):
+            rel = f"{EPISODES_DIR}/{p.name}"
+            if rel in keep_files or (p.name == UNLISTED_DIR and p.is_dir()):
+                continue
+            ours = p.is_file() and (_our_temporary(p.name) or rel in listed or _written_by_plan(p, tasks))
+            if ours:
                 p.unlink()
                 removed += 1
+            else:
+                moved.append(_move_aside(p, ep_dir).name)
     for p in out.iterdir():
-        if TMP_MARK in p.name and p.is_file():
+        if _our_temporary(p.name) and p.is_file():
             p.unlink()
-    log(f"resume: {len(kept)} finished episodes kept, {removed} partial or unlisted files removed")
+    log(f"resume: {len(kept)} finished episodes kept, {removed} partial or unfinished files of this dataset removed")
+    if moved:
+        log(f"resume: {len(moved)} file(s) in {ep_dir} that this dataset did not write moved aside, not deleted: "
+            f"{', '.join(moved[:3])}{' ...' if len(moved) > 3 else ''} -> {ep_dir / UNLISTED_DIR} "
+            f"(not part of the dataset; keep or delete them yourself)")
     return kept
 
 
 def _one_line(exc: BaseException) -> str:
+    from risk_plugin.data.episode_io import one_line
+
     cause = getattr(exc, "cause", None) or exc  # Ray wraps the worker's exception
     text = str(cause).strip().splitlines()
-    return f"{type(cause).__name__}: {text[0] if text else ''}"
+    return f"{type(cause).__name__}: {one_line(text[0]) if text else ''}"
+
+
+def _written(path: Path, write: Any, *args: Any) -> Any:
+    """``write(*args)``; an OSError (disk full, ...) becomes :class:`WriteFailed` naming ``path``."""
+    try:
+        return write(*args)
+    except OSError as exc:
+        raise WriteFailed(f"writing {path} failed: {write_reason(exc)}") from None
 
 
 def generate(
@@ -321,13 +428,18 @@ def generate(
     flush_interval_s: float = 1.0,
     log: Any = None,
 ) -> dict[str, Any]:
-    """Generate (or, with ``resume``, complete) the dataset in ``out``; returns a summary dict."""
+    """Generate (or, with ``resume``, complete) the dataset in ``out``; returns a summary dict.
+
+    A write that fails (disk full, quota, I/O error) stops the run with one :class:`WriteFailed`
+    naming the file and the reason; the episodes finished before it stay, listed in a valid
+    manifest (``dataset check`` passes on them), and ``--resume`` completes the run later.
+    """
+    from risk_plugin.files import check_output_dir
+
     say = log or (lambda msg: print(msg, file=sys.stderr, flush=True))
     if workers < 1:
         raise UserError(f"--workers must be >= 1, got {workers}")
-    out = Path(out).resolve()
-    if out.exists() and not out.is_dir():
-        raise UserError(f"--out {out} exists and is not a directory")
+    out = check_output_dir(out, what="--out").resolve()  # writable, before any work
     if address is not None:
         _check_reachable(address)  # before anything is written
     t_start = time.perf_counter()
@@ -339,20 +451,28 @@ def generate(
         raise UserError(f"{out} is not empty; pass --resume to complete the run there, or choose a new --out")
     if nonempty:
         kept = _prepare_resume(out, config, info, tasks, say)
-    (out / EPISODES_DIR).mkdir(parents=True, exist_ok=True)
-    write_dataset_json(out, info)
-    write_manifest(out, kept.values())
+    _written(out / EPISODES_DIR, lambda: (out / EPISODES_DIR).mkdir(parents=True, exist_ok=True))
+    _written(out / DATASET_JSON, write_dataset_json, out, info)
+    _written(out / MANIFEST, write_manifest, out, kept.values())
     todo = [t for t in tasks if not _task_done(t, kept)]
     if "plan" in info:
         b = info["plan"]
         say(f"plan: {b['episodes']} episodes over {', '.join(config.scenarios)}; expected collided share "
             f"{b['expected_collided_share']}; {len(todo)} to run")
     rows = dict(kept)
+    listed = dict(kept)  # the rows the manifest on disk lists
     frames = 0
     task_infos: list[dict[str, Any]] = []
     pbar = _progress(total=len(tasks), initial=len(tasks) - len(todo), enabled=progress,
                      unit="ep" if config.traffic is None else "run")
     last_flush = [time.perf_counter()]
+
+    def flush() -> None:
+        nonlocal listed
+        snapshot = dict(rows)
+        _written(out / MANIFEST, write_manifest, out, snapshot.values())
+        listed = snapshot
+        last_flush[0] = time.perf_counter()
 
     def accept(result: dict[str, Any]) -> None:
         nonlocal frames
@@ -365,11 +485,11 @@ def generate(
         if pbar.format_dict.get("elapsed"):
             pbar.set_postfix_str(f"{frames / pbar.format_dict['elapsed']:.0f} frames/s", refresh=False)
         if time.perf_counter() - last_flush[0] >= flush_interval_s:
-            write_manifest(out, rows.values())
-            last_flush[0] = time.perf_counter()
+            flush()
 
     t_run = time.perf_counter()
     startup_s = 0.0
+    failed: WriteFailed | None = None
     try:
         if todo and workers == 1 and address is None:
             try:
@@ -379,10 +499,21 @@ def generate(
                 close_worker_bridges()
         elif todo:
             startup_s = _run_on_ray(todo, config, out, workers=workers, address=address, accept=accept)
+    except WriteFailed as exc:
+        failed = exc
     finally:
-        write_manifest(out, rows.values())
+        try:
+            flush()
+        except WriteFailed as exc:  # the manifest on disk stays the last one written: still valid
+            failed = failed or exc
         pbar.close()
-    _remove_leftovers(out, {r["file"] for r in rows.values()})  # e.g. of a worker that crashed and was retried
+        # files of ours the manifest does not list (temporary files; episodes finished but not listed,
+        # e.g. in flight when the run stopped) would make the dataset fail `dataset check`
+        _remove_unlisted_own(out, {r["file"] for r in listed.values()}, todo)
+    if failed is not None:
+        raise WriteFailed(f"{failed}; generation stopped: {len(listed)} finished episode(s) kept in {out}, listed in "
+                          f"its manifest; make room (or fix the cause), then complete the run with the same "
+                          f"command plus --resume") from None
     run_s = time.perf_counter() - t_run - startup_s  # episodes' time, without starting Ray
     final = read_manifest(out)
     n_new = len(final) - len(kept)
@@ -406,9 +537,16 @@ def generate(
     return summary
 
 
-def _remove_leftovers(out: Path, listed: set[str]) -> None:
-    for p in (out / EPISODES_DIR).iterdir():
-        if TMP_MARK in p.name and f"{EPISODES_DIR}/{p.name}" not in listed:
+def _remove_unlisted_own(out: Path, listed: set[str], todo: list[Task]) -> None:
+    """Delete what this run wrote under episodes/ that the manifest does not list: our temporary
+    files and the planned episode files of ``todo`` (a resume moved anything else aside first)."""
+    ep_dir = out / EPISODES_DIR
+    if not ep_dir.is_dir():
+        return
+    for p in ep_dir.iterdir():
+        if f"{EPISODES_DIR}/{p.name}" in listed or not p.is_file():
+            continue
+        if _our_temporary(p.name) or _task_of_file(p.name, todo) is not None:
             p.unlink(missing_ok=True)
 
 
@@ -471,6 +609,9 @@ def _run_on_ray(todo: list[Task], config: GenerateConfig, out: Path, *, workers:
                     try:
                         result = ray.get(ref)
                     except Exception as exc:
+                        cause = getattr(exc, "cause", None)
+                        if isinstance(cause, WriteFailed):  # a worker's full disk: the run stops cleanly
+                            raise WriteFailed(str(cause)) from None
                         raise UserError(f"task {task.task_id} failed: {_one_line(exc)}") from None
                     accept(result)
         finally:

@@ -34,8 +34,8 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from risk_plugin.data.dataset import LABEL_RULES, read_dataset_json, read_manifest
-from risk_plugin.data.episode_io import EpisodeFileError, content_sha256, read_episode
+from risk_plugin.data.dataset import LABEL_RULES, read_dataset_json, read_manifest, verify_checksums
+from risk_plugin.data.episode_io import EpisodeFileError, one_line
 from risk_plugin.errors import UserError
 
 INPUT_KINDS = ("images", "state", "action")
@@ -53,7 +53,7 @@ def parse_inputs(inputs: str | Iterable[str]) -> tuple[str, ...]:
 
 
 def _corrupt(path: Path, exc: BaseException) -> EpisodeFileError:
-    return EpisodeFileError(f"episode file {path} is unreadable or corrupt: {exc}")
+    return EpisodeFileError(f"episode file {path} is unreadable or corrupt: {one_line(exc)}")
 
 
 class WindowDataset(Dataset):
@@ -64,6 +64,10 @@ class WindowDataset(Dataset):
     (by ``label_rule``), ``time_to_event_s`` float32 (at the window's last frame), ``episode_id``.
     ``episode_collided`` holds each window's episode outcome (equal to ``labels`` under the
     ``"episode"`` rule).
+
+    ``verify``: before indexing, compare every episode's content sha256 with the manifest
+    (:func:`~risk_plugin.data.dataset.verify_checksums`; decodes every image once, ``progress``
+    shows a bar; ``verify_s`` is what it took). Without it only file sizes are compared.
     """
 
     def __init__(
@@ -78,6 +82,7 @@ class WindowDataset(Dataset):
         label_rule: str = "episode",
         episode_ids: Iterable[str] | None = None,
         verify: bool = False,
+        progress: bool = False,
         max_open_files: int = 64,
     ) -> None:
         if seq_len < 1 or stride < 1:
@@ -107,6 +112,9 @@ class WindowDataset(Dataset):
             rows = [by_id[e] for e in wanted]
         self._rows = rows
         self._paths = [self.data_dir / r["file"] for r in rows]
+        self.verify_s: float | None = None
+        if verify:  # decodes every image once: see verify_checksums
+            self.verify_s = verify_checksums(self.data_dir, rows, progress=progress)
         self._max_open = max(1, int(max_open_files))
         self._files: OrderedDict[int, Any] = OrderedDict()
         self._pid: int | None = None
@@ -118,7 +126,7 @@ class WindowDataset(Dataset):
         self.image_size: int | None = None
         self.step_length_s: float | None = None
         for e, (row, path) in enumerate(zip(rows, self._paths, strict=True)):
-            tte = self._read_index_arrays(path, row, verify=verify)
+            tte = self._read_index_arrays(path, row)
             if len(tte) > 1 and not np.all(np.diff(tte) < 0):
                 raise EpisodeFileError(f"episode file {path}: time_to_event_s is not decreasing")
             if label_rule == "episode":
@@ -150,7 +158,7 @@ class WindowDataset(Dataset):
         self.fingerprint = hashlib.sha256(json.dumps(fp, sort_keys=True).encode()).hexdigest()
 
     # -- index ---------------------------------------------------------------------------------
-    def _read_index_arrays(self, path: Path, row: dict[str, Any], *, verify: bool) -> np.ndarray:
+    def _read_index_arrays(self, path: Path, row: dict[str, Any]) -> np.ndarray:
         """Open ``path`` briefly: sizes, cameras, columns, ``time_to_event_s``; then close it."""
         import h5py
 
@@ -160,10 +168,6 @@ class WindowDataset(Dataset):
         if size != row["bytes"]:
             raise EpisodeFileError(f"episode file {path} has {size} bytes, the manifest says {row['bytes']} "
                                    f"(truncated or replaced)")
-        if verify:
-            digest = content_sha256(read_episode(path).arrays())
-            if digest != row["sha256"]:
-                raise EpisodeFileError(f"episode file {path} does not match its manifest checksum")
         try:
             with h5py.File(path, "r") as f:
                 cams = json.loads(f.attrs["cameras"])

@@ -12,12 +12,14 @@ from pathlib import Path
 from typing import Any
 
 from risk_plugin.config import to_dict
+from risk_plugin.files import check_output_dir
 from risk_plugin.learn.fold_stats import summary_of
 from risk_plugin.learn.folds import Log, fold_row, load_predictions, run_folds
 from risk_plugin.learn.provenance import dataset_facts, hardware_info
 from risk_plugin.learn.reports import cv_markdown
 from risk_plugin.learn.results_io import write_json
-from risk_plugin.learn.window_data import model_for, open_windows
+from risk_plugin.learn.splits import fold_indices
+from risk_plugin.learn.window_data import model_for, open_windows, verify_data
 
 
 def run_cv(*, data_dir: str, cameras: Sequence[str], inputs: str, model: Any, train: Any, k: int, split: str,
@@ -25,11 +27,13 @@ def run_cv(*, data_dir: str, cameras: Sequence[str], inputs: str, model: Any, tr
            command: str, progress: bool = False, figures: bool = True, log: Log | None = None) -> dict[str, Any]:
     """``risk-plugin cv``: resumable folds into ``out`` + ``cv.json``/``cv.md`` (+ ROC/reliability PNGs)."""
     t0 = time.perf_counter()
-    out = Path(out)
+    out = check_output_dir(out, what="--out")
     ds = open_windows(data_dir, cameras, inputs, seq_len=model.seq_len, stride=stride, horizon_s=horizon_s,
                       max_windows=max_windows, seed=seed)
     mcfg = model_for(model, ds, cameras, inputs)
     facts = dataset_facts(ds, data_dir, stride=stride, horizon_s=horizon_s, max_windows=max_windows)
+    fold_indices(ds, k=k, split=split, seed=seed)  # a bad k or split fails before the checksums are read
+    verify_data(data_dir, progress=progress)
     run = run_folds(out, mcfg, ds, train, k=k, split=split, seed=seed, n_samples=n_samples, progress=progress,
                     label=f"cv/{split}", log=log,
                     extra_meta={"dataset_dir": facts["dir"], "state_columns": facts["state_columns"],

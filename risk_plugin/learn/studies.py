@@ -26,6 +26,7 @@ import numpy as np
 
 from risk_plugin.config import to_dict
 from risk_plugin.errors import UserError
+from risk_plugin.files import check_output_dir
 from risk_plugin.learn.fold_stats import anova_of, summary_of
 from risk_plugin.learn.folds import FoldRun, Log, fold_row, load_predictions, log_to_stderr, run_folds
 from risk_plugin.learn.mc_examples import HIST_SAMPLES, HIST_TTE_S, episode_series, find_mode_examples
@@ -33,7 +34,7 @@ from risk_plugin.learn.provenance import dataset_facts, hardware_info
 from risk_plugin.learn.reports import experiment_markdown
 from risk_plugin.learn.results_io import read_json, write_json
 from risk_plugin.learn.splits import fold_indices
-from risk_plugin.learn.window_data import model_for, open_windows
+from risk_plugin.learn.window_data import model_for, open_windows, verify_data
 
 STUDIES = ("cameras", "inputs")
 HIST_SCENARIOS = ("from_right", "headon_miss")
@@ -119,7 +120,7 @@ def run_experiment(cfg: ExperimentConfig, out: str | Path, *, command: str, prog
     log = log or log_to_stderr
     t_start = time.perf_counter()
     started = datetime.now(UTC).isoformat(timespec="seconds")
-    out = Path(out)
+    out = check_output_dir(out, what="--out")
     groups = study_groups(cfg.study, cfg.cameras, cfg.inputs)
     # everything that can fail on bad input fails here, before hours of training
     datasets = {g.name: open_windows(cfg.data_dir, g.cameras, g.inputs, seq_len=cfg.model.seq_len,
@@ -135,6 +136,7 @@ def run_experiment(cfg: ExperimentConfig, out: str | Path, *, command: str, prog
     marker = out / "study.json"
     if marker.is_file() and read_json(marker).get("study") != cfg.study:
         raise UserError(f"{out} holds the {read_json(marker).get('study')} study; use another --out")
+    verify_data(cfg.data_dir, progress=progress)  # once for all configurations: they share the files
     out.mkdir(parents=True, exist_ok=True)
     write_json(marker, {"study": cfg.study, "groups": [g.name for g in groups]})
 

@@ -1,6 +1,7 @@
 """``risk-plugin train``: one model from a dataset to a checkpoint directory with its model card.
 
-The steps: open the windows (``window_data``), fit the ModelConfig to the data, optionally start
+The steps: check ``--out`` (writable, no model there unless ``force``), open the windows
+(``window_data``; every episode's content checksum verified against the manifest), fit the ModelConfig to the data, optionally start
 from another checkpoint's weights, hold out a share of the *episodes* per class
 (``splits.hold_out_episodes``) for early stopping and the reported validation metrics, train,
 evaluate (with online labels, also on the same held-out episodes cut and labelled as the paper
@@ -18,7 +19,7 @@ from risk_plugin.errors import UserError
 from risk_plugin.learn.model_card import model_card_markdown
 from risk_plugin.learn.provenance import dataset_facts, hardware_info
 from risk_plugin.learn.splits import hold_out_episodes
-from risk_plugin.learn.window_data import model_for, open_windows
+from risk_plugin.learn.window_data import model_for, open_windows, verify_data
 
 if TYPE_CHECKING:
     from risk_plugin.learn.train import TrainConfig, TrainHistory
@@ -35,6 +36,7 @@ class TrainRequest:
     and state/action widths are replaced by the data's. ``seed`` seeds the ``max_windows`` subset,
     the validation hold-out, the initialisation, the dropout masks and the MC passes of the metrics.
     ``init_dir``: start from that model directory's weights. ``command`` is recorded in the checkpoint.
+    ``force``: replace a model already in ``out`` (without it, one is refused before any work).
     """
 
     data_dir: str
@@ -49,6 +51,7 @@ class TrainRequest:
     mc_samples: int = 100
     init_dir: str | None = None
     command: str = ""
+    force: bool = False  # overwrite a model already in ``out`` (else refused before any work)
 
 
 @dataclass(frozen=True)
@@ -114,6 +117,21 @@ def init_weights_from(path: str, mcfg: Any, ds: Any) -> tuple[dict[str, Any], di
     return model.state_dict(), prov
 
 
+def check_model_out(path: str | Path, *, force: bool) -> Path:
+    """``--out`` of a training, checked before any work: a directory that can be made and written,
+    and no model already in it unless ``force`` (a finished model is hours of work)."""
+    from risk_plugin.files import check_output_dir
+    from risk_plugin.model import checkpoint
+
+    out = check_output_dir(path, what="--out")
+    if out.is_dir() and not force:
+        held = [name for name in (checkpoint.META, checkpoint.WEIGHTS) if (out / name).exists()]
+        if held:
+            raise UserError(f"--out {out} already holds a model ({', '.join(held)}); pass --force to replace it, "
+                            f"or choose another --out")
+    return out
+
+
 def train_model(req: TrainRequest, *, progress: bool = True) -> TrainResult:
     """Train, evaluate and save one model as ``req`` says; UserError (nothing written) on bad input."""
     from torch.utils.data import Subset
@@ -125,9 +143,7 @@ def train_model(req: TrainRequest, *, progress: bool = True) -> TrainResult:
     from risk_plugin.model.dpm import count_parameters
 
     t0 = time.perf_counter()
-    out = Path(req.out)
-    if out.exists() and not out.is_dir():
-        raise UserError(f"--out {out} exists and is not a directory")
+    out = check_model_out(req.out, force=req.force)
     cameras, inputs = req.model.cameras, req.model.inputs
     ds = open_windows(req.data_dir, cameras, inputs, seq_len=req.model.seq_len, stride=req.stride,
                       horizon_s=req.horizon_s, max_windows=req.max_windows, seed=req.seed, label_rule=req.label_rule)
@@ -138,6 +154,7 @@ def train_model(req: TrainRequest, *, progress: bool = True) -> TrainResult:
         tr, va = hold_out_episodes(ds.episode_ids, req.train.val_fraction, seed=req.seed, labels=ds.labels)
     else:
         tr, va = list(range(len(ds))), []
+    verify_data(req.data_dir, progress=progress)  # after the cheap checks, before any training
     val_ds = Subset(ds, list(map(int, va))) if len(va) else None
     fit_cfg = req.train if val_ds is not None else replace(req.train, val_fraction=0.0)
     model, hist = train(mcfg, Subset(ds, list(map(int, tr))), val_ds, fit_cfg, seed=req.seed,

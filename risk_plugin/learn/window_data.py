@@ -1,7 +1,7 @@
 """The windows a run trains and tests on: a configuration's WindowDataset, an optional seeded subset, its ModelConfig.
 
 ``open_windows`` turns a missing or empty dataset into a one-line UserError before any training
-starts; ``max_windows`` keeps a seeded random subset (a ``WindowSubset``, which keeps the
+starts; ``verify_data`` checks every episode's content checksum against the manifest (once per run); ``max_windows`` keeps a seeded random subset (a ``WindowSubset``, which keeps the
 attributes folds, reports and figures read). ``model_for`` fills a base ModelConfig with the
 cameras and inputs of a configuration and the image size and state/action widths of the data,
 which always come from the data, never from flags.
@@ -71,6 +71,23 @@ def open_windows(data_dir: str | Path, cameras: Sequence[str], inputs: str, *, s
         tag = hashlib.sha256(idx.tobytes()).hexdigest()[:12]
         ds = _subset_class()(ds, idx.tolist(), f"max{max_windows}-{tag}")
     return ds
+
+
+def verify_data(data_dir: str | Path, *, progress: bool = False) -> float:
+    """Every episode's content checksum against the manifest, once per run, after the cheap checks
+    and before any training (a one-line UserError naming the first episode that differs; seconds).
+
+    Why here and not per window: the checksum is over the decoded arrays, so this decodes every
+    image once (about 11 s for 600 episodes of 3x64x64 frames on 2 cores, a fifth of one epoch's
+    data loading); ``progress`` shows a bar on stderr.
+    """
+    from risk_plugin.data.dataset import verify_checksums
+    from risk_plugin.data.episode_io import EpisodeFileError
+
+    try:
+        return verify_checksums(data_dir, progress=progress)
+    except EpisodeFileError as exc:
+        raise UserError(str(exc)) from None
 
 
 def model_for(base: Any, ds: Any, cameras: Sequence[str], inputs: str) -> Any:

@@ -91,7 +91,8 @@ def frame_every_steps(step_length_s: float) -> int:
     k = int(round(ratio))
     if k < 1 or abs(ratio - k) > 1e-6:
         raise UserError(f"SUMO step length {step_length_s:g} s does not divide the model's {FRAME_PERIOD_S} s "
-                        "frame period; run with --step-length 0.05 (the default) or a divisor of it")
+                        "frame period; drop --keep-step-length to run SUMO at 0.05 s, or give the sumocfg a "
+                        "step-length that divides 0.05 s (e.g. 0.01, 0.025)")
     return k
 
 

@@ -69,8 +69,16 @@ def sumo_binary(*, gui: bool) -> str:
     return found
 
 
-def check_xml_file(path: str | os.PathLike[str], *, kind: str, root_tag: str | None = None) -> Path:
-    """Fail early, in one line, on a missing or malformed SUMO XML input."""
+# SUMO reads a configuration whose root is <configuration> or, as its own examples write it,
+# <sumoConfiguration>: both are SUMO configuration files.
+SUMOCFG_ROOTS = ("configuration", "sumoConfiguration")
+
+
+def check_xml_file(path: str | os.PathLike[str], *, kind: str, root_tag: str | tuple[str, ...] | None = None) -> Path:
+    """Fail early, in one line, on a missing or malformed SUMO XML input.
+
+    ``root_tag``: the root element it must have (one name, or a tuple of the names SUMO accepts;
+    the first names the file kind in the error)."""
     p = Path(path)
     if not p.is_file():
         raise UserError(f"{kind} not found: {p}")
@@ -78,8 +86,10 @@ def check_xml_file(path: str | os.PathLike[str], *, kind: str, root_tag: str | N
         root = ET.parse(p).getroot()
     except ET.ParseError as exc:
         raise UserError(f"{kind} {p} is malformed XML: {exc}") from None
-    if root_tag is not None and root.tag != root_tag:
-        raise UserError(f"{kind} {p} is not a SUMO {root_tag} file (root element <{root.tag}>)")
+    tags = (root_tag,) if isinstance(root_tag, str) else tuple(root_tag or ())
+    if tags and root.tag not in tags:
+        expected = " or ".join(f"<{t}>" for t in tags)
+        raise UserError(f"{kind} {p} is not a SUMO {tags[0]} file (root element <{root.tag}>, expected {expected})")
     return p
 
 
@@ -165,7 +175,7 @@ class SumoSession:
         c = self.config
         cmd = [sumo_binary(gui=c.gui)]
         if c.sumocfg is not None:
-            cmd += ["-c", str(check_xml_file(c.sumocfg, kind="sumocfg", root_tag="configuration"))]
+            cmd += ["-c", str(check_xml_file(c.sumocfg, kind="sumocfg", root_tag=SUMOCFG_ROOTS))]
         else:
             cmd += ["-n", str(check_net_file(c.net_file))]
         if c.route_files:

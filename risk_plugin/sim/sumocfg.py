@@ -14,7 +14,7 @@ from pathlib import Path
 
 from risk_plugin.errors import UserError
 from risk_plugin.sim.frames import FRAME_PERIOD_S
-from risk_plugin.sim.session import check_xml_file
+from risk_plugin.sim.session import SUMOCFG_ROOTS, check_xml_file
 
 SUMO_DEFAULT_STEP_S = 1.0
 
@@ -37,8 +37,10 @@ def cfg_value(root: ET.Element, option: str) -> str | None:
 
 
 def read_sumocfg(path: str | Path) -> SumocfgInfo:
-    """Parse ``path`` for its net file, step length (SUMO's default 1 s) and begin time."""
-    p = check_xml_file(path, kind="sumocfg", root_tag="configuration").resolve()
+    """Parse ``path`` for its net file, step length (SUMO's default 1 s) and begin time.
+
+    The root element may be ``<configuration>`` or ``<sumoConfiguration>`` (SUMO's examples)."""
+    p = check_xml_file(path, kind="sumocfg", root_tag=SUMOCFG_ROOTS).resolve()
     root = ET.parse(p).getroot()
     net = cfg_value(root, "net-file")
     if not net:

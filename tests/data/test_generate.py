@@ -170,7 +170,8 @@ def test_kill_whole_tree_midway_then_resume_equals_uninterrupted(cli_cmd, cli_en
     print(f"killed a tree of {len(tree)} processes with {done_at_kill} of {n} episodes in the manifest")
     assert 1 <= done_at_kill < n, f"kill landed after the run finished ({done_at_kill} rows)"
 
-    # debris a resume must clear: an unlisted episode, a stray temporary, and a damaged finished file
+    # debris a resume must clear: a file it did not write (moved aside, never deleted), a stray temporary
+    # of ours, and a damaged finished file
     (out / "episodes" / "stray-000999.h5").write_bytes(b"not an episode")
     (out / "episodes" / "from_left-000001.h5.tmp-424242").write_bytes(b"half")
     first = read_manifest(out)[0]
@@ -194,4 +195,7 @@ def test_kill_whole_tree_midway_then_resume_equals_uninterrupted(cli_cmd, cli_en
     resumed, reference = read_manifest(out), read_manifest(ref)
     assert len(resumed) == n
     assert resumed == reference  # every column, sha256 and bytes included
-    assert sorted(p.name for p in (out / "episodes").iterdir()) == sorted(p.name for p in (ref / "episodes").iterdir())
+    episode_files = sorted(p.name for p in (out / "episodes").iterdir() if p.is_file())
+    assert episode_files == sorted(p.name for p in (ref / "episodes").iterdir())
+    assert [p.name for p in (out / "episodes" / ".unlisted").iterdir()] == ["stray-000999.h5"]
+    assert (out / "episodes" / ".unlisted" / "stray-000999.h5").read_bytes() == b"not an episode"
