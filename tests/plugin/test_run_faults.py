@@ -212,6 +212,10 @@ def test_a_full_disk_mid_run_ends_in_one_line_and_keeps_the_rows(tmp_path, tiny_
         return real(table, where, *a, **k)
 
     monkeypatch.setattr(pq, "write_table", disk_fills_up)
+    # A part every 5 rows, not every second of wall time: the disk fills after 10 rows on any machine.
+    from risk_plugin.plugin.risklog import RiskLog
+
+    monkeypatch.setitem(RiskLog.__init__.__kwdefaults__, "flush_rows", 5)
     cfg = build_tiny_net(tmp_path / "net")
     log = tmp_path / "risk.parquet"
     rc, _, err = run_cli(["run", str(cfg), "--model", str(tiny_model_dir), "--equip-ids", "ab.0", "--end", "60",
