@@ -102,10 +102,12 @@ class Bridge:
         return camera_mounts(s.length_m, s.width_m, s.height_m, self.config.camera)
 
     # -------------------------------------------------------------------- verbs
-    def spawn(self, state: VehicleState) -> bool:
-        """Mirror (or move) one vehicle; False when the pool is full and it was not drawn."""
+    def spawn(self, state: VehicleState, *, equipped: bool = False) -> bool:
+        """Mirror (or move) one vehicle; False when the pool is full and it was not drawn (an
+        equipped vehicle is always drawn)."""
         self._check_open()
-        body = self.pool.acquire(state.vehicle_id, state.length_m, state.width_m, state.height_m)
+        body = self.pool.acquire(state.vehicle_id, state.length_m, state.width_m, state.height_m,
+                                 beyond_cap=equipped)
         if body is None:
             self._states.pop(state.vehicle_id, None)
             return False
@@ -139,10 +141,16 @@ class Bridge:
             dist = np.min(np.linalg.norm(xy[:, None, :] - exy[None, :, :], axis=2), axis=1)
             order = np.argsort(dist, kind="stable")
             keep = [states[i] for i in order if dist[i] <= self.config.range_m]
+        # The pool holds at most max_bodies: vehicles past that rank would only keep bodies that
+        # nearer ones (a newly equipped vehicle among them) need, so they are dropped first.
+        cap = self.pool.config.max_bodies
+        self.dropped = max(0, len(keep) - cap)
+        equipped_ids_set = {s.vehicle_id for s in equipped}
+        keep = keep[:cap] + [s for s in keep[cap:] if s.vehicle_id in equipped_ids_set]
         keep_ids = {s.vehicle_id for s in keep}
         for vid in [v for v in self._states if v not in keep_ids]:
             self.remove(vid)
-        self.dropped = sum(0 if self.spawn(s) else 1 for s in keep)
+        self.dropped += sum(0 if self.spawn(s, equipped=s.vehicle_id in equipped_ids_set) else 1 for s in keep)
         return set(self._states)
 
     def render(self, ego_id: str) -> dict[str, np.ndarray]:

@@ -5,7 +5,8 @@ rescaled after creation. The pool therefore keeps one cached visual shape per *s
 (vehicle dimensions rounded to ``resolution_m``) and a free list of bodies per class. A vehicle
 that leaves is parked far below the ground (out of every camera's frustum) and its body is handed
 to the next vehicle of the same size. Bodies are only ever created, never removed, and their
-number is capped by ``max_bodies``: the pool grows to the peak concurrent demand and stays there.
+number is capped by ``max_bodies``: the pool grows to the peak concurrent demand and stays there
+(an equipped vehicle gets a body even at the cap, so the cap can be passed by at most their number).
 
 Car shape (vehicle frame: x forward, y left, z up, origin at the footprint centre on the road):
 a chassis box over the full length and width from z=0 to 0.6·height, and a cabin box
@@ -69,7 +70,7 @@ class BodyPool:
     # ------------------------------------------------------------------ bookkeeping
     @property
     def n_bodies(self) -> int:
-        """Bodies this pool has created (in use + parked); never decreases, never exceeds max_bodies."""
+        """Bodies this pool has created (in use + parked); never decreases; above max_bodies only for equipped vehicles."""
         return self._n_bodies
 
     @property
@@ -88,10 +89,14 @@ class BodyPool:
         return key
 
     # ------------------------------------------------------------------ verbs
-    def acquire(self, vehicle_id: str, length_m: float, width_m: float, height_m: float) -> int | None:
+    def acquire(self, vehicle_id: str, length_m: float, width_m: float, height_m: float, *,
+                beyond_cap: bool = False) -> int | None:
         """Body for ``vehicle_id`` with these dimensions; ``None`` when the pool is exhausted.
 
         A vehicle whose size class changed gets a body of the new class (the old one is parked).
+        ``beyond_cap``: create a body even at ``max_bodies`` (the bridge asks it for equipped
+        vehicles only, whose cameras must see themselves drawn; bodies of other size classes parked
+        at the cap could never serve them).
         """
         key = self.size_key(length_m, width_m, height_m)
         entry = self._assigned.get(vehicle_id)
@@ -102,7 +107,7 @@ class BodyPool:
         free = self._free.setdefault(key, [])
         if free:
             body = free.pop()
-        elif self._n_bodies < self.config.max_bodies:
+        elif self._n_bodies < self.config.max_bodies or beyond_cap:
             body = self._create(key)
         else:
             return None  # at the cap: the caller mirrors nearest vehicles first, so the farthest go

@@ -111,6 +111,20 @@ def test_full_pool_drops_farthest(net_path: Path, ego, make_vehicle) -> None:
         assert br.dropped == 2
 
 
+def test_a_newly_equipped_vehicle_is_drawn_when_the_pool_is_full(net_path: Path, ego, make_vehicle) -> None:
+    """A full pool of vehicles near one equipped car must not keep a second equipped car (that
+    joins later, far away) from its body: the farthest mirrored vehicles give theirs up."""
+    cfg = BridgeConfig(camera=SMALL.camera, pool=PoolConfig(max_bodies=3))
+    with Bridge(read_net_layout(net_path), cfg) as br:
+        near = [make_vehicle(f"v{d}", 130.0 - d, 148.25, 90.0) for d in (10, 20, 30)]
+        assert br.sync([ego, *near], ["ego"]) == {"ego", "v10", "v20"}
+        other = make_vehicle("b", 150.0, 100.0, 0.0, dims=(7.1, 2.4, 2.4))  # another size class too
+        mirrored = br.sync([ego, *near, other], ["ego", "b"])
+        assert {"ego", "b"} <= mirrored and len(mirrored) <= 3 + 1
+        assert set(br.render("b")) == {"left", "dash", "right"}
+        assert br.pool.n_bodies <= 3 + 1  # past the cap only for an equipped vehicle
+
+
 def test_body_count_bounded_under_churn(net_path: Path, ego, make_vehicle) -> None:
     sizes = [(4.5, 1.8, 1.5), (7.1, 2.4, 2.4), (2.2, 0.9, 1.5)]
     with Bridge(read_net_layout(net_path), SMALL) as br:
