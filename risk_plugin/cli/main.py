@@ -117,7 +117,7 @@ def _add_plugin_args(p: argparse.ArgumentParser, *, model_field: str) -> None:
     """The plugin's options; every default is PluginConfig's."""
     option(p, "--model", field=model_field, default_text="the shipped model",
            help="model directory (model.safetensors + model.json)")
-    option(p, "--samples", type=int, field="PluginConfig.samples", help="MC-dropout passes per prediction")
+    option(p, "--samples", type=int, field="PluginConfig.samples", help="MC-dropout passes per prediction (0: the deterministic net; at most 10,000)")
     option(p, "--every", type=int, field="PluginConfig.every", help="predict every K-th 20 Hz frame")
     option(p, "--flag-threshold", type=float, field="PluginConfig.flag_threshold",
            help="risk.flag = 1 when p_mean >= this")
