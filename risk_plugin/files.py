@@ -15,16 +15,20 @@ from pathlib import Path
 TMP_MARK = ".tmp-"
 
 
-def temporary_sibling(path: str | os.PathLike[str]) -> Path:
+def temporary_sibling(path: str | os.PathLike[str], *, hidden: bool = False) -> Path:
+    """``<name>.tmp-<pid>`` beside ``path``; ``hidden``: ``.<name>.tmp-<pid>``, which readers of a
+    whole folder (pyarrow datasets, ``pandas.read_parquet(folder)``) skip."""
     path = Path(path)
-    return path.with_name(f"{path.name}{TMP_MARK}{os.getpid()}")
+    return path.with_name(f"{'.' if hidden else ''}{path.name}{TMP_MARK}{os.getpid()}")
 
 
 @contextlib.contextmanager
-def atomic_path(path: str | os.PathLike[str]) -> Iterator[Path]:
+def atomic_path(path: str | os.PathLike[str], *, hidden: bool = False) -> Iterator[Path]:
     """Yield a temporary path to write ``path``'s new content to; on leaving the block without an
-    error it is fsync'ed and renamed onto ``path``, on an error it is removed."""
-    tmp = temporary_sibling(path)
+    error it is fsync'ed and renamed onto ``path``, on an error it is removed. ``hidden``: through a
+    hidden temporary name, for files that appear one by one in a folder others read while it
+    fills (the risk log's parts)."""
+    tmp = temporary_sibling(path, hidden=hidden)
     try:
         yield tmp
         with open(tmp, "rb+") as fh:
@@ -90,25 +94,3 @@ def check_output_file(path: str | os.PathLike[str], *, what: str) -> Path:
         raise UserError(f"{what} {path} is a directory")
     check_output_dir(path.parent if str(path.parent) else Path("."), what=f"{what}'s folder")
     return path
-
-
-def hidden_temporary_sibling(path: str | os.PathLike[str]) -> Path:
-    """:func:`temporary_sibling` with a leading dot, ``.<name>.tmp-<pid>``: readers of a whole
-    folder (pyarrow datasets, ``pandas.read_parquet(folder)``) skip it."""
-    path = Path(path)
-    return path.with_name(f".{path.name}{TMP_MARK}{os.getpid()}")
-
-
-@contextlib.contextmanager
-def atomic_path_hidden(path: str | os.PathLike[str]) -> Iterator[Path]:
-    """:func:`atomic_path` through a hidden temporary sibling (:func:`hidden_temporary_sibling`), for
-    files that appear one by one in a folder others read while it fills (the risk log's parts)."""
-    tmp = hidden_temporary_sibling(path)
-    try:
-        yield tmp
-        with open(tmp, "rb+") as fh:
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise

@@ -14,7 +14,7 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("risk_plugin", "render", "sumo_nets")
 # Each room and the rooms it may import (besides itself and the foundation modules).
-FOUNDATION = {"risk_plugin", "risk_plugin.errors", "risk_plugin.config", "risk_plugin.files"}
+FOUNDATION = {"risk_plugin", "risk_plugin.errors", "risk_plugin.config", "risk_plugin.files", "risk_plugin.plots"}
 MAY_IMPORT = {
     "render": set(),
     "sumo_nets": set(),

@@ -239,15 +239,20 @@ def verify_checksums(data_dir: str | os.PathLike[str], rows: Iterable[dict[str, 
     return time.perf_counter() - t0
 
 
-def _verify_one(data: Path, row: dict[str, Any]) -> None:
-    """One row's file: present, of its size, of its content checksum (else EpisodeFileError)."""
-    path = data / row["file"]
+def check_file_size(path: Path, row: dict[str, Any]) -> None:
+    """The episode file of a manifest row is there and of the size the manifest says (cheap: no read)."""
     if not path.is_file():
         raise EpisodeFileError(f"episode file not found: {path}")
     size = path.stat().st_size
     if size != row["bytes"]:
         raise EpisodeFileError(f"episode file {path} has {size} bytes, the manifest says {row['bytes']} "
                                f"(truncated or replaced)")
+
+
+def _verify_one(data: Path, row: dict[str, Any]) -> None:
+    """One row's file: present, of its size, of its content checksum (else EpisodeFileError)."""
+    path = data / row["file"]
+    check_file_size(path, row)
     digest = content_sha256(read_episode(path).arrays())
     if digest != row["sha256"]:
         raise EpisodeFileError(f"episode {row['episode_id']} ({path}) does not match its manifest checksum "

@@ -34,7 +34,13 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from risk_plugin.data.dataset import LABEL_RULES, read_dataset_json, read_manifest, verify_checksums
+from risk_plugin.data.dataset import (
+    LABEL_RULES,
+    check_file_size,
+    read_dataset_json,
+    read_manifest,
+    verify_checksums,
+)
 from risk_plugin.data.episode_io import EpisodeFileError, one_line
 from risk_plugin.errors import UserError
 
@@ -162,12 +168,7 @@ class WindowDataset(Dataset):
         """Open ``path`` briefly: sizes, cameras, columns, ``time_to_event_s``; then close it."""
         import h5py
 
-        if not path.is_file():
-            raise EpisodeFileError(f"episode file not found: {path}")
-        size = path.stat().st_size
-        if size != row["bytes"]:
-            raise EpisodeFileError(f"episode file {path} has {size} bytes, the manifest says {row['bytes']} "
-                                   f"(truncated or replaced)")
+        check_file_size(path, row)
         try:
             with h5py.File(path, "r") as f:
                 cams = json.loads(f.attrs["cameras"])

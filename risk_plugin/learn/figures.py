@@ -27,23 +27,7 @@ from typing import Any
 
 import numpy as np
 
-COLORS = ("#1f77b4", "#d62728", "#2ca02c", "#9467bd", "#ff7f0e", "#8c564b", "#17becf", "#7f7f7f")
-
-
-def _figure(width: float, height: float) -> Any:
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
-    fig = Figure(figsize=(width, height), layout="constrained")
-    FigureCanvasAgg(fig)
-    return fig
-
-
-def _save(fig: Any, path: str | Path, dpi: int = 110) -> Path:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=dpi)
-    return path
+from risk_plugin.plots import COLORS, new_figure, save_figure
 
 
 def gaussian_fit(probs: np.ndarray) -> tuple[float, float]:
@@ -95,9 +79,9 @@ def draw_mc_histogram(ax: Any, probs: np.ndarray, *, bins: int = 40, color: str 
 
 def histogram_png(probs: np.ndarray, path: str | Path, *, title: str, note: str | None = None) -> Path:
     """One MC histogram with its Gaussian (the ``predict`` command's figure)."""
-    fig = _figure(5.0, 3.4)
+    fig = new_figure(5.0, 3.4)
     draw_mc_histogram(fig.add_subplot(1, 1, 1), probs, title=title, note=note, bins=50)
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def histogram_grid(columns: Sequence[Mapping[str, Any]], path: str | Path, *, title: str) -> Path:
@@ -110,7 +94,7 @@ def histogram_grid(columns: Sequence[Mapping[str, Any]], path: str | Path, *, ti
     has_image = any(col.get("image") is not None for col in columns)
     rows = len(counts) + int(has_image)
     ncol = max(1, len(columns))
-    fig = _figure(2.6 * ncol + 0.4, 1.3 * int(has_image) + 2.2 * len(counts) + 0.5)
+    fig = new_figure(2.6 * ncol + 0.4, 1.3 * int(has_image) + 2.2 * len(counts) + 0.5)
     grid = fig.add_gridspec(rows, ncol, height_ratios=([0.6] if has_image else []) + [1.0] * len(counts))
     for j, col in enumerate(columns):
         r0 = 0
@@ -132,14 +116,14 @@ def histogram_grid(columns: Sequence[Mapping[str, Any]], path: str | Path, *, ti
             if j:
                 ax.set_ylabel("")
     fig.suptitle(title, fontsize=9)
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def roc_figure(curves: Mapping[str, tuple[np.ndarray, np.ndarray]], path: str | Path, *, title: str) -> Path:
     """ROC curve per configuration from (labels, p); configurations with one class only are skipped."""
     from sklearn.metrics import roc_auc_score, roc_curve
 
-    fig = _figure(4.6, 4.2)
+    fig = new_figure(4.6, 4.2)
     ax = fig.add_subplot(1, 1, 1)
     ax.plot([0, 1], [0, 1], color="grey", linestyle=":", linewidth=1)
     for i, (name, (y, p)) in enumerate(curves.items()):
@@ -155,7 +139,7 @@ def roc_figure(curves: Mapping[str, tuple[np.ndarray, np.ndarray]], path: str | 
     ax.set_ylim(0, 1.01)
     ax.legend(fontsize=7, loc="lower right")
     ax.set_title(title, fontsize=9)
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def reliability_figure(curves: Mapping[str, tuple[np.ndarray, np.ndarray]], path: str | Path, *, title: str,
@@ -163,7 +147,7 @@ def reliability_figure(curves: Mapping[str, tuple[np.ndarray, np.ndarray]], path
     """Reliability diagram (observed collision share vs mean predicted p per bin) + bin counts."""
     from risk_plugin.learn.evaluate import expected_calibration_error, reliability_diagram
 
-    fig = _figure(4.6, 5.0)
+    fig = new_figure(4.6, 5.0)
     grid = fig.add_gridspec(2, 1, height_ratios=[3, 1])
     ax, axc = fig.add_subplot(grid[0]), fig.add_subplot(grid[1])
     ax.plot([0, 1], [0, 1], color="grey", linestyle=":", linewidth=1)
@@ -187,14 +171,14 @@ def reliability_figure(curves: Mapping[str, tuple[np.ndarray, np.ndarray]], path
     axc.set_xlim(0, 1)
     axc.set_xlabel("predicted probability bin")
     axc.set_ylabel("windows")
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def per_fold_figure(values: Mapping[str, Mapping[str, Sequence[float]]], path: str | Path, *, title: str,
                     metrics: Sequence[str] = ("accuracy", "mcc", "auroc", "ece")) -> Path:
     """Per-fold values (dots) and mean +- std (bar) per configuration, one panel per metric."""
     metrics = [m for m in metrics if any(values[g].get(m) for g in values)]
-    fig = _figure(2.5 * max(1, len(metrics)) + 0.4, 3.2)
+    fig = new_figure(2.5 * max(1, len(metrics)) + 0.4, 3.2)
     names = list(values)
     rng = np.random.default_rng(0)  # fixed jitter: the same figure for the same numbers
     for j, metric in enumerate(metrics):
@@ -210,4 +194,4 @@ def per_fold_figure(values: Mapping[str, Mapping[str, Sequence[float]]], path: s
         ax.set_xticklabels(names, rotation=30, ha="right", fontsize=7)
         ax.set_title(metric, fontsize=9)
     fig.suptitle(title, fontsize=9)
-    return _save(fig, path)
+    return save_figure(fig, path)

@@ -17,25 +17,10 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-COLORS = ("#1f77b4", "#d62728", "#2ca02c", "#9467bd", "#ff7f0e", "#8c564b", "#17becf", "#7f7f7f")
+from risk_plugin.plots import COLORS, new_figure, save_figure
+
 METHOD_COLORS = {"dpm": COLORS[0], "ttc": COLORS[1]}
 VARIANT_COLORS = {"none": COLORS[7], "dpm": COLORS[0], "ttc": COLORS[1]}
-
-
-def _figure(width: float, height: float) -> Any:
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
-    fig = Figure(figsize=(width, height), layout="constrained")
-    FigureCanvasAgg(fig)
-    return fig
-
-
-def _save(fig: Any, path: str | Path, dpi: int = 110) -> Path:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=dpi)
-    return path
 
 
 def _finite(x: Any) -> bool:
@@ -47,7 +32,7 @@ def tradeoff_figure(curves: Mapping[str, Mapping[str, Any]], path: str | Path, *
     "false_flags_per_h", "marked"}], "as_logged": point or None}. A point whose share is None (no
     collision to warn of) is drawn at 0 with an open marker; ``marked`` points (the swept or the
     configured thresholds) are drawn large and labelled."""
-    fig = _figure(6.4, 4.4)
+    fig = new_figure(6.4, 4.4)
     ax = fig.add_subplot(1, 1, 1)
     no_collisions = False
     for method, curve in curves.items():
@@ -83,7 +68,7 @@ def tradeoff_figure(curves: Mapping[str, Mapping[str, Any]], path: str | Path, *
     if ax.get_legend_handles_labels()[0]:
         ax.legend(fontsize=7, loc="lower right")
     ax.set_title(title, fontsize=9)
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def collisions_figure(groups: Sequence[tuple[str, Sequence[tuple[str, str, float]]]], path: str | Path, *,
@@ -91,7 +76,7 @@ def collisions_figure(groups: Sequence[tuple[str, Sequence[tuple[str, str, float
     """``groups``: (group label, [(bar label, variant, value)]) -> grouped bars, coloured by variant
     and labelled with their value."""
     widest = max((len(bars) for _, bars in groups), default=1)
-    fig = _figure(max(4.8, 0.55 * widest * len(groups) + 2.0), 4.0)
+    fig = new_figure(max(4.8, 0.55 * widest * len(groups) + 2.0), 4.0)
     ax = fig.add_subplot(1, 1, 1)
     width = 0.8 / max(widest, 1)
     seen: set[str] = set()
@@ -113,4 +98,4 @@ def collisions_figure(groups: Sequence[tuple[str, Sequence[tuple[str, str, float
     ax.set_ylim(0, max([1.0] + [v for _, bars in groups for _, _, v in bars]) * 1.15)
     ax.legend(fontsize=7, loc="upper right")
     ax.set_title(title, fontsize=9)
-    return _save(fig, path)
+    return save_figure(fig, path)

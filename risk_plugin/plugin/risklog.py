@@ -2,7 +2,7 @@
 
 Crash-safe on disk. While the simulation runs, rows are buffered and written as closed Parquet
 files ``<log>.parts/part-000001.parquet``, ``part-000002.parquet``, ... (each written to a hidden
-temporary name and renamed when complete, :func:`risk_plugin.files.atomic_path_hidden`) at least
+temporary name and renamed when complete, :func:`risk_plugin.files.atomic_path` with ``hidden=True``) at least
 every ``flush_s`` (1 s) of wall time or every ``flush_rows`` rows, whichever comes first; so after a
 ``kill -9`` every row older than about a second is in a complete part that pyarrow, pandas and
 :func:`read_log` read. Nothing is ever reopened or rewritten while the run goes on (memory and the
@@ -179,7 +179,7 @@ class RiskLog:
         import pyarrow as pa
         import pyarrow.parquet as pq
 
-        from risk_plugin.files import atomic_path_hidden
+        from risk_plugin.files import atomic_path
 
         if not self._rows["time_s"]:
             return
@@ -187,7 +187,7 @@ class RiskLog:
         part = self.parts / _part_name(self._next_part)
         try:
             self._clear_stale()
-            with atomic_path_hidden(part) as tmp:
+            with atomic_path(part, hidden=True) as tmp:
                 pq.write_table(table, tmp)
         except OSError as exc:
             raise self._write_error(f"cannot write {part.name}", exc) from exc
