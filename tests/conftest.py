@@ -35,3 +35,15 @@ def tiny_model_dir(tmp_path: Path) -> Path:
     out = tmp_path / "tiny_model"
     checkpoint.save(out, DPM(cfg), {"note": "untrained, for tests"})
     return out
+
+
+@pytest.fixture
+def one_torch_thread():
+    """One intra-op thread, as in a Ray worker: on a tiny model threads only cost start-up, and the
+    in-process and the Ray sweeps then compute the same numbers."""
+    import torch
+
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)

@@ -138,3 +138,12 @@ def build_tiny_net(directory: Path, *, step_length_s: float = 0.05, flows: str |
         '<configuration><input><net-file value="t.net.xml"/><route-files value="t.rou.xml"/></input>'
         f'<time><step-length value="{step_length_s}"/></time></configuration>')
     return directory / "t.sumocfg"
+
+
+# A careless driver (m, ignoring the priority road) hits p in the junction of build_tiny_net's
+# T-junction at t = 4.3 s; q drives by. The sweep and report tests work their numbers out from it.
+COLLIDING_FLOWS = ('<vType id="careless" jmIgnoreFoeProb="1" jmIgnoreFoeSpeed="100" jmIgnoreJunctionFoeProb="1" '
+                   'speedDev="0" impatience="1"/><vType id="car" speedDev="0"/>'
+                   '<vehicle id="p" type="car" depart="0" departPos="30" departSpeed="max"><route edges="aj jb"/></vehicle>'
+                   '<vehicle id="m" type="careless" depart="0" departPos="60" departSpeed="max"><route edges="cj jb"/></vehicle>'
+                   '<vehicle id="q" type="car" depart="0" departPos="5" departSpeed="max"><route edges="bj ja"/></vehicle>')

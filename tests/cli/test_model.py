@@ -20,7 +20,7 @@ PREDICT_KEYS = {"p_mean", "p_std", "p_q05", "p_q95", "mode", "mu", "sigma", "n_s
 @pytest.fixture(scope="module")
 def data(tmp_path_factory) -> Path:
     from risk_plugin.data.generate import GenerateConfig, generate
-    from risk_plugin.data.record_scenario import RecordConfig
+    from risk_plugin.sim.frames import RecordConfig
 
     out = tmp_path_factory.mktemp("cli_model") / "data"
     generate(GenerateConfig(episodes=8, seed=3, record=RecordConfig(cameras=("left",), image_size=32)), out=out,

@@ -19,7 +19,7 @@ from tests.helpers import run_cli
 @pytest.fixture(scope="module")
 def data(tmp_path_factory) -> Path:
     from risk_plugin.data.generate import GenerateConfig, generate
-    from risk_plugin.data.record_scenario import RecordConfig
+    from risk_plugin.sim.frames import RecordConfig
 
     out = tmp_path_factory.mktemp("exp") / "data"
     generate(GenerateConfig(episodes=8, seed=5, record=RecordConfig(cameras=("left", "dash"), image_size=32)),

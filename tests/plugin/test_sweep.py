@@ -24,7 +24,7 @@ from risk_plugin.plugin.sweep import (
     sweep,
     traffic_key,
 )
-from tests.helpers import build_tiny_net, one_line_error, run_cli
+from tests.helpers import COLLIDING_FLOWS, build_tiny_net, one_line_error, run_cli
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -58,29 +58,14 @@ def test_sweep_resumes_and_counts(tmp_path, tiny_model_dir):
 
 
 # -- sweeps over the user's own sumocfgs ------------------------------------------------------
-# A careless driver (m, ignoring the priority road) hits p in the junction at t = 4.3 s; q drives by.
-COLLIDING = ('<vType id="careless" jmIgnoreFoeProb="1" jmIgnoreFoeSpeed="100" jmIgnoreJunctionFoeProb="1" '
-             'speedDev="0" impatience="1"/><vType id="car" speedDev="0"/>'
-             '<vehicle id="p" type="car" depart="0" departPos="30" departSpeed="max"><route edges="aj jb"/></vehicle>'
-             '<vehicle id="m" type="careless" depart="0" departPos="60" departSpeed="max"><route edges="cj jb"/></vehicle>'
-             '<vehicle id="q" type="car" depart="0" departPos="5" departSpeed="max"><route edges="bj ja"/></vehicle>')
 
 
-@pytest.fixture(autouse=True)
-def one_torch_thread():
-    """One intra-op thread, as in a Ray worker: on a tiny model threads only cost start-up, and the
-    in-process and the Ray sweeps then compute the same numbers."""
-    import torch
-
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture
 def tiny_traffic(tmp_path):
-    return build_tiny_net(tmp_path / "net", flows=COLLIDING)
+    return build_tiny_net(tmp_path / "net", flows=COLLIDING_FLOWS)
 
 
 def traffic_config(sumocfg, model, **changes):
