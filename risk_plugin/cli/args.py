@@ -33,6 +33,8 @@ OWNERS: dict[str, str] = {
     "RecordConfig": "risk_plugin.sim.frames",
     "TrafficConfig": "risk_plugin.data.record_traffic",
     "GenerateConfig": "risk_plugin.data.generate",
+    "FactoryConfig": "risk_plugin.data.factory",
+    "TrafficEvalConfig": "risk_plugin.plugin.traffic_eval",
     "SoakConfig": "risk_plugin.bench.soak",
     "GridTrafficConfig": "risk_plugin.bench.grid_traffic",
     "DelaySweepConfig": "risk_plugin.sim.delay_sweep",

@@ -14,7 +14,9 @@ from typing import Any
 from risk_plugin.cli.args import Lazy, add_command, csv_list, default_of, field_default, option, print_json
 from risk_plugin.errors import UserError
 
-TRAFFIC_ONLY = ("equip_probability", "equip_ids", "equip_vtype", "careless_share", "end", "runs", "resample")
+TRAFFIC_ONLY = ("equip_probability", "equip_ids", "equip_vtype", "careless_share", "end", "runs", "resample",
+                "select", "calm_probability", "before", "near_miss")
+FACTORY_FLAGS = ("factory_seed", "kinds", "junction_types", "insert_until", "factory_careless_share")
 
 
 def _traffic_default(name: str) -> Any:
@@ -62,9 +64,83 @@ def add_generate(sub: argparse._SubParsersAction) -> None:
     option(g, "--resample", action="store_true", default=None, field="TrafficConfig.resample",
            help="keep the cfg's step length when it divides 0.05 s and record every k-th step "
                 "(default: run SUMO at 0.05 s)")
+    option(g, "--select", default=None, field="TrafficConfig.select", default_text=_traffic_default("select"),
+           help="all: every equipped vehicle from departure; events: a SUMO-only pre-pass picks every collision "
+                "and near miss (the seconds before it) plus a sample of calm driving")
+    option(g, "--calm-probability", type=float, default=None, field="TrafficConfig.calm_probability",
+           default_text=_traffic_default("calm_probability"), help="events: share of other vehicles kept as calm")
+    option(g, "--before", type=float, default=None, field="TrafficConfig.before_s",
+           default_text=_traffic_default("before_s"), help="events: seconds kept before each event, s")
+    option(g, "--near-miss", type=float, default=None, field="TrafficConfig.near_miss_m",
+           default_text=_traffic_default("near_miss_m"), help="events: closest approach under this is a near miss, m")
+    f = p.add_argument_group("the net-and-demand factory (--factory-nets: traffic over many generated nets, "
+                             "plus --episodes scenario episodes)")
+    option(f, "--factory-nets", type=int, default=None, field="FactoryConfig.nets", default_text="none",
+           help="build this many nets into OUT/nets and record their traffic (use --select events)")
+    _factory_options(f, prefix="factory-")
     p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     p.set_defaults(func=cmd_generate)
+
+
+def _factory_options(g: Any, *, prefix: str = "") -> None:
+    """The factory's flags (``--factory-seed`` etc. under generate; ``--seed`` etc. under factory)."""
+    option(g, f"--{prefix}seed", type=int, default=None, field="FactoryConfig.seed",
+           default_text=default_of("FactoryConfig.seed"), dest="factory_seed", help="seeds every net's parameters")
+    option(g, "--kinds", default=None, field="FactoryConfig.kinds", default_text=default_of("FactoryConfig.kinds"),
+           help="comma list of net kinds: grid, spider, random, junction")
+    option(g, "--junction-types", default=None, field="FactoryConfig.junction_types",
+           default_text=default_of("FactoryConfig.junction_types"), help="comma list of junction types drawn from")
+    option(g, "--insert-until", type=float, default=None, field="FactoryConfig.insert_until_s",
+           default_text=default_of("FactoryConfig.insert_until_s"), help="departures stop here, s")
+    option(g, f"--{prefix}careless-share" if prefix else "--careless-share", type=float, default=None,
+           field="FactoryConfig.careless_share", dest="factory_careless_share",
+           default_text=default_of("FactoryConfig.careless_share"),
+           help="share of drivers of the careless vType (ignore foes, run reds, close following)")
+
+
+def factory_config_from_args(args: argparse.Namespace, nets: int) -> Any:
+    from risk_plugin.data.factory import FactoryConfig
+
+    given: dict[str, Any] = {"nets": nets}
+    for flag, name, conv in (("factory_seed", "seed", None), ("kinds", "kinds", csv_list),
+                             ("junction_types", "junction_types", csv_list), ("insert_until", "insert_until_s", None),
+                             ("factory_careless_share", "careless_share", None)):
+        v = getattr(args, flag)
+        if v is not None:
+            given[name] = conv(v) if conv else v
+    return FactoryConfig(**given)
+
+
+def add_factory(sub: argparse._SubParsersAction) -> None:
+    p = add_command(sub, "factory", help="build varied SUMO scenarios (nets + careless demand) from a seed",
+                    description="Build --nets SUMO scenarios into OUT/<net_id>/ (net, vTypes, trips, "
+                                "scenario.sumocfg, spec.json) with netgenerate/netconvert and randomTrips.py. "
+                                "Resumable: nets already built are kept; nets SUMO rejects are named in "
+                                "OUT/factory.json.")
+    p.add_argument("out", help="output directory")
+    option(p, "--nets", type=int, field="FactoryConfig.nets", help="how many nets")
+    _factory_options(p)
+    p.add_argument("--json", action="store_true", help="print the result as one JSON object")
+    p.set_defaults(func=cmd_factory)
+
+
+def cmd_factory(args: argparse.Namespace) -> int:
+    from risk_plugin.data.factory import build_factory
+    from risk_plugin.files import check_output_dir
+
+    config = factory_config_from_args(args, args.nets)
+    out = check_output_dir(args.out, what="factory OUT")
+    result = build_factory(out, config, log=lambda m: print(m, file=sys.stderr))
+    doc = {"out": str(out), "built": len(result.built), "rejected": result.rejected,
+           "sumocfgs": [str(p) for p in result.sumocfgs()]}
+    if args.json:
+        print_json(doc)
+    else:
+        print(f"{out}: {len(result.built)} nets built, {len(result.rejected)} rejected")
+        for p in result.sumocfgs():
+            print(f"  {p}")
+    return 0 if result.built else 1
 
 
 def config_from_args(args: argparse.Namespace) -> Any:
@@ -73,6 +149,14 @@ def config_from_args(args: argparse.Namespace) -> Any:
     from risk_plugin.sim.frames import RecordConfig
 
     record = RecordConfig(cameras=csv_list(args.cameras), image_size=args.image_size)
+    if args.factory_nets is None:
+        given = [f"--{n.replace('_', '-')}" for n in FACTORY_FLAGS if getattr(args, n) is not None]
+        if given:
+            raise UserError(f"{', '.join(given)} need(s) --factory-nets")
+    else:
+        if args.sumocfg is not None:
+            raise UserError("--factory-nets and --sumocfg exclude each other")
+        return _factory_generate_config(args, record)
     if args.sumocfg is None:
         given = [f"--{n.replace('_', '-')}" for n in TRAFFIC_ONLY if getattr(args, n) is not None]
         if given:
@@ -104,8 +188,41 @@ def config_from_args(args: argparse.Namespace) -> Any:
     from risk_plugin.sim.sumocfg import step_plan
 
     step_plan(cfg.step_length_s, resample=traffic.resample)  # refuses an impossible resample now
+    traffic = _with_select(traffic, args)
     return GenerateConfig(episodes=traffic.max_episodes, seed=args.seed, scenarios=(), record=record,
                           traffic=traffic)
+
+
+def _with_select(traffic: Any, args: argparse.Namespace) -> Any:
+    from dataclasses import replace
+
+    given = {name: getattr(args, flag) for flag, name in (("select", "select"), ("calm_probability", "calm_probability"),
+                                                          ("before", "before_s"), ("near_miss", "near_miss_m"))
+             if getattr(args, flag) is not None}
+    return replace(traffic, **given) if given else traffic
+
+
+def _factory_generate_config(args: argparse.Namespace, record: Any) -> Any:
+    """A factory dataset: --factory-nets nets recorded with the traffic flags (select events by
+    default), plus --episodes scenario episodes (default 0) over --scenarios."""
+    from risk_plugin.data.generate import GenerateConfig
+    from risk_plugin.data.record_traffic import TrafficConfig
+
+    factory = factory_config_from_args(args, args.factory_nets)
+    for flag in ("equip_ids", "equip_vtype", "resample"):
+        if getattr(args, flag):
+            raise UserError(f"--{flag.replace('_', '-')} does not apply to --factory-nets")
+    traffic = TrafficConfig(
+        sumocfg="", select=args.select or "events",
+        equip_probability=args.equip_probability or field_default("TrafficConfig.equip_probability"),
+        careless_share=args.careless_share or 0.0,  # the factory's demand has its own careless drivers
+        end_s=args.end if args.end is not None else factory.insert_until_s + 60.0,
+        max_episodes=500,  # per run: the events selection decides, this only bounds a pathological net
+        runs=args.runs if args.runs is not None else 1)
+    traffic = _with_select(traffic, args)
+    scenarios = csv_list(args.scenarios) if args.scenarios is not None else field_default("GenerateConfig.scenarios")
+    return GenerateConfig(episodes=args.episodes or 0, seed=args.seed, scenarios=scenarios, record=record,
+                          traffic=traffic, factory=factory)
 
 
 def cmd_generate(args: argparse.Namespace) -> int:

@@ -56,3 +56,66 @@ def _cmd_plugin_eval(args: argparse.Namespace) -> int:
                            scenarios=tuple(args.scenarios))
     run_evaluation(cfg, emit=print_json)
     return 0
+
+
+# -- traffic-eval -----------------------------------------------------------------------------
+def add_traffic_eval(sub: argparse._SubParsersAction) -> None:
+    p = add_command(sub, "traffic-eval", help="judge a model by net: the plugin on held-out factory nets, DPM vs TTC",
+                    description="Builds --nets factory nets with --factory-seed (none of them a training net), "
+                                "runs the plugin on each with --equip-probability equipped and scores the DPM and "
+                                "SUMO's TTC on the same runs: AUROC, AP, warned collisions, mean lead, false flags "
+                                "per equipped hour, calm frames flagged and mean p_std, per net and pooled (seen vs "
+                                "unseen junction types). Writes OUT/traffic_eval.md and .json; a killed evaluation "
+                                "resumes (finished nets are kept).")
+    p.add_argument("--out", required=True, help="evaluation directory")
+    option(p, "--model", default=None, field="TrafficEvalConfig.model", default_text="the shipped model",
+           help="model directory or name")
+    option(p, "--nets", type=int, default=8, help="held-out nets")
+    option(p, "--factory-seed", type=int, default=1, help="the held-out nets' factory seed (training used another)")
+    option(p, "--junction-types", default="priority,traffic_light,right_before_left,allway_stop",
+           help="junction types the held-out nets draw from")
+    option(p, "--trained-junction-types", default="priority,traffic_light,right_before_left",
+           help="junction types the model was trained on (the rest count as out of distribution)")
+    option(p, "--insert-until", type=float, default=180.0, help="departures stop here, s")
+    option(p, "--end", type=float, field="TrafficEvalConfig.end_s", help="each run ends here, s")
+    option(p, "--equip-probability", type=float, field="TrafficEvalConfig.equip_probability",
+           help="share of vehicles equipped (seeded per vehicle)")
+    option(p, "--samples", type=int, default=30, help="MC passes per prediction")
+    option(p, "--every", type=int, default=1, help="predict every k-th 20 Hz frame")
+    option(p, "--seed", type=int, field="TrafficEvalConfig.seed", help="SUMO, equipment and MC seed")
+    p.add_argument("--card", action="store_true",
+                   help="also write the by-net table into --model's MODEL_CARD.md (replacing an earlier one)")
+    p.add_argument("--json", action="store_true", help="print the report as one JSON object")
+    p.set_defaults(func=_cmd_traffic_eval)
+
+
+def _cmd_traffic_eval(args: argparse.Namespace) -> int:
+    import sys
+
+    from risk_plugin.data.factory import FactoryConfig
+    from risk_plugin.plugin.config import PluginConfig
+    from risk_plugin.plugin.traffic_eval import TrafficEvalConfig, run_traffic_eval
+
+    cfg = TrafficEvalConfig(
+        model=args.model, factory=FactoryConfig(nets=args.nets, seed=args.factory_seed,
+                                                junction_types=csv_list(args.junction_types),
+                                                insert_until_s=args.insert_until),
+        trained_junction_types=csv_list(args.trained_junction_types), equip_probability=args.equip_probability,
+        end_s=args.end, seed=args.seed, plugin=PluginConfig(samples=args.samples, every=args.every))
+    if args.card and args.model is None:
+        from risk_plugin.errors import UserError
+
+        raise UserError("--card needs --model DIR (the shipped model's card is package data)")
+    report = run_traffic_eval(cfg, out=args.out, log=lambda m: print(m, file=sys.stderr, flush=True))
+    if args.card:
+        from risk_plugin.cli.model import command_line
+        from risk_plugin.plugin.traffic_eval import write_card_section
+
+        write_card_section(args.model, report, command_line(args, ["risk-plugin", "traffic-eval"]))
+    if args.json:
+        print_json(report)
+    else:
+        from risk_plugin.plugin.traffic_eval import format_report
+
+        print(format_report(report), end="")
+    return 0

@@ -130,6 +130,9 @@ def _add_model_train_args(p: argparse.ArgumentParser, *, mc_default: int) -> Non
     option(t, "--val-fraction", default_text=default_of("risk_plugin.learn.train:TrainConfig.val_fraction"), type=float, default=None,
                    help="share of the training episodes held out for early stopping (0: none)")
     t.add_argument("--bf16", action="store_true", default=None, help="bfloat16 autocast (fast with AMX)")
+    t.add_argument("--sample-weights", action="store_true", default=None,
+                   help="weight each window by its episode's sample_weight (a calm traffic segment stands for the "
+                        "calm driving not kept) instead of balancing classes: p calibrated to traffic's odds")
     option(t, "--threads", default_text=default_of("risk_plugin.learn.train:TrainConfig.threads"), type=int_at_least(0), default=None,
                    help="torch CPU threads (0: torch's default, all cores; 1 on a busy shared machine)")
     option(t, "--workers", default_text=default_of("risk_plugin.learn.train:TrainConfig.num_workers"), type=int_at_least(0), default=None, help="DataLoader worker processes")
@@ -190,6 +193,7 @@ def _resolve(args: argparse.Namespace, *, default_inputs: str, fixed_inputs: str
     model = from_mapping(ModelConfig, {**mfile, "cameras": list(cameras), "inputs": inputs}, where="model config")
     for dest, key in (("epochs", "epochs"), ("batch_size", "batch_size"), ("lr", "lr"), ("patience", "patience"),
                       ("val_fraction", "val_fraction"), ("bf16", "bf16"), ("threads", "threads"),
+                      ("sample_weights", "sample_weights"),
                       ("workers", "num_workers")):
         if getattr(args, dest) is not None:
             tfile[key] = getattr(args, dest)
@@ -223,6 +227,12 @@ def add_train(sub: argparse._SubParsersAction) -> None:
     _add_data_args(p, inputs_help="images | images+state | images+state+action", inputs_default="images+state+action")
     p.add_argument("--out", required=True, help="model directory to write (refused if it holds a model, unless --force)")
     p.add_argument("--force", action="store_true", help="replace a model already in --out")
+    p.add_argument("--resume", action="store_true",
+                   help="continue the training interrupted in --out from its last finished epoch (same data, "
+                        "config and seed: the same model as an uninterrupted run)")
+    p.add_argument("--state-columns", default=None, metavar="COLS",
+                   help="comma list of the state columns the net reads (default: all), e.g. speed_mps,accel_mps2 "
+                        "for a model that works on any net (no absolute position or heading)")
     p.add_argument("--labels", default="episode", choices=LABEL_RULES,
                    help="episode: the paper's (the last --horizon s of each episode, labelled with its outcome); "
                         "online: every window, labelled 1 when a collision follows within --horizon s "
@@ -242,7 +252,8 @@ def cmd_train(args: argparse.Namespace) -> int:
     req = TrainRequest(data_dir=args.data, out=args.out, model=res.model, train=res.train, seed=args.seed,
                        stride=args.stride, horizon_s=args.horizon, max_windows=args.max_windows,
                        label_rule=args.labels, mc_samples=args.mc_samples, init_dir=args.init,
-                       command=command_line(args, ["risk-plugin", "train"]), force=args.force)
+                       command=command_line(args, ["risk-plugin", "train"]), force=args.force,
+                       resume=args.resume, state_columns=csv_list(args.state_columns) if args.state_columns else ())
     result = train_model(req, progress=not args.no_progress)
     if args.json:
         print_json(result.to_dict())

@@ -20,7 +20,7 @@ import re
 import sys
 import time
 from collections.abc import Iterable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -42,6 +42,7 @@ from risk_plugin.data.dataset import (
     write_dataset_json,
     write_manifest,
 )
+from risk_plugin.data.factory import SUMOCFG, FactoryConfig
 from risk_plugin.data.record_traffic import TrafficConfig, TrafficRunSpec
 from risk_plugin.errors import FieldError, UserError
 from risk_plugin.sim.frames import RecordConfig
@@ -65,11 +66,21 @@ class GenerateConfig:
     scenarios: tuple[str, ...] = SCENARIOS
     record: RecordConfig = field(default_factory=RecordConfig)
     traffic: TrafficConfig | None = None  # set: record a user's sumocfg instead of the scenarios
+    # set (with traffic, whose sumocfg is then ""): record every net the factory builds into
+    # DATA/nets/, plus ``episodes`` scenario episodes (0: none) — traffic and the paper's scenarios in one dataset
+    factory: FactoryConfig | None = None
 
     def __post_init__(self) -> None:
         if not (isinstance(self.seed, int) and self.seed >= 0):
             raise FieldError("GenerateConfig", "seed", f"must be an integer >= 0, got {self.seed}")
-        if self.traffic is None:
+        if self.factory is not None:
+            if self.traffic is None:
+                raise FieldError("GenerateConfig", "traffic", "must say how to record the factory's nets")
+            if self.episodes < 0:
+                raise FieldError("GenerateConfig", "episodes", f"must be >= 0, got {self.episodes}")
+            for s in self.scenarios:
+                validate_scenario(s)
+        elif self.traffic is None:
             if self.episodes < 1:
                 raise FieldError("GenerateConfig", "episodes", f"must be >= 1, got {self.episodes}")
             if not self.scenarios or len(set(self.scenarios)) != len(self.scenarios):
@@ -150,10 +161,23 @@ def plan_balance(specs: Iterable[EpisodeSpec]) -> dict[str, Any]:
     return {"episodes": n, "expected_collided_share": round(hits / n, 4) if n else None, "per_scenario": per}
 
 
-def plan_tasks(config: GenerateConfig) -> list[Task]:
-    if config.traffic is not None:
-        from risk_plugin.data.record_traffic import plan_runs
+NETS_DIR = "nets"  # the factory's nets inside a factory dataset
 
+
+def plan_tasks(config: GenerateConfig, *, nets: Iterable[str] = ()) -> list[Task]:
+    """Every task of the plan. A factory dataset: the scenario episodes, then ``traffic.runs`` runs of
+    every built net (``nets``: their ids, in plan order), SUMO seeds from (seed, net index, run)."""
+    from risk_plugin.data.record_traffic import plan_runs
+
+    if config.factory is not None:
+        assert config.traffic is not None
+        tasks: list[Task] = list(plan_episodes(config.episodes, seed=config.seed, scenarios=config.scenarios))
+        for net_id in nets:
+            index = int(net_id.rsplit("-", 1)[1])
+            tasks += plan_runs(config.traffic, seed=config.seed, sumocfg=f"{NETS_DIR}/{net_id}/{SUMOCFG}",
+                               prefix=net_id, key=(1_000_000 + index,))
+        return tasks
+    if config.traffic is not None:
         return list(plan_runs(config.traffic, seed=config.seed))
     return list(plan_episodes(config.episodes, seed=config.seed, scenarios=config.scenarios))
 
@@ -243,7 +267,9 @@ def run_task(task: Task, config: GenerateConfig, out_dir: str) -> dict[str, Any]
         from risk_plugin.sim.sumocfg import read_sumocfg
 
         assert config.traffic is not None
-        net = read_sumocfg(config.traffic.sumocfg).net_file
+        if task.sumocfg is not None:  # a factory net, relative to the dataset
+            task = replace(task, sumocfg=str(Path(out_dir) / task.sumocfg))
+        net = read_sumocfg(task.sumocfg or config.traffic.sumocfg).net_file
         run = TrafficRun(config.traffic, config.record, task, bridge=_worker_bridge(net, config.record))
         for rec in run:
             rows.append(_row(rec, _write_episode(ep_dir / f"{rec.episode_id}.h5", rec), delay_s=None))
@@ -257,7 +283,7 @@ def run_task(task: Task, config: GenerateConfig, out_dir: str) -> dict[str, Any]
 
 
 # -- the driver side --------------------------------------------------------------------------
-def dataset_info(config: GenerateConfig) -> dict[str, Any]:
+def dataset_info(config: GenerateConfig, *, nets_dir: Path | None = None) -> dict[str, Any]:
     """dataset.json body: resolved config, versions, camera rig, columns, step length."""
     from render.camera import CAMERA_NAMES
     from risk_plugin.sim.frames import ACTION_COLUMNS, state_columns
@@ -272,7 +298,16 @@ def dataset_info(config: GenerateConfig) -> dict[str, Any]:
         "action_columns": list(ACTION_COLUMNS),
         "source": "sumocfg" if config.traffic is not None else "scenario",
     }
-    if config.traffic is not None:
+    if config.factory is not None:
+        from risk_plugin.data.factory import read_factory
+
+        assert nets_dir is not None
+        info["source"] = "factory"
+        built = read_factory(nets_dir)
+        info["factory"] = {"nets": built.built, "rejected": built.rejected}
+        if config.episodes:
+            info["plan"] = plan_balance(plan_episodes(config.episodes, seed=config.seed, scenarios=config.scenarios))
+    elif config.traffic is not None:
         from risk_plugin.data.record_traffic import describe
 
         info["traffic"] = describe(config.traffic)
@@ -443,19 +478,27 @@ def generate(
     if address is not None:
         _check_reachable(address)  # before anything is written
     t_start = time.perf_counter()
-    info = dataset_info(config)
-    tasks = plan_tasks(config)
     nonempty = out.is_dir() and any(out.iterdir())
-    kept: dict[str, dict[str, Any]] = {}
     if nonempty and not resume:
         raise UserError(f"{out} is not empty; pass --resume to complete the run there, or choose a new --out")
+    nets: list[str] = []
+    if config.factory is not None:  # deterministic from its seed; --resume keeps the nets already built
+        from risk_plugin.data.factory import build_factory
+
+        built = build_factory(out / NETS_DIR, config.factory, log=say)
+        nets = built.built
+        say(f"factory: {len(built.built)} nets in {out / NETS_DIR}, {len(built.rejected)} rejected by SUMO's tools"
+            + (f" ({', '.join(built.rejected)})" if built.rejected else ""))
+    info = dataset_info(config, nets_dir=out / NETS_DIR)
+    tasks = plan_tasks(config, nets=nets)
+    kept: dict[str, dict[str, Any]] = {}
     if nonempty:
         kept = _prepare_resume(out, config, info, tasks, say)
     _written(out / EPISODES_DIR, lambda: (out / EPISODES_DIR).mkdir(parents=True, exist_ok=True))
     _written(out / DATASET_JSON, write_dataset_json, out, info)
     _written(out / MANIFEST, write_manifest, out, kept.values())
     todo = [t for t in tasks if not _task_done(t, kept)]
-    if "plan" in info:
+    if "plan" in info and config.factory is None:
         b = info["plan"]
         say(f"plan: {b['episodes']} episodes over {', '.join(config.scenarios)}; expected collided share "
             f"{b['expected_collided_share']}; {len(todo)} to run")

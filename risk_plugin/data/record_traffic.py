@@ -30,7 +30,7 @@ import math
 import re
 import xml.etree.ElementTree as ET
 from collections.abc import Iterator
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -50,6 +50,7 @@ from risk_plugin.sim.frames import (
 )
 from risk_plugin.sim.sumocfg import cfg_value, read_sumocfg, step_plan
 
+SELECT_MODES = ("all", "events")
 CARELESS_SPEED_MODE = 0b110111  # bits 0,1,2,4,5: right of way (bit 3) off, disregard in junction on
 CARELESS_PARAMS: tuple[tuple[str, str], ...] = (
     ("junctionModel.jmIgnoreFoeProb", "1"),
@@ -72,6 +73,13 @@ class TrafficConfig:
     resample: bool = False
     margin_s: float = 1.0
     max_episode_s: float = 60.0
+    # "all": every equipped vehicle from its departure; "events": a SUMO-only pre-pass finds every
+    # collision and near miss, and only those vehicles' last ``before_s`` seconds (plus a sample of
+    # calm driving) are rendered and kept — a balanced corpus without hours of calm frames
+    select: str = "all"
+    near_miss_m: float = 1.0  # closest approach under this (no contact): a near miss
+    before_s: float = 8.0  # events: seconds kept before the collision / closest approach
+    calm_probability: float = 0.1  # events: share of the other vehicles recorded as a calm segment
 
     def __post_init__(self) -> None:
         def bad(name: str, problem: str, also: tuple[str, ...] = ()) -> FieldError:
@@ -81,7 +89,15 @@ class TrafficConfig:
             v = getattr(self, name)
             if not (isinstance(v, int | float) and 0.0 <= v <= 1.0):
                 raise bad(name, f"must be within [0, 1], got {v}")
-        if self.equip_probability == 0 and not self.equip_ids and not self.equip_vtype:
+        if self.select not in SELECT_MODES:
+            raise bad("select", f"must be one of {', '.join(SELECT_MODES)}, got {self.select!r}")
+        if not (isinstance(self.calm_probability, int | float) and 0.0 <= self.calm_probability <= 1.0):
+            raise bad("calm_probability", f"must be within [0, 1], got {self.calm_probability}")
+        for name in ("near_miss_m", "before_s"):
+            v = getattr(self, name)
+            if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
+                raise bad(name, f"must be a finite number > 0, got {v}")
+        if self.select == "all" and self.equip_probability == 0 and not self.equip_ids and not self.equip_vtype:
             raise bad("equip_probability", "nothing is equipped: give {equip_probability} > 0, {equip_ids} or "
                       "{equip_vtype}", ("equip_ids", "equip_vtype"))
         if not (math.isfinite(self.end_s) and self.end_s > 0):
@@ -115,6 +131,7 @@ class TrafficRunSpec:
     run: int
     seed: int
     id_prefix: str
+    sumocfg: str | None = None  # the file this run records (a factory net's); None: the config's
 
     @property
     def task_id(self) -> str:
@@ -126,12 +143,14 @@ def id_prefix(sumocfg: str | Path) -> str:
     return re.sub(r"[^A-Za-z0-9._]+", "_", stem) or "sumocfg"
 
 
-def plan_runs(config: TrafficConfig, *, seed: int) -> list[TrafficRunSpec]:
-    prefix = id_prefix(config.sumocfg)
+def plan_runs(config: TrafficConfig, *, seed: int, sumocfg: str | None = None, prefix: str | None = None,
+              key: tuple[int, ...] = ()) -> list[TrafficRunSpec]:
+    """``config.runs`` runs of ``sumocfg`` (default: the config's), SUMO seeds from ``(seed, *key, run)``."""
+    prefix = prefix or id_prefix(sumocfg or config.sumocfg)
     out = []
     for r in range(config.runs):
-        rng = np.random.default_rng(np.random.SeedSequence(int(seed), spawn_key=(r,)))
-        out.append(TrafficRunSpec(run=r, seed=int(rng.integers(0, 2**31 - 1)), id_prefix=prefix))
+        rng = np.random.default_rng(np.random.SeedSequence(int(seed), spawn_key=(*key, r)))
+        out.append(TrafficRunSpec(run=r, seed=int(rng.integers(0, 2**31 - 1)), id_prefix=prefix, sumocfg=sumocfg))
     return out
 
 
@@ -145,6 +164,19 @@ class _Ego:
     careless: bool
     depart_s: float
     frames: list[VehicleFrame] = field(default_factory=list)
+    window: tuple[float, float] | None = None  # events: the seconds rendered and kept
+    kind: str | None = None  # events: collision / near_miss / calm
+
+
+@dataclass(frozen=True)
+class Fate:
+    """What the SUMO-only pre-pass saw of one vehicle: its lifetime and its closest call."""
+
+    depart_s: float
+    leave_s: float
+    hit_t: float | None
+    closest_m: float
+    closest_t: float | None
 
 
 @dataclass
@@ -155,6 +187,9 @@ class TrafficRunStats:
     episodes: int = 0
     dropped_unfinished: int = 0
     sim_end_s: float = 0.0
+    collisions: int = 0  # events: vehicles in a collision in the pre-pass
+    near_misses: int = 0
+    calm: int = 0
 
 
 class TrafficRun:
@@ -162,6 +197,8 @@ class TrafficRun:
 
     def __init__(self, traffic: TrafficConfig, record: RecordConfig, spec: TrafficRunSpec, *,
                  bridge: Any = None) -> None:
+        if spec.sumocfg is not None:
+            traffic = replace(traffic, sumocfg=spec.sumocfg)
         self.traffic = traffic
         self.record = record
         self.spec = spec
@@ -169,18 +206,26 @@ class TrafficRun:
         self.plan = step_plan(self.cfg.step_length_s, resample=traffic.resample)
         self._bridge = bridge
         self.stats = TrafficRunStats()
+        self._selected: dict[str, tuple[str, tuple[float, float]]] = {}
+        self.calm_weight = 1.0
+
+    def _session_config(self) -> Any:
+        from risk_plugin.sim.session import SessionConfig
+
+        return SessionConfig(sumocfg=str(self.cfg.path), step_length_s=self.plan.session_step_s,
+                             seed=self.spec.seed, collision_action="warn", collision_check_junctions=True)
 
     def __iter__(self) -> Iterator[EpisodeRecord]:
-        from risk_plugin.sim.session import SessionConfig, SumoSession
+        from risk_plugin.sim.session import SumoSession
 
         t_cfg, plan = self.traffic, self.plan
-        session_cfg = SessionConfig(sumocfg=str(self.cfg.path), step_length_s=plan.session_step_s,
-                                    seed=self.spec.seed, collision_action="warn", collision_check_junctions=True)
+        if t_cfg.select == "events":
+            self._selected = self.select(self.prepass())
         own_bridge = self._bridge is None
         bridge = open_bridge(self.cfg.net_file, self.record) if own_bridge else self._bridge
         egos: dict[str, _Ego] = {}
         try:
-            with SumoSession(session_cfg) as session:
+            with SumoSession(self._session_config()) as session:
                 sim = session.sim
                 loop = FrameLoop(sim, record=self.record, step_length_s=plan.session_step_s, bridge=bridge)
                 while session.time_s < t_cfg.end_s - 1e-9 and sim.simulation.getMinExpectedNumber() > 0:
@@ -188,7 +233,10 @@ class TrafficRun:
                     t = session.time_s
                     for vid in sim.simulation.getDepartedIDList():
                         self._on_depart(sim, vid, t, loop, egos)
-                    tick = loop.tick()
+                    observe: bool | list[str] = True
+                    if t_cfg.select == "events":  # render only inside each vehicle's kept window
+                        observe = [v for v, e in egos.items() if e.window and e.window[0] - 1e-9 <= t <= e.window[1] + 1e-9]
+                    tick = loop.tick(observe=observe)
                     if tick is None:
                         continue
                     here = {s.vehicle_id for s in tick.states}
@@ -197,11 +245,13 @@ class TrafficRun:
                         if done is not None:
                             yield done
                     for vid, frame in tick.vehicles.items():
-                        egos[vid].frames.append(frame)
+                        if observe is True or frame.action is not None:
+                            egos[vid].frames.append(frame)
                     for vid in list(egos):
                         ego, hit = egos[vid], loop.contact(vid).hit_t
-                        if (hit is not None and t >= hit + t_cfg.margin_s - 1e-9) or \
-                                t - ego.depart_s >= t_cfg.max_episode_s - 1e-9:
+                        over = ego.window is not None and t >= ego.window[1] - 1e-9
+                        too_long = ego.window is None and t - ego.depart_s >= t_cfg.max_episode_s - 1e-9
+                        if over or too_long or (hit is not None and t >= hit + t_cfg.margin_s - 1e-9):
                             done = self._finish(egos.pop(vid), loop)
                             if done is not None:
                                 yield done
@@ -211,25 +261,108 @@ class TrafficRun:
             if own_bridge and bridge is not None:
                 bridge.close()
 
+    # -- the events pre-pass ------------------------------------------------------------------------
+    def prepass(self) -> dict[str, Fate]:
+        """The same SUMO run (same seed, same careless drivers) without sensors or rendering: every
+        vehicle's ground truth through the one frame loop's contacts. SUMO is deterministic for a
+        seed and reading it changes nothing, so the recording run replays exactly this traffic."""
+        from risk_plugin.sim.session import SumoSession
+
+        t_cfg = self.traffic
+        fates: dict[str, Fate] = {}
+        depart: dict[str, float] = {}
+
+        def leave(vid: str, loop: FrameLoop, t: float) -> None:
+            c = loop.remove(vid)
+            assert c is not None
+            fates[vid] = Fate(depart_s=depart.pop(vid), leave_s=t, hit_t=c.hit_t, closest_m=c.closest_m,
+                              closest_t=c.closest_t)
+
+        with SumoSession(self._session_config()) as session:
+            sim = session.sim
+            loop = FrameLoop(sim, record=None, step_length_s=self.plan.session_step_s)
+            while session.time_s < t_cfg.end_s - 1e-9 and sim.simulation.getMinExpectedNumber() > 0:
+                session.step()
+                t = session.time_s
+                for vid in sim.simulation.getDepartedIDList():
+                    self._make_careless(sim, vid, count=False)
+                    loop.spawn(vid)
+                    depart[vid] = t
+                tick = loop.tick(observe=False)
+                if tick is None:
+                    continue
+                here = {s.vehicle_id for s in tick.states}
+                for vid in [v for v in depart if v not in here]:
+                    leave(vid, loop, t)
+            # still driving at the end: their fate is unknown past end_s, recorded as seen so far
+            for vid in list(depart):
+                leave(vid, loop, session.time_s)
+        return fates
+
+    def select(self, fates: dict[str, Fate]) -> dict[str, tuple[str, tuple[float, float]]]:
+        """Which vehicles to record and which seconds: every collision and near miss (the last
+        ``before_s`` before it, to ``margin_s`` after), then a ``calm_probability`` sample of the
+        others (a ``before_s`` segment at a seeded place in their drive); at most ``max_episodes``."""
+        c, seed = self.traffic, self.spec.seed
+        events, calm = [], []
+        for vid, f in fates.items():
+            if f.hit_t is not None:
+                events.append((f.hit_t, vid, "collision"))
+            elif f.closest_m < c.near_miss_m and f.closest_t is not None:
+                events.append((f.closest_t, vid, "near_miss"))
+            elif f.leave_s - f.depart_s >= c.before_s + c.margin_s and \
+                    vehicle_unit(seed, vid, salt="calm") < c.calm_probability:
+                room = f.leave_s - f.depart_s - c.before_s - c.margin_s
+                start = f.depart_s + room * vehicle_unit(seed, vid, salt="calm-start")
+                calm.append((start + c.before_s, vid, "calm"))
+        chosen: dict[str, tuple[str, tuple[float, float]]] = {}
+        for t_event, vid, kind in sorted(events) + sorted(calm):
+            if len(chosen) >= c.max_episodes:
+                break
+            f = fates[vid]
+            chosen[vid] = (kind, (max(f.depart_s, t_event - c.before_s), t_event + c.margin_s))
+        # Calm segments stand for all the driving that was not kept: each is weighted by that share, so
+        # a model trained with these weights sees traffic's true odds of a collision (the weight is
+        # recorded per episode as ``sample_weight``; events and scenario episodes weigh 1)
+        driven = sum(f.leave_s - f.depart_s for f in fates.values())
+        kept_events = sum(w[1] - w[0] for k, w in chosen.values() if k != "calm")
+        kept_calm = sum(w[1] - w[0] for k, w in chosen.values() if k == "calm")
+        self.calm_weight = max(1.0, (driven - kept_events) / kept_calm) if kept_calm > 0 else 1.0
+        kinds = [k for k, _ in chosen.values()]
+        self.stats.collisions, self.stats.near_misses, self.stats.calm = (
+            kinds.count("collision"), kinds.count("near_miss"), kinds.count("calm"))
+        return chosen
+
     # -- internals ------------------------------------------------------------------------------
-    def _on_depart(self, sim: Any, vid: str, t: float, loop: FrameLoop, egos: dict[str, _Ego]) -> None:
-        cfg, seed = self.traffic, self.spec.seed
-        self.stats.vehicles += 1
-        careless = is_careless(vid, seed=seed, config=cfg)
+    def _make_careless(self, sim: Any, vid: str, *, count: bool = True) -> bool:
+        careless = is_careless(vid, seed=self.spec.seed, config=self.traffic)
         if careless:
-            self.stats.careless += 1
+            self.stats.careless += int(count)
             sim.vehicle.setSpeedMode(vid, CARELESS_SPEED_MODE)
             for key, value in CARELESS_PARAMS:
                 try:
                     sim.vehicle.setParameter(vid, key, value)
                 except Exception:  # an older SUMO without this junction-model parameter
                     pass
+        return careless
+
+    def _on_depart(self, sim: Any, vid: str, t: float, loop: FrameLoop, egos: dict[str, _Ego]) -> None:
+        cfg, seed = self.traffic, self.spec.seed
+        self.stats.vehicles += 1
+        careless = self._make_careless(sim, vid)
         if self.stats.equipped >= cfg.max_episodes:
             return
         vtype = str(sim.vehicle.getTypeID(vid))
-        if not is_equipped(vid, vtype, seed=seed, config=cfg):
-            return
-        egos[vid] = _Ego(vehicle_id=vid, index=self.stats.equipped, vtype=vtype, careless=careless, depart_s=t)
+        if cfg.select == "events":
+            if vid not in self._selected:
+                return
+            kind, window = self._selected[vid]
+        else:
+            if not is_equipped(vid, vtype, seed=seed, config=cfg):
+                return
+            kind, window = None, None
+        egos[vid] = _Ego(vehicle_id=vid, index=self.stats.equipped, vtype=vtype, careless=careless, depart_s=t,
+                         window=window, kind=kind)
         # The plugin's sensor seed for this vehicle: recorded and served vehicles are measured alike.
         loop.spawn(vid, sensor_seed=sensor_seed(seed, vid))
         self.stats.equipped += 1
@@ -241,8 +374,13 @@ class TrafficRun:
         if not frames:
             return None
         collided = contact.hit_t is not None
-        event = contact.hit_t if collided else (contact.closest_t if contact.closest_t is not None
-                                                else frames[0].time_s)
+        if collided:
+            event = contact.hit_t
+        elif ego.kind == "calm":  # a segment of ordinary driving: its end is its "event" (nothing happens)
+            assert ego.window is not None
+            event = ego.window[1] - self.traffic.margin_s
+        else:
+            event = contact.closest_t if contact.closest_t is not None else frames[0].time_s
         times = np.asarray([f.time_s for f in frames], dtype=np.float64)
         n = max(int((times <= event + self.traffic.margin_s + 1e-9).sum()), 1)
         frames = frames[:n]
@@ -257,6 +395,9 @@ class TrafficRun:
             "geometric_collision_time_s": contact.overlap_t, "step_mode": self.plan.mode,
             "sumo_step_length_s": self.plan.session_step_s,
         }
+        if ego.kind is not None:
+            params["kind"] = ego.kind
+            params["sample_weight"] = round(self.calm_weight, 4) if ego.kind == "calm" else 1.0
         return EpisodeRecord(
             episode_id=f"{self.spec.task_id}-{ego.index:05d}", collided=collided, event_time_s=float(event),
             step_length_s=FRAME_PERIOD_S, time_s=times[:n],

@@ -155,6 +155,9 @@ class WindowDataset(Dataset):
         else:
             in_horizon = (self.time_to_event_s >= -TTE_TOL_S) & (self.time_to_event_s <= self.horizon_s + TTE_TOL_S)
             self.labels = (self.episode_collided * in_horizon).astype(np.float32)
+        # a calm traffic segment stands for all the calm driving not kept (record_traffic's sample_weight)
+        ep_weight = [float(json.loads(r.get("parameters") or "{}").get("sample_weight", 1.0)) for r in rows]
+        self.weights = np.asarray([ep_weight[e] for e, _ in index], dtype=np.float32)
         self.episodes: list[str] = [r["episode_id"] for r in rows]
         fp = {"sha256": [r["sha256"] for r in rows], "episode_ids": self.episodes, "cameras": list(self.cameras),
               "inputs": list(self.inputs), "seq_len": self.seq_len, "stride": self.stride,
@@ -264,6 +267,7 @@ class WindowDataset(Dataset):
             raise _corrupt(self._paths[e], exc) from None
         item["label"] = torch.tensor(self.labels[i], dtype=torch.float32)
         item["time_to_event_s"] = torch.tensor(self.time_to_event_s[i], dtype=torch.float32)
+        item["weight"] = torch.tensor(self.weights[i], dtype=torch.float32)
         item["episode_id"] = self.episode_ids[i]
         return item
 

@@ -27,11 +27,13 @@ import sys
 import time
 from collections.abc import Iterator, Sequence
 from dataclasses import asdict, dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 from torch import Tensor
+from torch.nn import functional as F
 from torch.utils.data import DataLoader, Dataset, Subset
 
 from risk_plugin.errors import UserError
@@ -60,6 +62,9 @@ class TrainConfig:
     num_workers: int = 0
     threads: int = 0
     class_balanced: bool = True
+    # weight each window by its ``weight`` (a calm traffic segment stands for all the calm driving not
+    # kept), no class balancing: the net then learns traffic's true odds, so p is calibrated there
+    sample_weights: bool = False
 
     def __post_init__(self) -> None:
         for name in ("epochs", "batch_size"):
@@ -222,6 +227,22 @@ def _autocast(enabled: bool) -> contextlib.AbstractContextManager:
     return torch.autocast("cpu", dtype=torch.bfloat16) if enabled else contextlib.nullcontext()
 
 
+class _WeightedBCE(torch.nn.Module):
+    """BCE with logits, class-balanced by ``pos_weight``; ``weighted``: each window by its ``weight``."""
+
+    def __init__(self, pos_weight: float, *, weighted: bool) -> None:
+        super().__init__()
+        self.register_buffer("pos_weight", torch.tensor(pos_weight))
+        self.weighted = weighted
+
+    def forward(self, logits: Tensor, y: Tensor, weight: Tensor | None = None) -> Tensor:
+        loss = F.binary_cross_entropy_with_logits(logits, y, pos_weight=self.pos_weight, reduction="none")
+        if self.weighted and weight is not None:
+            w = weight.float()
+            return (loss * w).sum() / w.sum().clamp_min(1e-12)
+        return loss.mean()
+
+
 def _inputs(batch: dict[str, Any], cfg: ModelConfig) -> tuple[Tensor, Tensor | None, Tensor | None]:
     return (batch["images"], batch.get("state") if cfg.uses_state else None,
             batch.get("action") if cfg.uses_action else None)
@@ -229,7 +250,7 @@ def _inputs(batch: dict[str, Any], cfg: ModelConfig) -> tuple[Tensor, Tensor | N
 
 def _evaluate_loss(model: DPM, loader: DataLoader, loss_fn: torch.nn.Module, bf16: bool) -> tuple[float, float]:
     """Mean loss and accuracy (threshold 0.5) of the deterministic net."""
-    total, correct, n = 0.0, 0, 0
+    total, correct, n, wsum = 0.0, 0, 0, 0.0
     model.eval()
     with torch.no_grad():
         for batch in loader:
@@ -237,16 +258,59 @@ def _evaluate_loss(model: DPM, loader: DataLoader, loss_fn: torch.nn.Module, bf1
             with _autocast(bf16):
                 logits = model(*_inputs(batch, model.config), n_samples=0)[0].float()
             y = batch["label"].float()
-            total += float(loss_fn(logits, y)) * len(y)
+            w = batch.get("weight") if getattr(loss_fn, "weighted", False) else None
+            bw = float(w.sum()) if w is not None else float(len(y))
+            total += float(loss_fn(logits, y, w)) * bw
+            wsum += bw
             correct += int(((logits > 0).float() == y).sum())
             n += len(y)
-    return total / max(n, 1), correct / max(n, 1)
+    return total / max(wsum, 1e-12), correct / max(n, 1)
+
+
+RESUME_FILE = "train_state.pt"
+
+
+def _resume_signature(model_config: ModelConfig, cfg: TrainConfig, seed: int, fp: str) -> dict[str, Any]:
+    # what must be equal for a resumed run to be the run that was interrupted
+    return {"model_config": asdict(model_config), "train_config": asdict(cfg), "seed": seed, "fingerprint": fp}
+
+
+def _load_resume(path: Path, signature: dict[str, Any]) -> dict[str, Any] | None:
+    if not path.is_file():
+        return None
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=False)
+        saved = state["signature"]
+    except Exception as exc:  # a torn or foreign file: refuse rather than silently restart
+        raise UserError(f"--resume: {path} is not a readable training state ({type(exc).__name__}); "
+                        "delete it to start over") from None
+    if saved != signature:
+        diff = sorted(k for k in signature if saved.get(k) != signature[k])
+        raise UserError(f"--resume: {path} belongs to another training run (differs in {', '.join(diff)})")
+    return state
+
+
+def _save_resume(path: Path, state: dict[str, Any]) -> None:
+    import io
+
+    from risk_plugin.files import atomic_write_bytes
+
+    buf = io.BytesIO()
+    torch.save(state, buf)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_bytes(path, buf.getvalue())
 
 
 def train(model_config: ModelConfig, train_ds: Dataset, val_ds: Dataset | None = None,
           cfg: TrainConfig | None = None, *, seed: int, progress: bool = True,
-          init_state: dict[str, Tensor] | None = None) -> tuple[DPM, TrainHistory]:
+          init_state: dict[str, Tensor] | None = None,
+          resume_dir: str | Path | None = None) -> tuple[DPM, TrainHistory]:
     """Train a DPM; returns ``(model with the best validation epoch's weights, history)``.
+
+    ``resume_dir``: after every epoch the whole training state (weights, optimiser, best epoch,
+    every random generator) is written atomically to ``resume_dir/train_state.pt``; a later call
+    with the same data, configs and seed continues from the last finished epoch and gives the same
+    result as an uninterrupted run (a state of another run is refused).
 
     ``val_ds=None``: ``cfg.val_fraction`` of the training episodes are held out for early stopping
     (0 = no validation: all epochs run and the last weights are kept). ``init_state``: start from
@@ -272,7 +336,8 @@ def train(model_config: ModelConfig, train_ds: Dataset, val_ds: Dataset | None =
         if not np.isin(labels, (0.0, 1.0)).all():
             raise UserError("training labels must be 0 or 1")
         n_pos, n_neg = float(labels.sum()), float(len(labels) - labels.sum())
-        hist.pos_weight = (n_neg / n_pos) if (cfg.class_balanced and n_pos > 0 and n_neg > 0) else 1.0
+        balanced = cfg.class_balanced and not cfg.sample_weights
+        hist.pos_weight = (n_neg / n_pos) if (balanced and n_pos > 0 and n_neg > 0) else 1.0
         hist.n_train, hist.n_val = len(tr_idx), (len(val_part) if val_part is not None else 0)  # type: ignore[arg-type]
         tr_ids = [scan.episode_ids[i] for i in tr_idx]
         hist.train_episodes = len(set(tr_ids))
@@ -295,15 +360,33 @@ def train(model_config: ModelConfig, train_ds: Dataset, val_ds: Dataset | None =
                                                                     scan.frames)
             model.set_normalization(**norm)
 
-        loss_fn = torch.nn.BCEWithLogitsLoss(pos_weight=torch.tensor(hist.pos_weight))
+        loss_fn = _WeightedBCE(hist.pos_weight, weighted=cfg.sample_weights)
         opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
         mask_gen = torch.Generator().manual_seed(seed + 1)
         train_loader = make_loader(fit_ds, cfg.batch_size, num_workers=cfg.num_workers, shuffle=True, seed=seed)
         val_loader = (make_loader(val_part, max(cfg.batch_size, 64), num_workers=cfg.num_workers)
                       if val_part is not None else None)
         best_state = copy.deepcopy(model.state_dict())
-        best, bad_epochs = math.inf, 0
-        for epoch in range(1, cfg.epochs + 1):
+        best, bad_epochs, first_epoch = math.inf, 0, 1
+        resume_path = Path(resume_dir) / RESUME_FILE if resume_dir is not None else None
+        signature = _resume_signature(model_config, cfg, seed, hist.fingerprint)
+        saved = _load_resume(resume_path, signature) if resume_path is not None else None
+        if saved is not None:
+            model.load_state_dict(saved["model"])
+            opt.load_state_dict(saved["optimizer"])
+            best_state, best, bad_epochs = saved["best_state"], saved["best"], saved["bad_epochs"]
+            hist.epochs, hist.best_epoch = saved["epochs"], saved["best_epoch"]
+            hist.stopped_early = saved["stopped_early"]
+            mask_gen.set_state(saved["mask_gen"])
+            assert train_loader.generator is not None
+            train_loader.generator.set_state(saved["loader_gen"])
+            torch.set_rng_state(saved["torch_rng"])
+            first_epoch = len(hist.epochs) + 1
+            if progress:
+                print(f"resume: {len(hist.epochs)} epoch(s) done, continuing at epoch {first_epoch}", file=sys.stderr)
+        for epoch in range(first_epoch, cfg.epochs + 1):
+            if hist.stopped_early:
+                break
             te = time.perf_counter()
             model.train()
             total, n = 0.0, 0
@@ -313,7 +396,7 @@ def train(model_config: ModelConfig, train_ds: Dataset, val_ds: Dataset | None =
                 y = batch["label"].float()
                 with _autocast(cfg.bf16):
                     logits = model(*_inputs(batch, model_config), n_samples=1, generator=mask_gen)[0].float()
-                loss = loss_fn(logits, y)
+                loss = loss_fn(logits, y, batch.get("weight"))
                 if not torch.isfinite(loss.detach()):
                     raise UserError(f"training diverged at epoch {epoch} (loss {loss.item()}); lower lr")
                 opt.zero_grad(set_to_none=True)
@@ -321,8 +404,9 @@ def train(model_config: ModelConfig, train_ds: Dataset, val_ds: Dataset | None =
                 if cfg.grad_clip:
                     torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
                 opt.step()
-                total += loss.item() * len(y)
-                n += len(y)
+                bw = float(batch["weight"].sum()) if cfg.sample_weights and "weight" in batch else float(len(y))
+                total += loss.item() * bw
+                n += bw
                 bar.set_postfix(loss=f"{total / n:.4f}")
             row = {"epoch": epoch, "train_loss": total / max(n, 1)}
             if val_loader is not None:
@@ -342,7 +426,16 @@ def train(model_config: ModelConfig, train_ds: Dataset, val_ds: Dataset | None =
                 bad_epochs += 1
                 if val_loader is not None and bad_epochs >= cfg.patience:
                     hist.stopped_early = epoch < cfg.epochs
-                    break
+            if resume_path is not None:
+                assert train_loader.generator is not None
+                _save_resume(resume_path, {
+                    "signature": signature, "model": model.state_dict(), "optimizer": opt.state_dict(),
+                    "best_state": best_state, "best": best, "bad_epochs": bad_epochs, "epochs": hist.epochs,
+                    "best_epoch": hist.best_epoch, "stopped_early": hist.stopped_early,
+                    "mask_gen": mask_gen.get_state(), "loader_gen": train_loader.generator.get_state(),
+                    "torch_rng": torch.get_rng_state()})
+            if hist.stopped_early:
+                break
         model.load_state_dict(best_state)
         hist.best_val_loss = best if val_loader is not None else math.nan
     model.eval()

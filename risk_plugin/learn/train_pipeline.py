@@ -52,6 +52,8 @@ class TrainRequest:
     init_dir: str | None = None
     command: str = ""
     force: bool = False  # overwrite a model already in ``out`` (else refused before any work)
+    resume: bool = False  # continue the interrupted training in ``out`` from its last finished epoch
+    state_columns: tuple[str, ...] = ()  # the state columns the net reads (names; empty: the base config's)
 
 
 @dataclass(frozen=True)
@@ -143,11 +145,18 @@ def train_model(req: TrainRequest, *, progress: bool = True) -> TrainResult:
     from risk_plugin.model.dpm import count_parameters
 
     t0 = time.perf_counter()
-    out = check_model_out(req.out, force=req.force)
+    from risk_plugin.learn.train import RESUME_FILE
+
+    out = check_model_out(req.out, force=req.force or req.resume)
+    if (out / RESUME_FILE).exists() and not req.resume:
+        if not req.force:
+            raise UserError(f"--out {out} holds an interrupted training ({RESUME_FILE}); pass --resume to continue "
+                            "it, or --force to start over")
+        (out / RESUME_FILE).unlink()
     cameras, inputs = req.model.cameras, req.model.inputs
     ds = open_windows(req.data_dir, cameras, inputs, seq_len=req.model.seq_len, stride=req.stride,
                       horizon_s=req.horizon_s, max_windows=req.max_windows, seed=req.seed, label_rule=req.label_rule)
-    mcfg = model_for(req.model, ds, cameras, inputs)
+    mcfg = model_for(req.model, ds, cameras, inputs, req.state_columns)
     init_state, init_prov = init_weights_from(req.init_dir, mcfg, ds) if req.init_dir else (None, None)
     facts = dataset_facts(ds, req.data_dir, stride=req.stride, horizon_s=req.horizon_s, max_windows=req.max_windows)
     if req.train.val_fraction > 0:
@@ -158,7 +167,7 @@ def train_model(req: TrainRequest, *, progress: bool = True) -> TrainResult:
     val_ds = Subset(ds, list(map(int, va))) if len(va) else None
     fit_cfg = req.train if val_ds is not None else replace(req.train, val_fraction=0.0)
     model, hist = train(mcfg, Subset(ds, list(map(int, tr))), val_ds, fit_cfg, seed=req.seed,
-                        progress=progress, init_state=init_state)
+                        progress=progress, init_state=init_state, resume_dir=out)
     t_train = time.perf_counter() - t0
     metrics = paper_metrics = None
     ids = [str(e) for e in ds.episode_ids]
@@ -186,6 +195,7 @@ def train_model(req: TrainRequest, *, progress: bool = True) -> TrainResult:
         "hardware": hardware_info(), "trained_s": round(t_train, 1),
     }
     checkpoint.save(out, model, jsonable(meta))
+    (out / RESUME_FILE).unlink(missing_ok=True)  # the model is saved: nothing left to resume
     weights_bytes = (out / checkpoint.WEIGHTS).stat().st_size
     n_params = count_parameters(model)
     # the card is written from model.json as saved, so it shows exactly what the checkpoint records

@@ -90,10 +90,17 @@ def verify_data(data_dir: str | Path, *, progress: bool = False) -> float:
         raise UserError(str(exc)) from None
 
 
-def model_for(base: Any, ds: Any, cameras: Sequence[str], inputs: str) -> Any:
-    """``base`` ModelConfig with cameras/inputs and the data's image size and state/action widths."""
+def model_for(base: Any, ds: Any, cameras: Sequence[str], inputs: str,
+              state_columns: Sequence[str] = ()) -> Any:
+    """``base`` ModelConfig with cameras/inputs and the data's image size and state/action widths;
+    ``state_columns`` (names) → the indices of the state columns the net reads."""
+    have = list(getattr(ds, "state_columns", ()) or ())
+    unknown = [c for c in state_columns if c not in have]
+    if unknown:
+        raise UserError(f"--state-columns: {', '.join(unknown)} not in the data's state columns ({', '.join(have)})")
+    used = tuple(have.index(c) for c in state_columns) if state_columns else base.state_used
     try:
         return replace(base, cameras=tuple(cameras), inputs=inputs, image_size=int(ds.image_size),
-                       state_dim=int(ds.state_dim), action_dim=int(ds.action_dim))
+                       state_dim=int(ds.state_dim), action_dim=int(ds.action_dim), state_used=used)
     except ValueError as exc:
         raise UserError(f"model config: {exc}") from None

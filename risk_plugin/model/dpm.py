@@ -63,8 +63,16 @@ class ModelConfig:
     dropout: float = 0.2
     lstm_hidden: int = 16
     head_hidden: int = 32
+    # indices of the state columns the net reads (empty: all). Why: absolute position and heading are
+    # a property of one net's coordinates; a model for any net reads speed and acceleration only
+    state_used: tuple[int, ...] = ()
 
     def __post_init__(self) -> None:
+        object.__setattr__(self, "state_used", tuple(self.state_used))
+        if any(not isinstance(i, int) or isinstance(i, bool) or not 0 <= i < self.state_dim for i in self.state_used) \
+                or len(set(self.state_used)) != len(self.state_used):
+            raise ValueError(f"state_used must be distinct column indices in [0, {self.state_dim}), "
+                             f"got {list(self.state_used)}")
         if not self.cameras or not all(isinstance(c, str) and c for c in self.cameras):
             raise ValueError(f"cameras must be a non-empty list of names, got {self.cameras!r}")
         if len(set(self.cameras)) != len(self.cameras):
@@ -106,7 +114,8 @@ class ModelConfig:
 
     @property
     def state_input_dim(self) -> int:
-        return (self.state_dim if self.uses_state else 0) + (self.action_dim if self.uses_action else 0)
+        used = len(self.state_used) or self.state_dim
+        return (used if self.uses_state else 0) + (self.action_dim if self.uses_action else 0)
 
 
 class PeepholeConvLSTMCell(nn.Module):
@@ -355,7 +364,8 @@ class DPM(nn.Module):
         cfg = self.config
         if state is None:
             raise ValueError(f"inputs={cfg.inputs} needs a state tensor [B, T, {cfg.state_dim}]")
-        parts = [(state.float() - self.state_mean) / self.state_std]
+        z = (state.float() - self.state_mean) / self.state_std
+        parts = [z[..., list(cfg.state_used)] if cfg.state_used else z]
         if cfg.uses_action:
             if action is None:
                 raise ValueError(f"inputs={cfg.inputs} needs an action tensor [B, T, {cfg.action_dim}]")

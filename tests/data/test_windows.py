@@ -87,9 +87,10 @@ def test_item_shapes_dtypes_and_camera_order(data):
 def test_inputs_selection_subset_and_fingerprint(data):
     rows = read_manifest(data)
     only_images = WindowDataset(data, inputs="images", cameras=("dash",))
-    assert set(only_images[0]) == {"images", "label", "time_to_event_s", "episode_id"}
+    assert set(only_images[0]) == {"images", "label", "time_to_event_s", "weight", "episode_id"}
     assert set(WindowDataset(data, inputs="images+state")[0]) == {"images", "state", "label", "time_to_event_s",
-                                                                  "episode_id"}
+                                                                  "weight", "episode_id"}
+    assert float(only_images[0]["weight"]) == 1.0  # scenario episodes carry no sample_weight: they weigh 1
     assert parse_inputs("state+images") == ("images", "state")
     with pytest.raises(UserError):
         parse_inputs("images+lidar")

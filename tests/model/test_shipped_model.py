@@ -1,4 +1,4 @@
-"""The shipped model inside SUMO: it sees a crossing collision coming and stays calm on a miss."""
+"""The shipped paper model (`--model paper`) inside SUMO: it sees a crossing collision coming and stays calm on a miss."""
 from __future__ import annotations
 
 import math
@@ -18,7 +18,7 @@ PLUGIN = PluginConfig(samples=30, ttc_baseline=False, seed=0)
 
 @pytest.fixture(scope="module")
 def shipped():
-    return load(shipped_model_dir())
+    return load(shipped_model_dir("paper"))
 
 
 def _ego_rows(path):
@@ -27,7 +27,7 @@ def _ego_rows(path):
 
 def test_shipped_model_is_small_and_documented(shipped):
     model, meta = shipped
-    d = shipped_model_dir()
+    d = shipped_model_dir("paper")
     assert (d / "model.safetensors").stat().st_size < 5 * 2**20
     assert (d / "MODEL_CARD.md").is_file()
     assert tuple(meta["cameras"]) == ("left", "dash", "right") and meta["image_size"] == 64

@@ -1,0 +1,192 @@
+"""Judge a model by net: the plugin on factory nets it never saw, DPM and SUMO's TTC side by side.
+
+``run_traffic_eval`` builds the held-out nets (the factory with its own seed, so none is a
+training net; junction types may include ones the training never drew), runs ``risk-plugin run``
+on every one with the same equipped share, MC passes and seeds, keeps each net's risk log and
+summary under ``out/runs/`` (a killed evaluation resumes: finished nets are kept), and pools them:
+
+* per net and pooled, per method (``dpm``, ``ttc``): AUROC and AP of the risk against "collides
+  within the horizon", collisions, warned collisions, mean lead, false flags per equipped hour;
+* calm traffic: the share of equipped frames flagged among vehicles that never collide;
+* uncertainty: the DPM's mean ``p_std`` on nets of junction types seen in training ("in
+  distribution") and on the others ("out of distribution").
+
+Everything lands in ``out/traffic_eval.json`` and ``out/traffic_eval.md``.
+"""
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from risk_plugin.config import to_dict
+from risk_plugin.data.factory import FactoryConfig, build_factory, plan_nets
+from risk_plugin.errors import FieldError, UserError
+from risk_plugin.files import atomic_write_text, check_output_dir
+from risk_plugin.plugin.config import PluginConfig
+from risk_plugin.plugin.risklog import HORIZON_S
+
+FRAME_S = 0.05
+
+
+@dataclass(frozen=True, kw_only=True)
+class TrafficEvalConfig:
+    model: str | None = None  # None: the shipped model
+    factory: FactoryConfig = field(default_factory=lambda: FactoryConfig(nets=8, seed=1, insert_until_s=180.0))
+    trained_junction_types: tuple[str, ...] = ("priority", "traffic_light", "right_before_left")
+    equip_probability: float = 0.3
+    end_s: float = 200.0
+    seed: int = 0
+    plugin: PluginConfig = field(default_factory=lambda: PluginConfig(samples=30, every=1))
+
+    def __post_init__(self) -> None:
+        if not (isinstance(self.equip_probability, int | float) and 0 < self.equip_probability <= 1):
+            raise FieldError("TrafficEvalConfig", "equip_probability", f"must be within (0, 1], got {self.equip_probability}")
+        if not (math.isfinite(self.end_s) and self.end_s > 0):
+            raise FieldError("TrafficEvalConfig", "end_s", f"must be > 0 s, got {self.end_s}")
+        object.__setattr__(self, "trained_junction_types", tuple(self.trained_junction_types))
+
+
+def _score_rows(table: Any, *, every: int, flag_threshold: float) -> dict[str, Any]:
+    """score_log per method, plus calm share flagged and mean p_std (DPM rows)."""
+    from risk_plugin.plugin.risklog import score_log
+
+    out: dict[str, Any] = {}
+    if table.num_rows == 0:
+        return out
+    for s in score_log(table, eval_interval_s=every * FRAME_S):
+        out[s.method] = s.as_dict()
+    d = {c: table.column(c).to_numpy(zero_copy_only=False) for c in ("method", "vehicle_id", "flagged", "p_std",
+                                                                      "time_to_collision_s")}
+    for method in out:
+        m = d["method"] == method
+        ttc = d["time_to_collision_s"][m].astype(np.float64)
+        vids = d["vehicle_id"][m]
+        colliding = {v for v, t in zip(vids.tolist(), ttc.tolist(), strict=True) if math.isfinite(t)}
+        calm = np.array([v not in colliding for v in vids.tolist()], dtype=bool)
+        flagged = d["flagged"][m].astype(bool)
+        out[method]["calm_rows"] = int(calm.sum())
+        out[method]["calm_flagged_share"] = float(flagged[calm].mean()) if calm.any() else None
+        out[method]["mean_p_std"] = float(np.mean(d["p_std"][m].astype(np.float64))) if m.any() else None
+    return out
+
+
+def _run_net(config: TrafficEvalConfig, sumocfg: Path, log: Path, model: Any, meta: Any) -> dict[str, Any]:
+    from risk_plugin.plugin.run import RunConfig, run
+    from risk_plugin.sim.equip import EquipPolicy
+
+    rc = RunConfig(sumocfg=str(sumocfg), model=config.model, seed=config.seed, end_s=config.end_s, log=str(log),
+                   plugin=replace(config.plugin, react="none", seed=config.seed),
+                   equip=EquipPolicy(probability=config.equip_probability, seed=config.seed))
+    result = run(rc, model=model, model_meta=meta)
+    s = result.summary()
+    return {k: s[k] for k in ("simulated_s", "wall_s", "realtime_factor", "evaluations", "equipped_vehicles",
+                              "collisions")}
+
+
+def run_traffic_eval(config: TrafficEvalConfig, *, out: str | Path, log: Any = None) -> dict[str, Any]:
+    """See the module docstring; returns the pooled report (also written to ``out``)."""
+    import pyarrow as pa
+
+    from risk_plugin.plugin.risklog import read_log
+    from risk_plugin.plugin.run import load_model_for_run
+
+    say = log or (lambda m: None)
+    out = check_output_dir(out, what="--out")
+    runs_dir = out / "runs"
+    runs_dir.mkdir(parents=True, exist_ok=True)
+    signature = to_dict(config)
+    sig_file = out / "config.json"
+    if sig_file.is_file() and json.loads(sig_file.read_text()) != signature:
+        raise UserError(f"{out} holds an evaluation with another config; use another --out")
+    atomic_write_text(sig_file, json.dumps(signature, indent=2) + "\n")
+    built = build_factory(out / "nets", config.factory, log=say)
+    if not built.built:
+        raise UserError(f"no net of the factory could be built ({len(built.rejected)} rejected)")
+    model, meta = load_model_for_run(config.model, None)
+    specs = {s.net_id: s for s in plan_nets(config.factory)}
+    per_net: dict[str, Any] = {}
+    tables: dict[str, list[Any]] = {"all": [], "in": [], "out": []}
+    for net_id in built.built:
+        spec = specs[net_id]
+        summary_path, log_path = runs_dir / f"{net_id}.json", runs_dir / f"{net_id}.parquet"
+        if summary_path.is_file() and log_path.is_file():
+            summary = json.loads(summary_path.read_text())
+            say(f"traffic-eval: {net_id} kept")
+        else:
+            say(f"traffic-eval: {net_id} ({spec.kind}, {spec.junction_type}, {spec.lanes} lane(s)) ...")
+            summary = _run_net(config, out / "nets" / net_id / "scenario.sumocfg", log_path, model, meta)
+            summary.update({"kind": spec.kind, "junction_type": spec.junction_type, "lanes": spec.lanes})
+            atomic_write_text(summary_path, json.dumps(summary, indent=2) + "\n")
+        table = read_log(log_path)
+        ids = pa.array([f"{net_id}/{v}" for v in table.column("vehicle_id").to_pylist()], type=pa.string())
+        table = table.set_column(table.column_names.index("vehicle_id"), "vehicle_id", ids)
+        summary["scores"] = _score_rows(table, every=config.plugin.every, flag_threshold=config.plugin.flag_threshold)
+        per_net[net_id] = summary
+        tables["all"].append(table)
+        tables["in" if spec.junction_type in config.trained_junction_types else "out"].append(table)
+    pooled = {name: _score_rows(pa.concat_tables(ts), every=config.plugin.every,
+                                flag_threshold=config.plugin.flag_threshold) if ts else {}
+              for name, ts in tables.items()}
+    report = {"config": signature, "model": str(meta.get("dir") or config.model or "shipped"),
+              "horizon_s": HORIZON_S, "nets": per_net, "pooled": pooled["all"],
+              "in_distribution": pooled["in"], "out_of_distribution": pooled["out"],
+              "rejected_nets": built.rejected}
+    atomic_write_text(out / "traffic_eval.json", json.dumps(report, indent=2, default=str) + "\n")
+    atomic_write_text(out / "traffic_eval.md", format_report(report))
+    return report
+
+
+def _f(v: Any, fmt: str = ".3f") -> str:
+    return "–" if v is None or (isinstance(v, float) and math.isnan(v)) else format(v, fmt)
+
+
+def format_report(report: dict[str, Any]) -> str:
+    lines = ["| net | kind | junction | method | AUROC | AP | warned / collisions | mean lead s | false flags / h "
+             "| calm flagged | mean p_std |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+
+    def rows(name: str, kind: str, jtype: str, scores: dict[str, Any]) -> None:
+        for method in ("dpm", "ttc"):
+            s = scores.get(method)
+            if not s:
+                continue
+            lines.append(f"| {name} | {kind} | {jtype} | {method} | {_f(s['auroc'])} | {_f(s['average_precision'])} | "
+                         f"{s['warned_collisions']} / {s['collisions']} | {_f(s['mean_lead_time_s'], '.2f')} | "
+                         f"{_f(s['false_flags_per_hour'], '.1f')} | {_f(s['calm_flagged_share'], '.4f')} | "
+                         f"{_f(s['mean_p_std'], '.4f')} |")
+
+    for net_id, n in report["nets"].items():
+        rows(net_id, n["kind"], n["junction_type"], n["scores"])
+    rows("**all held-out nets**", "", "", report["pooled"])
+    rows("seen junction types", "", "", report["in_distribution"])
+    rows("unseen junction types", "", "", report["out_of_distribution"])
+    return "\n".join(lines) + "\n"
+
+
+CARD_BEGIN = "<!-- traffic-eval: begin -->"
+CARD_END = "<!-- traffic-eval: end -->"
+
+
+def write_card_section(model_dir: str | Path, report: dict[str, Any], command: str) -> Path:
+    """Put the by-net table into the model's MODEL_CARD.md (between markers: a rerun replaces it)."""
+    card = Path(model_dir) / "MODEL_CARD.md"
+    if not card.is_file():
+        raise UserError(f"{card} not found: --card needs a model directory with its card")
+    text = card.read_text()
+    if CARD_BEGIN in text and CARD_END in text:
+        text = text[:text.index(CARD_BEGIN)].rstrip() + "\n" + text[text.index(CARD_END) + len(CARD_END):].lstrip("\n")
+    c = report["config"]
+    f = c["factory"]
+    section = (f"{CARD_BEGIN}\n## By net: held-out factory nets, DPM vs SUMO's TTC on the same runs\n\n"
+               f"`{command}`\n\n{f['nets']} nets of factory seed {f['seed']} (never trained on), kinds "
+               f"{', '.join(f['kinds'])}, junction types {', '.join(f['junction_types'])} (trained on: "
+               f"{', '.join(c['trained_junction_types'])}); {c['equip_probability']:.0%} of vehicles equipped, "
+               f"{c['plugin']['samples']} MC passes, horizon {report['horizon_s']:g} s, flag at p_mean >= "
+               f"{c['plugin']['flag_threshold']}; TTC flags at TTC <= {c['plugin']['ttc_threshold_s']} s.\n\n"
+               f"{format_report(report)}{CARD_END}\n")
+    atomic_write_text(card, text.rstrip() + "\n\n" + section)
+    return card
