@@ -264,40 +264,43 @@ class TrafficRun:
     # -- the events pre-pass ------------------------------------------------------------------------
     def prepass(self) -> dict[str, Fate]:
         """The same SUMO run (same seed, same careless drivers) without sensors or rendering: every
-        vehicle's ground truth through the one frame loop's contacts. SUMO is deterministic for a
-        seed and reading it changes nothing, so the recording run replays exactly this traffic."""
-        from risk_plugin.sim.session import SumoSession
+        vehicle's lifetime, first collision (SUMO's or a box overlap, as :class:`FrameLoop` counts
+        it) and closest approach when under ``near_miss_m``. SUMO is deterministic for a seed and
+        reading it changes nothing, so the recording run replays exactly this traffic (and its own
+        frame loop labels the episodes)."""
+        from risk_plugin.sim.geometry import NearestSearch
+        from risk_plugin.sim.session import SumoSession, snapshot
 
         t_cfg = self.traffic
-        fates: dict[str, Fate] = {}
         depart: dict[str, float] = {}
-
-        def leave(vid: str, loop: FrameLoop, t: float) -> None:
-            c = loop.remove(vid)
-            assert c is not None
-            fates[vid] = Fate(depart_s=depart.pop(vid), leave_s=t, hit_t=c.hit_t, closest_m=c.closest_m,
-                              closest_t=c.closest_t)
-
+        leave: dict[str, float] = {}
+        hit: dict[str, float] = {}
+        closest: dict[str, tuple[float, float]] = {}
         with SumoSession(self._session_config()) as session:
             sim = session.sim
-            loop = FrameLoop(sim, record=None, step_length_s=self.plan.session_step_s)
             while session.time_s < t_cfg.end_s - 1e-9 and sim.simulation.getMinExpectedNumber() > 0:
                 session.step()
                 t = session.time_s
                 for vid in sim.simulation.getDepartedIDList():
                     self._make_careless(sim, vid, count=False)
-                    loop.spawn(vid)
                     depart[vid] = t
-                tick = loop.tick(observe=False)
-                if tick is None:
-                    continue
-                here = {s.vehicle_id for s in tick.states}
-                for vid in [v for v in depart if v not in here]:
-                    leave(vid, loop, t)
-            # still driving at the end: their fate is unknown past end_s, recorded as seen so far
-            for vid in list(depart):
-                leave(vid, loop, session.time_s)
-        return fates
+                for vid in sim.simulation.getArrivedIDList():
+                    leave.setdefault(vid, t)
+                for c in sim.simulation.getCollisions():
+                    for vid in (c.collider, c.victim):
+                        hit.setdefault(vid, t)
+                states = snapshot(sim)
+                for a, b, d in NearestSearch(states).pairs_within(t_cfg.near_miss_m):
+                    for vid in (a, b):
+                        if d == 0.0:
+                            hit.setdefault(vid, t)
+                        if d < closest.get(vid, (math.inf, 0.0))[0]:
+                            closest[vid] = (d, t)
+            end = session.time_s
+        # still driving at the end: their fate past end_s is unknown, recorded as seen so far
+        return {vid: Fate(depart_s=t0, leave_s=leave.get(vid, end), hit_t=hit.get(vid),
+                          closest_m=closest.get(vid, (math.inf, None))[0], closest_t=closest.get(vid, (math.inf, None))[1])
+                for vid, t0 in depart.items()}
 
     def select(self, fates: dict[str, Fate]) -> dict[str, tuple[str, tuple[float, float]]]:
         """Which vehicles to record and which seconds: every collision and near miss (the last

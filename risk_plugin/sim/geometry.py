@@ -128,3 +128,24 @@ class NearestSearch:
             if d < best:
                 best, who = d, self.states[i].vehicle_id
         return best, who
+
+    def pairs_within(self, within_m: float) -> list[tuple[str, str, float]]:
+        """Every pair of vehicles whose exact box distance is below ``within_m``: ``(id, id, distance)``.
+
+        All pairs' lower bounds at once (one n×n array), the exact distance only for the few pairs
+        whose bound is below ``within_m``: what the events pre-pass needs of every vehicle (collisions
+        and near misses) at a fraction of ``nearest`` per vehicle.
+        """
+        n = len(self.states)
+        if n < 2:
+            return []
+        diff = self._centres[:, None, :] - self._centres[None, :, :]
+        lower = np.hypot(diff[..., 0], diff[..., 1]) - self._radii[:, None] - self._radii[None, :]
+        ii, jj = np.nonzero(np.triu(lower < within_m, k=1))
+        out = []
+        for i, j in zip(ii.tolist(), jj.tolist(), strict=True):
+            d = box_distance(self._box(i), self._box(j))
+            if d < within_m:
+                out.append((self.states[i].vehicle_id, self.states[j].vehicle_id, d))
+        return out
+
