@@ -6,7 +6,7 @@ PY := $(VENV)/bin/python
 PIP := $(PY) -m pip
 STAMP := $(VENV)/.installed
 
-.PHONY: venv demo test test-all lint clean
+.PHONY: venv demo test test-all lint clean traffic-data traffic-model traffic-eval traffic-table
 
 $(STAMP): pyproject.toml Makefile
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -29,6 +29,24 @@ test-all: $(STAMP)
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .
+
+# The traffic model and its by-net table (docs/traffic.md): hours on 2 cores; every step resumes.
+TRAFFIC ?= traffic_out
+traffic-data: $(STAMP)
+	$(VENV)/bin/risk-plugin generate --out $(TRAFFIC)/data --seed 0 --factory-nets 24 --factory-seed 0 \
+	  --junction-types priority,traffic_light,right_before_left --insert-until 240 --before 6 \
+	  --calm-probability 0.06 --image-size 32 --episodes 160 --workers 2 --resume
+
+traffic-model: traffic-data
+	$(VENV)/bin/risk-plugin train --data $(TRAFFIC)/data --out $(TRAFFIC)/model --labels online --stride 2 \
+	  --config configs/traffic_model.toml --state-columns speed_mps,accel_mps2 --mc-samples 30 --threads 2 \
+	  --seed 0 --resume
+
+traffic-eval: $(STAMP)
+	$(VENV)/bin/risk-plugin traffic-eval --out $(TRAFFIC)/eval --model $(or $(MODEL),$(TRAFFIC)/model) \
+	  --nets 8 --factory-seed 1 --equip-probability 0.2 --end 150 --insert-until 150 --samples 30 --card
+
+traffic-table: traffic-model traffic-eval
 
 clean:
 	rm -rf $(VENV) demo_out .pytest_cache

@@ -357,6 +357,15 @@ def dataset_stats(data_dir: str | os.PathLike[str]) -> dict[str, Any]:
         s["bytes"] += int(r["bytes"])
     for s in per.values():
         s["collided_share"] = round(s["collided"] / s["episodes"], 4) if s["episodes"] else None
+    # what each episode is: a scenario episode, or (traffic, --select events) collision / near_miss / calm
+    kinds: dict[str, dict[str, int]] = {}
+    for r in rows:
+        kind = "scenario" if r["source"] == "scenario" else \
+            str(json.loads(r["parameters"] or "{}").get("kind", "traffic"))
+        k = kinds.setdefault(kind, {"episodes": 0, "collided": 0, "frames": 0})
+        k["episodes"] += 1
+        k["collided"] += int(bool(r["collided"]))
+        k["frames"] += int(r["n_frames"])
     n = len(rows)
     frames = sum(int(r["n_frames"]) for r in rows)
     size = sum(int(r["bytes"]) for r in rows)
@@ -377,6 +386,7 @@ def dataset_stats(data_dir: str | os.PathLike[str]) -> dict[str, Any]:
         "image_size": expect.image_size,
         "step_length_s": expect.step_length_s,
         "per_scenario": dict(sorted(per.items())),
+        "per_kind": dict(sorted(kinds.items())),
         "file_problems": (problems := file_problems(data_dir, rows)),
         "hint": file_problems_hint(data_dir, problems),
     }
@@ -390,6 +400,9 @@ def format_stats(stats: dict[str, Any]) -> str:
     share = "-" if stats["collided_share"] is None else f"{stats['collided_share']:.2f}"
     lines.append(f"{'total':<22}{stats['episodes']:>9}{stats['collided']:>9}{share:>7}{stats['frames']:>9}"
                  f"{stats['bytes'] / 1e6:>9.2f}")
+    if len(stats.get("per_kind", {})) > 1:
+        lines.append("by kind: " + ", ".join(f"{k} {v['episodes']} episodes ({v['collided']} collided, {v['frames']} "
+                                             f"frames)" for k, v in stats["per_kind"].items()))
     if stats["bytes_per_frame"] is not None:
         lines.append(f"bytes/frame {stats['bytes_per_frame']:.0f} (all arrays, compressed) vs raw uint8 images "
                      f"{stats['raw_bytes_per_frame']} ({len(stats['cameras'])}×{stats['image_size']}²×3): "

@@ -106,6 +106,8 @@ class FactoryConfig:
             if len(value) != 2 or not all(isinstance(v, int | float) and math.isfinite(v) for v in value) \
                     or not (lo_min <= value[0] <= value[1] <= hi_max):
                 raise bad(name, f"must be (low, high) within [{lo_min}, {hi_max}], got {value}")
+        if not all(isinstance(v, int) and not isinstance(v, bool) for v in self.lanes):
+            raise bad("lanes", f"must be whole numbers of lanes, got {self.lanes}")
         if not (math.isfinite(self.insert_until_s) and 10 <= self.insert_until_s <= 86_400):
             raise bad("insert_until_s", f"must be within [10, 86400] s, got {self.insert_until_s}")
         if not (isinstance(self.careless_share, int | float) and 0.0 <= self.careless_share <= 1.0):

@@ -323,7 +323,8 @@ class TrafficRun:
             if len(chosen) >= c.max_episodes:
                 break
             f = fates[vid]
-            chosen[vid] = (kind, (max(f.depart_s, t_event - c.before_s), t_event + c.margin_s))
+            # the run stops at end_s: a window reaching past it ends there (kept, not dropped unfinished)
+            chosen[vid] = (kind, (max(f.depart_s, t_event - c.before_s), min(t_event + c.margin_s, c.end_s)))
         # Calm segments stand for all the driving that was not kept: each is weighted by that share, so
         # a model trained with these weights sees traffic's true odds of a collision (the weight is
         # recorded per episode as ``sample_weight``; events and scenario episodes weigh 1)

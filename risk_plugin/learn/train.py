@@ -270,16 +270,25 @@ def _evaluate_loss(model: DPM, loader: DataLoader, loss_fn: torch.nn.Module, bf1
 RESUME_FILE = "train_state.pt"
 
 
-def _resume_signature(model_config: ModelConfig, cfg: TrainConfig, seed: int, fp: str) -> dict[str, Any]:
+def _resume_signature(model_config: ModelConfig, cfg: TrainConfig, seed: int, fp: str,
+                      init_state: dict[str, Tensor] | None) -> dict[str, Any]:
     # what must be equal for a resumed run to be the run that was interrupted
-    return {"model_config": asdict(model_config), "train_config": asdict(cfg), "seed": seed, "fingerprint": fp}
+    init = None
+    if init_state is not None:
+        h = hashlib.sha256()
+        for k in sorted(init_state):
+            h.update(k.encode())
+            h.update(init_state[k].detach().cpu().contiguous().numpy().tobytes())
+        init = h.hexdigest()[:16]
+    return {"model_config": asdict(model_config), "train_config": asdict(cfg), "seed": seed, "fingerprint": fp,
+            "init_weights": init}
 
 
 def _load_resume(path: Path, signature: dict[str, Any]) -> dict[str, Any] | None:
     if not path.is_file():
         return None
     try:
-        state = torch.load(path, map_location="cpu", weights_only=False)
+        state = torch.load(path, map_location="cpu", weights_only=True)  # tensors and plain data only
         saved = state["signature"]
     except Exception as exc:  # a torn or foreign file: refuse rather than silently restart
         raise UserError(f"--resume: {path} is not a readable training state ({type(exc).__name__}); "
@@ -369,7 +378,7 @@ def train(model_config: ModelConfig, train_ds: Dataset, val_ds: Dataset | None =
         best_state = copy.deepcopy(model.state_dict())
         best, bad_epochs, first_epoch = math.inf, 0, 1
         resume_path = Path(resume_dir) / RESUME_FILE if resume_dir is not None else None
-        signature = _resume_signature(model_config, cfg, seed, hist.fingerprint)
+        signature = _resume_signature(model_config, cfg, seed, hist.fingerprint, init_state)
         saved = _load_resume(resume_path, signature) if resume_path is not None else None
         if saved is not None:
             model.load_state_dict(saved["model"])

@@ -145,9 +145,12 @@ def train_model(req: TrainRequest, *, progress: bool = True) -> TrainResult:
     from risk_plugin.model.dpm import count_parameters
 
     t0 = time.perf_counter()
+    from risk_plugin.files import check_output_dir
     from risk_plugin.learn.train import RESUME_FILE
 
-    out = check_model_out(req.out, force=req.force or req.resume)
+    # --resume may replace only a model an interrupted training left behind, never a finished one
+    resuming = req.resume and (check_output_dir(req.out, what="--out") / RESUME_FILE).is_file()
+    out = check_model_out(req.out, force=req.force or resuming)
     if (out / RESUME_FILE).exists() and not req.resume:
         if not req.force:
             raise UserError(f"--out {out} holds an interrupted training ({RESUME_FILE}); pass --resume to continue "
@@ -175,11 +178,16 @@ def train_model(req: TrainRequest, *, progress: bool = True) -> TrainResult:
         metrics = evaluate(model, val_ds, n_samples=req.mc_samples, seed=req.seed, bf16=req.train.bf16,
                            num_workers=req.train.num_workers)
         if req.label_rule != "episode":  # the same held-out episodes, cut and labelled as the paper does
+            from risk_plugin.data.dataset import read_manifest
             from risk_plugin.data.windows import WindowDataset
 
+            val_ids = sorted({ids[int(i)] for i in va})
+            # in a dataset of traffic and the paper's scenarios, the paper's windows are the scenarios'
+            scenario_ids = {r["episode_id"] for r in read_manifest(req.data_dir) if r["source"] == "scenario"}
+            paper_ids = [e for e in val_ids if e in scenario_ids] if len(scenario_ids) < len(ds.episodes) else val_ids
             paper_val = WindowDataset(req.data_dir, cameras=cameras, inputs=inputs, seq_len=req.model.seq_len,
                                       stride=req.stride, horizon_s=req.horizon_s, label_rule="episode",
-                                      episode_ids=sorted({ids[int(i)] for i in va}))
+                                      episode_ids=paper_ids or val_ids)
             paper_metrics = evaluate(model, paper_val, n_samples=req.mc_samples, seed=req.seed,
                                      bf16=req.train.bf16, num_workers=req.train.num_workers)
     facts.update({"train_windows": len(tr), "val_windows": len(va),

@@ -68,6 +68,8 @@ class ModelConfig:
     state_used: tuple[int, ...] = ()
 
     def __post_init__(self) -> None:
+        if isinstance(self.state_used, str | bytes) or not hasattr(self.state_used, "__iter__"):
+            raise ValueError(f"state_used must be a list of state column indices, got {self.state_used!r}")
         object.__setattr__(self, "state_used", tuple(self.state_used))
         if any(not isinstance(i, int) or isinstance(i, bool) or not 0 <= i < self.state_dim for i in self.state_used) \
                 or len(set(self.state_used)) != len(self.state_used):
