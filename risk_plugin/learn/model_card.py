@@ -64,8 +64,11 @@ def model_card_markdown(meta: Mapping[str, Any], *, n_params: int, weights_bytes
            f"`{meta['init_from'].get('command')}`" + (f" (itself started from `{meta['init_from']['init_from']}`)"
                                                       if meta["init_from"].get("init_from") else "") + "."]
           if meta.get("init_from") else []),
-        f"- Adam lr {tc.get('lr')}, batch {tc.get('batch_size')}, class-balanced BCE (pos_weight "
-        f"{fmt_number(hist.get('pos_weight'))}), up to {tc.get('epochs')} epochs with patience {tc.get('patience')}: "
+        f"- Adam lr {tc.get('lr')}, batch {tc.get('batch_size')}, "
+        + ("BCE weighted per window by its episode's sample_weight (a calm traffic segment stands for the calm "
+           "driving not kept; no class balancing, so p is calibrated to the traffic's own odds)"
+           if tc.get("sample_weights") else f"class-balanced BCE (pos_weight {fmt_number(hist.get('pos_weight'))})")
+        + f", up to {tc.get('epochs')} epochs with patience {tc.get('patience')}: "
         f"{len(hist.get('epochs', []))} run, best epoch {hist.get('best_epoch')}, {meta.get('trained_s')} s on "
         f"{hw.get('cpu') or hw.get('platform')} ({hw.get('torch_threads')} torch threads), seed {meta.get('seed')}.",
         "",
@@ -99,6 +102,8 @@ def model_card_markdown(meta: Mapping[str, Any], *, n_params: int, weights_bytes
         f"- Inputs must match: cameras {','.join(cfg.cameras)} in this order at {cfg.image_size}x{cfg.image_size}, "
         f"{cfg.seq_len} frames at 20 Hz"
         + (f", state columns {','.join(meta.get('state_columns') or [])}" if cfg.uses_state else "")
+        + (f" (the net reads only {','.join((meta.get('state_columns') or [])[i] for i in cfg.state_used)})"
+           if cfg.uses_state and cfg.state_used and meta.get("state_columns") else "")
         + (f", action columns {','.join(meta.get('action_columns') or [])}" if cfg.uses_action else "")
         + " (normalisation statistics are stored in the checkpoint). `predict`/`run` refuse anything else.",
         ("- The label is the episode outcome, given to every window of its last 5 s; early windows of a collision "

@@ -60,7 +60,29 @@ def data_command(data_dir: str | Path, info: Mapping[str, Any] | None = None) ->
             "--seed", str(cfg.get("seed")), "--image-size", str(rec.get("image_size")),
             "--cameras", ",".join(rec.get("cameras", []))]
     traffic = cfg.get("traffic")
-    if traffic:
+    factory = cfg.get("factory")
+    if factory and traffic:
+        from risk_plugin.data.factory import FactoryConfig
+
+        d = FactoryConfig()
+        argv += ["--factory-nets", str(factory.get("nets")), "--factory-seed", str(factory.get("seed"))]
+        for key, flag in (("kinds", "--kinds"), ("junction_types", "--junction-types")):
+            if tuple(factory.get(key) or ()) != tuple(getattr(d, key)):
+                argv += [flag, ",".join(factory[key])]
+        if factory.get("insert_until_s") != d.insert_until_s:
+            argv += ["--insert-until", f"{factory['insert_until_s']:g}"]
+        if factory.get("careless_share") != d.careless_share:
+            argv += ["--factory-careless-share", f"{factory['careless_share']:g}"]
+        argv += ["--select", str(traffic.get("select")), "--before", f"{traffic.get('before_s'):g}",
+                 "--calm-probability", f"{traffic.get('calm_probability'):g}",
+                 "--near-miss", f"{traffic.get('near_miss_m'):g}", "--end", f"{traffic.get('end_s'):g}",
+                 "--runs", str(traffic.get("runs"))]
+        scen = list(cfg.get("scenarios") or [])
+        from risk_plugin.sim.scenarios import SCENARIOS
+
+        if scen and tuple(scen) != tuple(SCENARIOS):
+            argv += ["--scenarios", ",".join(scen)]
+    elif traffic:
         argv += ["--sumocfg", str(traffic.get("sumocfg"))]
         for key, flag in (("equip_probability", "--equip-probability"), ("equip_vtype", "--equip-vtype"),
                           ("careless_share", "--careless-share"), ("end_s", "--end"), ("runs", "--runs")):
