@@ -1,7 +1,7 @@
 """``risk-plugin bench mc``: cost of MC-dropout passes for one vehicle, fp32 and bf16 side by side.
 
-Setting: the default model (3 cameras, 64x64, 5 frames, images+state+action), untrained weights
-(speed does not depend on their values), one vehicle. Each figure is the median of ``repeats``
+Setting: the shipped model's architecture (3 cameras, 5 frames, images+state+action; its image size
+and grid), untrained weights (speed does not depend on their values), one vehicle. Each figure is the median of ``repeats``
 timed ``mc_predict`` calls after a warm-up call, fp32 and bf16 alternating so machine noise hits
 both alike. The target ``mc_ratio_100_over_1 <= 10`` says 100 passes cost at most ten single passes.
 """
@@ -9,18 +9,59 @@ from __future__ import annotations
 
 import statistics
 import time
+from typing import Any
 
 SAMPLES = (1, 10, 100, 1000)
 DTYPES = ("fp32", "bf16")
+
+
+def shipped_config() -> Any:
+    from risk_plugin.model.checkpoint import read_meta
+    from risk_plugin.model.shipped import shipped_model_dir
+
+    return read_meta(shipped_model_dir())["model_config"]
+
+
+def flops_per_pass(model: Any, batch: dict[str, Any]) -> tuple[int, int]:
+    """(FLOPs of one MC pass, FLOPs shared by all passes) of one sequence, as torch counts them
+    (``FlopCounterMode``: matmuls and convolutions; the element-wise gate maths is not counted)."""
+    import torch
+    from torch.utils.flop_counter import FlopCounterMode
+
+    from risk_plugin.model.dpm import mc_predict
+
+    counts = []
+    for n in (1, 2):
+        with FlopCounterMode(display=False) as fc, torch.inference_mode():
+            mc_predict(model, batch, n, seed=0)
+        counts.append(fc.get_total_flops())
+    per_pass = counts[1] - counts[0]
+    return per_pass, counts[0] - per_pass
+
+
+def gemm_gflops(dtype: str, *, n: int = 1024, repeats: int = 5) -> float:
+    """This CPU's attainable matmul throughput (a square n×n GEMM), the roofline's compute roof."""
+    import torch
+
+    dt = torch.bfloat16 if dtype == "bf16" else torch.float32
+    g = torch.Generator().manual_seed(0)
+    a, b = torch.randn(n, n, generator=g).to(dt), torch.randn(n, n, generator=g).to(dt)
+    torch.mm(a, b)
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        torch.mm(a, b)
+        times.append(time.perf_counter() - t0)
+    return 2 * n ** 3 / statistics.median(times) / 1e9
 
 
 def bench_mc(*, repeats: int = 5, samples: tuple[int, ...] = SAMPLES) -> list[dict]:
     """One JSON-able row per (dtype, n_samples) and one ratio row per dtype."""
     import torch
 
-    from risk_plugin.model.dpm import DPM, ModelConfig, mc_predict
+    from risk_plugin.model.dpm import DPM, mc_predict
 
-    cfg = ModelConfig()
+    cfg = shipped_config()
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(0)
         model = DPM(cfg).eval()
@@ -45,6 +86,16 @@ def bench_mc(*, repeats: int = 5, samples: tuple[int, ...] = SAMPLES) -> list[di
             medians[(dtype, n)] = statistics.median(runs[dtype])
     rows = [{"bench": "mc", "figure": "mc_seconds", "value": round(medians[(d, n)], 6), "unit": "s",
              "n_samples": n, "dtype": d, **context} for n in samples for d in DTYPES]
+    per_pass, shared = flops_per_pass(model, batch)
+    rows.append({"bench": "mc", "figure": "flops_per_pass", "value": per_pass, "unit": "FLOP",
+                 "shared_flops_per_sequence": shared, **context})
+    for d in DTYPES:
+        rows.append({"bench": "mc", "figure": "gemm_peak_gflops", "value": round(gemm_gflops(d, repeats=repeats), 1),
+                     "unit": "GFLOP/s", "dtype": d, **context})
+        for n in samples:
+            if n >= 100:
+                rows.append({"bench": "mc", "figure": "mc_gflops", "unit": "GFLOP/s", "dtype": d, "n_samples": n,
+                             "value": round((per_pass * n + shared) / medians[(d, n)] / 1e9, 2), **context})
     if 1 in samples and 100 in samples:
         rows += [{"bench": "mc", "figure": "mc_ratio_100_over_1", "unit": "ratio", "dtype": d,
                   "value": round(medians[(d, 100)] / medians[(d, 1)], 2), **context} for d in DTYPES]

@@ -75,6 +75,29 @@ def _score_rows(table: Any, *, every: int, flag_threshold: float) -> dict[str, A
     return out
 
 
+THRESHOLDS = (0.05, 0.1, 0.2, 0.3, 0.5, 0.7)
+
+
+def _by_threshold(table: Any, *, every: int) -> list[dict[str, Any]]:
+    """The DPM's flags re-drawn at other thresholds (``flagged = p_mean >= t``) from the logged
+    ``p_mean``: the trade-off between warned collisions and false flags, with no rerun. AUROC and AP
+    do not depend on the threshold."""
+    import pyarrow as pa
+    import pyarrow.compute as pc
+
+    dpm = table.filter(pc.equal(table.column("method"), "dpm"))
+    if dpm.num_rows == 0:
+        return []
+    out = []
+    for t in THRESHOLDS:
+        flagged = pc.greater_equal(dpm.column("p_mean"), pa.scalar(t, pa.float32()))
+        s = _score_rows(dpm.set_column(dpm.column_names.index("flagged"), "flagged", flagged), every=every,
+                        flag_threshold=t).get("dpm", {})
+        out.append({"threshold": t, **{k: s.get(k) for k in ("warned_collisions", "collisions", "mean_lead_time_s",
+                                                              "false_flags_per_hour", "calm_flagged_share")}})
+    return out
+
+
 def _run_net(config: TrafficEvalConfig, sumocfg: Path, log: Path, model: Any, meta: Any) -> dict[str, Any]:
     from risk_plugin.plugin.run import RunConfig, run
     from risk_plugin.sim.equip import EquipPolicy
@@ -132,9 +155,11 @@ def run_traffic_eval(config: TrafficEvalConfig, *, out: str | Path, log: Any = N
     pooled = {name: _score_rows(pa.concat_tables(ts), every=config.plugin.every,
                                 flag_threshold=config.plugin.flag_threshold) if ts else {}
               for name, ts in tables.items()}
+    by_threshold = _by_threshold(pa.concat_tables(tables["all"]), every=config.plugin.every)
     report = {"config": signature, "model": str(meta.get("dir") or config.model or "shipped"),
               "horizon_s": HORIZON_S, "nets": per_net, "pooled": pooled["all"],
               "in_distribution": pooled["in"], "out_of_distribution": pooled["out"],
+              "dpm_by_threshold": by_threshold,
               "rejected_nets": built.rejected}
     atomic_write_text(out / "traffic_eval.json", json.dumps(report, indent=2, default=str) + "\n")
     atomic_write_text(out / "traffic_eval.md", format_report(report))
@@ -164,6 +189,14 @@ def format_report(report: dict[str, Any]) -> str:
     rows("**all held-out nets**", "", "", report["pooled"])
     rows("seen junction types", "", "", report["in_distribution"])
     rows("unseen junction types", "", "", report["out_of_distribution"])
+    if report.get("dpm_by_threshold"):
+        lines += ["", "The DPM at other flag thresholds (all held-out nets; flags re-drawn from the logged p_mean):", "",
+                  "| flag threshold | warned / collisions | mean lead s | false flags / h | calm flagged |",
+                  "|---|---|---|---|---|"]
+        for r in report["dpm_by_threshold"]:
+            lines.append(f"| {r['threshold']:g} | {r['warned_collisions']} / {r['collisions']} | "
+                         f"{_f(r['mean_lead_time_s'], '.2f')} | {_f(r['false_flags_per_hour'], '.1f')} | "
+                         f"{_f(r['calm_flagged_share'], '.4f')} |")
     return "\n".join(lines) + "\n"
 
 

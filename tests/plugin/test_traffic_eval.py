@@ -10,7 +10,7 @@ import pytest
 
 from risk_plugin.errors import UserError
 from risk_plugin.plugin.risklog import COLUMNS, TRUTH_COLUMNS, RiskLog, read_log
-from risk_plugin.plugin.traffic_eval import _score_rows, format_report
+from risk_plugin.plugin.traffic_eval import THRESHOLDS, _score_rows, format_report
 
 # (vehicle, time) -> (p_mean, flagged, p_std) per method. Vehicle a collides at t = 4 s (a row after
 # it, at t = 5, is no calm row: a is a colliding vehicle); b and c never collide.
@@ -165,7 +165,14 @@ def test_run_traffic_eval_pools_resumes_and_refuses_another_config(tmp_path, tin
     # what was written is what was returned
     assert json.loads((out / "traffic_eval.json").read_text()) == json.loads(json.dumps(report, default=str))
     md = (out / "traffic_eval.md").read_text()
-    assert md == format_report(report) and len(md.splitlines()) == 2 + 4 + 2 + 2 + 2
+    # header, 2 nets x 2 methods, pooled, seen, unseen; then the threshold table (blank, caption, blank, header)
+    assert md == format_report(report) and len(md.splitlines()) == 2 + 4 + 2 + 2 + 2 + 5 + len(THRESHOLDS)
+    # the threshold table re-draws the DPM's flags: at the run's own threshold it equals the pooled score
+    at_run = next(r for r in report["dpm_by_threshold"] if r["threshold"] == 0.5)
+    assert at_run["false_flags_per_hour"] == report["pooled"]["dpm"]["false_flags_per_hour"]
+    assert at_run["calm_flagged_share"] == report["pooled"]["dpm"]["calm_flagged_share"]
+    shares = [r["calm_flagged_share"] for r in report["dpm_by_threshold"]]
+    assert shares == sorted(shares, reverse=True)  # a higher threshold never flags more
     assert any(m.startswith("traffic-eval: junction-0000 (junction, priority,") for m in said)
 
     # a second call keeps both runs (no simulation: the run summaries stay byte for byte) and reports the same
