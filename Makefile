@@ -44,7 +44,7 @@ traffic-model: traffic-data
 
 traffic-eval: $(STAMP)
 	$(VENV)/bin/risk-plugin traffic-eval --out $(TRAFFIC)/eval --model $(or $(MODEL),$(TRAFFIC)/model) \
-	  --nets 8 --factory-seed 1 --equip-probability 0.2 --end 150 --insert-until 150 --samples 30 --card
+	  --nets 8 --factory-seed 1 --insert-until 240 --end 300 --equip-probability 0.4 --samples 30 --every 10 --card
 
 traffic-table: traffic-model traffic-eval
 

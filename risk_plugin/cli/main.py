@@ -376,15 +376,15 @@ DEMO = "risk_plugin.plugin.demo:run_demo"
 
 
 def _add_demo(sub: argparse._SubParsersAction) -> None:
-    p = add_command(sub, "demo", help="the main job: the built-in intersection sweep with the shipped model, "
+    p = add_command(sub, "demo", help="the main job: the built-in intersection sweep with the paper model, "
                     "risk logs, summary table, risk plot and birds-eye video")
     p.add_argument("--out", default="demo_out", help="output directory")
     option(p, "--seed", type=int, field=(f"{DEMO}.seed", "PluginConfig.seed"), help="seeds the runs")
     option(p, "--workers", type=int, field=f"{DEMO}.workers", help="Ray workers for the sweep (1: in-process)")
     option(p, "--samples", type=int, field=(f"{DEMO}.samples", "PluginConfig.samples"),
            help="MC-dropout passes per prediction")
-    option(p, "--model", field=(f"{DEMO}.model", "SweepConfig.model"), default_text="the shipped model",
-           help="model directory")
+    option(p, "--model", field=(f"{DEMO}.model", "SweepConfig.model"),
+           help="model directory or shipped name (traffic, paper); the sweep is the paper's four scenarios")
     p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     p.set_defaults(func=_cmd_demo)
 

@@ -1,4 +1,8 @@
-"""``make demo``: the built-in intersection sweep with the shipped model, and what a person looks at.
+"""``make demo``: the built-in intersection sweep with the paper model, and what a person looks at.
+
+The sweep runs the paper's four two-car scenarios, the laboratory the paper model (``--model
+paper``) was made for; ``--model traffic`` (the default elsewhere) or any model directory runs it
+with another model.
 
 Writes into OUT: ``sweep/`` (runs.jsonl, per-run risk logs, summary.md), ``risk_over_time.png``
 (DPM risk with its 5–95 % band beside SUMO's TTC warning, for a colliding and a missing episode),
@@ -149,7 +153,7 @@ class BirdsEye:
 
 
 def run_demo(*, out: str | Path, seed: int = 0, workers: int = 2, samples: int = 100,
-             model: str | None = None, progress: bool = True,
+             model: str | None = "paper", progress: bool = True,
              delays_s: tuple[float, ...] = DEMO_DELAYS) -> dict[str, Any]:
     from risk_plugin.plugin.run import RunConfig, run
     from risk_plugin.sim.scenarios import default_net_file

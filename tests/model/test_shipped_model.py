@@ -82,3 +82,18 @@ def test_no_flag_before_the_horizon_or_after_a_crossing_car_has_passed(tmp_path,
     outside = [r for r in _ego_rows(log) if not 0.0 <= event_s - r["time_s"] < 5.0]
     assert len(outside) > 40
     assert sum(r["flagged"] for r in outside) / len(outside) < 0.05
+
+
+def test_the_default_model_is_the_traffic_model_and_the_paper_model_is_reachable_by_name():
+    from risk_plugin.model.checkpoint import read_meta
+    from risk_plugin.model.shipped import resolve_model_dir
+
+    traffic, paper = read_meta(resolve_model_dir(None)), read_meta(resolve_model_dir("paper"))
+    assert resolve_model_dir(None) == resolve_model_dir("traffic") == shipped_model_dir()
+    assert traffic["model_config"].image_size == 32 and paper["model_config"].image_size == 64
+    # the traffic model reads speed and acceleration only: no net's absolute coordinates
+    cols = traffic["state_columns"]
+    assert [cols[i] for i in traffic["model_config"].state_used] == ["speed_mps", "accel_mps2"]
+    assert traffic["train_config"]["sample_weights"] is False  # class-balanced (docs/traffic.md §3)
+    card = (shipped_model_dir() / "MODEL_CARD.md").read_text()
+    assert "## By net: held-out factory nets" in card and "--factory-nets 24" in card

@@ -15,7 +15,7 @@ from risk_plugin.errors import UserError
 from risk_plugin.learn.window_data import model_for
 from risk_plugin.model import checkpoint
 from risk_plugin.model.dpm import DPM, ModelConfig, mc_predict
-from risk_plugin.model.shipped import SHIPPED, shipped_model_dir
+from risk_plugin.model.shipped import shipped_model_dir
 
 COLUMNS = ("x_m", "y_m", "heading_rad", "speed_mps", "accel_mps2")
 CFG = ModelConfig(cameras=("dash",), image_size=16, state_dim=5, action_dim=2, stem_channels=4, stem_stride=4,
@@ -120,14 +120,19 @@ def test_old_checkpoint_without_state_used_reads_all_columns(tmp_path) -> None:
     assert torch.equal(mc_predict(loaded, batch, 4, seed=0), mc_predict(model, batch, 4, seed=0))
 
 
-@pytest.mark.parametrize("name", sorted(SHIPPED))
-def test_shipped_models_load_reading_every_column(name) -> None:
-    d = shipped_model_dir(name)
+def test_shipped_models_read_the_columns_they_were_trained_on() -> None:
+    """The paper model's model.json predates state_used: it loads reading every column. The traffic
+    model reads speed and acceleration only."""
+    d = shipped_model_dir("paper")
     assert "state_used" not in json.loads((d / checkpoint.META).read_text())["model_config"]
     model, meta = checkpoint.load(d)
     cfg = meta["model_config"]
     assert cfg.state_used == ()
     assert model.state_branch.ih.weight.shape[1] == cfg.state_dim + cfg.action_dim == cfg.state_input_dim
+    model, meta = checkpoint.load(shipped_model_dir("traffic"))
+    cfg = meta["model_config"]
+    assert [meta["state_columns"][i] for i in cfg.state_used] == ["speed_mps", "accel_mps2"]
+    assert model.state_branch.ih.weight.shape[1] == 2 + cfg.action_dim == cfg.state_input_dim
 
 
 def _data(**over):
