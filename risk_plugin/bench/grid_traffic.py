@@ -10,12 +10,12 @@ growing until the grid locks up (a 10×10 grid with a vehicle every 0.1 s holds 
 from __future__ import annotations
 
 import math
-import subprocess
 import sys
 from dataclasses import dataclass
 from pathlib import Path
 
-from risk_plugin.errors import FieldError, UserError
+from risk_plugin.data.factory import call_tool, sumo_tool
+from risk_plugin.errors import FieldError
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -40,29 +40,16 @@ class GridTrafficConfig:
                 raise FieldError("GridTrafficConfig", name, f"must be a finite number > 0, got {v}")
 
 
-def _sumo_tool(name: str) -> Path:
-    import sumo
-
-    return Path(sumo.SUMO_HOME) / name
-
-
-def _call(cmd: list[str], cwd: Path, what: str) -> None:
-    done = subprocess.run(cmd, cwd=cwd, capture_output=True, text=True)
-    if done.returncode != 0:
-        lines = [ln for ln in (done.stderr + done.stdout).splitlines() if ln.strip()]
-        raise UserError(f"{what} failed: {next((ln for ln in lines if 'rror' in ln), lines[-1] if lines else '?')}")
-
-
 def build_grid_traffic(out_dir: str | Path, config: GridTrafficConfig) -> Path:
     """Write the grid net, its random trips and a sumocfg into ``out_dir``; returns the sumocfg."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     c = config
-    _call([str(_sumo_tool("bin/netgenerate")), "--grid", "--grid.number", str(c.grid),
+    call_tool([str(sumo_tool("bin/netgenerate")), "--grid", "--grid.number", str(c.grid),
            "--grid.length", repr(float(c.edge_m)), "--default.lanenumber", str(c.lanes),
            "--default.speed", repr(float(c.speed_mps)), "--tls.guess", "true", "--seed", str(c.seed),
            "-o", "grid.net.xml"], out, "netgenerate")
-    _call([sys.executable, str(_sumo_tool("tools/randomTrips.py")), "-n", "grid.net.xml", "-o", "grid.trips.xml",
+    call_tool([sys.executable, str(sumo_tool("tools/randomTrips.py")), "-n", "grid.net.xml", "-o", "grid.trips.xml",
            "--period", repr(float(c.period_s)), "--end", repr(float(c.insert_until_s)), "--seed", str(c.seed),
            "--min-distance", repr(float(c.min_trip_m)), "--fringe-factor", "5"], out, "randomTrips.py")
     cfg = out / "grid.sumocfg"

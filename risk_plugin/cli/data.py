@@ -93,7 +93,7 @@ def _factory_options(g: Any, *, prefix: str = "") -> None:
            default_text=default_of("FactoryConfig.junction_types"), help="comma list of junction types drawn from")
     option(g, "--insert-until", type=float, default=None, field="FactoryConfig.insert_until_s",
            default_text=default_of("FactoryConfig.insert_until_s"), help="departures stop here, s")
-    option(g, f"--{prefix}careless-share" if prefix else "--careless-share", type=float, default=None,
+    option(g, f"--{prefix}careless-share", type=float, default=None,
            field="FactoryConfig.careless_share", dest="factory_careless_share",
            default_text=default_of("FactoryConfig.careless_share"),
            help="share of drivers of the careless vType (ignore foes, run reds, close following)")

@@ -3,8 +3,9 @@
 from __future__ import annotations
 
 import argparse
+from typing import Any
 
-from risk_plugin.cli.args import add_command, csv_list, float_list, int_range, option, print_json
+from risk_plugin.cli.args import add_command, csv_list, default_of, float_list, int_range, option, print_json
 
 
 # -- delay-sweep ------------------------------------------------------------------------------
@@ -70,18 +71,26 @@ def add_traffic_eval(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", required=True, help="evaluation directory")
     option(p, "--model", default=None, field="TrafficEvalConfig.model", default_text="the shipped model",
            help="model directory or name")
-    option(p, "--nets", type=int, default=8, help="held-out nets")
-    option(p, "--factory-seed", type=int, default=1, help="the held-out nets' factory seed (training used another)")
-    option(p, "--junction-types", default="priority,traffic_light,right_before_left,allway_stop",
+    def factory_default(name: str, convert: Any = None) -> Any:  # the held-out factory's defaults
+        return default_of("TrafficEvalConfig.factory",
+                          convert=lambda f: getattr(f, name) if convert is None else convert(getattr(f, name)))
+
+    def plugin_default(name: str) -> Any:
+        return default_of("TrafficEvalConfig.plugin", convert=lambda c: getattr(c, name))
+
+    option(p, "--nets", type=int, default=factory_default("nets"), field="FactoryConfig.nets", help="held-out nets")
+    option(p, "--factory-seed", type=int, default=factory_default("seed"), field="FactoryConfig.seed",
+           help="the held-out nets' factory seed (training used another)")
+    option(p, "--junction-types", default=factory_default("junction_types", ",".join), field="FactoryConfig.junction_types",
            help="junction types the held-out nets draw from")
-    option(p, "--trained-junction-types", default="priority,traffic_light,right_before_left",
+    option(p, "--trained-junction-types", field="TrafficEvalConfig.trained_junction_types", convert=",".join,
            help="junction types the model was trained on (the rest count as out of distribution)")
-    option(p, "--insert-until", type=float, default=180.0, help="departures stop here, s")
+    option(p, "--insert-until", type=float, default=factory_default("insert_until_s"), field="FactoryConfig.insert_until_s", help="departures stop here, s")
     option(p, "--end", type=float, field="TrafficEvalConfig.end_s", help="each run ends here, s")
     option(p, "--equip-probability", type=float, field="TrafficEvalConfig.equip_probability",
            help="share of vehicles equipped (seeded per vehicle)")
-    option(p, "--samples", type=int, default=30, help="MC passes per prediction")
-    option(p, "--every", type=int, default=1, help="predict every k-th 20 Hz frame")
+    option(p, "--samples", type=int, default=plugin_default("samples"), help="MC passes per prediction")
+    option(p, "--every", type=int, default=plugin_default("every"), help="predict every k-th 20 Hz frame")
     option(p, "--seed", type=int, field="TrafficEvalConfig.seed", help="SUMO, equipment and MC seed")
     p.add_argument("--card", action="store_true",
                    help="also write the by-net table into --model's MODEL_CARD.md (replacing an earlier one)")

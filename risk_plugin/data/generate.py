@@ -170,12 +170,14 @@ def plan_tasks(config: GenerateConfig, *, nets: Iterable[str] = ()) -> list[Task
     from risk_plugin.data.record_traffic import plan_runs
 
     if config.factory is not None:
+        from risk_plugin.data.factory import plan_nets
+
         assert config.traffic is not None
         tasks: list[Task] = list(plan_episodes(config.episodes, seed=config.seed, scenarios=config.scenarios))
+        index = {spec.net_id: spec.index for spec in plan_nets(config.factory)}
         for net_id in nets:
-            index = int(net_id.rsplit("-", 1)[1])
             tasks += plan_runs(config.traffic, seed=config.seed, sumocfg=f"{NETS_DIR}/{net_id}/{SUMOCFG}",
-                               prefix=net_id, key=(1_000_000 + index,))
+                               prefix=net_id, key=(1_000_000 + index[net_id],))
         return tasks
     if config.traffic is not None:
         return list(plan_runs(config.traffic, seed=config.seed))

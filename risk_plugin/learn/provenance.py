@@ -73,15 +73,7 @@ def data_command(data_dir: str | Path, info: Mapping[str, Any] | None = None) ->
             argv += ["--insert-until", f"{factory['insert_until_s']:g}"]
         if factory.get("careless_share") != d.careless_share:
             argv += ["--factory-careless-share", f"{factory['careless_share']:g}"]
-        argv += ["--select", str(traffic.get("select")), "--before", f"{traffic.get('before_s'):g}",
-                 "--calm-probability", f"{traffic.get('calm_probability'):g}",
-                 "--near-miss", f"{traffic.get('near_miss_m'):g}", "--end", f"{traffic.get('end_s'):g}",
-                 "--runs", str(traffic.get("runs"))]
-        scen = list(cfg.get("scenarios") or [])
-        from risk_plugin.sim.scenarios import SCENARIOS
-
-        if scen and tuple(scen) != tuple(SCENARIOS):
-            argv += ["--scenarios", ",".join(scen)]
+        argv += ["--end", f"{traffic.get('end_s'):g}", "--runs", str(traffic.get("runs"))]
     elif traffic:
         argv += ["--sumocfg", str(traffic.get("sumocfg"))]
         for key, flag in (("equip_probability", "--equip-probability"), ("equip_vtype", "--equip-vtype"),
@@ -92,7 +84,12 @@ def data_command(data_dir: str | Path, info: Mapping[str, Any] | None = None) ->
             argv += ["--equip-ids", ",".join(traffic["equip_ids"])]
         if traffic.get("resample"):
             argv.append("--resample")
-    else:
+    if traffic and (factory or traffic.get("select", "all") != "all"):  # a factory's --select defaults to events
+        argv += ["--select", str(traffic.get("select"))]
+        if traffic.get("select") == "events":
+            argv += ["--before", f"{traffic.get('before_s'):g}", "--calm-probability",
+                     f"{traffic.get('calm_probability'):g}", "--near-miss", f"{traffic.get('near_miss_m'):g}"]
+    if factory or not traffic:
         from risk_plugin.sim.scenarios import SCENARIOS
 
         scen = list(cfg.get("scenarios") or [])

@@ -145,11 +145,10 @@ def train_model(req: TrainRequest, *, progress: bool = True) -> TrainResult:
     from risk_plugin.model.dpm import count_parameters
 
     t0 = time.perf_counter()
-    from risk_plugin.files import check_output_dir
     from risk_plugin.learn.train import RESUME_FILE
 
     # --resume may replace only a model an interrupted training left behind, never a finished one
-    resuming = req.resume and (check_output_dir(req.out, what="--out") / RESUME_FILE).is_file()
+    resuming = req.resume and (Path(req.out) / RESUME_FILE).is_file()
     out = check_model_out(req.out, force=req.force or resuming)
     if (out / RESUME_FILE).exists() and not req.resume:
         if not req.force:

@@ -51,7 +51,7 @@ class TrafficEvalConfig:
         object.__setattr__(self, "trained_junction_types", tuple(self.trained_junction_types))
 
 
-def _score_rows(table: Any, *, every: int, flag_threshold: float) -> dict[str, Any]:
+def _score_rows(table: Any, *, every: int) -> dict[str, Any]:
     """score_log per method, plus calm share flagged and mean p_std (DPM rows)."""
     from risk_plugin.plugin.risklog import score_log
 
@@ -91,8 +91,7 @@ def _by_threshold(table: Any, *, every: int) -> list[dict[str, Any]]:
     out = []
     for t in THRESHOLDS:
         flagged = pc.greater_equal(dpm.column("p_mean"), pa.scalar(t, pa.float32()))
-        s = _score_rows(dpm.set_column(dpm.column_names.index("flagged"), "flagged", flagged), every=every,
-                        flag_threshold=t).get("dpm", {})
+        s = _score_rows(dpm.set_column(dpm.column_names.index("flagged"), "flagged", flagged), every=every).get("dpm", {})
         out.append({"threshold": t, **{k: s.get(k) for k in ("warned_collisions", "collisions", "mean_lead_time_s",
                                                               "false_flags_per_hour", "calm_flagged_share")}})
     return out
@@ -148,12 +147,11 @@ def run_traffic_eval(config: TrafficEvalConfig, *, out: str | Path, log: Any = N
         table = read_log(log_path)
         ids = pa.array([f"{net_id}/{v}" for v in table.column("vehicle_id").to_pylist()], type=pa.string())
         table = table.set_column(table.column_names.index("vehicle_id"), "vehicle_id", ids)
-        summary["scores"] = _score_rows(table, every=config.plugin.every, flag_threshold=config.plugin.flag_threshold)
+        summary["scores"] = _score_rows(table, every=config.plugin.every)
         per_net[net_id] = summary
         tables["all"].append(table)
         tables["in" if spec.junction_type in config.trained_junction_types else "out"].append(table)
-    pooled = {name: _score_rows(pa.concat_tables(ts), every=config.plugin.every,
-                                flag_threshold=config.plugin.flag_threshold) if ts else {}
+    pooled = {name: _score_rows(pa.concat_tables(ts), every=config.plugin.every) if ts else {}
               for name, ts in tables.items()}
     by_threshold = _by_threshold(pa.concat_tables(tables["all"]), every=config.plugin.every)
     report = {"config": signature, "model": str(meta.get("dir") or config.model or "shipped"),

@@ -45,7 +45,7 @@ def table(tmp_path):
 def test_scores_by_hand(table):
     # every=2: one row stands for 0.1 s of equipped driving; 13 rows per method = 1.3 s
     hours = 13 * 0.1 / 3600
-    got = _score_rows(table, every=2, flag_threshold=0.5)
+    got = _score_rows(table, every=2)
     assert set(got) == {"dpm", "ttc"}
     # dpm: positives a@0..3 (ttc 4..1 s) p 0.3 0.6 0.8 0.9; negatives 0.05 0.1x6 0.2 0.7.
     # AUROC: 0.3 and 0.6 beat 8 of 9 negatives, 0.8 and 0.9 all 9 -> 34/36.
@@ -74,16 +74,16 @@ def test_scores_without_calm_rows_or_positives(table):
     import pyarrow.compute as pc
 
     only_a = table.filter(pc.equal(table.column("vehicle_id"), "a"))
-    got = _score_rows(only_a, every=1, flag_threshold=0.5)
+    got = _score_rows(only_a, every=1)
     assert got["dpm"]["calm_rows"] == 0 and got["dpm"]["calm_flagged_share"] is None
     assert got["dpm"]["mean_p_std"] == pytest.approx(0.9 / 5, rel=1e-6)
     calm = table.filter(pc.not_equal(table.column("vehicle_id"), "a"))
-    got = _score_rows(calm, every=1, flag_threshold=0.5)
+    got = _score_rows(calm, every=1)
     # one class only: no AUROC/AP (None, not NaN); the calm numbers are as before
     assert got["dpm"]["auroc"] is None and got["dpm"]["average_precision"] is None
     assert got["dpm"]["mean_lead_time_s"] is None and got["dpm"]["collisions"] == 0
     assert (got["dpm"]["calm_rows"], got["dpm"]["calm_flagged_share"]) == (8, 1 / 8)
-    assert _score_rows(table.slice(0, 0), every=1, flag_threshold=0.5) == {}
+    assert _score_rows(table.slice(0, 0), every=1) == {}
 
 
 def _s(method, auroc, ap, warned, coll, lead, ff, calm, pstd):
