@@ -8,21 +8,30 @@ SUMO network coordinates (what TraCI positions and sumolib shapes use) are shift
 the centre of the net's bounding box, so pybullet's float32 maths keeps centimetres on big nets.
 :meth:`Bridge.to_local` is the single place that shift happens, for the scene and the vehicles.
 
-The ego vehicle is hidden in its own cameras (its body is parked for the duration of its own
-render), but other equipped vehicles see it.
+The ego vehicle is hidden in its own cameras, but other equipped vehicles see it.
+
+Culling (``BridgeConfig.cull``, on by default): before each camera is drawn, every car body and
+scene tile it cannot see is switched off (alpha 0; TinyRenderer skips such a
+shape, whereas an opaque one out of view costs nearly as much as one in view). A body is kept if its
+bounding circle meets the camera's frustum projected onto the ground (a wedge from the eye, as wide
+as the frustum's widest ground bearing, as long as the distance to the far plane's corners); this
+is done per camera, so each camera draws only its own third of what the rig sees. Culling never
+changes a pixel (tested against ``cull=False``); only what changed since the last camera is
+switched (one ``changeVisualShape`` call each, about a microsecond).
 """
 from __future__ import annotations
 
 from collections.abc import Iterable
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
 
-from render.camera import CameraConfig, CameraMount, CameraRig, camera_mounts
+from render.camera import CameraConfig, CameraMount, CameraRig, camera_mounts, camera_world_pose
 from render.errors import RenderError
 from render.pool import BodyPool, PoolConfig
 from render.poses import VehicleState
-from render.scene import NetGeometry, NetLayout, SceneStyle, build_scene, net_geometry
+from render.scene import NetGeometry, NetLayout, SceneBody, SceneStyle, build_scene, net_geometry
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -36,10 +45,61 @@ class BridgeConfig:
     pool: PoolConfig = field(default_factory=PoolConfig)
     style: SceneStyle = field(default_factory=SceneStyle)
     range_m: float = 100.0
+    cull: bool = True  # switch off what no camera can see before each render (same pixels, less work)
+    scene_tile_m: float = 200.0  # the scene is cut into tiles of this side for culling
 
     def __post_init__(self) -> None:
         if self.range_m <= 0:
             raise RenderError(f"BridgeConfig.range_m must be > 0, got {self.range_m}")
+        if not (math.isfinite(self.scene_tile_m) and self.scene_tile_m > 0):
+            raise RenderError(f"BridgeConfig.scene_tile_m must be > 0, got {self.scene_tile_m}")
+
+
+def visible_circles(centres: np.ndarray, radii: np.ndarray, eye_xy: tuple[float, float], yaw_rad: float, *,
+                    half_angle_rad: float, reach_m: float) -> np.ndarray:
+    """Which circles (``centres`` [N, 2], ``radii`` [N], local frame) meet a camera's ground wedge.
+
+    The wedge has its apex at the eye, points along ``yaw_rad`` with ``half_angle_rad`` to either side
+    (``>= pi/2``: no angular test) and ends ``reach_m`` away. A circle seen from the apex spans
+    ``asin(r / d)`` either side of its centre's bearing, so it meets the wedge iff that span overlaps
+    the wedge's and its near edge is within reach. Conservative for a 3-D frustum: kept may be unseen.
+    """
+    d = np.asarray(centres, dtype=np.float64).reshape(-1, 2) - np.asarray(eye_xy, dtype=np.float64)
+    r = np.asarray(radii, dtype=np.float64).reshape(-1)
+    dist = np.hypot(d[:, 0], d[:, 1])
+    keep = dist - r <= reach_m
+    if half_angle_rad < math.pi / 2:
+        off = np.abs(np.angle(np.exp(1j * (np.arctan2(d[:, 1], d[:, 0]) - yaw_rad))))
+        span = np.arcsin(np.clip(r / np.maximum(dist, 1e-12), 0.0, 1.0))
+        keep &= (dist <= r) | (off <= half_angle_rad + span)
+    return keep
+
+
+def camera_wedge(camera: CameraConfig) -> tuple[float, float]:
+    """(half-angle on the ground, reach) of one camera's frustum, projected onto the ground plane.
+
+    A ray ``(x, y, 1)`` in camera coordinates (``|x| <= tan(h/2)``, ``|y| <= tan(v/2)``) is
+    ``atan2(x, cos p - y sin p)`` off the camera's heading for pitch ``p``; the far plane's
+    corners are ``far_m * sqrt(1 + tan²(v/2) + tan²(h/2))`` from the eye. A denominator <= 0
+    (a camera looking steeply down) gives no angular bound (pi).
+    """
+    tv = math.tan(math.radians(camera.fov_deg) / 2)
+    th = tv * camera.width_px / camera.height_px
+    pitch = math.radians(camera.pitch_deg)
+    denominator = math.cos(pitch) - tv * abs(math.sin(pitch))
+    half = math.atan2(th, denominator) + math.radians(1.0) if denominator > 0 else math.pi
+    return half, camera.far_m * math.sqrt(1 + tv * tv + th * th) + 1.0
+
+
+@dataclass
+class _Mirror:
+    """The mirrored cars as arrays (for culling without a Python loop per car and camera)."""
+
+    ids: np.ndarray  # object: vehicle ids
+    bodies: np.ndarray  # int64: pool body, -1 for none
+    xy: np.ndarray  # [N, 2] local centres
+    radius: np.ndarray  # [N] half footprint diagonals
+    shown: np.ndarray  # bool: what the pool draws now
 
 
 class Bridge:
@@ -62,13 +122,22 @@ class Bridge:
         try:
             # The rig first: a renderer plugin (EGL) only sees shapes created after it is loaded.
             self.rig = CameraRig(self._client, self.config.camera)
-            self.scene_bodies = build_scene(self._local_geometry(geometry), client=self._client)
+            self._scene: list[SceneBody] = build_scene(
+                self._local_geometry(geometry), client=self._client,
+                tile_m=self.config.scene_tile_m if self.config.cull else None)
             self.pool = BodyPool(self._client, self.config.pool)
         except BaseException:
             pybullet.disconnect(physicsClientId=self._client)
             self._client = None
             raise
+        self.scene_bodies = [t.body for t in self._scene]
+        self._scene_xy = np.array([t.centre_xy for t in self._scene], dtype=np.float64).reshape(-1, 2)
+        self._scene_r = np.array([t.radius_m for t in self._scene], dtype=np.float64)
+        self._scene_shown = np.ones(len(self._scene), dtype=bool)
+        self._half_angle, self._reach_m = camera_wedge(self.config.camera)
+        self.culled = 0  # bodies (cars and scene tiles) switched off in the last render
         self._states: dict[str, VehicleState] = {}
+        self._mirror: _Mirror | None = None  # the mirrored cars as arrays, rebuilt after a change
         self.dropped = 0  # vehicles in range that did not fit in the pool, over the last sync
 
     # -------------------------------------------------------------------- coordinates
@@ -115,7 +184,9 @@ class Bridge:
         self.pool.place(body, x, y, self._ground_z, state.yaw_rad)
         r, g, b = (min(max(int(c), 0), 255) / 255.0 for c in state.color[:3])
         self.pool.set_colour(body, (r, g, b, 1.0))
+        self.pool.show(body, True)
         self._states[state.vehicle_id] = state
+        self._mirror = None
         return True
 
     def remove(self, vehicle_id: str) -> None:
@@ -123,6 +194,7 @@ class Bridge:
         self._check_open()
         self.pool.release(vehicle_id)
         self._states.pop(vehicle_id, None)
+        self._mirror = None
 
     def sync(self, states: Iterable[VehicleState], equipped_ids: Iterable[str]) -> set[str]:
         """Mirror every vehicle within ``range_m`` of an equipped vehicle; drop the rest.
@@ -157,14 +229,50 @@ class Bridge:
         """{camera name: H×W×3 uint8 RGB} from the mirrored vehicle ``ego_id`` (hidden in its own view)."""
         s = self._state(ego_id)
         x, y = self.to_local(*s.centre_xy)
-        body = self.pool.body_of(ego_id)
-        if body is not None:
-            self.pool.park(body)
-        try:
-            return self.rig.render(x, y, s.yaw_rad, s.length_m, s.width_m, s.height_m, self._ground_z)
-        finally:
-            if body is not None:
-                self.pool.place(body, x, y, self._ground_z, s.yaw_rad)
+        mounts = camera_mounts(s.length_m, s.width_m, s.height_m, self.config.camera)
+        views = self.rig.view_matrices(x, y, s.yaw_rad, s.length_m, s.width_m, s.height_m, self._ground_z)
+        cars = self._mirrored_arrays()
+        is_ego = cars.ids == ego_id
+        self.culled = 0
+        out = {}
+        for name, view in views.items():
+            want = ~is_ego
+            scene_want = np.ones(len(self._scene), dtype=bool)
+            if self.config.cull:
+                m = mounts[name]
+                eye, _ = camera_world_pose(m, x, y, s.yaw_rad, self._ground_z)
+                wedge = {"eye_xy": (float(eye[0]), float(eye[1])), "yaw_rad": s.yaw_rad + m.yaw_rad,
+                         "half_angle_rad": self._half_angle, "reach_m": self._reach_m}
+                want = want & visible_circles(cars.xy, cars.radius, **wedge)
+                scene_want = visible_circles(self._scene_xy, self._scene_r, **wedge)
+                self.culled += int((~want).sum() - is_ego.sum() + (~scene_want).sum())
+            self._switch(cars, want, scene_want)
+            out[name] = self.rig.capture(view)
+        return out
+
+    def _mirrored_arrays(self) -> _Mirror:
+        if self._mirror is None:
+            ids = list(self._states)
+            states = [self._states[v] for v in ids]
+            bodies = [self.pool.body_of(v) for v in ids]
+            self._mirror = _Mirror(
+                ids=np.array(ids, dtype=object),
+                bodies=np.array([-1 if b is None else b for b in bodies], dtype=np.int64),
+                xy=np.array([self.to_local(*st.centre_xy) for st in states], dtype=np.float64).reshape(-1, 2),
+                radius=np.array([0.5 * np.hypot(st.length_m, st.width_m) for st in states], dtype=np.float64),
+                shown=np.array([b is not None and self.pool.is_shown(b) for b in bodies], dtype=bool))
+        return self._mirror
+
+    def _switch(self, cars: _Mirror, want: np.ndarray, scene_want: np.ndarray) -> None:
+        """Switch cars and scene tiles on or off as wanted; only the changes cost a (pybullet) call."""
+        for i in np.flatnonzero((want != cars.shown) & (cars.bodies >= 0)).tolist():
+            self.pool.show(int(cars.bodies[i]), bool(want[i]))
+            cars.shown[i] = want[i]
+        for i in np.flatnonzero(scene_want != self._scene_shown).tolist():
+            t = self._scene[i]
+            rgba = list(t.rgba) if scene_want[i] else [*t.rgba[:3], 0.0]
+            self._p.changeVisualShape(t.body, -1, rgbaColor=rgba, physicsClientId=self._client)
+        self._scene_shown = scene_want
 
     def tick(self, states: Iterable[VehicleState], equipped_ids: Iterable[str]) -> dict[str, dict[str, np.ndarray]]:
         """One co-simulation step: :meth:`sync`, then render every equipped vehicle that is mirrored."""

@@ -3,8 +3,10 @@
 pybullet leaks memory when bodies are created and removed repeatedly, and visual shapes cannot be
 rescaled after creation. The pool therefore keeps one cached visual shape per *size class*
 (vehicle dimensions rounded to ``resolution_m``) and a free list of bodies per class. A vehicle
-that leaves is parked far below the ground (out of every camera's frustum) and its body is handed
-to the next vehicle of the same size. Bodies are only ever created, never removed, and their
+that leaves is parked far below the ground and made transparent (alpha 0: TinyRenderer skips such a
+shape outright, while an opaque body out of the frustum still costs nearly as much as one in view)
+and its body is handed to the next vehicle of the same size. :meth:`BodyPool.show` is that switch;
+the bridge also uses it to cull bodies a camera cannot see. Bodies are only ever created, never removed, and their
 number is capped by ``max_bodies``: the pool grows to the peak concurrent demand and stays there
 (an equipped vehicle gets a body even at the cap, so the cap can be passed by at most their number).
 
@@ -64,7 +66,9 @@ class BodyPool:
         self._shapes: dict[SizeKey, int] = {}
         self._free: dict[SizeKey, list[int]] = {}
         self._assigned: dict[str, tuple[SizeKey, int]] = {}
-        self._colour: dict[int, tuple[float, float, float, float]] = {}
+        self._colour: dict[int, tuple[float, float, float, float]] = {}  # the vehicle's colour
+        self._applied: dict[int, tuple[float, float, float, float]] = {}  # what pybullet has now
+        self._shown: dict[int, bool] = {}
         self._n_bodies = 0
 
     # ------------------------------------------------------------------ bookkeeping
@@ -134,22 +138,36 @@ class BodyPool:
         )
 
     def set_colour(self, body: int, rgba: tuple[float, float, float, float]) -> None:
-        """Recolour chassis and (darker) cabin; skipped when unchanged because it is not free."""
-        if self._colour.get(body) == rgba:
+        """Recolour chassis and (darker) cabin; applied now if the body is shown, else when shown."""
+        self._colour[body] = rgba
+        self._apply(body)
+
+    def show(self, body: int, visible: bool) -> None:
+        """Draw the body (its colour) or not (alpha 0, skipped by the renderer); no call when unchanged."""
+        self._shown[body] = bool(visible)
+        self._apply(body)
+
+    def is_shown(self, body: int) -> bool:
+        return self._shown.get(body, False)
+
+    def _apply(self, body: int) -> None:
+        r, g, b, a = self._colour.get(body, (0.5, 0.5, 0.5, 1.0))
+        rgba = (r, g, b, a if self._shown.get(body, False) else 0.0)
+        if self._applied.get(body) == rgba:  # changeVisualShape is not free: skip when unchanged
             return
-        r, g, b, a = rgba
         p = self._p
-        p.changeVisualShape(body, -1, shapeIndex=0, rgbaColor=[r, g, b, a], physicsClientId=self._client)
+        p.changeVisualShape(body, -1, shapeIndex=0, rgbaColor=list(rgba), physicsClientId=self._client)
         p.changeVisualShape(
-            body, -1, shapeIndex=1, rgbaColor=[CABIN_SHADE * r, CABIN_SHADE * g, CABIN_SHADE * b, a],
+            body, -1, shapeIndex=1, rgbaColor=[CABIN_SHADE * r, CABIN_SHADE * g, CABIN_SHADE * b, rgba[3]],
             physicsClientId=self._client,
         )
-        self._colour[body] = rgba
+        self._applied[body] = rgba
 
     # ------------------------------------------------------------------ internals
     def park(self, body: int) -> None:
-        """Move a body out of every camera's view (far below the ground)."""
+        """Move a body out of every camera's view (far below the ground) and stop drawing it."""
         self._p.resetBasePositionAndOrientation(body, PARK_POSITION, (0, 0, 0, 1), physicsClientId=self._client)
+        self.show(body, False)
 
     def _shape(self, key: SizeKey) -> int:
         shape = self._shapes.get(key)
@@ -174,4 +192,6 @@ class BodyPool:
             physicsClientId=self._client,
         )
         self._n_bodies += 1
+        self._applied[body] = (1.0, 1.0, 1.0, 1.0)  # pybullet's default colour of a new shape
+        self.show(body, False)  # created parked
         return body

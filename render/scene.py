@@ -3,8 +3,9 @@
 Geometry is computed with numpy in SUMO network coordinates from a :class:`NetLayout` — lanes
 and junction outlines as plain arrays, read from a ``.net.xml`` by ``risk_plugin.sim.net`` (render
 itself reads no SUMO files and imports nothing of SUMO) — by :func:`net_geometry`, and
-turned into a handful of pybullet bodies (:func:`build_scene`), one triangle mesh per colour,
-because TinyRenderer's cost per frame grows with the number of bodies and shapes it visits.
+turned into pybullet bodies (:func:`build_scene`): one triangle mesh per colour and square tile, so
+that the bridge can switch off (alpha 0, which TinyRenderer skips outright) every tile a camera
+cannot see: TinyRenderer's cost grows with every triangle it is given, in view or not.
 The origin shift for float precision is *not* applied here: the bridge translates the geometry
 (:meth:`NetGeometry.translated`) with the same offset it applies to vehicles.
 
@@ -24,7 +25,7 @@ from render.errors import RenderError
 
 RGBA = tuple[float, float, float, float]
 
-# Mesh names; build_scene creates one body per mesh (or per chunk of a very large mesh).
+# Mesh names; build_scene creates one body per mesh and tile (or per chunk of a very large piece).
 GROUND = "ground"
 ROAD = "road"
 SIDEWALK = "sidewalk"
@@ -309,9 +310,23 @@ def net_geometry(layout: NetLayout, style: SceneStyle | None = None) -> NetGeome
 
 
 # ------------------------------------------------------------------------------------------ pybullet
-def build_scene(geometry: NetGeometry, *, client: int) -> list[int]:
-    """Create one static, collision-free pybullet body per mesh (chunked if huge); returns body ids.
+@dataclass(frozen=True)
+class SceneBody:
+    """One static scene body and the circle (local frame) that holds all its triangles, for culling."""
 
+    body: int
+    mesh: str
+    rgba: RGBA
+    centre_xy: tuple[float, float]
+    radius_m: float
+
+
+def build_scene(geometry: NetGeometry, *, client: int, tile_m: float | None = None) -> list[SceneBody]:
+    """Create the static, collision-free pybullet bodies of the scene; returns them with their bounds.
+
+    ``tile_m``: each mesh is cut into square tiles of this side (a triangle goes to the tile of its
+    centroid), one body per tile, so the bridge can stop drawing the tiles a camera cannot see;
+    ``None``: one body per mesh. A very large piece is chunked further.
     Meshes go through a temporary Wavefront OBJ file rather than ``vertices=``: pybullet's EGL
     renderer only loads meshes from files, and one path for both renderers keeps them alike.
     The files are deleted as soon as pybullet has read them.
@@ -322,10 +337,13 @@ def build_scene(geometry: NetGeometry, *, client: int) -> list[int]:
 
     p = load()
 
-    bodies: list[int] = []
+    if tile_m is not None and not tile_m > 0:
+        raise RenderError(f"scene tile size must be > 0 m, got {tile_m}")
+    bodies: list[SceneBody] = []
     with tempfile.TemporaryDirectory(prefix="risk_plugin_scene_") as tmp:
         for m_idx, mesh in enumerate(geometry.meshes):
-            for c_idx, (verts, tris) in enumerate(_chunks(mesh.vertices, mesh.triangles)):
+            pieces = [c for t in _tiles(mesh.vertices, mesh.triangles, tile_m) for c in _chunks(*t)]
+            for c_idx, (verts, tris) in enumerate(pieces):
                 obj = Path(tmp) / f"{m_idx}_{mesh.name}_{c_idx}.obj"
                 _write_obj(obj, verts, tris)
                 shape = p.createVisualShape(
@@ -334,8 +352,28 @@ def build_scene(geometry: NetGeometry, *, client: int) -> list[int]:
                 )
                 if shape < 0:
                     raise RenderError(f"pybullet could not create the {mesh.name} mesh of {geometry.path}")
-                bodies.append(p.createMultiBody(baseMass=0, baseVisualShapeIndex=shape, physicsClientId=client))
+                lo, hi = verts[:, :2].min(axis=0), verts[:, :2].max(axis=0)
+                centre = 0.5 * (lo + hi)
+                radius = float(np.max(np.linalg.norm(verts[:, :2] - centre, axis=1)))
+                bodies.append(SceneBody(p.createMultiBody(baseMass=0, baseVisualShapeIndex=shape, physicsClientId=client),
+                                        mesh.name, mesh.rgba, (float(centre[0]), float(centre[1])), radius))
     return bodies
+
+
+def _tiles(verts: np.ndarray, tris: np.ndarray, tile_m: float | None) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Split a mesh by the square tile (side ``tile_m``) of each triangle's centroid (re-indexed)."""
+    if tile_m is None or len(tris) == 0:
+        return [(verts, tris)]
+    centroid = verts[tris].mean(axis=1)[:, :2]
+    cell = np.floor(centroid / tile_m).astype(np.int64)
+    _, which = np.unique(cell, axis=0, return_inverse=True)
+    which = which.ravel()
+    out = []
+    for k in range(int(which.max()) + 1):
+        part = tris[which == k]
+        used, inverse = np.unique(part.ravel(), return_inverse=True)
+        out.append((verts[used], inverse.reshape(-1, 3)))
+    return out
 
 
 def _write_obj(path: Path, verts: np.ndarray, tris: np.ndarray) -> None:

@@ -34,6 +34,8 @@ MODEL_FLAGS: tuple[tuple[str, type, str], ...] = (
     ("dropout", float, "Gal dropout rate (inputs, recurrent, outputs)"),
     ("lstm_hidden", int, "state/action LSTM width"),
     ("head_hidden", int, "fusion head width"),
+    ("mc_scope", str, "where the MC-dropout masks sit: gal (the paper's: every connection, each pass reruns "
+                      "the ConvLSTM) or head (branch outputs and head only: the branches run once for all passes)"),
 )
 
 

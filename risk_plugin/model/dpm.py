@@ -18,6 +18,10 @@ oneDNN on CPU); each step is one convolution over ``[X, H]`` and contiguous elem
 maths; the first step skips the terms that vanish for a zero initial state; all masks come from one
 RNG draw. With the defaults (3 cameras, 64x64 -> 8x8 grid, 8 filters) 100 passes cost ~7x one pass.
 
+``ModelConfig.mc_scope="head"`` (beyond the paper) keeps the masks on the branch outputs and the
+head only: the ConvLSTM and LSTM branches are then deterministic and run once on ``B`` rows, and
+the passes share them (16 vehicles x 100 passes: ~10 ms instead of ~280 ms on 2 cores).
+
 Dropout masks are element-wise (one Bernoulli per feature-map element, as Keras ``ConvLSTM2D``
 ``dropout``/``recurrent_dropout``), shared by the four gates, and use inverted scaling
 (kept units are divided by ``1 - dropout``), so the deterministic net (``n_samples=0``) is the
@@ -35,6 +39,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 INPUTS = ("images", "images+state", "images+state+action")
+MC_SCOPES = ("gal", "head")
 
 Masks = dict[str, Tensor]
 """Dropout masks of one MC batch: each ``[n_samples, B, ...]``, no time axis (fixed over time)."""
@@ -66,6 +71,11 @@ class ModelConfig:
     # indices of the state columns the net reads (empty: all). Why: absolute position and heading are
     # a property of one net's coordinates; a model for any net reads speed and acceleration only
     state_used: tuple[int, ...] = ()
+    # where the MC-dropout masks sit. "gal": the paper's, on every connection (ConvLSTM and LSTM
+    # inputs and recurrences, branch outputs, head), so each pass reruns the recurrent branches;
+    # "head": on the branch outputs and the head only, so the branches are deterministic, run once
+    # on B rows, and a pass costs only the head (~1/80 of a Gal pass): last-layer MC dropout
+    mc_scope: str = "gal"
 
     def __post_init__(self) -> None:
         if isinstance(self.state_used, str | bytes) or not hasattr(self.state_used, "__iter__"):
@@ -98,6 +108,8 @@ class ModelConfig:
             raise ValueError(f"image_size {self.image_size} is not divisible by stem_stride {self.stem_stride}")
         if self.kernel % 2 == 0:
             raise ValueError(f"kernel must be odd (same padding), got {self.kernel}")
+        if self.mc_scope not in MC_SCOPES:
+            raise ValueError(f"mc_scope must be one of {', '.join(MC_SCOPES)}, got {self.mc_scope!r}")
         if not 0.0 <= float(self.dropout) < 1.0:
             raise ValueError(f"dropout must be in [0, 1), got {self.dropout!r}")
 
@@ -304,19 +316,21 @@ class DPM(nn.Module):
     def mask_shapes(self) -> dict[str, tuple[int, ...]]:
         """Per-row shape of every dropout mask, in the fixed order they are drawn.
 
-        Feature-map masks are channels-last ``(rows, cols, K*C)``, camera-major in the channel axis.
+        ``mc_scope="head"`` has only ``conv_out``, ``state_out`` and ``head``. Feature-map masks are channels-last ``(rows, cols, K*C)``, camera-major in the channel axis.
         """
         cfg = self.config
         k, g = len(cfg.cameras), cfg.grid
+        gal = cfg.mc_scope == "gal"
         shapes: dict[str, tuple[int, ...]] = {}
-        for layer in range(cfg.layers):
+        for layer in range(cfg.layers if gal else 0):
             c_in = self.stem_out_channels if layer == 0 else cfg.filters
             shapes[f"conv{layer}_x"] = (g, g, k * c_in)      # inputs of layer `layer`
             shapes[f"conv{layer}_h"] = (g, g, k * cfg.filters)  # recurrent connections
         shapes["conv_out"] = (g, g, k * cfg.filters)           # branch outputs
         if cfg.uses_state:
-            shapes["state_x"] = (cfg.state_input_dim,)
-            shapes["state_h"] = (cfg.lstm_hidden,)
+            if gal:
+                shapes["state_x"] = (cfg.state_input_dim,)
+                shapes["state_h"] = (cfg.lstm_hidden,)
             shapes["state_out"] = (cfg.lstm_hidden,)
         shapes["head"] = (cfg.head_hidden,)
         return shapes
@@ -408,45 +422,42 @@ class DPM(nn.Module):
             n = 1
         rows = n * b
 
-        def m(name: str) -> Tensor | None:
-            return None if masks is None else masks[name].reshape(rows, *masks[name].shape[2:])
+        def apply(x: Tensor, name: str) -> Tensor:
+            """``x`` times its pass masks; ``x`` of B rows (still deterministic) is spread to n*B rows."""
+            if masks is None or name not in masks:
+                return x
+            mk = masks[name]  # [n, B, ...]
+            if x.shape[0] == rows:
+                return x * mk.reshape(rows, *mk.shape[2:])
+            return (x.unsqueeze(0) * mk).reshape(rows, *x.shape[1:])
 
-        # image branches: stem once on B rows (deterministic), then n*B rows from the first mask on
+        # image branches: stem once on B rows (deterministic); rows become n*B at the first mask
+        # ("gal": the ConvLSTM input, "head": the branch outputs, so the ConvLSTM runs on B rows)
         feats = self._stem(images)  # [T, B, g, g, C] channels-last
         seq: list[Tensor] = list(feats.unbind(0))  # inputs of the current layer, one per time step
         h = None
         for layer, cell in enumerate(self.convlstm):
-            mx, mh = m(f"conv{layer}_x"), m(f"conv{layer}_h")
-            if layer == 0 and mx is not None:  # shared [B, ...] features times per-pass [n, B, ...] masks
-                mx0 = masks[f"conv{layer}_x"]  # type: ignore[index]
-                xs = [(x.unsqueeze(0) * mx0).view(rows, *x.shape[1:]) for x in seq]
-            else:
-                xs = seq if mx is None else [x * mx for x in seq]
+            xs = [apply(x, f"conv{layer}_x") for x in seq]
             peep = cell.peepholes()
             h = c = None
             outs = []
             for x in xs:
-                h_in = None if h is None else (h if mh is None else h * mh)
+                h_in = None if h is None else apply(h, f"conv{layer}_h")
                 h, c = cell.step(x, h_in, c, peep=peep)
                 outs.append(h)
             seq = outs
         assert h is not None
-        mo = m("conv_out")
-        z = (h if mo is None else h * mo).flatten(1)
-        parts = [z]
+        parts = [apply(h, "conv_out").flatten(1)]
 
         if cfg.uses_state:
             s = self._state_input(state, action)  # [B, T, D], normalised
-            ms = None if masks is None else masks["state_x"]
-            s = s if ms is None else (s.unsqueeze(0) * ms.unsqueeze(2)).reshape(rows, t, s.shape[-1])
-            hs = self.state_branch(s, m("state_h"))
-            mso = m("state_out")
-            parts.append(hs if mso is None else hs * mso)
+            if masks is not None and "state_x" in masks:  # one mask per pass, the same at every time step
+                s = (s.unsqueeze(0) * masks["state_x"].unsqueeze(2)).reshape(rows, t, s.shape[-1])
+            mh = None if masks is None or "state_h" not in masks else masks["state_h"].reshape(rows, -1)
+            parts.append(apply(self.state_branch(s, mh), "state_out"))
 
         z = torch.cat(parts, dim=1) if len(parts) > 1 else parts[0]
-        z = F.relu(self.head_fc(z))
-        mhd = m("head")
-        z = z if mhd is None else z * mhd
+        z = apply(F.relu(self.head_fc(z)), "head")
         return self.head_out(z).view(n, b)
 
 
@@ -501,24 +512,29 @@ def mc_memory_bytes(cfg: ModelConfig, n_samples: int, *, batch: int = 1, max_row
     four gate-sized tensors on the ``grid x grid`` map of every camera. Calibrated against the
     peak RSS of the shipped model (3 cameras, 64x64, 8x8 grid: ~176 KB per pass and sequence
     unchunked; within 10 % of the measured peak); for larger grids it errs high (up to ~1.5x).
+    ``mc_scope="head"``: the branch activations count once per sequence, a pass only its masks and head.
     ``n_samples=0`` (the deterministic net) counts as one row.
     """
     k, g = len(cfg.cameras), cfg.grid
     c0 = cfg.stem_channels if cfg.stem_stride > 1 else 3
+    gal = cfg.mc_scope == "gal"
     mask = 0
     act = 0
     for layer in range(cfg.layers):
         c_in = c0 if layer == 0 else cfg.filters
-        mask += g * g * k * (c_in + cfg.filters)
+        mask += g * g * k * (c_in + cfg.filters) if gal else 0
         act += cfg.seq_len * g * g * k * (c_in + 4 * cfg.filters)
-    mask += g * g * k * cfg.filters + cfg.head_hidden
+    out = g * g * k * cfg.filters + cfg.head_hidden  # masked per pass in both scopes
+    mask += out
     if cfg.uses_state:
-        mask += cfg.state_input_dim + 2 * cfg.lstm_hidden
+        mask += (cfg.state_input_dim + cfg.lstm_hidden if gal else 0) + cfg.lstm_hidden
         act += cfg.seq_len * 6 * cfg.lstm_hidden
     n, b = max(int(n_samples), 0), max(int(batch), 1)
     rows = max(n, 1) * b
     if max_rows and n:
         rows = min(rows, max(1, max_rows // b) * b)
+    if not gal:  # the branches run on B rows; a pass holds only its masked outputs and the head
+        return 4 * (n * b * mask + b * act + rows * 2 * out)
     return 4 * (n * b * mask + rows * act)
 
 

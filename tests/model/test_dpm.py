@@ -230,3 +230,47 @@ def test_config_validation() -> None:
         from_mapping(ModelConfig, {"image_size": 30, "stem_stride": 4})
     cfg = from_mapping(ModelConfig, {"cameras": ["dash"], "image_size": 32})
     assert cfg.cameras == ("dash",) and cfg.grid == 4
+
+
+def test_head_scope_masks_only_branch_outputs_and_head() -> None:
+    cfg = tiny_config(mc_scope="head")
+    assert set(DPM(cfg).mask_shapes()) == {"conv_out", "state_out", "head"}
+    assert {"conv0_x", "conv0_h", "state_x", "state_h"} <= set(DPM(tiny_config()).mask_shapes())
+    with pytest.raises(ValueError, match="mc_scope must be one of gal, head"):
+        tiny_config(mc_scope="all")
+
+
+def test_head_scope_runs_the_convlstm_once_on_b_rows() -> None:
+    cfg = tiny_config(mc_scope="head", layers=2)
+    model = DPM(cfg).eval()
+    calls = _record_steps(model)
+    p = mc_predict(model, tiny_batch(cfg, b=2), 50, seed=0)
+    assert p.shape == (50, 2) and p.std(dim=0).min() > 0, "head-scope passes should still differ"
+    assert [x.shape[0] for x, _ in calls] == [2] * cfg.seq_len  # B rows, not 50 * B
+
+
+def test_head_scope_equals_gal_path_with_unit_branch_masks() -> None:
+    """Reference: the Gal path reruns the branches for every pass; with its branch masks all ones and the
+    same output/head masks it must give the head-scope fast path's numbers (fp32, 1e-5)."""
+    head_cfg = tiny_config(mc_scope="head", dropout=0.3)
+    head = DPM(head_cfg).eval()
+    gal = DPM(tiny_config(dropout=0.3)).eval()
+    gal.load_state_dict(head.state_dict())
+    batch = tiny_batch(head_cfg, b=3)
+    n = 6
+    fast = mc_predict(head, batch, n, seed=4)
+    masks = head.sample_masks(n, 3, generator=torch.Generator().manual_seed(4))
+    full = {name: torch.ones(n, 3, *shape) for name, shape in gal.mask_shapes().items()}
+    full.update(masks)
+    with torch.no_grad():
+        ref = torch.sigmoid(gal(**batch, n_samples=n, masks=full))
+    torch.testing.assert_close(fast, ref, rtol=1e-5, atol=1e-6)
+    # and a head-scope pass trains: gradients reach the ConvLSTM through the output mask
+    head.train()
+    head(**batch, n_samples=1, generator=torch.Generator().manual_seed(0)).sum().backward()
+    assert head.convlstm[0].conv.weight.grad.abs().sum() > 0
+
+
+def test_a_checkpoint_config_without_mc_scope_is_the_papers() -> None:
+    cfg = from_mapping(ModelConfig, {k: v for k, v in TINY.items()}, where="model.json")
+    assert cfg.mc_scope == "gal"

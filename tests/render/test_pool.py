@@ -69,10 +69,26 @@ def test_colour_changes_both_parts(client: int) -> None:
     pool.set_colour(body, (1.0, 0.0, 0.0, 1.0))
     view = p.computeViewMatrix([0.01, 0.0, 20.0], [0.0, 0.0, 0.0], [1.0, 0.0, 0.0])
     proj = p.computeProjectionMatrixFOV(30.0, 1.0, 0.1, 100.0)
-    rgba = p.getCameraImage(32, 32, view, proj, renderer=p.ER_TINY_RENDERER, physicsClientId=client)[2]
-    pixels = np.asarray(rgba, dtype=np.uint8).reshape(-1, 4)[:, :3]
-    reds = sorted({int(px[0]) for px in pixels if px[0] > 0 and px[1] == 0 and px[2] == 0})
-    assert len(reds) == 2 and reds[0] / reds[1] == pytest.approx(0.7, abs=0.01)
+
+    def reds() -> list[int]:
+        rgba = p.getCameraImage(32, 32, view, proj, renderer=p.ER_TINY_RENDERER, physicsClientId=client)[2]
+        pixels = np.asarray(rgba, dtype=np.uint8).reshape(-1, 4)[:, :3]
+        return sorted({int(px[0]) for px in pixels if px[0] > 0 and px[1] == 0 and px[2] == 0})
+
+    assert reds() == [], "an acquired body stays switched off until shown"
+    pool.show(body, True)
+    got = reds()
+    assert len(got) == 2 and got[0] / got[1] == pytest.approx(0.7, abs=0.01)
+    pool.show(body, False)  # alpha 0: not drawn at all, though in full view
+    assert reds() == []
+    pool.set_colour(body, (0.0, 1.0, 0.0, 1.0))  # recoloured while off: stays off ...
+    assert reds() == [] and not pool.is_shown(body)
+    pool.show(body, True)  # ... and comes back in red's place as green
+    assert reds() == []
+    pool.set_colour(body, (1.0, 0.0, 0.0, 1.0))
+    assert len(reds()) == 2
+    pool.release("a")  # parked: off as well
+    assert not pool.is_shown(body)
 
 
 @pytest.mark.parametrize("kwargs", [{"max_bodies": 0}, {"resolution_m": 0.0}])
