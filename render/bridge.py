@@ -183,8 +183,7 @@ class Bridge:
         x, y = self.to_local(*state.centre_xy)
         self.pool.place(body, x, y, self._ground_z, state.yaw_rad)
         r, g, b = (min(max(int(c), 0), 255) / 255.0 for c in state.color[:3])
-        self.pool.set_colour(body, (r, g, b, 1.0))
-        self.pool.show(body, True)
+        self.pool.set_colour(body, (r, g, b, 1.0))  # drawn from the next render on, if a camera can see it
         self._states[state.vehicle_id] = state
         self._mirror = None
         return True

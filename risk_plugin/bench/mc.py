@@ -1,7 +1,9 @@
 """``risk-plugin bench mc``: cost of MC-dropout passes for one vehicle, fp32 and bf16 side by side.
 
 Setting: the shipped model's architecture (3 cameras, 5 frames, images+state+action; its image size
-and grid), untrained weights (speed does not depend on their values), one vehicle. Each figure is the median of ``repeats``
+and grid) in both MC scopes side by side (``gal``: masks on every connection, each pass reruns the
+ConvLSTM; ``head``: masks on the branch outputs and head, the branches shared by all passes),
+untrained weights (speed does not depend on their values), one vehicle. Each figure is the median of ``repeats``
 timed ``mc_predict`` calls after a warm-up call, fp32 and bf16 alternating so machine noise hits
 both alike. The target ``mc_ratio_100_over_1 <= 10`` says 100 passes cost at most ten single passes.
 """
@@ -56,12 +58,30 @@ def gemm_gflops(dtype: str, *, n: int = 1024, repeats: int = 5) -> float:
 
 
 def bench_mc(*, repeats: int = 5, samples: tuple[int, ...] = SAMPLES) -> list[dict]:
-    """One JSON-able row per (dtype, n_samples) and one ratio row per dtype."""
+    """One JSON-able row per (MC scope, dtype, n_samples), FLOPs and ratios per scope, the GEMM roofs."""
+    import dataclasses
+
+    import torch
+
+    from risk_plugin.model.dpm import MC_SCOPES
+
+    base = shipped_config()
+    rows: list[dict] = []
+    for scope in MC_SCOPES:
+        rows += _bench_scope(dataclasses.replace(base, mc_scope=scope), repeats=repeats, samples=samples,
+                             shipped=scope == base.mc_scope)
+    context = {"threads": torch.get_num_threads(), "cpu_capability": torch.backends.cpu.get_cpu_capability()}
+    for d in DTYPES:
+        rows.append({"bench": "mc", "figure": "gemm_peak_gflops", "value": round(gemm_gflops(d, repeats=repeats), 1),
+                     "unit": "GFLOP/s", "dtype": d, **context})
+    return rows
+
+
+def _bench_scope(cfg: Any, *, repeats: int, samples: tuple[int, ...], shipped: bool) -> list[dict]:
     import torch
 
     from risk_plugin.model.dpm import DPM, mc_predict
 
-    cfg = shipped_config()
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(0)
         model = DPM(cfg).eval()
@@ -70,8 +90,9 @@ def bench_mc(*, repeats: int = 5, samples: tuple[int, ...] = SAMPLES) -> list[di
     batch = {"images": torch.randint(0, 256, (1, k, t, 3, s, s), generator=g, dtype=torch.uint8),
              "state": torch.randn(1, t, cfg.state_dim, generator=g),
              "action": torch.randn(1, t, cfg.action_dim, generator=g)}
-    context = {"image_size": s, "vehicles": 1, "cameras": k, "frames": t, "repeats": repeats,
-               "threads": torch.get_num_threads(), "cpu_capability": torch.backends.cpu.get_cpu_capability()}
+    context = {"mc_scope": cfg.mc_scope, "shipped_scope": shipped, "image_size": s, "vehicles": 1, "cameras": k,
+               "frames": t, "repeats": repeats, "threads": torch.get_num_threads(),
+               "cpu_capability": torch.backends.cpu.get_cpu_capability()}
     medians: dict[tuple[str, int], float] = {}
     for n in samples:
         for dtype in DTYPES:  # warm-up: allocator, oneDNN primitive caches
@@ -90,8 +111,6 @@ def bench_mc(*, repeats: int = 5, samples: tuple[int, ...] = SAMPLES) -> list[di
     rows.append({"bench": "mc", "figure": "flops_per_pass", "value": per_pass, "unit": "FLOP",
                  "shared_flops_per_sequence": shared, **context})
     for d in DTYPES:
-        rows.append({"bench": "mc", "figure": "gemm_peak_gflops", "value": round(gemm_gflops(d, repeats=repeats), 1),
-                     "unit": "GFLOP/s", "dtype": d, **context})
         for n in samples:
             if n >= 100:
                 rows.append({"bench": "mc", "figure": "mc_gflops", "unit": "GFLOP/s", "dtype": d, "n_samples": n,

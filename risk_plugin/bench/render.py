@@ -3,11 +3,14 @@
 Both drive the bridge with :class:`SyntheticTraffic` (vehicles moving along the lanes of a real
 SUMO net, no SUMO process) so they measure the renderer alone.
 
-Figures, per image size (64, 128) and traffic (2, 30 vehicles), 3 cameras, TinyRenderer:
+Figures, per image size (32, 64, 128) and traffic (2, 30 vehicles), 3 cameras, TinyRenderer, the
+same traffic fed to two bridges side by side, one culling (the default) and one not:
 
-- ``frames_per_s``: ego frames (all 3 cameras) per second for our full ``sync`` + ``render``;
-- ``overhead_ratio``: that time over the time of bare ``pybullet.getCameraImage`` calls with the
-  same view/projection matrices in the same scene — what the bridge costs on top of pybullet.
+- ``frames_per_s``: ego frames (all 3 cameras) per second for our full ``sync`` + ``render``, culled;
+- ``frames_per_s_no_cull`` and ``cull_speedup`` (unculled time over culled time; same pixels);
+- ``overhead_ratio``: the unculled bridge's time over the time of bare ``pybullet.getCameraImage``
+  calls with the same view/projection matrices in the same scene — what the bridge costs on top of
+  pybullet.
 
 Timings are medians over ``repeats`` after a warm-up, ours and bare interleaved in one process.
 """
@@ -132,66 +135,76 @@ class SyntheticTraffic:
 
 
 def _bench_one(image_size: int, n_vehicles: int, *, repeats: int, iters: int, net: Path) -> list[dict]:
+    from contextlib import ExitStack
+
     from render._pybullet import load
 
     p = load()
 
     cam = CameraConfig(width_px=image_size, height_px=image_size)
-    cfg = BridgeConfig(camera=cam, range_m=1000.0)  # every synthetic vehicle is mirrored
     traffic = SyntheticTraffic(net, n_vehicles, seed=0)
     dt = 0.05
-    with Bridge(read_net_layout(net), cfg) as bridge:
-        client, rig = bridge.client_id, bridge.rig
+    layout = read_net_layout(net)
+    with ExitStack() as stack:
+        # every synthetic vehicle is mirrored; one bridge culls, one draws everything (as before culling)
+        culled = stack.enter_context(Bridge(layout, BridgeConfig(camera=cam, range_m=1000.0, cull=True)))
+        full = stack.enter_context(Bridge(layout, BridgeConfig(camera=cam, range_m=1000.0, cull=False)))
+        states = traffic.step(dt)
 
-        def ours() -> float:
-            states = traffic.step(dt)
+        def ours(bridge: Bridge) -> float:
             t0 = time.perf_counter()
             bridge.sync(states, [EGO_ID])
             bridge.render(EGO_ID)
             return time.perf_counter() - t0
 
-        def bare() -> float:
+        def bare() -> float:  # getCameraImage alone in the unculled world, the ego switched off as in ours
             s = traffic.ego.state()
-            x, y = bridge.to_local(*s.centre_xy)
-            views = rig.view_matrices(x, y, s.yaw_rad, s.length_m, s.width_m, s.height_m, cfg.style.road_z_m)
-            body = bridge.pool.body_of(EGO_ID)
-            bridge.pool.park(body)  # same scene as our render: the ego hidden
+            x, y = full.to_local(*s.centre_xy)
+            views = full.rig.view_matrices(x, y, s.yaw_rad, s.length_m, s.width_m, s.height_m, full.config.style.road_z_m)
             t0 = time.perf_counter()
             for view in views.values():
-                p.getCameraImage(image_size, image_size, view, rig.projection_matrix, renderer=p.ER_TINY_RENDERER,
-                                 flags=p.ER_NO_SEGMENTATION_MASK, shadow=0, physicsClientId=client)
-            elapsed = time.perf_counter() - t0
-            bridge.pool.place(body, x, y, cfg.style.road_z_m, s.yaw_rad)
-            return elapsed
+                p.getCameraImage(image_size, image_size, view, full.rig.projection_matrix, renderer=p.ER_TINY_RENDERER,
+                                 flags=p.ER_NO_SEGMENTATION_MASK, shadow=0, physicsClientId=full.client_id)
+            return time.perf_counter() - t0
 
         for _ in range(5):  # warm-up: shape caches, pool growth, allocator
-            ours()
+            ours(culled)
+            ours(full)
             bare()
-        t_ours, t_bare = [], []
+            states = traffic.step(dt)
+        t_cull, t_full, t_bare = [], [], []
         for _ in range(repeats):
-            a = b = 0.0
+            a = b = c = 0.0
             for _ in range(iters):
-                a += ours()
-                b += bare()
-            t_ours.append(a / iters)
-            t_bare.append(b / iters)
-    t_ours_a, t_bare_a = np.array(t_ours), np.array(t_bare)
-    context = {"cameras": len(cam.cameras), "image_size": image_size, "vehicles": n_vehicles,
+                states = traffic.step(dt)
+                a += ours(culled)
+                b += ours(full)
+                c += bare()
+            t_cull.append(a / iters)
+            t_full.append(b / iters)
+            t_bare.append(c / iters)
+    t_cull_a, t_full_a, t_bare_a = np.array(t_cull), np.array(t_full), np.array(t_bare)
+    context = {"cameras": len(cam.cameras), "image_size": image_size, "vehicles": n_vehicles, "net": net.name,
                "renderer": "tiny", "repeats": repeats, "iters_per_repeat": iters}
     return [
-        {"bench": "render", "figure": "frames_per_s", "value": float(1.0 / np.median(t_ours_a)),
-         "unit": "frames/s", **context},
-        {"bench": "render", "figure": "overhead_ratio", "value": float(np.median(t_ours_a / t_bare_a)),
-         "unit": "ratio", "bare_frames_per_s": float(1.0 / np.median(t_bare_a)), **context},
+        {"bench": "render", "figure": "frames_per_s", "value": float(1.0 / np.median(t_cull_a)),
+         "unit": "frames/s", "cull": True, **context},
+        {"bench": "render", "figure": "frames_per_s_no_cull", "value": float(1.0 / np.median(t_full_a)),
+         "unit": "frames/s", "cull": False, **context},
+        {"bench": "render", "figure": "cull_speedup", "value": float(np.median(t_full_a / t_cull_a)),
+         "unit": "ratio", **context},
+        {"bench": "render", "figure": "overhead_ratio", "value": float(np.median(t_full_a / t_bare_a)),
+         "unit": "ratio", "bare_frames_per_s": float(1.0 / np.median(t_bare_a)), "cull": False, **context},
     ]
 
 
-def bench_render(*, repeats: int = 5, iters: int = 20, net_path: str | Path | None = None) -> list[dict]:
+def bench_render(*, repeats: int = 5, iters: int = 20, net_path: str | Path | None = None,
+                 sizes: tuple[int, ...] = (32, 64, 128), vehicles: tuple[int, ...] = (2, 30)) -> list[dict]:
     """The render figures (see the module docstring) as JSON-able dicts, one per figure."""
     net = Path(net_path) if net_path is not None else default_net_path()
     out: list[dict] = []
-    for image_size in (64, 128):
-        for n_vehicles in (2, 30):
+    for image_size in sizes:
+        for n_vehicles in vehicles:
             out.extend(_bench_one(image_size, n_vehicles, repeats=repeats, iters=iters, net=net))
     return out
 

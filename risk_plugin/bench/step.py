@@ -3,6 +3,10 @@
 * ``realtime_factor`` — simulated seconds per wall second with 1, 4 and 16 equipped vehicles,
   3 cameras, 100 MC passes, a prediction every 20 Hz frame, on the built-in intersection with
   traffic (``intersection_traffic.sumocfg``, demand scaled so 16 vehicles are on the road);
+* ``realtime_factor_traffic`` — a whole ``risk-plugin run`` (the same path a user runs: SUMO,
+  bridge, Kalman sensors, MC batch, TTC baseline, risk log) on a traffic sumocfg, by default SUMO's
+  own signalised crossing example (``tools/game/cross.sumocfg`` of the eclipse-sumo wheel), with
+  30 % of the vehicles equipped, 100 passes, a prediction every frame;
 * ``idle_overhead_ratio`` — wall time with the plugin loaded but nothing equipped over wall time
   without it, same traffic, interleaved runs; once with an equip rule that can equip nobody, and
   once (``idle_overhead_ratio_waiting``) with one that is asked about every departure but matches
@@ -63,7 +67,33 @@ def _timed(model: Any, bridge: Any, *, equipped: int | None, samples: int, sim_s
     return {"wall_s": wall, "sim_s": n * 0.05, "mean_equipped": statistics.mean(counts) if counts else 0.0}
 
 
-def bench_step(*, repeats: int = 3, model_dir: str | None = None, sim_s: float = 10.0) -> list[dict]:
+def sumo_crossing_example() -> Path:
+    """SUMO's own signalised crossing example, shipped in the eclipse-sumo wheel."""
+    from risk_plugin.data.factory import sumo_tool
+
+    return sumo_tool("tools/game/cross.sumocfg")
+
+
+def traffic_rtf(*, model_dir: str | None, sumocfg: str | None, sim_s: float, equip_probability: float = 0.3,
+                samples: int = 100, seed: int = 0) -> dict:
+    """One ``run`` on a traffic sumocfg: its real-time factor, equipped vehicles and evaluations."""
+    import tempfile
+
+    from risk_plugin.plugin.run import RunConfig, run
+
+    cfg_path = str(sumocfg or sumo_crossing_example())
+    with tempfile.TemporaryDirectory(prefix="risk-plugin-bench-") as tmp:
+        res = run(RunConfig(sumocfg=cfg_path, end_s=sim_s, model=model_dir, log=str(Path(tmp) / "risk.parquet"),
+                            plugin=PluginConfig(samples=samples, every=1, seed=seed),
+                            equip=EquipPolicy(probability=equip_probability, seed=seed)))
+    return {"bench": "step", "figure": "realtime_factor_traffic", "unit": "sim_s/wall_s",
+            "value": round(res.simulated_s / res.wall_s, 3), "sumocfg": cfg_path, "sim_s": res.simulated_s,
+            "wall_s": round(res.wall_s, 1), "equip_probability": equip_probability, "equipped": res.equipped,
+            "evaluations": res.evaluations, "n_samples": samples, "every": 1}
+
+
+def bench_step(*, repeats: int = 3, model_dir: str | None = None, sim_s: float = 10.0,
+               traffic_sumocfg: str | None = None, traffic_sim_s: float = 90.0) -> list[dict]:
     from risk_plugin.model.checkpoint import load
     from risk_plugin.model.shipped import resolve_model_dir
     from risk_plugin.sim.frames import RecordConfig, open_bridge
@@ -80,7 +110,9 @@ def bench_step(*, repeats: int = 3, model_dir: str | None = None, sim_s: float =
             rows.append({"bench": "step", "figure": "realtime_factor", "value": round(rtf, 3), "unit": "sim_s/wall_s",
                          "equipped": n, "mean_equipped_measured": round(statistics.mean(r["mean_equipped"] for r in runs), 2),
                          "n_samples": 100, "cameras": len(cams), "image_size": model.config.image_size,
+                         "mc_scope": model.config.mc_scope,
                          "every": 1, "sim_s": sim_s, "repeats": repeats})
+        rows.append(traffic_rtf(model_dir=model_dir, sumocfg=traffic_sumocfg, sim_s=traffic_sim_s))
         idle, waiting, bare = [], [], []
         idle_sim_s = 120.0
         absent = EquipPolicy(vtype="no-such-vtype")

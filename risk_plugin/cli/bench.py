@@ -27,6 +27,13 @@ def add_bench(sub: argparse._SubParsersAction) -> None:
     for name, (_, _, what) in BENCHES.items():
         b = add_command(bsub, name, help=what)
         b.add_argument("--repeats", type=int, default=5, help="timed runs per figure (median is reported)")
+        if name == "step":
+            option(b, "--model", default=None, default_text="the shipped model",
+                   help="model directory or shipped name (traffic, paper) to time")
+            option(b, "--traffic-sumocfg", default=None,
+                   default_text="SUMO's own signalised crossing example (tools/game/cross.sumocfg of its wheel)",
+                   help="the traffic of the realtime_factor_traffic figure")
+            option(b, "--traffic-sim-s", type=float, default=90.0, help="simulated seconds of that figure")
         b.set_defaults(func=_cmd_bench)
     _add_soak(bsub)
     _add_render_soak(bsub)
@@ -38,7 +45,12 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     if args.repeats < 1:
         raise UserError("--repeats must be >= 1")
     module, func, _ = BENCHES[args.bench]
-    for row in getattr(importlib.import_module(module), func)(repeats=args.repeats):
+    extra = {}
+    if args.bench == "step":
+        if not args.traffic_sim_s > 0:
+            raise UserError(f"--traffic-sim-s must be > 0, got {args.traffic_sim_s}")
+        extra = {"model_dir": args.model, "traffic_sumocfg": args.traffic_sumocfg, "traffic_sim_s": args.traffic_sim_s}
+    for row in getattr(importlib.import_module(module), func)(repeats=args.repeats, **extra):
         print_json(row)
     return 0
 

@@ -7,14 +7,15 @@ from risk_plugin.bench.render import SyntheticTraffic, bench_render, default_net
 
 
 def test_bench_render_figures() -> None:
-    rows = bench_render(repeats=1, iters=1)
+    rows = bench_render(repeats=1, iters=1, sizes=(32, 64))
     json.dumps(rows)
+    figures = ("frames_per_s", "frames_per_s_no_cull", "cull_speedup", "overhead_ratio")
     assert [(r["figure"], r["image_size"], r["vehicles"]) for r in rows] == [
-        (fig, size, n) for size in (64, 128) for n in (2, 30) for fig in ("frames_per_s", "overhead_ratio")
+        (fig, size, n) for size in (32, 64) for n in (2, 30) for fig in figures
     ]
     for r in rows:
         assert r["bench"] == "render" and r["cameras"] == 3 and r["value"] > 0
-        assert r["unit"] == ("frames/s" if r["figure"] == "frames_per_s" else "ratio")
+        assert r["unit"] == ("frames/s" if r["figure"].startswith("frames_per_s") else "ratio")
 
 
 def test_soak_bodies_bounded() -> None:
