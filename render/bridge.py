@@ -21,8 +21,8 @@ switched (one ``changeVisualShape`` call each, about a microsecond).
 """
 from __future__ import annotations
 
-from collections.abc import Iterable
 import math
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 
 import numpy as np

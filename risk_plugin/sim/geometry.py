@@ -24,39 +24,65 @@ def box_corners(box: Box) -> np.ndarray:
     return local @ rot.T + np.array([cx, cy])
 
 
-def _axes(corners: np.ndarray) -> np.ndarray:
-    edges = np.roll(corners, -1, axis=0) - corners
-    normals = np.stack([-edges[:, 1], edges[:, 0]], axis=1)
-    return normals / np.linalg.norm(normals, axis=1, keepdims=True)
-
-
 def boxes_overlap(a: Box, b: Box, *, tol_m: float = 1e-9) -> bool:
     """Separating-axis test. Touching boxes (shared edge or corner) count as overlapping."""
-    ca, cb = box_corners(a), box_corners(b)
-    for axis in np.concatenate([_axes(ca)[:2], _axes(cb)[:2]]):
-        pa, pb = ca @ axis, cb @ axis
-        if pa.max() < pb.min() - tol_m or pb.max() < pa.min() - tol_m:
-            return False
-    return True
+    return not bool(_separated(box_corners(a)[None], box_corners(b)[None], tol_m)[0])
 
 
-def _point_segment_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> float:
-    ab = b - a
-    t = float(np.clip(np.dot(p - a, ab) / max(float(np.dot(ab, ab)), 1e-18), 0.0, 1.0))
-    return float(np.linalg.norm(p - (a + t * ab)))
+def _corners_many(boxes: np.ndarray) -> np.ndarray:
+    """Corners ``[M, 4, 2]`` of boxes ``[M, 5]``, in :func:`box_corners`' order."""
+    cx, cy, yaw, length, width = (boxes[:, i] for i in range(5))
+    c, s = np.cos(yaw), np.sin(yaw)
+    hl, hw = 0.5 * length, 0.5 * width
+    lx = np.stack([hl, -hl, -hl, hl], axis=1)
+    ly = np.stack([hw, hw, -hw, -hw], axis=1)
+    return np.stack([lx * c[:, None] - ly * s[:, None] + cx[:, None],
+                     lx * s[:, None] + ly * c[:, None] + cy[:, None]], axis=2)
+
+
+def _points_to_edges(points: np.ndarray, poly: np.ndarray) -> np.ndarray:
+    """Smallest distance ``[M]`` from any of ``points`` [M, 4, 2] to any edge of ``poly`` [M, 4, 2]."""
+    a = poly[:, None, :, :]  # [M, 1, 4(edges), 2]
+    ab = np.roll(poly, -1, axis=1)[:, None, :, :] - a
+    ap = points[:, :, None, :] - a  # [M, 4(points), 4(edges), 2]
+    t = np.clip((ap * ab).sum(-1) / np.maximum((ab * ab).sum(-1), 1e-18), 0.0, 1.0)
+    d = ap - t[..., None] * ab
+    if len(points) == 0:
+        return np.zeros(0)
+    return np.sqrt((d * d).sum(-1)).reshape(len(points), -1).min(axis=1)
+
+
+def pair_distances(a: np.ndarray, b: np.ndarray, *, tol_m: float = 1e-9) -> np.ndarray:
+    """Minimum footprint distances ``[M]`` between boxes ``a[i]`` and ``b[i]`` (each ``[M, 5]``); 0 where
+    they overlap (separating-axis test; touching counts as overlapping). One numpy pass for all M."""
+    ca = _corners_many(np.asarray(a, dtype=np.float64).reshape(-1, 5))
+    cb = _corners_many(np.asarray(b, dtype=np.float64).reshape(-1, 5))
+    d = np.minimum(_points_to_edges(ca, cb), _points_to_edges(cb, ca))
+    return np.where(_separated(ca, cb, tol_m), d, 0.0)
+
+
+def _separated(ca: np.ndarray, cb: np.ndarray, tol_m: float) -> np.ndarray:
+    """Whether a separating axis exists between corner sets ``ca[i]`` and ``cb[i]`` (``[M, 4, 2]``)."""
+    def edge_dirs(k: np.ndarray) -> np.ndarray:  # the two edge directions of each box
+        return np.roll(k, -1, axis=1)[:, :2] - k[:, :2]
+
+    e = np.concatenate([edge_dirs(ca), edge_dirs(cb)], axis=1)  # [M, 4, 2]
+    axes = np.stack([-e[..., 1], e[..., 0]], axis=-1)  # their normals, not normalised: tol scales instead
+    pa = np.einsum("mpk,mak->map", ca, axes)  # [M, 4 axes, 4 points]
+    pb = np.einsum("mpk,mak->map", cb, axes)
+    tol = tol_m * np.linalg.norm(axes, axis=-1)
+    return ((pa.max(-1) < pb.min(-1) - tol) | (pb.max(-1) < pa.min(-1) - tol)).any(axis=1)
+
+
+def box_distances(a: Box, boxes: np.ndarray) -> np.ndarray:
+    """Minimum footprint distances ``[M]`` between box ``a`` and each of ``boxes`` [M, 5]; 0 where they overlap."""
+    bs = np.asarray(boxes, dtype=np.float64).reshape(-1, 5)
+    return pair_distances(np.broadcast_to(np.asarray(a, dtype=np.float64), bs.shape), bs)
 
 
 def box_distance(a: Box, b: Box) -> float:
     """Minimum Euclidean distance between two boxes' footprints; 0 when they overlap."""
-    if boxes_overlap(a, b):
-        return 0.0
-    ca, cb = box_corners(a), box_corners(b)
-    best = math.inf
-    for poly_p, poly_q in ((ca, cb), (cb, ca)):
-        for p in poly_p:
-            for i in range(4):
-                best = min(best, _point_segment_distance(p, poly_q[i], poly_q[(i + 1) % 4]))
-    return best
+    return float(box_distances(a, np.array([b], dtype=np.float64))[0])
 
 
 def label_episode(
@@ -91,6 +117,9 @@ def _radius(state: VehicleState) -> float:
     return 0.5 * math.hypot(state.length_m, state.width_m)
 
 
+_FIRST_CANDIDATES = 8  # exact distances computed in the first batch of a nearest search
+
+
 class NearestSearch:
     """The one pair search: each vehicle's exact box distance to its nearest other vehicle.
 
@@ -105,29 +134,38 @@ class NearestSearch:
         self._index = {s.vehicle_id: i for i, s in enumerate(self.states)}
         self._centres = np.array([s.centre_xy for s in self.states], dtype=np.float64).reshape(-1, 2)
         self._radii = np.array([_radius(s) for s in self.states], dtype=np.float64)
-        self._boxes: dict[int, Box] = {}
-
-    def _box(self, i: int) -> Box:
-        box = self._boxes.get(i)
-        if box is None:
-            box = self._boxes[i] = state_box(self.states[i])
-        return box
+        self._boxes_np: np.ndarray | None = None
 
     def nearest(self, vehicle_id: str) -> tuple[float, str | None]:
         """(distance in m, id) of the nearest other vehicle; (inf, None) when it is alone."""
         me = self._index[vehicle_id]
-        if len(self.states) < 2:
+        n = len(self.states)
+        if n < 2:
             return math.inf, None
         lower = np.hypot(*(self._centres - self._centres[me]).T) - self._radii - self._radii[me]
         lower[me] = math.inf
+        # exact distances for the few smallest lower bounds at once, then for any other candidate whose
+        # bound is still below the best found: the minimum over all, in lower-bound order (ties: first)
+        k = min(_FIRST_CANDIDATES, n - 1)
+        first = np.argpartition(lower, k - 1)[:k] if k < n else np.arange(n)
         best, who = math.inf, None
-        for i in np.argsort(lower, kind="stable"):
-            if lower[i] > best or i == me:
-                break
-            d = box_distance(self._box(me), self._box(int(i)))
-            if d < best:
-                best, who = d, self.states[i].vehicle_id
+        seen = np.zeros(n, dtype=bool)
+        seen[me] = True
+        todo = first
+        while len(todo):
+            todo = todo[np.argsort(lower[todo], kind="stable")]
+            seen[todo] = True
+            d = box_distances(self._box_array()[me], self._box_array()[todo])
+            i = int(np.argmin(d))
+            if d[i] < best:
+                best, who = float(d[i]), self.states[int(todo[i])].vehicle_id
+            todo = np.flatnonzero((lower < best) & ~seen)
         return best, who
+
+    def _box_array(self) -> np.ndarray:
+        if self._boxes_np is None:
+            self._boxes_np = np.array([state_box(s) for s in self.states], dtype=np.float64).reshape(-1, 5)
+        return self._boxes_np
 
     def pairs_within(self, within_m: float) -> list[tuple[str, str, float]]:
         """Every pair of vehicles whose exact box distance is below ``within_m``: ``(id, id, distance)``.
@@ -142,10 +180,8 @@ class NearestSearch:
         diff = self._centres[:, None, :] - self._centres[None, :, :]
         lower = np.hypot(diff[..., 0], diff[..., 1]) - self._radii[:, None] - self._radii[None, :]
         ii, jj = np.nonzero(np.triu(lower < within_m, k=1))
-        out = []
-        for i, j in zip(ii.tolist(), jj.tolist(), strict=True):
-            d = box_distance(self._box(i), self._box(j))
-            if d < within_m:
-                out.append((self.states[i].vehicle_id, self.states[j].vehicle_id, d))
-        return out
+        boxes = self._box_array()
+        d = pair_distances(boxes[ii], boxes[jj])
+        return [(self.states[i].vehicle_id, self.states[j].vehicle_id, float(dd))
+                for i, j, dd in zip(ii.tolist(), jj.tolist(), d.tolist(), strict=True) if dd < within_m]
 
