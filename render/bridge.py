@@ -10,14 +10,14 @@ the centre of the net's bounding box, so pybullet's float32 maths keeps centimet
 
 The ego vehicle is hidden in its own cameras, but other equipped vehicles see it.
 
-Culling (``BridgeConfig.cull``, on by default): before each camera is drawn, every car body and
-scene tile it cannot see is switched off (alpha 0; TinyRenderer skips such a
+Culling (``BridgeConfig.cull``, on by default): before an ego's cameras are drawn, every car body and
+scene tile none of them can see is switched off (alpha 0; TinyRenderer skips such a
 shape, whereas an opaque one out of view costs nearly as much as one in view). A body is kept if its
-bounding circle meets the camera's frustum projected onto the ground (a wedge from the eye, as wide
-as the frustum's widest ground bearing, as long as the distance to the far plane's corners); this
-is done per camera, so each camera draws only its own third of what the rig sees. Culling never
-changes a pixel (tested against ``cull=False``); only what changed since the last camera is
-switched (one ``changeVisualShape`` call each, about a microsecond).
+bounding circle meets the rig's frustums projected onto the ground: one wedge that holds every
+camera's (each as wide as its frustum's widest ground bearing and as long as the distance to its far
+plane's corners), so a rig is switched once, not per camera. Culling never changes a pixel (tested
+against ``cull=False``); only what changed since the last ego is switched (one ``changeVisualShape``
+call each, a microsecond to a few: pybullet's cost grows with the bodies in the world).
 """
 from __future__ import annotations
 
@@ -27,7 +27,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from render.camera import CameraConfig, CameraMount, CameraRig, camera_mounts, camera_world_pose
+from render.camera import CameraConfig, CameraMount, CameraRig, camera_mounts
 from render.errors import RenderError
 from render.pool import BodyPool, PoolConfig
 from render.poses import VehicleState
@@ -228,26 +228,32 @@ class Bridge:
         """{camera name: H×W×3 uint8 RGB} from the mirrored vehicle ``ego_id`` (hidden in its own view)."""
         s = self._state(ego_id)
         x, y = self.to_local(*s.centre_xy)
-        mounts = camera_mounts(s.length_m, s.width_m, s.height_m, self.config.camera)
-        views = self.rig.view_matrices(x, y, s.yaw_rad, s.length_m, s.width_m, s.height_m, self._ground_z)
         cars = self._mirrored_arrays()
-        is_ego = cars.ids == ego_id
-        self.culled = 0
-        out = {}
-        for name, view in views.items():
-            want = ~is_ego
-            scene_want = np.ones(len(self._scene), dtype=bool)
-            if self.config.cull:
-                m = mounts[name]
-                eye, _ = camera_world_pose(m, x, y, s.yaw_rad, self._ground_z)
-                wedge = {"eye_xy": (float(eye[0]), float(eye[1])), "yaw_rad": s.yaw_rad + m.yaw_rad,
-                         "half_angle_rad": self._half_angle, "reach_m": self._reach_m}
-                want = want & visible_circles(cars.xy, cars.radius, **wedge)
-                scene_want = visible_circles(self._scene_xy, self._scene_r, **wedge)
-                self.culled += int((~want).sum() - is_ego.sum() + (~scene_want).sum())
-            self._switch(cars, want, scene_want)
-            out[name] = self.rig.capture(view)
-        return out
+        want = cars.ids != ego_id
+        scene_want = np.ones(len(self._scene), dtype=bool)
+        if self.config.cull:
+            wedge = self._rig_wedge(s, (x, y))
+            want &= visible_circles(cars.xy, cars.radius, **wedge)
+            scene_want = visible_circles(self._scene_xy, self._scene_r, **wedge)
+        self._switch(cars, want, scene_want)
+        self.culled = int((~want).sum() - (cars.ids == ego_id).sum() + (~scene_want).sum())
+        return self.rig.render(x, y, s.yaw_rad, s.length_m, s.width_m, s.height_m, self._ground_z)
+
+    def _rig_wedge(self, s: VehicleState, centre: tuple[float, float]) -> dict[str, object]:
+        """One ground wedge holding every camera's (:func:`camera_wedge`): the rig's cameras are culled
+        together, so switching happens once per ego, not per camera.
+
+        Its apex sits ``b`` behind the vehicle centre, far enough that every eye (at most ``r`` from
+        the centre) lies inside it: ``b = r + r / tan(half)``; a cone containing another's apex and
+        directions contains that cone. Its reach adds the distance from the apex to the farthest eye.
+        """
+        mounts = camera_mounts(s.length_m, s.width_m, s.height_m, self.config.camera).values()
+        r = max(math.hypot(m.x_m, m.y_m) for m in mounts)
+        half = max(abs(m.yaw_rad) for m in mounts) + self._half_angle
+        back = r + r / math.tan(half) if half < math.pi / 2 else 0.0
+        c, sn = math.cos(s.yaw_rad), math.sin(s.yaw_rad)
+        return {"eye_xy": (centre[0] - back * c, centre[1] - back * sn), "yaw_rad": s.yaw_rad,
+                "half_angle_rad": half, "reach_m": self._reach_m + r + back}
 
     def _mirrored_arrays(self) -> _Mirror:
         if self._mirror is None:

@@ -114,7 +114,7 @@ def bench_step(*, repeats: int = 3, model_dir: str | None = None, sim_s: float =
                          "every": 1, "sim_s": sim_s, "repeats": repeats})
         rows.append(traffic_rtf(model_dir=model_dir, sumocfg=traffic_sumocfg, sim_s=traffic_sim_s))
         idle, waiting, bare = [], [], []
-        idle_sim_s = 120.0
+        idle_sim_s = 600.0  # long enough that the plugin's listener call, not timer noise, is measured
         absent = EquipPolicy(vtype="no-such-vtype")
         for r in range(max(repeats, 5)):  # interleaved: noise hits all alike
             idle.append(_timed(model, bridge, equipped=0, samples=100, sim_s=idle_sim_s, seed=r)["wall_s"])

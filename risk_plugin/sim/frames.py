@@ -238,10 +238,10 @@ class FrameLoop:
     def _update_contacts(self, t: float, states: list[VehicleState], present: list[str]) -> None:
         if not present:
             return
-        search = NearestSearch(states)
+        nearest = NearestSearch(states).nearest_many(present)
         for vid in present:
             c = self._tracked[vid].contact
-            d, who = search.nearest(vid)
+            d, who = nearest[vid]
             c.distance_m = d
             if d < c.closest_m:
                 c.closest_m, c.closest_t, c.closest_with = d, t, who

@@ -162,6 +162,35 @@ class NearestSearch:
             todo = np.flatnonzero((lower < best) & ~seen)
         return best, who
 
+    def nearest_many(self, vehicle_ids: Sequence[str]) -> dict[str, tuple[float, str | None]]:
+        """:meth:`nearest` of several vehicles at once (the same answers): the first batch of
+        candidates of all of them in one numpy pass; a vehicle with a candidate left whose lower
+        bound is still below its best takes :meth:`nearest`'s path."""
+        n = len(self.states)
+        if n < 2 or not vehicle_ids:
+            return {v: self.nearest(v) for v in vehicle_ids}
+        me = np.array([self._index[v] for v in vehicle_ids], dtype=np.int64)
+        diff = self._centres[me][:, None, :] - self._centres[None, :, :]
+        lower = np.hypot(diff[..., 0], diff[..., 1]) - self._radii[None, :] - self._radii[me][:, None]
+        lower[np.arange(len(me)), me] = math.inf
+        k = min(_FIRST_CANDIDATES, n - 1)
+        first = np.argpartition(lower, k - 1, axis=1)[:, :k] if k < n else np.tile(np.arange(n), (len(me), 1))
+        first = np.take_along_axis(first, np.argsort(np.take_along_axis(lower, first, 1), axis=1, kind="stable"), 1)
+        boxes = self._box_array()
+        d = pair_distances(np.repeat(boxes[me], first.shape[1], axis=0), boxes[first.ravel()]).reshape(first.shape)
+        d[first == me[:, None]] = math.inf  # only when k covers everyone, the vehicle itself
+        pick = np.argmin(d, axis=1)
+        best = d[np.arange(len(me)), pick]
+        lower_left = lower.copy()
+        np.put_along_axis(lower_left, first, math.inf, axis=1)
+        out: dict[str, tuple[float, str | None]] = {}
+        for row, vid in enumerate(vehicle_ids):
+            if best[row] == math.inf or (lower_left[row] < best[row]).any():
+                out[vid] = self.nearest(vid)
+            else:
+                out[vid] = (float(best[row]), self.states[int(first[row, pick[row]])].vehicle_id)
+        return out
+
     def _box_array(self) -> np.ndarray:
         if self._boxes_np is None:
             self._boxes_np = np.array([state_box(s) for s in self.states], dtype=np.float64).reshape(-1, 5)

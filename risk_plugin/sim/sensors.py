@@ -28,6 +28,7 @@ Output rows follow :data:`STATE_COLUMNS`: position of the footprint centre, head
 """
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -121,8 +122,7 @@ class Sensors:
         psi_z, speed, a_lon, a_lat = z[2], z[3], z[4], z[5]
 
         hf = self._hf
-        hf.F = np.array([[1.0, dt_s], [0.0, 1.0]])
-        hf.Q = Q_discrete_white_noise(dim=2, dt=dt_s, var=cfg.yaw_accel_std_radps2**2)
+        hf.F, hf.Q = _heading_model(dt_s, cfg.yaw_accel_std_radps2**2)
         hf.predict()
         hf.x[0] = _wrap(hf.x[0])
         hf.update(np.array([hf.x[0] + _wrap(psi_z - hf.x[0])]))  # unwrap the reading to the estimate
@@ -130,8 +130,7 @@ class Sensors:
         psi = float(hf.x[0])
 
         kf = self._kf
-        kf.F = _ca_transition(dt_s)
-        kf.Q = Q_discrete_white_noise(dim=3, dt=dt_s, var=(cfg.jerk_std_mps3 * dt_s) ** 2, block_size=2, order_by_dim=False)
+        kf.F, kf.Q = _ca_model(dt_s, (cfg.jerk_std_mps3 * dt_s) ** 2)
         kf.predict()
         vel, r_vel = self._velocity_measurement(speed, psi, float(hf.P[0, 0]))
         kf.update(np.concatenate([z[:2], vel, self._world_accel(a_lon, a_lat, psi)]), R=self._r_matrix(r_vel))
@@ -188,6 +187,26 @@ class Sensors:
         r[2:4, 2:4] = r_vel
         r[4, 4] = r[5, 5] = cfg.imu_accel_std_mps2**2
         return r
+
+
+@functools.lru_cache(maxsize=64)
+def _heading_model(dt_s: float, var: float) -> tuple[np.ndarray, np.ndarray]:
+    """(F, Q) of the heading filter for one step; cached: frames are 20 Hz, so dt barely ever changes
+    (the filter only reads them, and building Q costs more than the whole update)."""
+    return _frozen(np.array([[1.0, dt_s], [0.0, 1.0]])), _frozen(Q_discrete_white_noise(dim=2, dt=dt_s, var=var))
+
+
+@functools.lru_cache(maxsize=64)
+def _ca_model(dt_s: float, var: float) -> tuple[np.ndarray, np.ndarray]:
+    """(F, Q) of the constant-acceleration position filter for one step; cached like :func:`_heading_model`."""
+    return _frozen(_ca_transition(dt_s)), _frozen(Q_discrete_white_noise(dim=3, dt=dt_s, var=var, block_size=2,
+                                                                          order_by_dim=False))
+
+
+def _frozen(a: np.ndarray) -> np.ndarray:
+    """Read-only: a cached matrix shared by every filter must never be changed in place."""
+    a.setflags(write=False)
+    return a
 
 
 def _ca_transition(dt: float) -> np.ndarray:

@@ -40,6 +40,11 @@ def test_nearest_search_equals_brute_force():
         d, who = s.nearest(me.vehicle_id)
         assert d == want
         assert box_distance(state_box(me), state_box(next(o for o in cars if o.vehicle_id == who))) == want
+    # all at once: the same answers (and for a set too small for a full first batch)
+    ids = [c.vehicle_id for c in cars]
+    assert s.nearest_many(ids) == {v: s.nearest(v) for v in ids}
+    few = NearestSearch(cars[:5])
+    assert few.nearest_many([c.vehicle_id for c in cars[:5]]) == {c.vehicle_id: few.nearest(c.vehicle_id) for c in cars[:5]}
 
 
 def test_loop_asks_nothing_when_nothing_is_tracked_and_frames_every_kth_step(tmp_path):
