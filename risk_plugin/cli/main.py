@@ -133,6 +133,9 @@ def _add_plugin_args(p: argparse.ArgumentParser, *, model_field: str) -> None:
     option(p, "--no-color", action="store_true", field="PluginConfig.color_by_risk",
            help="do not colour vehicles by risk")
     option(p, "--bf16", action="store_true", field="PluginConfig.bf16", help="bfloat16 autocast for the model")
+    option(p, "--fresh-masks", action="store_true", field="PluginConfig.fresh_masks",
+           help="draw new MC-dropout masks for every vehicle and prediction (default: one bank of --samples "
+                "masks per run, shared by all: no random numbers per frame)")
 
 
 def _plugin_config(args: argparse.Namespace) -> Any:
@@ -143,7 +146,8 @@ def _plugin_config(args: argparse.Namespace) -> Any:
                         react_quantile_threshold=args.react_quantile, brake_decel_mps2=args.brake_decel,
                         brake_release_s=args.brake_release,
                         ttc_threshold_s=args.ttc_threshold, ttc_baseline=not args.no_ttc,
-                        color_by_risk=not args.no_color, seed=args.seed, bf16=args.bf16)
+                        color_by_risk=not args.no_color, seed=args.seed, bf16=args.bf16,
+                        fresh_masks=args.fresh_masks)
 
 
 def _add_run(sub: argparse._SubParsersAction) -> None:

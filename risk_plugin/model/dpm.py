@@ -407,7 +407,8 @@ class DPM(nn.Module):
         ``n_samples=0``: the deterministic net (no dropout), returned as ``[1, B]`` so callers never
         special-case the shape. ``n_samples>=1``: that many stochastic passes, masks drawn from
         ``generator`` (or given in ``masks``, ``[n_samples, B, ...]`` each — used by tests and
-        ``mc_predict`` to reproduce passes exactly). Training uses ``n_samples=1``.
+        ``mc_predict`` to reproduce passes exactly — or ``[n_samples, 1, ...]``: the same passes for
+        every sequence). Training uses ``n_samples=1``.
         """
         self._check_shapes(images, state, action)
         cfg = self.config
@@ -426,9 +427,9 @@ class DPM(nn.Module):
             """``x`` times its pass masks; ``x`` of B rows (still deterministic) is spread to n*B rows."""
             if masks is None or name not in masks:
                 return x
-            mk = masks[name]  # [n, B, ...]
+            mk = masks[name]  # [n, B, ...], or [n, 1, ...]: one set shared by all B sequences
             if x.shape[0] == rows:
-                return x * mk.reshape(rows, *mk.shape[2:])
+                return x * mk.expand(n, b, *mk.shape[2:]).reshape(rows, *mk.shape[2:])
             return (x.unsqueeze(0) * mk).reshape(rows, *x.shape[1:])
 
         # image branches: stem once on B rows (deterministic); rows become n*B at the first mask
@@ -453,7 +454,9 @@ class DPM(nn.Module):
             s = self._state_input(state, action)  # [B, T, D], normalised
             if masks is not None and "state_x" in masks:  # one mask per pass, the same at every time step
                 s = (s.unsqueeze(0) * masks["state_x"].unsqueeze(2)).reshape(rows, t, s.shape[-1])
-            mh = None if masks is None or "state_h" not in masks else masks["state_h"].reshape(rows, -1)
+            mh = None
+            if masks is not None and "state_h" in masks:
+                mh = masks["state_h"].expand(n, b, -1).reshape(rows, -1)
             parts.append(apply(self.state_branch(s, mh), "state_out"))
 
         z = torch.cat(parts, dim=1) if len(parts) > 1 else parts[0]
@@ -466,14 +469,16 @@ def _autocast(bf16: bool, device: torch.device) -> contextlib.AbstractContextMan
 
 
 def mc_predict(model: DPM, batch: Mapping[str, Tensor], n_samples: int, *, seed: int, bf16: bool = False,
-               max_rows: int | None = None) -> Tensor:
+               max_rows: int | None = None, masks: Masks | None = None) -> Tensor:
     """Collision probabilities ``[n_samples, B]`` (``[1, B]`` for ``n_samples=0``), float32.
 
     All passes of all sequences run as one batched computation of ``n_samples * B`` rows with
     per-pass masks (no Python loop over passes). Masks are drawn up front from a
     ``torch.Generator`` seeded with ``seed``, so results do not depend on ``max_rows``, which
     optionally splits the rows into a few chunks to bound memory (e.g. 1000 passes x many vehicles).
-    ``bf16`` runs under bfloat16 autocast (fast on CPUs with AMX).
+    ``bf16`` runs under bfloat16 autocast (fast on CPUs with AMX). ``masks`` (e.g. from
+    ``model.sample_masks(n_samples, 1, ...)``, shared by every sequence) replaces the draw: the
+    plugin draws one such bank per run, so a frame costs no random numbers (``seed`` is then unused).
     """
     if n_samples < 0:
         raise ValueError(f"n_samples must be >= 0, got {n_samples}")
@@ -493,7 +498,12 @@ def mc_predict(model: DPM, batch: Mapping[str, Tensor], n_samples: int, *, seed:
         if n_samples == 0:
             logits = model(images, state, action, n_samples=0)
         else:
-            masks = model.sample_masks(n_samples, b, generator=gen, device=device)
+            if masks is None:
+                masks = model.sample_masks(n_samples, b, generator=gen, device=device)
+            else:
+                shape = next(iter(masks.values())).shape
+                if shape[0] != n_samples or shape[1] not in (1, b):
+                    raise ValueError(f"masks hold {shape[0]} passes x {shape[1]} rows; need {n_samples} x 1 or {b}")
             per_chunk = n_samples if not max_rows else max(1, max_rows // max(b, 1))
             chunks = [model(images, state, action, n_samples=min(per_chunk, n_samples - i),
                             masks={k: v[i:i + per_chunk] for k, v in masks.items()})

@@ -37,6 +37,11 @@ class PluginConfig:
     ttc_threshold_s: float = 1.5
     seed: int = 0
     bf16: bool = False
+    # False: one bank of MC-dropout masks per run (drawn from ``seed``), shared by every vehicle and
+    # frame: each prediction is still an MC estimate over ``samples`` independent masks, a frame
+    # draws no random numbers, and p_mean does not jitter with MC noise from frame to frame.
+    # True: new masks for every vehicle and prediction (the paper's protocol)
+    fresh_masks: bool = False
     sensors: SensorConfig = field(default_factory=SensorConfig)
 
     def __post_init__(self) -> None:

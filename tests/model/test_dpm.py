@@ -274,3 +274,19 @@ def test_head_scope_equals_gal_path_with_unit_branch_masks() -> None:
 def test_a_checkpoint_config_without_mc_scope_is_the_papers() -> None:
     cfg = from_mapping(ModelConfig, {k: v for k, v in TINY.items()}, where="model.json")
     assert cfg.mc_scope == "gal"
+
+
+@pytest.mark.parametrize("scope", ["gal", "head"])
+def test_one_row_of_masks_is_shared_by_every_sequence(scope: str) -> None:
+    """Masks ``[n, 1, ...]`` (the plugin's bank) give what the same masks copied to every row give."""
+    cfg = tiny_config(mc_scope=scope, dropout=0.3)
+    model = DPM(cfg).eval()
+    batch = tiny_batch(cfg, b=3)
+    bank = model.sample_masks(6, 1, generator=torch.Generator().manual_seed(1))
+    shared = mc_predict(model, batch, 6, seed=0, masks=bank)
+    copied = mc_predict(model, batch, 6, seed=99, masks={k: v.expand(6, 3, *v.shape[2:]).contiguous()
+                                                         for k, v in bank.items()})
+    torch.testing.assert_close(shared, copied, rtol=1e-5, atol=1e-6)
+    assert shared.std(dim=0).min() > 0
+    with pytest.raises(ValueError, match="masks hold 6 passes"):
+        mc_predict(model, batch, 5, seed=0, masks=bank)

@@ -271,3 +271,33 @@ def test_brake_reaction_holds_while_flagged_and_releases_after():
     assert plugin.brakes == {"ego": 0.05} and not plugin.tracks["ego"].holding
     with pytest.raises(UserError, match="release"):
         PluginConfig(brake_release_s=-1.0)
+
+
+def test_one_mask_bank_per_run_unless_fresh_masks(tmp_path, tiny_model_dir, monkeypatch):
+    """By default the run draws its MC-dropout masks once (n passes x 1 row, shared by every vehicle and
+    frame); --fresh-masks draws them for every prediction. Both give an MC spread (p_std > 0)."""
+    from risk_plugin.model.dpm import DPM
+
+    cfg = build_tiny_net(tmp_path / "net", step_length_s=0.05)
+    draws: list[tuple[int, int]] = []
+    original = DPM.sample_masks
+
+    def counting(self, n_samples, batch_size, **kwargs):
+        draws.append((n_samples, batch_size))
+        return original(self, n_samples, batch_size, **kwargs)
+
+    monkeypatch.setattr(DPM, "sample_masks", counting)
+    stds = {}
+    for fresh in (False, True):
+        draws.clear()
+        log = tmp_path / f"risk-{fresh}.parquet"
+        res = run(RunConfig(sumocfg=str(cfg), model=str(tiny_model_dir), end_s=12.0, log=str(log),
+                            plugin=PluginConfig(samples=8, ttc_baseline=False, fresh_masks=fresh),
+                            equip=EquipPolicy(probability=0.5, seed=3)))
+        assert res.evaluations > 20
+        if fresh:
+            assert len(draws) == res.evaluations and all(n == 8 for n, _ in draws)
+        else:
+            assert draws == [(8, 1)]
+        stds[fresh] = max(r["p_std"] for r in _rows(log) if r["method"] == "dpm")
+    assert stds[False] > 0 and stds[True] > 0

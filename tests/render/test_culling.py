@@ -73,3 +73,16 @@ def test_bad_tile_size() -> None:
 
     with pytest.raises(RenderError, match="scene_tile_m"):
         BridgeConfig(scene_tile_m=0.0)
+
+
+def test_rig_wedge_by_hand(net_path: Path, make_vehicle) -> None:
+    """4 × 2 × 1.5 m car heading east at the origin: eyes at (0.6, ±1.1) and (0.6, 0), so r = 1.2530 m;
+    half-angle 45° + 31.53° = 76.53°, tan = 4.1715; apex b = 1.2530 + 1.2530 / 4.1715 = 1.5534 m behind
+    the centre; reach 194.65 + 1.2530 + 1.5534 = 197.46 m."""
+    with Bridge(read_net_layout(net_path), BridgeConfig(camera=CameraConfig(width_px=32, height_px=32))) as br:
+        car = make_vehicle("e", 100.0, 50.0, 90.0)
+        w = br._rig_wedge(car, (0.0, 0.0))
+    assert w["eye_xy"] == (pytest.approx(-1.5534, abs=1e-3), pytest.approx(0.0, abs=1e-9))
+    assert w["yaw_rad"] == pytest.approx(0.0)
+    assert math.degrees(w["half_angle_rad"]) == pytest.approx(76.53, abs=0.01)
+    assert w["reach_m"] == pytest.approx(197.46, abs=0.01)
