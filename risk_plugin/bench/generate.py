@@ -5,7 +5,10 @@ Figures, measured in one process on the same machine, side by side:
 - ``episodes_per_s`` / ``frames_per_s`` for ``workers`` 1 (in-process) and 2 (local Ray): median
   over ``repeats`` fresh datasets of ``episodes`` scenario episodes, after one warm-up dataset.
   Episode time only: Ray's start-up is excluded (one Ray instance serves all 2-worker repeats).
-- ``scaling_2_workers``: episodes/s with 2 workers over 1 worker.
+- ``scaling_2_workers``: episodes/s with 2 workers over 1 worker. Why 24 episodes: an episode takes
+  about 0.9 s, and with 6 the last episode of a dataset runs alone on one worker for about a seventh
+  of the run, which is the tail of a small batch, not the throughput of two workers (measured: with
+  12 episodes, two plain processes scale 1.96 and Ray 1.80; Ray's own processes take the rest).
 - ``bytes_per_frame``: episode-file bytes per frame (all arrays, gzip), beside the raw uint8 bytes
   of that frame's images (``raw_bytes_per_frame``) and their ``compression_ratio``.
 """
@@ -29,7 +32,7 @@ def _runs(config: GenerateConfig, root: Path, *, workers: int, repeats: int) -> 
             for i in range(repeats)]
 
 
-def bench_generate(*, repeats: int = 3, episodes: int = 6, image_size: int = 64, seed: int = 0) -> list[dict[str, Any]]:
+def bench_generate(*, repeats: int = 3, episodes: int = 24, image_size: int = 64, seed: int = 0) -> list[dict[str, Any]]:
     """One JSON-able row per figure (see the module docstring)."""
     import ray
 
