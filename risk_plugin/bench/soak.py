@@ -33,6 +33,7 @@ class SoakConfig:
     log: str | None = None  # keep the risk log here (.parquet or .csv)
     model: str | None = None  # None: the shipped model
     sumocfg: str | None = None  # None: the built-in intersection_traffic.sumocfg
+    ttc_baseline: bool = True  # SUMO's SSM device (TTC) beside the DPM; its memory is SUMO's own
 
     def __post_init__(self) -> None:
         for name in ("sim_s", "every_s"):
@@ -49,7 +50,8 @@ class SoakConfig:
 
         cfg = self.sumocfg or str(Path(str(resources.files("sumo_nets") / "intersection_traffic.sumocfg")))
         return RunConfig(sumocfg=str(cfg), end_s=self.sim_s, model=self.model, log=self.log,
-                         plugin=PluginConfig(samples=self.samples, every=self.every, seed=0),
+                         plugin=PluginConfig(samples=self.samples, every=self.every, seed=0,
+                                             ttc_baseline=self.ttc_baseline),
                          equip=EquipPolicy(probability=self.equip_probability, seed=0))
 
 

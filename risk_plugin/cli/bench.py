@@ -73,6 +73,8 @@ def _add_soak(bsub: argparse._SubParsersAction) -> None:
     option(p, "--log", field=("SoakConfig.log", "RunConfig.log"), help="keep the risk log here (.parquet or .csv)")
     option(p, "--model", field=("SoakConfig.model", "RunConfig.model"), default_text="the shipped model",
            help="model directory")
+    p.add_argument("--no-ttc", action="store_true",
+                   help="without SUMO's SSM device (the TTC baseline), whose encounter records are SUMO's own memory")
     g = p.add_mutually_exclusive_group()
     option(g, "--sumocfg", field=("SoakConfig.sumocfg", "RunConfig.sumocfg"), default_text="intersection_traffic.sumocfg",
            help="the traffic to soak in")
@@ -101,7 +103,8 @@ def _cmd_soak(args: argparse.Namespace) -> int:
                                      seed=args.grid_seed)
             sumocfg = str(build_grid_traffic(args.grid_dir or tmp, grid))
         cfg = SoakConfig(sim_s=args.sim_s, every_s=args.every_s, equip_probability=args.equip_probability,
-                         samples=args.samples, every=args.every, log=args.log, model=args.model, sumocfg=sumocfg)
+                         samples=args.samples, every=args.every, log=args.log, model=args.model, sumocfg=sumocfg,
+                         ttc_baseline=not args.no_ttc)
         print_json(run_soak(cfg, emit=print_json))
     return 0
 
