@@ -235,6 +235,10 @@ def add_train(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--state-columns", default=None, metavar="COLS",
                    help="comma list of the state columns the net reads (default: all), e.g. speed_mps,accel_mps2 "
                         "for a model that works on any net (no absolute position or heading)")
+    p.add_argument("--serve-mc-scope", default=None, choices=("gal", "head"),
+                   help="save the trained weights to be served with this MC scope (e.g. trained with --mc-scope gal, "
+                        "served head: the ConvLSTM runs once for all passes); the metrics are the served model's "
+                        "(default: as trained)")
     p.add_argument("--labels", default="episode", choices=LABEL_RULES,
                    help="episode: the paper's (the last --horizon s of each episode, labelled with its outcome); "
                         "online: every window, labelled 1 when a collision follows within --horizon s "
@@ -255,7 +259,8 @@ def cmd_train(args: argparse.Namespace) -> int:
                        stride=args.stride, horizon_s=args.horizon, max_windows=args.max_windows,
                        label_rule=args.labels, mc_samples=args.mc_samples, init_dir=args.init,
                        command=command_line(args, ["risk-plugin", "train"]), force=args.force,
-                       resume=args.resume, state_columns=csv_list(args.state_columns) if args.state_columns else ())
+                       resume=args.resume, state_columns=csv_list(args.state_columns) if args.state_columns else (),
+                       serve_mc_scope=args.serve_mc_scope)
     result = train_model(req, progress=not args.no_progress)
     if args.json:
         print_json(result.to_dict())

@@ -54,6 +54,9 @@ class TrainRequest:
     force: bool = False  # overwrite a model already in ``out`` (else refused before any work)
     resume: bool = False  # continue the interrupted training in ``out`` from its last finished epoch
     state_columns: tuple[str, ...] = ()  # the state columns the net reads (names; empty: the base config's)
+    # serve the trained weights with another MC scope (e.g. trained "gal", served "head": the same
+    # weights, MC masks on the branch outputs and head only); the metrics are the served model's
+    serve_mc_scope: str | None = None
 
 
 @dataclass(frozen=True)
@@ -171,6 +174,14 @@ def train_model(req: TrainRequest, *, progress: bool = True) -> TrainResult:
     model, hist = train(mcfg, Subset(ds, list(map(int, tr))), val_ds, fit_cfg, seed=req.seed,
                         progress=progress, init_state=init_state, resume_dir=out)
     t_train = time.perf_counter() - t0
+    served_as: dict[str, str] = {}
+    if req.serve_mc_scope is not None and req.serve_mc_scope != model.config.mc_scope:
+        from risk_plugin.model.dpm import DPM
+
+        served = DPM(replace(model.config, mc_scope=req.serve_mc_scope))  # ModelConfig checks the name
+        served.load_state_dict(model.state_dict())
+        served_as = {"trained_mc_scope": model.config.mc_scope, "served_mc_scope": req.serve_mc_scope}
+        model = served.eval()
     metrics = paper_metrics = None
     ids = [str(e) for e in ds.episode_ids]
     if val_ds is not None:
@@ -200,6 +211,7 @@ def train_model(req: TrainRequest, *, progress: bool = True) -> TrainResult:
                     **({"validation_paper_windows": paper_metrics} if paper_metrics else {})},
         "history": hist.to_dict(), **({"init_from": init_prov} if init_prov else {}),
         "hardware": hardware_info(), "trained_s": round(t_train, 1),
+        **({"served_as": served_as} if served_as else {}),
     }
     checkpoint.save(out, model, jsonable(meta))
     (out / RESUME_FILE).unlink(missing_ok=True)  # the model is saved: nothing left to resume
@@ -209,7 +221,7 @@ def train_model(req: TrainRequest, *, progress: bool = True) -> TrainResult:
     (out / MODEL_CARD).write_text(model_card_markdown(checkpoint.read_meta(out), n_params=n_params,
                                                       weights_bytes=weights_bytes))
     return TrainResult(
-        out=out, model_config=mcfg, label_rule=req.label_rule, windows=len(ds), train_windows=len(tr),
+        out=out, model_config=model.config, label_rule=req.label_rule, windows=len(ds), train_windows=len(tr),
         val_windows=len(va), train_episodes=facts["train_episodes"], val_episodes=facts["val_episodes"],
         history=hist, metrics=metrics, paper_metrics=paper_metrics, train_s=t_train,
         wall_s=time.perf_counter() - t0, parameters=n_params, weights_bytes=weights_bytes)

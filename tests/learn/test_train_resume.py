@@ -227,3 +227,22 @@ def test_resume_never_replaces_a_finished_model(data, tmp_path, one_torch_thread
     msg = one_line_error(*run_cli(_train_argv(data, out, cfg, "--resume", "--seed", "7"))[::2])
     assert "already holds a model" in msg
     assert (out / checkpoint.META).read_bytes() == before
+
+
+def test_serve_mc_scope_saves_the_same_weights_for_head_serving(data, tmp_path, one_torch_thread):
+    """train --serve-mc-scope head: the weights of a Gal-trained run, saved with mc_scope head and the
+    provenance recorded; the served model's passes share the ConvLSTM."""
+    from risk_plugin.model import checkpoint
+
+    cfg = tmp_path / "tiny.toml"
+    cfg.write_text(TINY_MODEL_TOML)
+    rc, _, err = run_cli(_train_argv(data, tmp_path / "gal", cfg))
+    assert rc == 0, err
+    rc, _, err = run_cli(_train_argv(data, tmp_path / "head", cfg, "--serve-mc-scope", "head"))
+    assert rc == 0, err
+    gal, gal_meta = checkpoint.load(tmp_path / "gal")
+    head, meta = checkpoint.load(tmp_path / "head")
+    assert gal_meta["model_config"].mc_scope == "gal" and "served_as" not in gal_meta
+    assert meta["model_config"].mc_scope == "head"
+    assert meta["served_as"] == {"trained_mc_scope": "gal", "served_mc_scope": "head"}
+    assert_same_model(head, gal)  # the same training, bit for bit; only the masks' place differs
