@@ -36,9 +36,9 @@ def model_card_markdown(meta: Mapping[str, Any], *, n_params: int, weights_bytes
         f"{cfg.filters} filters x {cfg.layers} layer(s))"
         + (f", an LSTM branch for {'state and action' if cfg.uses_action else 'state'} ({cfg.lstm_hidden} units)"
            if cfg.uses_state else "")
-        + f", fused into a collision probability for a window of {cfg.seq_len} frames at 20 Hz. Gal dropout "
-        f"(rate {cfg.dropout}) on inputs, recurrent connections and outputs, fixed over the time steps of a pass: "
-        "run it with many stochastic passes (`mc_predict`, e.g. 100-1000) and read the mean, spread and mode "
+        + f", fused into a collision probability for a window of {cfg.seq_len} frames at 20 Hz. "
+        + _dropout_text(cfg, meta.get("served_as") or {}) +
+        " Run it with many stochastic passes (`mc_predict`, e.g. 100-1000) and read the mean, spread and mode "
         "(certain / uncertain / conflicting).", "",
         "## Training data", "",
         f"- Dataset `{ds.get('dir')}` ({ds.get('manifest_episodes')} episodes; fingerprint of the windows used "
@@ -116,3 +116,14 @@ def model_card_markdown(meta: Mapping[str, Any], *, n_params: int, weights_bytes
         "measures model uncertainty, not sensor noise or scenario novelty it was never shown.",
     ]
     return "\n".join(lines) + "\n"
+
+
+def _dropout_text(cfg: Any, served_as: dict[str, str]) -> str:
+    """Where the dropout masks sat in training and where the MC passes put them."""
+    gal = (f"Gal dropout (rate {cfg.dropout}) on inputs, recurrent connections and outputs, fixed over the "
+           "time steps of a pass")
+    head = (f"MC dropout (rate {cfg.dropout}) on the branch outputs and the fusion head only (`mc_scope` head: "
+            "the ConvLSTM and LSTM branches are deterministic and run once for all passes)")
+    if served_as.get("trained_mc_scope") == "gal" and cfg.mc_scope == "head":
+        return f"Trained with {gal}; served with {head}, the same weights."
+    return (gal if cfg.mc_scope == "gal" else head) + "."
