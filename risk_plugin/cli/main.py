@@ -133,9 +133,13 @@ def _add_plugin_args(p: argparse.ArgumentParser, *, model_field: str) -> None:
     option(p, "--no-color", action="store_true", field="PluginConfig.color_by_risk",
            help="do not colour vehicles by risk")
     option(p, "--bf16", action="store_true", field="PluginConfig.bf16", help="bfloat16 autocast for the model")
-    option(p, "--fresh-masks", action="store_true", field="PluginConfig.fresh_masks",
-           help="draw new MC-dropout masks for every vehicle and prediction (default: one bank of --samples "
-                "masks per run, shared by all: no random numbers per frame)")
+    masks = p.add_mutually_exclusive_group()
+    masks.add_argument("--fresh-masks", dest="fresh_masks", action="store_const", const=True, default=None,
+                       help="draw new MC-dropout masks for every vehicle and prediction (default: so for a Gal-scope "
+                            "model such as --model paper)")
+    masks.add_argument("--mask-bank", dest="fresh_masks", action="store_const", const=False,
+                       help="one bank of --samples MC-dropout masks per run, shared by every vehicle and frame: no "
+                            "random numbers per frame (default: so for a head-scope model such as --model traffic)")
 
 
 def _plugin_config(args: argparse.Namespace) -> Any:

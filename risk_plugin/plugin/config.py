@@ -37,11 +37,13 @@ class PluginConfig:
     ttc_threshold_s: float = 1.5
     seed: int = 0
     bf16: bool = False
-    # False: one bank of MC-dropout masks per run (drawn from ``seed``), shared by every vehicle and
-    # frame: each prediction is still an MC estimate over ``samples`` independent masks, a frame
-    # draws no random numbers, and p_mean does not jitter with MC noise from frame to frame.
-    # True: new masks for every vehicle and prediction (the paper's protocol)
-    fresh_masks: bool = False
+    # True: new MC-dropout masks for every vehicle and prediction (the paper's protocol). False: one
+    # bank of masks per run (drawn from ``seed``), shared by every vehicle and frame: each prediction is
+    # still an MC estimate over ``samples`` independent masks, a frame draws no random numbers, and
+    # p_mean does not jitter with MC noise from frame to frame. None: fresh for a Gal-scope model (its
+    # passes rerun the ConvLSTM, the draw is a small share; its reaction rule was tuned that way), a
+    # bank for a head-scope model (where the draw is a third of the MC batch)
+    fresh_masks: bool | None = None
     sensors: SensorConfig = field(default_factory=SensorConfig)
 
     def __post_init__(self) -> None:

@@ -274,8 +274,9 @@ def test_brake_reaction_holds_while_flagged_and_releases_after():
 
 
 def test_one_mask_bank_per_run_unless_fresh_masks(tmp_path, tiny_model_dir, monkeypatch):
-    """By default the run draws its MC-dropout masks once (n passes x 1 row, shared by every vehicle and
-    frame); --fresh-masks draws them for every prediction. Both give an MC spread (p_std > 0)."""
+    """--mask-bank: the run draws its MC-dropout masks once (n passes x 1 row, shared by every vehicle and
+    frame); --fresh-masks draws them for every prediction; the default is fresh for a Gal-scope model (the
+    tiny one here). Both give an MC spread (p_std > 0)."""
     from risk_plugin.model.dpm import DPM
 
     cfg = build_tiny_net(tmp_path / "net", step_length_s=0.05)
@@ -288,16 +289,33 @@ def test_one_mask_bank_per_run_unless_fresh_masks(tmp_path, tiny_model_dir, monk
 
     monkeypatch.setattr(DPM, "sample_masks", counting)
     stds = {}
-    for fresh in (False, True):
+    for fresh in (False, True, None):
         draws.clear()
         log = tmp_path / f"risk-{fresh}.parquet"
         res = run(RunConfig(sumocfg=str(cfg), model=str(tiny_model_dir), end_s=12.0, log=str(log),
                             plugin=PluginConfig(samples=8, ttc_baseline=False, fresh_masks=fresh),
                             equip=EquipPolicy(probability=0.5, seed=3)))
         assert res.evaluations > 20
-        if fresh:
+        if fresh is not False:
             assert len(draws) == res.evaluations and all(n == 8 for n, _ in draws)
         else:
             assert draws == [(8, 1)]
         stds[fresh] = max(r["p_std"] for r in _rows(log) if r["method"] == "dpm")
-    assert stds[False] > 0 and stds[True] > 0
+    assert stds[False] > 0 and stds[True] > 0 and stds[None] == stds[True]
+
+
+def test_a_head_scope_model_uses_the_mask_bank_by_default(tmp_path, tiny_model_dir, monkeypatch):
+    from risk_plugin.model.dpm import DPM
+
+    head_dir = tmp_path / "head"
+    shutil.copytree(tiny_model_dir, head_dir)
+    meta = json.loads((head_dir / "model.json").read_text())
+    meta["model_config"]["mc_scope"] = "head"  # the same weights, served with head-scope MC
+    (head_dir / "model.json").write_text(json.dumps(meta))
+    draws: list[tuple[int, int]] = []
+    original = DPM.sample_masks
+    monkeypatch.setattr(DPM, "sample_masks", lambda self, n, b, **kw: draws.append((n, b)) or original(self, n, b, **kw))
+    res = run(RunConfig(sumocfg=str(build_tiny_net(tmp_path / "net", step_length_s=0.05)), model=str(head_dir),
+                        end_s=8.0, plugin=PluginConfig(samples=8, ttc_baseline=False),
+                        equip=EquipPolicy(probability=0.5, seed=3)))
+    assert res.evaluations > 10 and draws == [(8, 1)]
