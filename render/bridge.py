@@ -229,14 +229,15 @@ class Bridge:
         s = self._state(ego_id)
         x, y = self.to_local(*s.centre_xy)
         cars = self._mirrored_arrays()
-        want = cars.ids != ego_id
+        is_ego = cars.ids == ego_id
+        want = ~is_ego
         scene_want = np.ones(len(self._scene), dtype=bool)
         if self.config.cull:
             wedge = self._rig_wedge(s, (x, y))
             want &= visible_circles(cars.xy, cars.radius, **wedge)
             scene_want = visible_circles(self._scene_xy, self._scene_r, **wedge)
         self._switch(cars, want, scene_want)
-        self.culled = int((~want).sum() - (cars.ids == ego_id).sum() + (~scene_want).sum())
+        self.culled = int((~want).sum() - is_ego.sum() + (~scene_want).sum())
         return self.rig.render(x, y, s.yaw_rad, s.length_m, s.width_m, s.height_m, self._ground_z)
 
     def _rig_wedge(self, s: VehicleState, centre: tuple[float, float]) -> dict[str, object]:

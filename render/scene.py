@@ -368,12 +368,13 @@ def _tiles(verts: np.ndarray, tris: np.ndarray, tile_m: float | None) -> list[tu
     cell = np.floor(centroid / tile_m).astype(np.int64)
     _, which = np.unique(cell, axis=0, return_inverse=True)
     which = which.ravel()
-    out = []
-    for k in range(int(which.max()) + 1):
-        part = tris[which == k]
-        used, inverse = np.unique(part.ravel(), return_inverse=True)
-        out.append((verts[used], inverse.reshape(-1, 3)))
-    return out
+    return [_submesh(verts, tris[which == k]) for k in range(int(which.max()) + 1)]
+
+
+def _submesh(verts: np.ndarray, tris: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The vertices these triangles use, and the triangles re-indexed into them."""
+    used, inverse = np.unique(tris.ravel(), return_inverse=True)
+    return verts[used], inverse.reshape(-1, 3)
 
 
 def _write_obj(path: Path, verts: np.ndarray, tris: np.ndarray) -> None:
@@ -388,10 +389,5 @@ def _chunks(verts: np.ndarray, tris: np.ndarray) -> list[tuple[np.ndarray, np.nd
     """Split a mesh into pieces of at most ``_MAX_VERTICES_PER_SHAPE`` vertices (re-indexed)."""
     if len(verts) <= _MAX_VERTICES_PER_SHAPE:
         return [(verts, tris)]
-    out = []
     per = _MAX_VERTICES_PER_SHAPE // 3
-    for start in range(0, len(tris), per):
-        part = tris[start : start + per]
-        used, inverse = np.unique(part.ravel(), return_inverse=True)
-        out.append((verts[used], inverse.reshape(-1, 3)))
-    return out
+    return [_submesh(verts, tris[start : start + per]) for start in range(0, len(tris), per)]

@@ -72,7 +72,10 @@ class RiskPlugin(StepListener):
                                 bridge=bridge, cameras=self.cameras)
         self.tracks: dict[str, _Track] = {}
         self.collisions: dict[str, float] = {}  # vehicle id -> first collision (SUMO or boxes)
-        self._mask_bank: Any = None  # the run's MC-dropout masks (PluginConfig.fresh_masks False / auto)
+        # PluginConfig.fresh_masks None: fresh for a Gal-scope model, one bank per run for a head-scope one
+        self._fresh_masks = self.cfg.fresh_masks if self.cfg.fresh_masks is not None \
+            else self.model.config.mc_scope == "gal"
+        self._mask_bank: Any = None  # the run's MC-dropout masks when not fresh, drawn at the first prediction
         self._frame = 0  # frames served since the plugin started: the phase of --every, the MC seed
         self._attached = False
         self.evaluations = 0
@@ -152,14 +155,13 @@ class RiskPlugin(StepListener):
                                             for v in ready]))  # B,K,T,3,H,W
         state = torch.from_numpy(np.stack([np.stack([f[2] for f in self.tracks[v].frames]) for v in ready]))
         action = torch.from_numpy(np.stack([np.stack([f[3] for f in self.tracks[v].frames]) for v in ready]))
-        fresh = self.cfg.fresh_masks if self.cfg.fresh_masks is not None else self.model.config.mc_scope == "gal"
-        if self.cfg.samples and not fresh and self._mask_bank is None:
+        if self.cfg.samples and not self._fresh_masks and self._mask_bank is None:
             gen = torch.Generator().manual_seed(self.cfg.seed * 1_000_003)
             self._mask_bank = self.model.sample_masks(self.cfg.samples, 1, generator=gen,
                                                       device=self.model.head_out.weight.device)
         probs = mc_predict(self.model, {"images": images, "state": state, "action": action}, self.cfg.samples,
                            seed=self.cfg.seed * 1_000_003 + frame, bf16=self.cfg.bf16,
-                           masks=None if fresh else self._mask_bank)
+                           masks=None if self._fresh_masks else self._mask_bank)
         estimates = self._summarize(probs.numpy())
         latency_ms = (time.perf_counter() - t0) * 1000.0
         self.predict_s += latency_ms / 1000.0

@@ -16,12 +16,7 @@ Box = tuple[float, float, float, float, float]
 
 def box_corners(box: Box) -> np.ndarray:
     """The 4 corners (counter-clockwise, starting front-left) as a 4×2 array."""
-    cx, cy, yaw, length, width = box
-    c, s = math.cos(yaw), math.sin(yaw)
-    hl, hw = 0.5 * length, 0.5 * width
-    local = np.array([[hl, hw], [-hl, hw], [-hl, -hw], [hl, -hw]])
-    rot = np.array([[c, -s], [s, c]])
-    return local @ rot.T + np.array([cx, cy])
+    return _corners_many(np.asarray(box, dtype=np.float64).reshape(1, 5))[0]
 
 
 def boxes_overlap(a: Box, b: Box, *, tol_m: float = 1e-9) -> bool:
@@ -30,7 +25,7 @@ def boxes_overlap(a: Box, b: Box, *, tol_m: float = 1e-9) -> bool:
 
 
 def _corners_many(boxes: np.ndarray) -> np.ndarray:
-    """Corners ``[M, 4, 2]`` of boxes ``[M, 5]``, in :func:`box_corners`' order."""
+    """Corners ``[M, 4, 2]`` of boxes ``[M, 5]``: counter-clockwise, starting front-left."""
     cx, cy, yaw, length, width = (boxes[:, i] for i in range(5))
     c, s = np.cos(yaw), np.sin(yaw)
     hl, hw = 0.5 * length, 0.5 * width
