@@ -137,6 +137,10 @@ class Bridge:
         self._half_angle, self._reach_m = camera_wedge(self.config.camera)
         self.culled = 0  # bodies (cars and scene tiles) switched off in the last render
         self._states: dict[str, VehicleState] = {}
+        # Vehicles whose body has not been moved to their latest state. A body is moved only when a
+        # camera is about to draw it: most mirrored cars are culled from every view, and their poses
+        # would be written each frame for nothing.
+        self._stale: set[str] = set()
         self._mirror: _Mirror | None = None  # the mirrored cars as arrays, rebuilt after a change
         self.dropped = 0  # vehicles in range that did not fit in the pool, over the last sync
 
@@ -173,18 +177,20 @@ class Bridge:
     # -------------------------------------------------------------------- verbs
     def spawn(self, state: VehicleState, *, equipped: bool = False) -> bool:
         """Mirror (or move) one vehicle; False when the pool is full and it was not drawn (an
-        equipped vehicle is always drawn)."""
+        equipped vehicle is always drawn). Its body takes the new pose when a camera next draws it."""
         self._check_open()
-        body = self.pool.acquire(state.vehicle_id, state.length_m, state.width_m, state.height_m,
-                                 beyond_cap=equipped)
+        vid = state.vehicle_id
+        old_body, old = self.pool.body_of(vid), self._states.get(vid)
+        body = self.pool.acquire(vid, state.length_m, state.width_m, state.height_m, beyond_cap=equipped)
         if body is None:
-            self._states.pop(state.vehicle_id, None)
+            self._states.pop(vid, None)
+            self._stale.discard(vid)
             return False
-        x, y = self.to_local(*state.centre_xy)
-        self.pool.place(body, x, y, self._ground_z, state.yaw_rad)
-        r, g, b = (min(max(int(c), 0), 255) / 255.0 for c in state.color[:3])
-        self.pool.set_colour(body, (r, g, b, 1.0))  # drawn from the next render on, if a camera can see it
-        self._states[state.vehicle_id] = state
+        if body != old_body or old is None or old.color != state.color:
+            r, g, b = (min(max(int(c), 0), 255) / 255.0 for c in state.color[:3])
+            self.pool.set_colour(body, (r, g, b, 1.0))  # drawn from the next render on, if a camera can see it
+        self._states[vid] = state
+        self._stale.add(vid)
         self._mirror = None
         return True
 
@@ -193,6 +199,7 @@ class Bridge:
         self._check_open()
         self.pool.release(vehicle_id)
         self._states.pop(vehicle_id, None)
+        self._stale.discard(vehicle_id)
         self._mirror = None
 
     def sync(self, states: Iterable[VehicleState], equipped_ids: Iterable[str]) -> set[str]:
@@ -236,6 +243,7 @@ class Bridge:
             wedge = self._rig_wedge(s, (x, y))
             want &= visible_circles(cars.xy, cars.radius, **wedge)
             scene_want = visible_circles(self._scene_xy, self._scene_r, **wedge)
+        self._place_stale(cars, want)
         self._switch(cars, want, scene_want)
         self.culled = int((~want).sum() - is_ego.sum() + (~scene_want).sum())
         return self.rig.render(x, y, s.yaw_rad, s.length_m, s.width_m, s.height_m, self._ground_z)
@@ -269,6 +277,18 @@ class Bridge:
                 shown=np.array([b is not None and self.pool.is_shown(b) for b in bodies], dtype=bool))
         return self._mirror
 
+    def _place_stale(self, cars: _Mirror, want: np.ndarray) -> None:
+        """Move the bodies about to be drawn to their vehicles' latest states (see ``_stale``)."""
+        if not self._stale:
+            return
+        for i in np.flatnonzero(want & (cars.bodies >= 0)).tolist():
+            vid = cars.ids[i]
+            if vid in self._stale:
+                st = self._states[vid]
+                self.pool.place(int(cars.bodies[i]), float(cars.xy[i, 0]), float(cars.xy[i, 1]), self._ground_z,
+                                st.yaw_rad)
+                self._stale.discard(vid)
+
     def _switch(self, cars: _Mirror, want: np.ndarray, scene_want: np.ndarray) -> None:
         """Switch cars and scene tiles on or off as wanted; only the changes cost a (pybullet) call."""
         for i in np.flatnonzero((want != cars.shown) & (cars.bodies >= 0)).tolist():
@@ -294,6 +314,7 @@ class Bridge:
         self._p.disconnect(physicsClientId=self._client)
         self._client = None
         self._states.clear()
+        self._stale.clear()
 
     def __enter__(self) -> Bridge:
         return self

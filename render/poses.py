@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import cached_property
 
 
 @dataclass(frozen=True)
@@ -26,13 +27,16 @@ class VehicleState:
     color: tuple[int, int, int, int]
     type_id: str = "DEFAULT_VEHTYPE"
 
-    @property
+    # Cached: a state is read by the pair search, the bridge and the sensors several times a frame,
+    # and each read was two trigonometric calls (cached_property writes the instance's __dict__,
+    # which a frozen dataclass allows; the fields, equality and hash are untouched).
+    @cached_property
     def yaw_rad(self) -> float:
         return sumo_angle_to_yaw(self.angle_deg)
 
-    @property
+    @cached_property
     def centre_xy(self) -> tuple[float, float]:
-        return front_to_centre(self.x_front_m, self.y_front_m, self.angle_deg, self.length_m)
+        return _back_along(self.x_front_m, self.y_front_m, self.yaw_rad, 0.5 * self.length_m)
 
 
 def sumo_angle_to_yaw(angle_deg: float) -> float:
@@ -49,8 +53,11 @@ def yaw_to_sumo_angle(yaw_rad: float) -> float:
 
 def front_to_centre(x_front: float, y_front: float, angle_deg: float, length_m: float) -> tuple[float, float]:
     """Front-bumper centre -> geometric centre of the vehicle footprint."""
-    yaw = sumo_angle_to_yaw(angle_deg)
-    return (x_front - 0.5 * length_m * math.cos(yaw), y_front - 0.5 * length_m * math.sin(yaw))
+    return _back_along(x_front, y_front, sumo_angle_to_yaw(angle_deg), 0.5 * length_m)
+
+
+def _back_along(x: float, y: float, yaw_rad: float, distance_m: float) -> tuple[float, float]:
+    return (x - distance_m * math.cos(yaw_rad), y - distance_m * math.sin(yaw_rad))
 
 
 def centre_to_front(x_centre: float, y_centre: float, angle_deg: float, length_m: float) -> tuple[float, float]:

@@ -21,7 +21,9 @@ Rule (``ModeRule``, all thresholds configurable), checked in this order:
 Speed: this runs for every equipped vehicle at every evaluated SUMO step, so the mixture is fitted
 with a few vectorised EM iterations over all vehicles at once (numpy, no per-vehicle Python loop,
 no scikit-learn estimator objects), started from the exact 1-D 2-means split (sort + prefix sums).
-A few hundred vehicles x 1000 passes take milliseconds.
+A few hundred vehicles x 1000 passes take milliseconds. The plugin asks only for the modes
+(``fit_all=False``): the mixture is then fitted only where the rule could say "conflicting", which
+an exact bound decides beforehand (see :func:`could_conflict`).
 """
 from __future__ import annotations
 
@@ -145,11 +147,32 @@ def _valley_ratio(x: np.ndarray, mu1: np.ndarray, mu2: np.ndarray) -> np.ndarray
     return mid / np.maximum(near / 2.0, 1.0)
 
 
-def summarize_arrays(probs: np.ndarray, rule: ModeRule | None = None) -> dict[str, np.ndarray]:
+def could_conflict(sigma: np.ndarray, spread: np.ndarray, rule: ModeRule) -> np.ndarray:
+    """Whether the two-Gaussian fit of a column could meet the "conflicting" rule at all.
+
+    Exact necessary conditions, from the fit's own M-step (``n1 = sum r``, ``mu1`` the r-weighted
+    mean, ``mu0`` the (1-r)-weighted one): the means are weighted averages of the passes, so
+    ``gap <= max - min``; and the total sum of squares splits as ``n sigma^2 = sum r (x-mu1)^2 +
+    sum (1-r)(x-mu0)^2 + n w0 w1 gap^2``, so ``gap <= sigma / sqrt(w0 w1)``. With ``gap >= min_gap``
+    and ``min(w) >= min_weight`` (so ``w0 w1 >= m (1-m)``) a conflicting column needs
+    ``max - min >= min_gap`` and ``sigma >= min_gap sqrt(m (1-m))``. ``sigma`` is the ddof=0 std;
+    a relative slack of 1e-9 keeps rounding on the safe side.
+    """
+    m = rule.min_weight
+    slack = 1.0 - 1e-9
+    return (spread >= rule.min_gap * slack) & (sigma >= rule.min_gap * np.sqrt(m * (1.0 - m)) * slack)
+
+
+def summarize_arrays(probs: np.ndarray, rule: ModeRule | None = None, *, fit_all: bool = True) -> dict[str, np.ndarray]:
     """Column-wise summaries of ``probs`` [n_samples, V] (the layout ``mc_predict`` returns).
 
     Returns arrays of length V: p_mean, p_std, p_q05, p_q95, mu, sigma, ashman_d, mode (str), and
     mixture [V, 6]. One call for all vehicles of a step.
+
+    ``fit_all=False`` fits the mixture only on columns that :func:`could_conflict`; the others get
+    ``ashman_d`` 0 and the one-Gaussian ``mixture`` (1, mean, sigma, 0, 0, 0). Every mode, mean,
+    spread and quantile is the same as with ``fit_all=True``; it is what the plugin uses, since it
+    logs the mode but not the mixture.
     """
     rule = rule or ModeRule()
     p = np.asarray(probs, dtype=np.float64)
@@ -166,27 +189,29 @@ def summarize_arrays(probs: np.ndarray, rule: ModeRule | None = None) -> dict[st
     d = np.zeros(v)
     mixture = np.zeros((v, 6))
     mixture[:, 0], mixture[:, 1], mixture[:, 2] = 1.0, mean, sigma
-    if n >= 4:
-        x = np.sort(p.T, axis=1)  # [V, n]; sorted rows for the 2-means start
+    fit = np.ones(v, dtype=bool) if fit_all else could_conflict(sigma, np.ptp(p, axis=0), rule)
+    if n >= 4 and fit.any():
+        x = np.sort(p[:, fit].T, axis=1)  # [V', n]; sorted rows for the 2-means start
         w, mu, var, ll2 = _fit_two_gaussians(x, rule)
-        var1 = np.maximum(sigma ** 2, rule.var_floor)
-        ll1 = _gauss_logpdf(x, mean[:, None], var1[:, None]).sum(axis=1)
+        var1 = np.maximum(sigma[fit] ** 2, rule.var_floor)
+        ll1 = _gauss_logpdf(x, mean[fit][:, None], var1[:, None]).sum(axis=1)
         bic1 = 2 * np.log(n) - 2 * ll1
         bic2 = 5 * np.log(n) - 2 * ll2
         gap = mu[:, 1] - mu[:, 0]
-        d = np.sqrt(2.0) * gap / np.sqrt(var[:, 0] + var[:, 1])
+        d[fit] = np.sqrt(2.0) * gap / np.sqrt(var[:, 0] + var[:, 1])
         valley = _valley_ratio(x, mu[:, 0], mu[:, 1])
-        conflicting = ((bic2 + rule.bic_margin < bic1) & (d >= rule.min_ashman_d) & (gap >= rule.min_gap)
+        conflicting = ((bic2 + rule.bic_margin < bic1) & (d[fit] >= rule.min_ashman_d) & (gap >= rule.min_gap)
                        & (w.min(axis=1) >= rule.min_weight) & (valley <= rule.max_valley))
-        modes[conflicting] = "conflicting"
-        mixture = np.stack([w[:, 0], mu[:, 0], np.sqrt(var[:, 0]), w[:, 1], mu[:, 1], np.sqrt(var[:, 1])], axis=1)
+        modes[np.flatnonzero(fit)[conflicting]] = "conflicting"
+        mixture[fit] = np.stack([w[:, 0], mu[:, 0], np.sqrt(var[:, 0]), w[:, 1], mu[:, 1], np.sqrt(var[:, 1])],
+                                axis=1)
     return {"p_mean": mean, "p_std": std, "p_q05": q05, "p_q95": q95, "mu": mean, "sigma": sigma,
             "ashman_d": d, "mode": modes, "mixture": mixture}
 
 
-def summarize(probs: np.ndarray, rule: ModeRule | None = None) -> list[RiskEstimate]:
-    """One ``RiskEstimate`` per column of ``probs`` [n_samples, V]."""
-    a = summarize_arrays(probs, rule)
+def summarize(probs: np.ndarray, rule: ModeRule | None = None, *, fit_all: bool = True) -> list[RiskEstimate]:
+    """One ``RiskEstimate`` per column of ``probs`` [n_samples, V] (``fit_all``: see :func:`summarize_arrays`)."""
+    a = summarize_arrays(probs, rule, fit_all=fit_all)
     n = int(np.asarray(probs).shape[0])
     return [RiskEstimate(p_mean=float(a["p_mean"][i]), p_std=float(a["p_std"][i]), p_q05=float(a["p_q05"][i]),
                          p_q95=float(a["p_q95"][i]), mu=float(a["mu"][i]), sigma=float(a["sigma"][i]),

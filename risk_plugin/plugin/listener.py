@@ -82,8 +82,11 @@ class RiskPlugin(StepListener):
         self.predict_s = 0.0
         self.brakes: dict[str, float] = {}  # vehicle id -> first time a reaction braked it
         self.on_frame = on_frame
-        if summarize is None:
-            from risk_plugin.model.uncertainty import summarize
+        if summarize is None:  # the log keeps the modes, not the mixture: fit it only where it decides one
+            import functools
+
+            from risk_plugin.model.uncertainty import summarize as full
+            summarize = functools.partial(full, fit_all=False)
         self._summarize = summarize
 
     # -- traci.StepListener ----------------------------------------------------------------

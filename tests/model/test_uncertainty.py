@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from risk_plugin.model.uncertainty import ModeRule, RiskEstimate, summarize, summarize_arrays
+from risk_plugin.model.uncertainty import ModeRule, RiskEstimate, could_conflict, summarize, summarize_arrays
 
 
 def _rng() -> np.random.Generator:
@@ -75,3 +75,36 @@ def test_degenerate_inputs() -> None:
     with pytest.raises(ValueError, match="NaN"):
         RiskEstimate.from_samples(np.array([0.1, np.nan, 0.2]))
     assert set(est.to_dict()) >= {"p_mean", "p_std", "p_q05", "p_q95", "mu", "sigma", "mode", "n_samples"}
+
+
+def test_could_conflict_bound_by_hand() -> None:
+    # min_gap 0.2, min_weight 0.1: a conflicting column needs max - min >= 0.2 and
+    # sigma >= 0.2 * sqrt(0.1 * 0.9) = 0.06.
+    rule = ModeRule()
+    got = could_conflict(np.array([0.0599, 0.06, 0.5, 0.5]), np.array([1.0, 0.2, 0.1999, 0.2]), rule)
+    assert got.tolist() == [False, True, False, True]
+    # the bound is tight: two point masses 0.2 apart with weights 0.1 / 0.9 have sigma = 0.2 * 0.3
+    x = np.r_[np.full(10, 0.4), np.full(90, 0.6)]
+    assert x.std() == pytest.approx(0.06, rel=1e-12) and could_conflict(np.array([x.std()]), np.array([np.ptp(x)]), rule)[0]
+    assert summarize_arrays(x[:, None])["mode"][0] == "conflicting"
+
+
+def test_mode_only_fit_gives_the_same_modes() -> None:
+    rng = _rng()
+    cols = [np.clip(rng.normal(rng.uniform(0, 1), rng.uniform(0.005, 0.2), 100), 0, 1) for _ in range(150)]
+    for _ in range(150):  # two peaks, gaps and weights around the rule's thresholds
+        k = int(rng.integers(5, 60))
+        lo, gap = rng.uniform(0, 0.6), rng.uniform(0.1, 0.4)
+        cols.append(np.clip(np.r_[rng.normal(lo, 0.01, k), rng.normal(lo + gap, 0.01, 100 - k)], 0, 1))
+    cols += [np.r_[np.full(10, 0.4), np.full(90, 0.6)], np.full(100, 0.02)]
+    probs = np.stack(cols, axis=1)
+    full = summarize_arrays(probs)
+    lean = summarize_arrays(probs, fit_all=False)
+    assert list(lean["mode"]) == list(full["mode"])
+    for key in ("p_mean", "p_std", "p_q05", "p_q95", "sigma"):
+        np.testing.assert_array_equal(lean[key], full[key])
+    skipped = ~could_conflict(full["sigma"], np.ptp(probs, axis=0), ModeRule())
+    assert 50 < skipped.sum() < len(cols) - 50  # both paths are exercised
+    assert "conflicting" in set(full["mode"][~skipped]) and "conflicting" not in set(full["mode"][skipped])
+    assert (lean["ashman_d"][skipped] == 0).all() and (lean["mixture"][skipped, 0] == 1).all()
+    np.testing.assert_array_equal(lean["mixture"][~skipped], full["mixture"][~skipped])

@@ -86,3 +86,33 @@ def test_rig_wedge_by_hand(net_path: Path, make_vehicle) -> None:
     assert w["yaw_rad"] == pytest.approx(0.0)
     assert math.degrees(w["half_angle_rad"]) == pytest.approx(76.53, abs=0.01)
     assert w["reach_m"] == pytest.approx(197.46, abs=0.01)
+
+
+def test_culled_car_moves_only_when_drawn(net_path: Path, make_vehicle, count_pixels) -> None:
+    """A car behind the ego is culled and its body is left where it was; once it drives into view
+    (in a new colour) the image equals that of a bridge that only ever saw it there."""
+    import pybullet as p
+
+    ego = make_vehicle("e", 130.0, 148.25, 90.0)  # heading east
+    behind = make_vehicle("c", 100.0, 148.25, 90.0)
+    ahead = make_vehicle("c", 140.0, 148.25, 90.0, color=(0, 0, 255, 255))
+    cfg = BridgeConfig(camera=CameraConfig(width_px=32, height_px=32))
+    with Bridge(read_net_layout(net_path), cfg) as br:
+        br.sync([ego, make_vehicle("c", 160.0, 148.25, 90.0)], ["e"])
+        br.render("e")  # drawn ahead once: its body is at x = 160 - origin
+        body = br.pool.body_of("c")
+        drawn_at = p.getBasePositionAndOrientation(body, physicsClientId=br.client_id)[0]
+        br.sync([ego, behind], ["e"])
+        br.render("e")
+        assert p.getBasePositionAndOrientation(body, physicsClientId=br.client_id)[0] == pytest.approx(drawn_at)
+        assert not br.pool.is_shown(body)
+        br.sync([ego, ahead], ["e"])
+        moved = br.render("e")
+        x, y = br.to_local(140.0, 148.25)
+        assert p.getBasePositionAndOrientation(body, physicsClientId=br.client_id)[0][:2] == pytest.approx((x, y))
+    with Bridge(read_net_layout(net_path), cfg) as fresh:
+        fresh.sync([ego, ahead], ["e"])
+        expected = fresh.render("e")
+    for cam in expected:
+        np.testing.assert_array_equal(moved[cam], expected[cam])
+    assert sum(count_pixels(img, "blue") for img in moved.values()) > 10  # the car is in the picture
