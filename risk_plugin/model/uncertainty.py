@@ -27,6 +27,7 @@ an exact bound decides beforehand (see :func:`could_conflict`).
 """
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -103,35 +104,74 @@ def _gauss_logpdf(x: np.ndarray, mu: np.ndarray, var: np.ndarray) -> np.ndarray:
     return -0.5 * (np.log(2 * np.pi * var) + (x - mu) ** 2 / var)
 
 
+_ROWWISE_MAX = 8  # up to this many rows, one row at a time is faster (numpy's per-call cost dominates)
+_LOG_2PI = math.log(2.0 * math.pi)
+
+
 def _fit_two_gaussians(x: np.ndarray, rule: ModeRule) -> tuple[np.ndarray, ...]:
-    """Vectorised EM for a 2-component 1-D mixture on each row of ``x`` [V, n] (rows sorted).
+    """EM for a 2-component 1-D mixture on each row of ``x`` [V, n] (rows sorted).
 
     Started from the exact 2-means split; returns weights, means, variances (each [V, 2],
     component 0 the lower mean) and the total log-likelihood [V].
+
+    Each step needs only the responsibility-weighted moments ``sum r x^k`` (k = 0, 1, 2) of each
+    component, and a component's ``log(w N(x | mu, var))`` is a quadratic in x: so one step is two
+    small products with ``X = [1, x, x^2]``. Up to ``_ROWWISE_MAX`` rows (the plugin's usual case:
+    a few vehicles a frame) each row runs with scalar bookkeeping; more rows run vectorised. Both
+    are the same arithmetic and agree to rounding.
     """
-    v, n = x.shape
-    split = _two_means_split(x)
-    r1 = (np.arange(n)[None, :] >= split[:, None]).astype(np.float64)  # responsibility of the upper part
-    total = x.sum(axis=1, keepdims=True)
-    for it in range(rule.em_iterations + 1):
-        n1 = np.clip(r1.sum(axis=1, keepdims=True), 1e-9, n - 1e-9)  # M-step
-        n0 = n - n1
-        s1 = (r1 * x).sum(axis=1, keepdims=True)
-        mu1, mu0 = s1 / n1, (total - s1) / n0
-        d1, d0 = (x - mu1) ** 2, (x - mu0) ** 2
-        var1 = np.maximum((r1 * d1).sum(axis=1, keepdims=True) / n1, rule.var_floor)
-        var0 = np.maximum(((1 - r1) * d0).sum(axis=1, keepdims=True) / n0, rule.var_floor)
-        l1 = np.log(n1 / n) - 0.5 * (np.log(2 * np.pi * var1) + d1 / var1)  # E-step
-        l0 = np.log(n0 / n) - 0.5 * (np.log(2 * np.pi * var0) + d0 / var0)
-        if it < rule.em_iterations:
-            r1 = expit(l1 - l0)
-    loglik = np.logaddexp(l0, l1).sum(axis=1)
-    w = np.concatenate([n0, n1], axis=1) / n
-    mu = np.concatenate([mu0, mu1], axis=1)
-    var = np.concatenate([var0, var1], axis=1)
+    if len(x) <= _ROWWISE_MAX:
+        rows = [_fit_row(row, rule) for row in x]
+        w, mu, var, loglik = (np.array([r[i] for r in rows], dtype=np.float64) for i in range(4))
+        w, mu, var = (a.reshape(len(x), 2) for a in (w, mu, var))
+    else:
+        w, mu, var, loglik = _fit_rows(x, rule)
     order = np.argsort(mu, axis=1)  # EM can swap the components' positions
     take = np.take_along_axis
-    return take(w, order, 1), take(mu, order, 1), take(var, order, 1), loglik
+    return take(w, order, 1), take(mu, order, 1), take(var, order, 1), loglik.reshape(len(x))
+
+
+def _fit_rows(x: np.ndarray, rule: ModeRule) -> tuple[np.ndarray, ...]:
+    v, n = x.shape
+    split = _two_means_split(x)
+    r1 = (np.arange(n)[None, :] >= split[:, None]).astype(np.float64)[:, :, None]  # [V, n, 1] upper part
+    big_x = np.stack([np.ones_like(x), x, x * x], axis=1)  # [V, 3, n]
+    total = big_x.sum(axis=2)  # [V, 3]
+    for it in range(rule.em_iterations + 1):
+        m1 = (big_x @ r1)[:, :, 0]  # M-step: moments of component 1, [V, 3]
+        m = np.stack([total - m1, m1], axis=1)  # [V, 2 components, 3]
+        nk = np.clip(m[..., 0], 1e-9, n - 1e-9)
+        nk[:, 0] = n - nk[:, 1]
+        mu = m[..., 1] / nk
+        var = np.maximum(m[..., 2] / nk - mu * mu, rule.var_floor)
+        iv = 1.0 / var
+        coef = np.stack([np.log(nk / n) - 0.5 * (_LOG_2PI + np.log(var) + mu * mu * iv), mu * iv, -0.5 * iv], axis=2)
+        if it < rule.em_iterations:  # E-step: r1 = sigmoid(log w1 N1 - log w0 N0)
+            r1 = expit((coef[:, 1:2] - coef[:, 0:1]) @ big_x).transpose(0, 2, 1)
+    log_wn = coef @ big_x  # [V, 2, n]
+    return nk / n, mu, var, np.logaddexp(log_wn[:, 0], log_wn[:, 1]).sum(axis=1)
+
+
+def _fit_row(x: np.ndarray, rule: ModeRule) -> tuple[list[float], list[float], list[float], float]:
+    """:func:`_fit_rows` of one sorted row [n], with the per-component bookkeeping in Python floats."""
+    n = x.shape[0]
+    split = int(_two_means_split(x[None])[0])
+    big_x = np.stack([np.ones(n), x, x * x])  # [3, n]
+    t0, t1, t2 = big_x.sum(axis=1).tolist()
+    r1 = (np.arange(n) >= split).astype(np.float64)
+    floor = rule.var_floor
+    for it in range(rule.em_iterations + 1):
+        a0, a1, a2 = (big_x @ r1).tolist()
+        n1 = min(max(a0, 1e-9), n - 1e-9)
+        n0 = n - n1
+        mu1, mu0 = a1 / n1, (t1 - a1) / n0
+        v1, v0 = max(a2 / n1 - mu1 * mu1, floor), max((t2 - a2) / n0 - mu0 * mu0, floor)
+        c1 = (math.log(n1 / n) - 0.5 * (_LOG_2PI + math.log(v1) + mu1 * mu1 / v1), mu1 / v1, -0.5 / v1)
+        c0 = (math.log(n0 / n) - 0.5 * (_LOG_2PI + math.log(v0) + mu0 * mu0 / v0), mu0 / v0, -0.5 / v0)
+        if it < rule.em_iterations:
+            r1 = expit(np.array([c1[0] - c0[0], c1[1] - c0[1], c1[2] - c0[2]]) @ big_x)
+    log_wn = np.array([c0, c1]) @ big_x
+    return [n0 / n, n1 / n], [mu0, mu1], [v0, v1], float(np.logaddexp(log_wn[0], log_wn[1]).sum())
 
 
 def _valley_ratio(x: np.ndarray, mu1: np.ndarray, mu2: np.ndarray) -> np.ndarray:

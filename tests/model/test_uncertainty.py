@@ -108,3 +108,41 @@ def test_mode_only_fit_gives_the_same_modes() -> None:
     assert "conflicting" in set(full["mode"][~skipped]) and "conflicting" not in set(full["mode"][skipped])
     assert (lean["ashman_d"][skipped] == 0).all() and (lean["mixture"][skipped, 0] == 1).all()
     np.testing.assert_array_equal(lean["mixture"][~skipped], full["mixture"][~skipped])
+
+
+def _reference_em(x: np.ndarray, rule: ModeRule) -> tuple[np.ndarray, ...]:
+    """The textbook EM (two-pass variances, separate log densities), one row at a time."""
+    from scipy.special import expit
+
+    from risk_plugin.model.uncertainty import _two_means_split
+
+    n = len(x)
+    r1 = (np.arange(n) >= _two_means_split(x[None])[0]).astype(float)
+    for it in range(rule.em_iterations + 1):
+        n1 = min(max(r1.sum(), 1e-9), n - 1e-9)
+        n0 = n - n1
+        mu1, mu0 = (r1 * x).sum() / n1, ((1 - r1) * x).sum() / n0
+        v1 = max((r1 * (x - mu1) ** 2).sum() / n1, rule.var_floor)
+        v0 = max(((1 - r1) * (x - mu0) ** 2).sum() / n0, rule.var_floor)
+        l1 = np.log(n1 / n) - 0.5 * (np.log(2 * np.pi * v1) + (x - mu1) ** 2 / v1)
+        l0 = np.log(n0 / n) - 0.5 * (np.log(2 * np.pi * v0) + (x - mu0) ** 2 / v0)
+        if it < rule.em_iterations:
+            r1 = expit(l1 - l0)
+    return np.array([n0, n1]) / n, np.array([mu0, mu1]), np.array([v0, v1]), np.logaddexp(l0, l1).sum()
+
+
+def test_mixture_fit_rowwise_and_vectorised_equal_the_textbook_em() -> None:
+    from risk_plugin.model.uncertainty import _fit_row, _fit_rows
+
+    rng = _rng()
+    rule = ModeRule()
+    x = np.sort(np.clip(np.r_[rng.normal(0.3, 0.05, (12, 60)).T, rng.normal(0.6, 0.1, (12, 40)).T].T, 0, 1), axis=1)
+    x[0] = np.sort(rng.uniform(0, 1, 100))
+    x[1] = np.sort(np.r_[np.full(50, 0.01), np.full(50, 0.99)])  # variances at the floor
+    rows = _fit_rows(x, rule)
+    for i, xi in enumerate(x):
+        ref = _reference_em(xi, rule)
+        one = _fit_row(xi, rule)
+        for got_rows, got_one, want in zip(rows, one, ref, strict=True):
+            np.testing.assert_allclose(np.asarray(got_rows)[i], want, rtol=1e-8, atol=1e-12)
+            np.testing.assert_allclose(np.asarray(got_one), want, rtol=1e-8, atol=1e-12)
