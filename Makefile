@@ -35,7 +35,7 @@ TRAFFIC ?= traffic_out
 traffic-data: $(STAMP)
 	$(VENV)/bin/risk-plugin generate --out $(TRAFFIC)/data --seed 0 --factory-nets 24 --factory-seed 0 \
 	  --junction-types priority,traffic_light,right_before_left --insert-until 240 --before 6 \
-	  --calm-probability 0.06 --image-size 32 --episodes 160 --workers 2 --resume
+	  --calm-probability 0.25 --image-size 32 --episodes 160 --workers 2 --resume
 
 traffic-model: traffic-data
 	$(VENV)/bin/risk-plugin train --data $(TRAFFIC)/data --out $(TRAFFIC)/model --labels online --stride 2 \
