@@ -91,6 +91,8 @@ def add_traffic_eval(sub: argparse._SubParsersAction) -> None:
            help="share of vehicles equipped (seeded per vehicle)")
     option(p, "--samples", type=int, default=plugin_default("samples"), help="MC passes per prediction")
     option(p, "--every", type=int, default=plugin_default("every"), help="predict every k-th 20 Hz frame")
+    option(p, "--flag-time-constant", type=float, default=plugin_default("flag_time_constant_s"),
+           help="s: flag on an exponential average of each vehicle's p_mean (0: on each prediction)")
     option(p, "--seed", type=int, field="TrafficEvalConfig.seed", help="SUMO, equipment and MC seed")
     p.add_argument("--card", action="store_true",
                    help="also write the by-net table into --model's MODEL_CARD.md (replacing an earlier one)")
@@ -110,7 +112,8 @@ def _cmd_traffic_eval(args: argparse.Namespace) -> int:
                                                 junction_types=csv_list(args.junction_types),
                                                 insert_until_s=args.insert_until),
         trained_junction_types=csv_list(args.trained_junction_types), equip_probability=args.equip_probability,
-        end_s=args.end, seed=args.seed, plugin=PluginConfig(samples=args.samples, every=args.every))
+        end_s=args.end, seed=args.seed, plugin=PluginConfig(samples=args.samples, every=args.every,
+                                                            flag_time_constant_s=args.flag_time_constant))
     if args.card and args.model is None:
         from risk_plugin.errors import UserError
 

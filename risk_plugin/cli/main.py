@@ -121,6 +121,9 @@ def _add_plugin_args(p: argparse.ArgumentParser, *, model_field: str) -> None:
     option(p, "--every", type=int, field="PluginConfig.every", help="predict every K-th 20 Hz frame")
     option(p, "--flag-threshold", type=float, field="PluginConfig.flag_threshold",
            help="risk.flag = 1 when p_mean >= this")
+    option(p, "--flag-time-constant", type=float, field="PluginConfig.flag_time_constant_s",
+           help="s: draw the flag on an exponential average of each vehicle's p_mean with this time constant "
+                "(0: on each prediction alone)")
     option(p, "--react", field="PluginConfig.react", choices=("none", "brake"), help="reaction to a confident flag")
     option(p, "--react-source", field="PluginConfig.react_source", choices=("dpm", "ttc"), help="which warning brakes")
     option(p, "--react-quantile", type=float, field="PluginConfig.react_quantile_threshold",
@@ -146,7 +149,7 @@ def _plugin_config(args: argparse.Namespace) -> Any:
     from risk_plugin.plugin.config import PluginConfig
 
     return PluginConfig(samples=args.samples, every=args.every, flag_threshold=args.flag_threshold,
-                        react=args.react, react_source=args.react_source,
+                        flag_time_constant_s=args.flag_time_constant, react=args.react, react_source=args.react_source,
                         react_quantile_threshold=args.react_quantile, brake_decel_mps2=args.brake_decel,
                         brake_release_s=args.brake_release,
                         ttc_threshold_s=args.ttc_threshold, ttc_baseline=not args.no_ttc,

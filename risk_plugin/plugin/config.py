@@ -26,6 +26,11 @@ class PluginConfig:
     samples: int = 100
     every: int = 1  # predict every k-th 20 Hz frame
     flag_threshold: float = 0.5  # risk.flag = p_mean >= this
+    # > 0: the flag is drawn on an exponential average of each vehicle's p_mean over its predictions
+    # with this time constant, not on one prediction alone (most false flags in traffic are p_mean
+    # crossing the threshold for a single prediction: docs/traffic.md §4). 0: off. risk.p and the
+    # log's p_mean stay the prediction's own mean.
+    flag_time_constant_s: float = 0.0
     react: str = "none"
     react_source: str = "dpm"  # which warning triggers the reaction: the DPM or SUMO's TTC
     react_quantile_threshold: float = 0.5  # brake when p_q05 >= this ("flagged with confidence"),
@@ -64,6 +69,9 @@ class PluginConfig:
             raise bad("react_source", f"must be one of {', '.join(SOURCES)}, got {self.react_source!r}")
         if self.react_source == "ttc" and not self.ttc_baseline:
             raise bad("react_source", "ttc needs the TTC baseline (SSM device)")
+        if not (math.isfinite(self.flag_time_constant_s) and self.flag_time_constant_s >= 0):
+            raise bad("flag_time_constant_s", f"must be a finite number of seconds >= 0 (0: no smoothing), "
+                                              f"got {self.flag_time_constant_s}")
         for name in ("flag_threshold", "react_quantile_threshold"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise bad(name, f"must be in [0, 1], got {getattr(self, name)}")
@@ -87,3 +95,16 @@ def _memory_note(samples: int) -> str:
         return f" ({samples} passes need ~{mc_memory_bytes(cfg, samples) / 1e9:.1f} GB per vehicle with the shipped model)"
     except Exception:  # only wording: the limit holds without the figure
         return ""
+
+
+def smoothed_risk(previous: tuple[float, float] | None, p: float, t_s: float, time_constant_s: float) -> float:
+    """Exponential average of a vehicle's risk: ``previous`` = (its average, at time) or None.
+
+    The weight of the new prediction is ``1 - exp(-dt / time_constant_s)``, so the average forgets
+    at the same rate whatever the prediction interval (0.5 s apart and a 0.7213-s constant: 0.5).
+    ``time_constant_s`` 0 returns ``p``.
+    """
+    if time_constant_s <= 0 or previous is None or t_s <= previous[1]:
+        return p
+    a = 1.0 - math.exp(-(t_s - previous[1]) / time_constant_s)
+    return a * p + (1.0 - a) * previous[0]

@@ -27,7 +27,7 @@ import numpy as np
 from traci.step import StepListener
 
 from render.poses import VehicleState
-from risk_plugin.plugin.config import PluginConfig
+from risk_plugin.plugin.config import PluginConfig, smoothed_risk
 from risk_plugin.sim.equip import EquipPolicy, sensor_seed
 from risk_plugin.sim.frames import ActionFn, FrameLoop, RecordConfig, sumo_action
 
@@ -46,6 +46,7 @@ class _Track:
     flagged: bool = False
     holding: bool = False  # braked by the reaction and held until the warning clears
     clear_since: float | None = None  # when a held vehicle's warning last cleared
+    smoothed: tuple[float, float] | None = None  # (flag_time_constant_s average of p_mean, at time)
 
 
 # (time, all vehicle states, {equipped id: camera images}, {equipped id: RiskEstimate}) per frame
@@ -114,6 +115,7 @@ class RiskPlugin(StepListener):
         for vid in sim.simulation.getStartingTeleportIDList():
             if vid in self.tracks:  # a teleport breaks the frame sequence: start afresh
                 self.tracks[vid].frames.clear()
+                self.tracks[vid].smoothed = None
         if not self.tracks:
             return True
         frame = self._frame
@@ -171,7 +173,12 @@ class RiskPlugin(StepListener):
         self.evaluations += 1
         sim = self.sim
         for vid, est in zip(ready, estimates, strict=True):
-            flagged = bool(est.p_mean >= self.cfg.flag_threshold)
+            track = self.tracks[vid]
+            risk = est.p_mean
+            if self.cfg.flag_time_constant_s > 0:
+                risk = smoothed_risk(track.smoothed, est.p_mean, now, self.cfg.flag_time_constant_s)
+                track.smoothed = (risk, now)
+            flagged = bool(risk >= self.cfg.flag_threshold)
             self.tracks[vid].flagged = flagged
             sim.vehicle.setParameter(vid, "risk.p", f"{est.p_mean:.4f}")
             sim.vehicle.setParameter(vid, "risk.std", f"{est.p_std:.4f}")

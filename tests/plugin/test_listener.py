@@ -6,6 +6,7 @@ is tested in test_shipped_model.py.)
 from __future__ import annotations
 
 import json
+import math
 import shutil
 import subprocess
 import sys
@@ -319,3 +320,49 @@ def test_a_head_scope_model_uses_the_mask_bank_by_default(tmp_path, tiny_model_d
                         end_s=8.0, plugin=PluginConfig(samples=8, ttc_baseline=False),
                         equip=EquipPolicy(probability=0.5, seed=3)))
     assert res.evaluations > 10 and draws == [(8, 1)]
+
+
+def test_smoothed_risk_by_hand():
+    from risk_plugin.plugin.config import smoothed_risk
+
+    tau = 0.5 / math.log(2.0)  # a prediction 0.5 s later weighs 1 - exp(-ln 2) = 0.5
+    assert smoothed_risk((0.2, 1.0), 0.8, 1.5, tau) == pytest.approx(0.5)
+    assert smoothed_risk((0.2, 1.0), 0.8, 2.0, tau) == pytest.approx(0.75 * 0.8 + 0.25 * 0.2)  # 1 s: 1 - 1/4
+    assert smoothed_risk(None, 0.8, 1.5, tau) == 0.8  # the first prediction is its own average
+    assert smoothed_risk((0.2, 1.0), 0.8, 1.5, 0.0) == 0.8  # off
+    for bad in (-1.0, math.nan, math.inf):
+        with pytest.raises(UserError, match="flag_time_constant_s"):
+            PluginConfig(flag_time_constant_s=bad)
+
+
+def test_flag_on_the_smoothed_risk(tmp_path, tiny_model_dir):
+    """With a time constant, every logged flag is the exponential average of that vehicle's logged
+    p_mean against the threshold; p_mean itself stays the prediction's own."""
+    from risk_plugin.plugin.config import smoothed_risk
+
+    cfg = build_tiny_net(tmp_path / "net", step_length_s=0.05)
+
+    def logged(tau: float, threshold: float) -> list:
+        log = tmp_path / f"risk-{tau}.parquet"
+        run(RunConfig(sumocfg=str(cfg), model=str(tiny_model_dir), end_s=15.0, log=str(log),
+                      plugin=PluginConfig(samples=8, ttc_baseline=False, flag_time_constant_s=tau,
+                                          flag_threshold=threshold),
+                      equip=EquipPolicy(probability=0.5, seed=3)))
+        return sorted(((r["vehicle_id"], r["time_s"]), r) for r in _rows(log))
+
+    raw = logged(0.0, 0.5)
+    thr = float(np.median([r["p_mean"] for _, r in raw]))  # the untrained net's p sits wherever it sits
+    smooth = logged(0.3, thr)
+    assert [k for k, _ in raw] == [k for k, _ in smooth] and len(raw) > 50
+    checked, prev = 0, {}
+    for (vid, t), r in smooth:
+        s = smoothed_risk(prev.get(vid), r["p_mean"], t, 0.3)
+        prev[vid] = (s, t)
+        if abs(s - thr) > 1e-4:  # the log keeps p_mean in float32
+            assert r["flagged"] == (s >= thr), (vid, t, s)
+            checked += 1
+    assert checked > 50
+    assert [r["p_mean"] for _, r in raw] == pytest.approx([r["p_mean"] for _, r in smooth])
+    flags = [r["flagged"] for _, r in smooth]
+    assert 0 < sum(flags) < len(flags)
+    assert flags != [r["p_mean"] >= thr for _, r in raw]  # and the average did change some
