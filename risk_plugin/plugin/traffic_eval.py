@@ -212,11 +212,13 @@ def write_card_section(model_dir: str | Path, report: dict[str, Any], command: s
         text = text[:text.index(CARD_BEGIN)].rstrip() + "\n" + text[text.index(CARD_END) + len(CARD_END):].lstrip("\n")
     c = report["config"]
     f = c["factory"]
+    tau = c["plugin"].get("flag_time_constant_s", 0.0)
+    flag_on = f"p_mean's exponential average (time constant {tau:g} s)" if tau else "p_mean"
     section = (f"{CARD_BEGIN}\n## By net: held-out factory nets, DPM vs SUMO's TTC on the same runs\n\n"
                f"`{command}`\n\n{f['nets']} nets of factory seed {f['seed']} (never trained on), kinds "
                f"{', '.join(f['kinds'])}, junction types {', '.join(f['junction_types'])} (trained on: "
                f"{', '.join(c['trained_junction_types'])}); {c['equip_probability']:.0%} of vehicles equipped, "
-               f"{c['plugin']['samples']} MC passes, horizon {report['horizon_s']:g} s, flag at p_mean >= "
+               f"{c['plugin']['samples']} MC passes, horizon {report['horizon_s']:g} s, flag at {flag_on} >= "
                f"{c['plugin']['flag_threshold']}; TTC flags at TTC <= {c['plugin']['ttc_threshold_s']} s.\n\n"
                f"{format_report(report)}{CARD_END}\n")
     atomic_write_text(card, text.rstrip() + "\n\n" + section)
