@@ -140,8 +140,8 @@ def _fit_rows(x: np.ndarray, rule: ModeRule) -> tuple[np.ndarray, ...]:
     for it in range(rule.em_iterations + 1):
         m1 = (big_x @ r1)[:, :, 0]  # M-step: moments of component 1, [V, 3]
         m = np.stack([total - m1, m1], axis=1)  # [V, 2 components, 3]
-        nk = np.clip(m[..., 0], 1e-9, n - 1e-9)
-        nk[:, 0] = n - nk[:, 1]
+        n1 = np.clip(m1[:, 0], 1e-9, n - 1e-9)
+        nk = np.stack([n - n1, n1], axis=1)
         mu = m[..., 1] / nk
         var = np.maximum(m[..., 2] / nk - mu * mu, rule.var_floor)
         iv = 1.0 / var

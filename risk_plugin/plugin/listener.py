@@ -174,12 +174,10 @@ class RiskPlugin(StepListener):
         sim = self.sim
         for vid, est in zip(ready, estimates, strict=True):
             track = self.tracks[vid]
-            risk = est.p_mean
-            if self.cfg.flag_time_constant_s > 0:
-                risk = smoothed_risk(track.smoothed, est.p_mean, now, self.cfg.flag_time_constant_s)
-                track.smoothed = (risk, now)
+            risk = smoothed_risk(track.smoothed, est.p_mean, now, self.cfg.flag_time_constant_s)  # p_mean when off
+            track.smoothed = (risk, now)
             flagged = bool(risk >= self.cfg.flag_threshold)
-            self.tracks[vid].flagged = flagged
+            track.flagged = flagged
             sim.vehicle.setParameter(vid, "risk.p", f"{est.p_mean:.4f}")
             sim.vehicle.setParameter(vid, "risk.std", f"{est.p_std:.4f}")
             sim.vehicle.setParameter(vid, "risk.mode", est.mode)
