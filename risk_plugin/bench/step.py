@@ -8,9 +8,10 @@
   own signalised crossing example (``tools/game/cross.sumocfg`` of the eclipse-sumo wheel), with
   30 % of the vehicles equipped, 100 passes, a prediction every frame;
 * ``idle_overhead_ratio`` — wall time with the plugin loaded but nothing equipped over wall time
-  without it, same traffic, interleaved runs; once with an equip rule that can equip nobody, and
-  once (``idle_overhead_ratio_waiting``) with one that is asked about every departure but matches
-  none (a vType absent from the traffic): the case of a big scenario with rare equipped vehicles.
+  without it, same traffic, interleaved runs in rotated order, the median of the side-by-side ratios;
+  once with an equip rule that can equip nobody, and once (``idle_overhead_ratio_waiting``) with one
+  that is asked about every departure but matches none (a vType absent from the traffic): the case of
+  a big scenario with rare equipped vehicles.
 
 The traffic is warmed up for 60 s before timing; the plugin is attached after the warm-up and
 equips vehicles already driving (up to the count asked for), so every timed step has them all.
@@ -113,18 +114,24 @@ def bench_step(*, repeats: int = 3, model_dir: str | None = None, sim_s: float =
                          "mc_scope": model.config.mc_scope,
                          "every": 1, "sim_s": sim_s, "repeats": repeats})
         rows.append(traffic_rtf(model_dir=model_dir, sumocfg=traffic_sumocfg, sim_s=traffic_sim_s))
-        idle, waiting, bare = [], [], []
         idle_sim_s = 600.0  # long enough that the plugin's listener call, not timer noise, is measured
         absent = EquipPolicy(vtype="no-such-vtype")
-        for r in range(max(repeats, 5)):  # interleaved: noise hits all alike
-            idle.append(_timed(model, bridge, equipped=0, samples=100, sim_s=idle_sim_s, seed=r)["wall_s"])
-            waiting.append(_timed(model, bridge, equipped=0, samples=100, sim_s=idle_sim_s, seed=r,
-                                  equip=absent)["wall_s"])
-            bare.append(_timed(model, bridge, equipped=None, samples=100, sim_s=idle_sim_s, seed=r)["wall_s"])
-        for figure, walls in (("idle_overhead_ratio", idle), ("idle_overhead_ratio_waiting", waiting)):
+        kinds = {"idle": {"equipped": 0}, "waiting": {"equipped": 0, "equip": absent}, "bare": {"equipped": None}}
+        walls: dict[str, list[float]] = {k: [] for k in kinds}
+        n_idle = max(repeats, 5)
+        order = list(kinds)
+        for r in range(n_idle):  # interleaved, order rotated: a slow spell hits each kind alike
+            for kind in order[r % 3:] + order[:r % 3]:
+                walls[kind].append(_timed(model, bridge, samples=100, sim_s=idle_sim_s, seed=r, **kinds[kind])["wall_s"])
+        for figure, kind in (("idle_overhead_ratio", "idle"), ("idle_overhead_ratio_waiting", "waiting")):
+            # median of the ratios of runs taken side by side (same seed, seconds apart), not the ratio
+            # of medians: the machine's drift over the minutes of the loop cancels within a pair
+            ratios = [w / b for w, b in zip(walls[kind], walls["bare"], strict=True)]
             rows.append({"bench": "step", "figure": figure, "unit": "ratio", "equipped": 0, "n_samples": 100,
-                         "value": round(statistics.median(walls) / statistics.median(bare), 4),
-                         "idle_wall_s": round(statistics.median(walls), 4),
-                         "bare_wall_s": round(statistics.median(bare), 4),
-                         "sim_s": idle_sim_s, "repeats": max(repeats, 5)})
+                         "value": round(statistics.median(ratios), 4),
+                         "ratio_of_medians": round(statistics.median(walls[kind]) / statistics.median(walls["bare"]), 4),
+                         "ratios": [round(x, 4) for x in ratios],
+                         "idle_wall_s": round(statistics.median(walls[kind]), 4),
+                         "bare_wall_s": round(statistics.median(walls["bare"]), 4),
+                         "sim_s": idle_sim_s, "repeats": n_idle})
     return rows

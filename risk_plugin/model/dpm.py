@@ -448,7 +448,7 @@ class DPM(nn.Module):
                 outs.append(h)
             seq = outs
         assert h is not None
-        parts = [apply(h, "conv_out").flatten(1)]
+        branches = [(h, "conv_out")]  # (branch output, its mask's name), in head_fc's column order
 
         if cfg.uses_state:
             s = self._state_input(state, action)  # [B, T, D], normalised
@@ -457,11 +457,43 @@ class DPM(nn.Module):
             mh = None
             if masks is not None and "state_h" in masks:
                 mh = masks["state_h"].expand(n, b, -1).reshape(rows, -1)
-            parts.append(apply(self.state_branch(s, mh), "state_out"))
+            branches.append((self.state_branch(s, mh), "state_out"))
 
-        z = torch.cat(parts, dim=1) if len(parts) > 1 else parts[0]
-        z = apply(F.relu(self.head_fc(z)), "head")
+        if masks is not None and all(z.shape[0] == b for z, _ in branches) and rows > b:
+            hidden = self._masked_head_fc(branches, masks, n, b)  # branches still deterministic ("head")
+        else:
+            parts = [apply(z, name).flatten(1) for z, name in branches]
+            hidden = self.head_fc(torch.cat(parts, dim=1) if len(parts) > 1 else parts[0])
+        z = apply(F.relu(hidden), "head")
         return self.head_out(z).view(n, b)
+
+    def _masked_head_fc(self, branches: list[tuple[Tensor, str]], masks: Masks, n: int, b: int) -> Tensor:
+        """``head_fc`` of the ``n*B`` masked rows ``cat_i(m_i (.) z_i)`` from B-row branch outputs ``z_i``
+        (each flattened after its first axis, as its mask is).
+
+        ``head_fc`` is linear, so pass p of sequence j is ``sum_i m_i[p, j] @ (z_i[j, :, None] * W_i^T)``:
+        one batched matmul per branch against B scaled weight matrices ``[D_i, O]``, instead of writing
+        ``n*B`` masked copies of every branch output and concatenating them (the copies cost more than
+        the matmul). Same products, summed in another order: float32 results agree to rounding.
+        """
+        weight, bias = self.head_fc.weight, self.head_fc.bias  # [O, D], [O]
+        total: Tensor | None = None
+        start = 0
+        for z, name in branches:
+            z = z.flatten(1)
+            d = z.shape[1]
+            w_t = weight[:, start:start + d].t()  # [D_i, O]
+            start += d
+            mk = masks.get(name)
+            if mk is None:
+                term = (z @ w_t).unsqueeze(1)  # [B, 1, O]: the same in every pass
+            else:
+                mk = mk.reshape(n, mk.shape[1], d)
+                per_pass = mk[:, 0] if mk.shape[1] == 1 else mk.transpose(0, 1)  # [n, D_i] shared, or [B, n, D_i]
+                term = torch.matmul(per_pass, z.unsqueeze(2) * w_t)  # [B, n, O]
+            total = term if total is None else total + term
+        assert total is not None and start == weight.shape[1]
+        return (total + bias).transpose(0, 1).reshape(n * b, -1)
 
 
 def _autocast(bf16: bool, device: torch.device) -> contextlib.AbstractContextManager:

@@ -65,6 +65,7 @@ class RiskPlugin(StepListener):
         self.meta = model_meta
         self.cfg = config
         self.equip = equip
+        self._may_equip = not equip.empty  # asked every step: the policy is frozen, so decide once
         self.log = log
         self.cameras = tuple(model.config.cameras)
         self.seq_len = int(model.config.seq_len)
@@ -96,7 +97,7 @@ class RiskPlugin(StepListener):
         cap = self.equip.max_equipped
         # Every TraCI call costs, even in libsumo: a plugin that can equip nobody asks nothing, and
         # one with nobody equipped asks only who departed (the idle-overhead figure of bench step).
-        if not self.equip.empty and (cap is None or len(self.tracks) < cap):
+        if self._may_equip and (cap is None or len(self.tracks) < cap):
             departed = sim.simulation.getDepartedIDList()
             if not self._attached:  # attached mid-run: vehicles already driving are candidates too
                 self._attached = True

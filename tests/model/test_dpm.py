@@ -290,3 +290,24 @@ def test_one_row_of_masks_is_shared_by_every_sequence(scope: str) -> None:
     assert shared.std(dim=0).min() > 0
     with pytest.raises(ValueError, match="masks hold 6 passes"):
         mc_predict(model, batch, 5, seed=0, masks=bank)
+
+
+@pytest.mark.parametrize("rows_of_masks", [1, 3])
+def test_masked_head_fc_equals_masking_each_pass_then_the_linear_layer(rows_of_masks: int) -> None:
+    """The head-scope shortcut (head_fc is linear: mask (.) z then W equals the mask times z-scaled W)
+    against the literal computation: n*B masked copies, concatenated, through head_fc. A branch
+    without a mask is used as is in every pass."""
+    model = DPM(tiny_config(mc_scope="head", dropout=0.3)).eval()
+    g = torch.Generator().manual_seed(5)
+    n, b = 7, 3
+    d_conv = model.head_fc.in_features - model.config.lstm_hidden
+    z_conv, z_state = torch.randn(b, d_conv, generator=g), torch.randn(b, model.config.lstm_hidden, generator=g)
+    masks = {"conv_out": (torch.rand(n, rows_of_masks, d_conv, generator=g) < 0.7).float() / 0.7}
+    branches = [(z_conv, "conv_out"), (z_state, "state_out")]
+    with torch.no_grad():
+        fast = model._masked_head_fc(branches, masks, n, b)
+        copies = torch.cat([(z_conv.unsqueeze(0) * masks["conv_out"]).reshape(n * b, d_conv),
+                            z_state.repeat(n, 1)], dim=1)
+        ref = model.head_fc(copies)
+    assert fast.shape == (n * b, model.config.head_hidden)
+    torch.testing.assert_close(fast, ref, rtol=1e-5, atol=1e-6)
