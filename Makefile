@@ -40,7 +40,7 @@ traffic-data: $(STAMP)
 traffic-model: traffic-data
 	$(VENV)/bin/risk-plugin train --data $(TRAFFIC)/data --out $(TRAFFIC)/model --labels online --stride 2 \
 	  --config configs/traffic_model.toml --state-columns speed_mps,accel_mps2 --mc-samples 30 --threads 2 \
-	  --seed 0 --resume --serve-mc-scope head
+	  --seed 0 --resume --serve-mc-scope head --serve-flag-time-constant 0.7213475
 
 traffic-eval: $(STAMP)
 	$(VENV)/bin/risk-plugin traffic-eval --out $(TRAFFIC)/eval --model $(or $(MODEL),$(TRAFFIC)/model) \

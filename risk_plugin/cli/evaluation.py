@@ -92,6 +92,7 @@ def add_traffic_eval(sub: argparse._SubParsersAction) -> None:
     option(p, "--samples", type=int, default=plugin_default("samples"), help="MC passes per prediction")
     option(p, "--every", type=int, default=plugin_default("every"), help="predict every k-th 20 Hz frame")
     option(p, "--flag-time-constant", type=float, default=plugin_default("flag_time_constant_s"),
+           default_text="the model's (model.json serving.flag_time_constant_s), else 0",
            help="s: flag on an exponential average of each vehicle's p_mean (0: on each prediction)")
     option(p, "--seed", type=int, field="TrafficEvalConfig.seed", help="SUMO, equipment and MC seed")
     p.add_argument("--card", action="store_true",

@@ -122,6 +122,7 @@ def _add_plugin_args(p: argparse.ArgumentParser, *, model_field: str) -> None:
     option(p, "--flag-threshold", type=float, field="PluginConfig.flag_threshold",
            help="risk.flag = 1 when p_mean >= this")
     option(p, "--flag-time-constant", type=float, field="PluginConfig.flag_time_constant_s",
+           default_text="the model's (model.json serving.flag_time_constant_s), else 0",
            help="s: draw the flag on an exponential average of each vehicle's p_mean with this time constant "
                 "(0: on each prediction alone)")
     option(p, "--react", field="PluginConfig.react", choices=("none", "brake"), help="reaction to a confident flag")

@@ -239,6 +239,10 @@ def add_train(sub: argparse._SubParsersAction) -> None:
                    help="save the trained weights to be served with this MC scope (e.g. trained with --mc-scope gal, "
                         "served head: the ConvLSTM runs once for all passes); the metrics are the served model's "
                         "(default: as trained)")
+    p.add_argument("--serve-flag-time-constant", type=float, default=None, metavar="S",
+                   help="record in model.json that the plugin should flag on an exponential average of each "
+                        "vehicle's p_mean with this time constant, s (run --flag-time-constant overrides it; "
+                        "default: not recorded, i.e. flag on each prediction)")
     p.add_argument("--labels", default="episode", choices=LABEL_RULES,
                    help="episode: the paper's (the last --horizon s of each episode, labelled with its outcome); "
                         "online: every window, labelled 1 when a collision follows within --horizon s "
@@ -260,7 +264,7 @@ def cmd_train(args: argparse.Namespace) -> int:
                        label_rule=args.labels, mc_samples=args.mc_samples, init_dir=args.init,
                        command=command_line(args, ["risk-plugin", "train"]), force=args.force,
                        resume=args.resume, state_columns=csv_list(args.state_columns) if args.state_columns else (),
-                       serve_mc_scope=args.serve_mc_scope)
+                       serve_mc_scope=args.serve_mc_scope, serve_flag_time_constant_s=args.serve_flag_time_constant)
     result = train_model(req, progress=not args.no_progress)
     if args.json:
         print_json(result.to_dict())

@@ -39,7 +39,7 @@ def model_card_markdown(meta: Mapping[str, Any], *, n_params: int, weights_bytes
         + f", fused into a collision probability for a window of {cfg.seq_len} frames at 20 Hz. "
         + _dropout_text(cfg, meta.get("served_as") or {}) +
         " Run it with many stochastic passes (`mc_predict`, e.g. 100-1000) and read the mean, spread and mode "
-        "(certain / uncertain / conflicting).", "",
+        "(certain / uncertain / conflicting)." + _serving_text(meta.get("serving") or {}), "",
         "## Training data", "",
         f"- Dataset `{ds.get('dir')}` ({ds.get('manifest_episodes')} episodes; fingerprint of the windows used "
         f"`{meta.get('dataset_fingerprint')}`, training windows `{meta.get('training_data_fingerprint')}`).",
@@ -116,6 +116,15 @@ def model_card_markdown(meta: Mapping[str, Any], *, n_params: int, weights_bytes
         "measures model uncertainty, not sensor noise or scenario novelty it was never shown.",
     ]
     return "\n".join(lines) + "\n"
+
+
+def _serving_text(serving: dict[str, Any]) -> str:
+    """The plugin defaults the model asks for (``model.json`` ``serving``), in words."""
+    tau = serving.get("flag_time_constant_s")
+    if not tau:
+        return ""
+    return (f" The plugin flags it on an exponential average of each vehicle's p_mean with a {tau:g}-s time "
+            "constant (`serving.flag_time_constant_s`; `run --flag-time-constant 0` flags each prediction alone).")
 
 
 def _dropout_text(cfg: Any, served_as: dict[str, str]) -> str:

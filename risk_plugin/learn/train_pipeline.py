@@ -10,12 +10,13 @@ does), and write ``model.safetensors`` + ``model.json`` (provenance, metrics, hi
 """
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from risk_plugin.errors import UserError
+from risk_plugin.errors import FieldError, UserError
 from risk_plugin.learn.model_card import model_card_markdown
 from risk_plugin.learn.provenance import dataset_facts, hardware_info
 from risk_plugin.learn.splits import hold_out_episodes
@@ -57,6 +58,15 @@ class TrainRequest:
     # serve the trained weights with another MC scope (e.g. trained "gal", served "head": the same
     # weights, MC masks on the branch outputs and head only); the metrics are the served model's
     serve_mc_scope: str | None = None
+    # recorded in model.json "serving": the plugin then flags on an exponential average of p_mean with
+    # this time constant unless told otherwise (PluginConfig.flag_time_constant_s None); None: not set
+    serve_flag_time_constant_s: float | None = None
+
+    def __post_init__(self) -> None:
+        tau = self.serve_flag_time_constant_s
+        if tau is not None and not (math.isfinite(tau) and tau >= 0):
+            raise FieldError("TrainRequest", "serve_flag_time_constant_s",
+                             f"must be a finite number of seconds >= 0, got {tau}")
 
 
 @dataclass(frozen=True)
@@ -212,6 +222,8 @@ def train_model(req: TrainRequest, *, progress: bool = True) -> TrainResult:
         "history": hist.to_dict(), **({"init_from": init_prov} if init_prov else {}),
         "hardware": hardware_info(), "trained_s": round(t_train, 1),
         **({"served_as": served_as} if served_as else {}),
+        **({"serving": {"flag_time_constant_s": float(req.serve_flag_time_constant_s)}}
+           if req.serve_flag_time_constant_s is not None else {}),
     }
     checkpoint.save(out, model, jsonable(meta))
     (out / RESUME_FILE).unlink(missing_ok=True)  # the model is saved: nothing left to resume

@@ -11,9 +11,9 @@ already below 0.005 at 10000 passes.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
-from risk_plugin.errors import FieldError
+from risk_plugin.errors import FieldError, UserError
 from risk_plugin.sim.sensors import SensorConfig
 
 REACTIONS = ("none", "brake")
@@ -28,9 +28,10 @@ class PluginConfig:
     flag_threshold: float = 0.5  # risk.flag = p_mean >= this
     # > 0: the flag is drawn on an exponential average of each vehicle's p_mean over its predictions
     # with this time constant, not on one prediction alone (most false flags in traffic are p_mean
-    # crossing the threshold for a single prediction: docs/traffic.md §4). 0: off. risk.p and the
-    # log's p_mean stay the prediction's own mean.
-    flag_time_constant_s: float = 0.0
+    # crossing the threshold for a single prediction: docs/traffic.md §4). 0: off. None: the model's
+    # own serving default (model.json "serving": {"flag_time_constant_s": ...}), 0 where it names none
+    # (see resolve_for_model). risk.p and the log's p_mean stay the prediction's own mean.
+    flag_time_constant_s: float | None = None
     react: str = "none"
     react_source: str = "dpm"  # which warning triggers the reaction: the DPM or SUMO's TTC
     react_quantile_threshold: float = 0.5  # brake when p_q05 >= this ("flagged with confidence"),
@@ -69,9 +70,10 @@ class PluginConfig:
             raise bad("react_source", f"must be one of {', '.join(SOURCES)}, got {self.react_source!r}")
         if self.react_source == "ttc" and not self.ttc_baseline:
             raise bad("react_source", "ttc needs the TTC baseline (SSM device)")
-        if not (math.isfinite(self.flag_time_constant_s) and self.flag_time_constant_s >= 0):
-            raise bad("flag_time_constant_s", f"must be a finite number of seconds >= 0 (0: no smoothing), "
-                                              f"got {self.flag_time_constant_s}")
+        tau = self.flag_time_constant_s
+        if tau is not None and not (isinstance(tau, int | float) and math.isfinite(tau) and tau >= 0):
+            raise bad("flag_time_constant_s", f"must be a finite number of seconds >= 0 (0: no smoothing; "
+                                              f"None: the model's default), got {tau}")
         for name in ("flag_threshold", "react_quantile_threshold"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise bad(name, f"must be in [0, 1], got {getattr(self, name)}")
@@ -82,6 +84,24 @@ class PluginConfig:
         if not (self.ttc_threshold_s > 0 and math.isfinite(self.ttc_threshold_s)):
             raise bad("ttc_threshold_s", f"must be a finite number of seconds > 0 (a warning when the time to "
                                          f"collision falls below it), got {self.ttc_threshold_s}")
+
+
+def model_flag_time_constant(meta: dict) -> float:
+    """The flag time constant a model's ``model.json`` asks to be served with (``serving``), 0 if none."""
+    serving = meta.get("serving") or {}
+    if not isinstance(serving, dict):
+        raise UserError(f"model.json: serving must be an object, got {serving!r}")
+    tau = serving.get("flag_time_constant_s", 0.0)
+    if isinstance(tau, bool) or not (isinstance(tau, int | float) and math.isfinite(tau) and tau >= 0):
+        raise UserError(f"model.json: serving.flag_time_constant_s must be a finite number of seconds >= 0, got {tau!r}")
+    return float(tau)
+
+
+def resolve_for_model(config: PluginConfig, meta: dict) -> PluginConfig:
+    """``config`` with every model-dependent default (None) replaced by the model's own value."""
+    if config.flag_time_constant_s is not None:
+        return config
+    return replace(config, flag_time_constant_s=model_flag_time_constant(meta))
 
 
 def _memory_note(samples: int) -> str:
@@ -97,14 +117,14 @@ def _memory_note(samples: int) -> str:
         return ""
 
 
-def smoothed_risk(previous: tuple[float, float] | None, p: float, t_s: float, time_constant_s: float) -> float:
+def smoothed_risk(previous: tuple[float, float] | None, p: float, t_s: float, time_constant_s: float | None) -> float:
     """Exponential average of a vehicle's risk: ``previous`` = (its average, at time) or None.
 
     The weight of the new prediction is ``1 - exp(-dt / time_constant_s)``, so the average forgets
     at the same rate whatever the prediction interval (0.5 s apart and a 0.7213-s constant: 0.5).
-    ``time_constant_s`` 0 returns ``p``.
+    ``time_constant_s`` 0 (or None: a config not yet resolved for its model) returns ``p``.
     """
-    if time_constant_s <= 0 or previous is None or t_s <= previous[1]:
+    if not time_constant_s or time_constant_s <= 0 or previous is None or t_s <= previous[1]:
         return p
     a = 1.0 - math.exp(-(t_s - previous[1]) / time_constant_s)
     return a * p + (1.0 - a) * previous[0]

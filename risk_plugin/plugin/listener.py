@@ -27,7 +27,7 @@ import numpy as np
 from traci.step import StepListener
 
 from render.poses import VehicleState
-from risk_plugin.plugin.config import PluginConfig, smoothed_risk
+from risk_plugin.plugin.config import PluginConfig, resolve_for_model, smoothed_risk
 from risk_plugin.sim.equip import EquipPolicy, sensor_seed
 from risk_plugin.sim.frames import ActionFn, FrameLoop, RecordConfig, sumo_action
 
@@ -63,7 +63,7 @@ class RiskPlugin(StepListener):
         self.sim = sim
         self.model = model
         self.meta = model_meta
-        self.cfg = config
+        self.cfg = config = resolve_for_model(config, model_meta)  # e.g. the model's flag time constant
         self.equip = equip
         self._may_equip = not equip.empty  # asked every step: the policy is frozen, so decide once
         self.log = log

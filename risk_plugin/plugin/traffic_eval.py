@@ -27,7 +27,7 @@ from risk_plugin.config import to_dict
 from risk_plugin.data.factory import FactoryConfig, build_factory, plan_nets
 from risk_plugin.errors import FieldError, UserError
 from risk_plugin.files import atomic_write_text, check_output_dir
-from risk_plugin.plugin.config import PluginConfig
+from risk_plugin.plugin.config import PluginConfig, resolve_for_model
 from risk_plugin.plugin.risklog import HORIZON_S
 
 FRAME_S = 0.05
@@ -119,6 +119,9 @@ def run_traffic_eval(config: TrafficEvalConfig, *, out: str | Path, log: Any = N
 
     say = log or (lambda m: None)
     out = check_output_dir(out, what="--out")
+    model, meta = load_model_for_run(config.model, None)
+    # the model's serving defaults (e.g. its flag time constant) are part of what is evaluated
+    config = replace(config, plugin=resolve_for_model(config.plugin, meta))
     runs_dir = out / "runs"
     runs_dir.mkdir(parents=True, exist_ok=True)
     signature = to_dict(config)
@@ -129,7 +132,6 @@ def run_traffic_eval(config: TrafficEvalConfig, *, out: str | Path, log: Any = N
     built = build_factory(out / "nets", config.factory, log=say)
     if not built.built:
         raise UserError(f"no net of the factory could be built ({len(built.rejected)} rejected)")
-    model, meta = load_model_for_run(config.model, None)
     specs = {s.net_id: s for s in plan_nets(config.factory)}
     per_net: dict[str, Any] = {}
     tables: dict[str, list[Any]] = {"all": [], "in": [], "out": []}
@@ -212,7 +214,7 @@ def write_card_section(model_dir: str | Path, report: dict[str, Any], command: s
         text = text[:text.index(CARD_BEGIN)].rstrip() + "\n" + text[text.index(CARD_END) + len(CARD_END):].lstrip("\n")
     c = report["config"]
     f = c["factory"]
-    tau = c["plugin"].get("flag_time_constant_s", 0.0)
+    tau = c["plugin"].get("flag_time_constant_s") or 0.0
     flag_on = f"p_mean's exponential average (time constant {tau:g} s)" if tau else "p_mean"
     section = (f"{CARD_BEGIN}\n## By net: held-out factory nets, DPM vs SUMO's TTC on the same runs\n\n"
                f"`{command}`\n\n{f['nets']} nets of factory seed {f['seed']} (never trained on), kinds "

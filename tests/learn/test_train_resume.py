@@ -238,11 +238,17 @@ def test_serve_mc_scope_saves_the_same_weights_for_head_serving(data, tmp_path, 
     cfg.write_text(TINY_MODEL_TOML)
     rc, _, err = run_cli(_train_argv(data, tmp_path / "gal", cfg))
     assert rc == 0, err
-    rc, _, err = run_cli(_train_argv(data, tmp_path / "head", cfg, "--serve-mc-scope", "head"))
+    rc, _, err = run_cli(_train_argv(data, tmp_path / "head", cfg, "--serve-mc-scope", "head",
+                                     "--serve-flag-time-constant", "0.72"))
     assert rc == 0, err
     gal, gal_meta = checkpoint.load(tmp_path / "gal")
     head, meta = checkpoint.load(tmp_path / "head")
     assert gal_meta["model_config"].mc_scope == "gal" and "served_as" not in gal_meta
+    assert "serving" not in gal_meta
     assert meta["model_config"].mc_scope == "head"
     assert meta["served_as"] == {"trained_mc_scope": "gal", "served_mc_scope": "head"}
+    assert meta["serving"] == {"flag_time_constant_s": 0.72}  # what the plugin then flags on by default
+    assert "0.72-s time constant" in (tmp_path / "head" / "MODEL_CARD.md").read_text()
+    msg = one_line_error(*run_cli(_train_argv(data, tmp_path / "bad", cfg, "--serve-flag-time-constant", "-1"))[::2])
+    assert "serve_flag_time_constant_s" in msg or "--serve-flag-time-constant" in msg
     assert_same_model(head, gal)  # the same training, bit for bit; only the masks' place differs

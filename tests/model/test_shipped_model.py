@@ -97,3 +97,8 @@ def test_the_default_model_is_the_traffic_model_and_the_paper_model_is_reachable
     assert traffic["train_config"]["sample_weights"] is False  # class-balanced (docs/traffic.md §3)
     card = (shipped_model_dir() / "MODEL_CARD.md").read_text()
     assert "## By net: held-out factory nets" in card and "--factory-nets 24" in card
+    # served with the flag on a 0.72-s exponential average of p_mean (docs/traffic.md §4)
+    from risk_plugin.plugin.config import model_flag_time_constant
+
+    assert model_flag_time_constant(traffic) == pytest.approx(0.5 / math.log(2.0), abs=1e-6)
+    assert model_flag_time_constant(paper) == 0.0  # the demo's braking hold was tuned on the raw flag

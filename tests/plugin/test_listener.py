@@ -10,6 +10,7 @@ import math
 import shutil
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -342,9 +343,9 @@ def test_flag_on_the_smoothed_risk(tmp_path, tiny_model_dir):
 
     cfg = build_tiny_net(tmp_path / "net", step_length_s=0.05)
 
-    def logged(tau: float, threshold: float) -> list:
-        log = tmp_path / f"risk-{tau}.parquet"
-        run(RunConfig(sumocfg=str(cfg), model=str(tiny_model_dir), end_s=15.0, log=str(log),
+    def logged(tau: float | None, threshold: float, model_dir: Path = tiny_model_dir) -> list:
+        log = tmp_path / f"risk-{tau}-{model_dir.name}.parquet"
+        run(RunConfig(sumocfg=str(cfg), model=str(model_dir), end_s=15.0, log=str(log),
                       plugin=PluginConfig(samples=8, ttc_baseline=False, flag_time_constant_s=tau,
                                           flag_threshold=threshold),
                       equip=EquipPolicy(probability=0.5, seed=3)))
@@ -366,3 +367,26 @@ def test_flag_on_the_smoothed_risk(tmp_path, tiny_model_dir):
     flags = [r["flagged"] for _, r in smooth]
     assert 0 < sum(flags) < len(flags)
     assert flags != [r["p_mean"] >= thr for _, r in raw]  # and the average did change some
+    # a model whose model.json asks for that time constant gets it when the run does not say (None)
+    asking = tmp_path / "asking-model"
+    shutil.copytree(tiny_model_dir, asking)
+    meta = json.loads((asking / "model.json").read_text())
+    (asking / "model.json").write_text(json.dumps({**meta, "serving": {"flag_time_constant_s": 0.3}}))
+    assert [r["flagged"] for _, r in logged(None, thr, asking)] == flags
+    off = [r["flagged"] for _, r in logged(0.0, thr, asking)]  # told 0: each prediction alone
+    assert off == [r["flagged"] for _, r in logged(0.0, thr)] and off != flags
+
+
+def test_the_model_chooses_the_flag_time_constant_unless_told():
+    from risk_plugin.plugin.config import resolve_for_model
+
+    asks = {"serving": {"flag_time_constant_s": 0.72}}
+    assert resolve_for_model(PluginConfig(), asks).flag_time_constant_s == 0.72
+    assert resolve_for_model(PluginConfig(), {}).flag_time_constant_s == 0.0  # a model that names none
+    assert resolve_for_model(PluginConfig(flag_time_constant_s=0.0), asks).flag_time_constant_s == 0.0
+    assert resolve_for_model(PluginConfig(flag_time_constant_s=2.0), asks).flag_time_constant_s == 2.0
+    for bad in (-1, "fast", float("nan"), True):
+        with pytest.raises(UserError, match="serving.flag_time_constant_s must be a finite number"):
+            resolve_for_model(PluginConfig(), {"serving": {"flag_time_constant_s": bad}})
+    with pytest.raises(UserError, match="serving must be an object"):
+        resolve_for_model(PluginConfig(), {"serving": [0.7]})
