@@ -27,7 +27,7 @@ from risk_plugin.config import to_dict
 from risk_plugin.data.factory import FactoryConfig, build_factory, plan_nets
 from risk_plugin.errors import FieldError, UserError
 from risk_plugin.files import atomic_write_text, check_output_dir
-from risk_plugin.plugin.config import PluginConfig, resolve_for_model
+from risk_plugin.plugin.config import PluginConfig, resolve_for_model, smoothed_risk
 from risk_plugin.plugin.risklog import HORIZON_S
 
 FRAME_S = 0.05
@@ -78,19 +78,36 @@ def _score_rows(table: Any, *, every: int) -> dict[str, Any]:
 THRESHOLDS = (0.05, 0.1, 0.2, 0.3, 0.5, 0.7)
 
 
-def _by_threshold(table: Any, *, every: int) -> list[dict[str, Any]]:
-    """The DPM's flags re-drawn at other thresholds (``flagged = p_mean >= t``) from the logged
-    ``p_mean``: the trade-off between warned collisions and false flags, with no rerun. AUROC and AP
-    do not depend on the threshold."""
+def flag_scores(table: Any, time_constant_s: float) -> np.ndarray:
+    """What the plugin drew each logged row's flag on: ``p_mean``, or with a time constant its
+    exponential average over that vehicle's earlier rows (:func:`smoothed_risk`, as the plugin does)."""
+    p = table.column("p_mean").to_numpy(zero_copy_only=False).astype(np.float64)
+    if not time_constant_s:
+        return p
+    vids = table.column("vehicle_id").to_pylist()
+    times = table.column("time_s").to_numpy(zero_copy_only=False).astype(np.float64)
+    score = np.empty_like(p)
+    last: dict[str, tuple[float, float]] = {}
+    for i in sorted(range(len(p)), key=lambda i: (vids[i], times[i])):
+        score[i] = smoothed_risk(last.get(vids[i]), float(p[i]), float(times[i]), time_constant_s)
+        last[vids[i]] = (float(score[i]), float(times[i]))
+    return score
+
+
+def _by_threshold(table: Any, *, every: int, time_constant_s: float = 0.0) -> list[dict[str, Any]]:
+    """The DPM's flags re-drawn at other thresholds (``flagged = score >= t``, the score as the plugin
+    drew its flag: :func:`flag_scores`) from the logged ``p_mean``: the trade-off between warned
+    collisions and false flags, with no rerun. AUROC and AP do not depend on the threshold."""
     import pyarrow as pa
     import pyarrow.compute as pc
 
     dpm = table.filter(pc.equal(table.column("method"), "dpm"))
     if dpm.num_rows == 0:
         return []
+    score = pa.array(flag_scores(dpm, time_constant_s).astype(np.float32))  # the log keeps p_mean in float32
     out = []
     for t in THRESHOLDS:
-        flagged = pc.greater_equal(dpm.column("p_mean"), pa.scalar(t, pa.float32()))
+        flagged = pc.greater_equal(score, pa.scalar(t, pa.float32()))
         s = _score_rows(dpm.set_column(dpm.column_names.index("flagged"), "flagged", flagged), every=every).get("dpm", {})
         out.append({"threshold": t, **{k: s.get(k) for k in ("warned_collisions", "collisions", "mean_lead_time_s",
                                                               "false_flags_per_hour", "calm_flagged_share")}})
@@ -155,7 +172,8 @@ def run_traffic_eval(config: TrafficEvalConfig, *, out: str | Path, log: Any = N
         tables["in" if spec.junction_type in config.trained_junction_types else "out"].append(table)
     pooled = {name: _score_rows(pa.concat_tables(ts), every=config.plugin.every) if ts else {}
               for name, ts in tables.items()}
-    by_threshold = _by_threshold(pa.concat_tables(tables["all"]), every=config.plugin.every)
+    by_threshold = _by_threshold(pa.concat_tables(tables["all"]), every=config.plugin.every,
+                                 time_constant_s=config.plugin.flag_time_constant_s or 0.0)
     report = {"config": signature, "model": str(meta.get("dir") or config.model or "shipped"),
               "horizon_s": HORIZON_S, "nets": per_net, "pooled": pooled["all"],
               "in_distribution": pooled["in"], "out_of_distribution": pooled["out"],
@@ -190,7 +208,10 @@ def format_report(report: dict[str, Any]) -> str:
     rows("seen junction types", "", "", report["in_distribution"])
     rows("unseen junction types", "", "", report["out_of_distribution"])
     if report.get("dpm_by_threshold"):
-        lines += ["", "The DPM at other flag thresholds (all held-out nets; flags re-drawn from the logged p_mean):", "",
+        tau = (report.get("config", {}).get("plugin", {}) or {}).get("flag_time_constant_s") or 0.0
+        drawn = f"p_mean's {tau:g}-s exponential average, as the plugin drew them" if tau else "p_mean"
+        lines += ["", f"The DPM at other flag thresholds (all held-out nets; flags re-drawn from the logged "
+                      f"{drawn}):", "",
                   "| flag threshold | warned / collisions | mean lead s | false flags / h | calm flagged |",
                   "|---|---|---|---|---|"]
         for r in report["dpm_by_threshold"]:

@@ -190,3 +190,17 @@ def test_run_traffic_eval_pools_resumes_and_refuses_another_config(tmp_path, tin
     with pytest.raises(UserError, match=r"holds an evaluation with another config; use another --out$"):
         run_traffic_eval(replace(cfg, seed=1), out=out)
     assert (out / "config.json").read_bytes() == sig
+
+
+def test_flag_scores_are_the_plugins_average_per_vehicle_by_hand():
+    """Rows out of order and two vehicles interleaved: each vehicle's score is its own exponential
+    average in time order (0.5 s apart and a 0.5/ln 2 s constant: half the new prediction)."""
+    import pyarrow as pa
+
+    from risk_plugin.plugin.traffic_eval import flag_scores
+
+    table = pa.table({"vehicle_id": ["a", "b", "a", "b", "a"], "time_s": [1.0, 0.0, 0.0, 0.5, 0.5],
+                      "p_mean": pa.array([0.8, 0.6, 0.2, 0.0, 0.8], pa.float32())})
+    tau = 0.5 / math.log(2.0)
+    assert flag_scores(table, tau) == pytest.approx([0.65, 0.6, 0.2, 0.3, 0.5])
+    assert flag_scores(table, 0.0) == pytest.approx([0.8, 0.6, 0.2, 0.0, 0.8])  # off: p_mean itself
