@@ -144,6 +144,13 @@ def _junction_angles(rng: np.random.Generator, arms: int) -> list[float]:
     raise AssertionError("no arm angles found")  # cannot happen for 3 or 4 arms
 
 
+def grows_only_nets(old: dict[str, Any], new: dict[str, Any]) -> bool:
+    """Whether factory config ``new`` (a ``to_dict``) is ``old`` with more nets: then every net of
+    ``old`` is a net of ``new``, the same bytes (:func:`plan_nets` draws net i from ``(seed, i)``), and
+    a factory or dataset built with ``old`` can be extended in place."""
+    return {**old, "nets": new.get("nets")} == new and int(new["nets"]) > int(old.get("nets", 0))
+
+
 def plan_nets(config: FactoryConfig) -> list[NetSpec]:
     """The deterministic plan: kinds round-robin, everything else from ``(seed, index)``."""
     out = []
@@ -295,7 +302,11 @@ def build_factory(out_dir: str | Path, config: FactoryConfig, *, log: Any = None
             old = json.loads(saved.read_text())["config"]
         except (OSError, ValueError, KeyError):
             raise UserError(f"{saved} is not a factory.json this tool wrote") from None
-        if old != to_dict(config):
+        if old != to_dict(config) and grows_only_nets(old, to_dict(config)):
+            say = log or (lambda msg: None)
+            say(f"factory: extending {out} from {old['nets']} to {config.nets} nets (the plan's first "
+                f"{old['nets']} are the same nets)")
+        elif old != to_dict(config):
             diff = sorted(k for k in set(old) | set(to_dict(config)) if old.get(k) != to_dict(config).get(k))
             raise UserError(f"{out} holds a factory built with another config (differs in {', '.join(diff)}); "
                             "use another directory")

@@ -42,7 +42,7 @@ from risk_plugin.data.dataset import (
     write_dataset_json,
     write_manifest,
 )
-from risk_plugin.data.factory import SUMOCFG, FactoryConfig
+from risk_plugin.data.factory import SUMOCFG, FactoryConfig, grows_only_nets
 from risk_plugin.data.record_traffic import TrafficConfig, TrafficRunSpec
 from risk_plugin.errors import FieldError, UserError
 from risk_plugin.sim.frames import RecordConfig
@@ -382,6 +382,18 @@ def _move_aside(path: Path, ep_dir: Path) -> Path:
     return target
 
 
+def _check_same_config(out: Path, saved: dict[str, Any], new: dict[str, Any]) -> None:
+    """Refuse to resume ``out`` under another config; a factory dataset may grow its ``--factory-nets``
+    (the plan's first nets and their runs are the same, so the kept episodes stay valid)."""
+    if saved == new:
+        return
+    old_f, new_f = saved.get("factory"), new.get("factory")
+    if old_f and new_f and {**saved, "factory": new_f} == new and grows_only_nets(old_f, new_f):
+        return
+    diff = sorted(k for k in set(saved) | set(new) if saved.get(k) != new.get(k))
+    raise UserError(f"--resume: {out} was generated with a different config (differs in {', '.join(diff)})")
+
+
 def _prepare_resume(out: Path, config: GenerateConfig, info: dict[str, Any], tasks: list[Task],
                     log: Any) -> dict[str, dict[str, Any]]:
     """Keep verified finished episodes; delete what this dataset wrote and cannot keep (files its
@@ -390,10 +402,7 @@ def _prepare_resume(out: Path, config: GenerateConfig, info: dict[str, Any], tas
     in episodes/ (a file this dataset did not write) aside into ``episodes/.unlisted/``, never
     deleting it. Returns the kept rows."""
     saved = read_dataset_json(out)
-    if saved.get("config") != info["config"]:
-        diff = sorted(k for k in set(saved.get("config", {})) | set(info["config"])
-                      if saved.get("config", {}).get(k) != info["config"].get(k))
-        raise UserError(f"--resume: {out} was generated with a different config (differs in {', '.join(diff)})")
+    _check_same_config(out, saved.get("config", {}), info["config"])
     if saved.get("traffic", {}).get("sumocfg_sha256") != info.get("traffic", {}).get("sumocfg_sha256"):
         raise UserError(f"--resume: the sumocfg's inputs changed since {out} was generated")
     if saved.get("versions") != info["versions"]:
@@ -483,6 +492,8 @@ def generate(
     nonempty = out.is_dir() and any(out.iterdir())
     if nonempty and not resume:
         raise UserError(f"{out} is not empty; pass --resume to complete the run there, or choose a new --out")
+    if nonempty and (out / DATASET_JSON).is_file():  # before the factory below builds anything
+        _check_same_config(out, read_dataset_json(out).get("config", {}), to_dict(config))
     nets: list[str] = []
     if config.factory is not None:  # deterministic from its seed; --resume keeps the nets already built
         from risk_plugin.data.factory import build_factory

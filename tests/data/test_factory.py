@@ -4,6 +4,7 @@ from __future__ import annotations
 import json
 import math
 import xml.etree.ElementTree as ET
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -217,6 +218,14 @@ def test_resume_keeps_nets_refuses_other_config_and_skips_rejected(tmp_path, mon
     with pytest.raises(UserError, match="another config.*differs in insert_until_s, seed"):
         build_factory(out, FactoryConfig(nets=3, seed=3, kinds=("junction", "grid"), insert_until_s=20))
     assert read_factory(out).built == second.built  # the refusal changed nothing
+    with pytest.raises(UserError, match="another config.*differs in nets"):  # fewer nets would drop some
+        build_factory(out, replace(cfg, nets=2))
+    # more nets: the same first three, kept, and the fourth built
+    said: list[str] = []
+    grown = build_factory(out, replace(cfg, nets=4), log=said.append)
+    assert grown.built == [*second.built, "grid-0003"] and said == [
+        f"factory: extending {out} from 3 to 4 nets (the plan's first 3 are the same nets)"]
+    assert {p: p.stat().st_mtime_ns for p in out.glob("junction-*/*")} == mtimes
     with pytest.raises(UserError, match="not found: build the factory first"):
         read_factory(tmp_path / "nowhere")
 

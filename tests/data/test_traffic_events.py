@@ -12,6 +12,7 @@ import pytest
 from risk_plugin.data.dataset import check_dataset, read_dataset_json, read_manifest, write_manifest
 from risk_plugin.data.factory import FactoryConfig, build_factory
 from risk_plugin.data.record_traffic import Fate, TrafficConfig, TrafficRun, plan_runs
+from risk_plugin.errors import UserError
 from risk_plugin.sim.frames import RecordConfig
 from tests.helpers import run_cli
 
@@ -209,6 +210,23 @@ def test_generate_factory_dataset_and_resume(tmp_path):
     resumed = generate(cfg, out=out, workers=1, progress=False, resume=True, log=quiet)
     assert resumed["new_episodes"] == 1 + len(by_scenario["junction-0001"])
     assert read_manifest(out) == rows and check_dataset(out).ok
+
+    # a dataset of one net, resumed with two: it grows to the two-net dataset (the plan's first net is
+    # the same net with the same runs), running only the new net's run
+    small = tmp_path / "one-net"
+    generate(replace(cfg, factory=replace(NET, nets=1)), out=small, workers=1, progress=False, log=quiet)
+    said: list[str] = []
+    grown = generate(cfg, out=small, workers=1, progress=False, resume=True, log=said.append)
+    assert grown["new_episodes"] == len(by_scenario["junction-0001"])
+    assert read_manifest(small) == rows and check_dataset(small).ok
+    assert read_dataset_json(small)["config"] == info["config"]
+    assert any("extending" in m and "from 1 to 2 nets" in m for m in said)
+    # fewer nets is another config: refused before anything changes
+    before = (small / "dataset.json").read_bytes(), (small / "nets" / "factory.json").read_bytes()
+    with pytest.raises(UserError, match="different config .*differs in factory"):
+        generate(replace(cfg, factory=replace(NET, nets=1)), out=small, workers=1, progress=False, resume=True,
+                 log=quiet)
+    assert ((small / "dataset.json").read_bytes(), (small / "nets" / "factory.json").read_bytes()) == before
 
 
 def test_an_event_near_the_end_of_the_run_is_kept(tmp_path):
