@@ -73,7 +73,7 @@ class PluginConfig:
         tau = self.flag_time_constant_s
         if tau is not None and not (isinstance(tau, int | float) and math.isfinite(tau) and tau >= 0):
             raise bad("flag_time_constant_s", f"must be a finite number of seconds >= 0 (0: no smoothing; "
-                                              f"None: the model's default), got {tau}")
+                                              f"not given: the model's own), got {tau}")
         for name in ("flag_threshold", "react_quantile_threshold"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise bad(name, f"must be in [0, 1], got {getattr(self, name)}")
