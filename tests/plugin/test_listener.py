@@ -377,6 +377,17 @@ def test_flag_on_the_smoothed_risk(tmp_path, tiny_model_dir):
     assert off == [r["flagged"] for _, r in logged(0.0, thr)] and off != flags
 
 
+def test_a_model_with_a_bad_serving_block_is_refused_before_sumo_starts(tmp_path, tiny_model_dir):
+    bad = tmp_path / "bad-model"
+    shutil.copytree(tiny_model_dir, bad)
+    meta = json.loads((bad / "model.json").read_text())
+    (bad / "model.json").write_text(json.dumps({**meta, "serving": {"flag_time_constant_s": -3}}))
+    log = tmp_path / "risk.parquet"
+    with pytest.raises(UserError, match="serving.flag_time_constant_s must be a finite number of seconds >= 0, got -3"):
+        run(RunConfig(scenario="from_right", model=str(bad), log=str(log), plugin=PluginConfig(samples=2)))
+    assert not log.exists()
+
+
 def test_the_model_chooses_the_flag_time_constant_unless_told():
     from risk_plugin.plugin.config import resolve_for_model
 
