@@ -33,7 +33,7 @@ lint: $(STAMP)
 # The traffic model and its by-net table (docs/traffic.md): hours on 2 cores; every step resumes.
 TRAFFIC ?= traffic_out
 traffic-data: $(STAMP)
-	$(VENV)/bin/risk-plugin generate --out $(TRAFFIC)/data --seed 0 --factory-nets 24 --factory-seed 0 \
+	$(VENV)/bin/risk-plugin generate --out $(TRAFFIC)/data --seed 0 --factory-nets 48 --factory-seed 0 \
 	  --junction-types priority,traffic_light,right_before_left --insert-until 240 --before 6 \
 	  --calm-probability 0.25 --image-size 32 --episodes 160 --workers 2 --resume
 

@@ -96,7 +96,7 @@ def test_the_default_model_is_the_traffic_model_and_the_paper_model_is_reachable
     assert [cols[i] for i in traffic["model_config"].state_used] == ["speed_mps", "accel_mps2"]
     assert traffic["train_config"]["sample_weights"] is False  # class-balanced (docs/traffic.md §3)
     card = (shipped_model_dir() / "MODEL_CARD.md").read_text()
-    assert "## By net: held-out factory nets" in card and "--factory-nets 24" in card
+    assert "## By net: held-out factory nets" in card and "--factory-nets 48" in card
     # served with the flag on a 0.72-s exponential average of p_mean (docs/traffic.md §4)
     from risk_plugin.plugin.config import model_flag_time_constant
 
