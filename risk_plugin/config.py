@@ -37,3 +37,8 @@ def from_mapping(cls: type[T], data: dict[str, Any], *, where: str = "config") -
 def to_dict(obj: Any) -> dict[str, Any]:
     """JSON-ready dict of a (nested) dataclass; tuples become lists."""
     return json.loads(json.dumps(dataclasses.asdict(obj), default=str))
+
+
+def differing_keys(a: dict[str, Any], b: dict[str, Any]) -> list[str]:
+    """The top-level keys whose values differ between two config dicts (either side may lack one), sorted."""
+    return sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k))

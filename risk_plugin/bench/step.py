@@ -121,7 +121,7 @@ def bench_step(*, repeats: int = 3, model_dir: str | None = None, sim_s: float =
         n_idle = max(repeats, 5)
         order = list(kinds)
         for r in range(n_idle):  # interleaved, order rotated: a slow spell hits each kind alike
-            for kind in order[r % 3:] + order[:r % 3]:
+            for kind in order[r % len(order):] + order[:r % len(order)]:
                 walls[kind].append(_timed(model, bridge, samples=100, sim_s=idle_sim_s, seed=r, **kinds[kind])["wall_s"])
         for figure, kind in (("idle_overhead_ratio", "idle"), ("idle_overhead_ratio_waiting", "waiting")):
             # median of the ratios of runs taken side by side (same seed, seconds apart), not the ratio

@@ -37,7 +37,7 @@ from typing import Any
 
 import numpy as np
 
-from risk_plugin.config import to_dict
+from risk_plugin.config import differing_keys, to_dict
 from risk_plugin.errors import FieldError, UserError
 from risk_plugin.files import atomic_write_text
 
@@ -302,14 +302,14 @@ def build_factory(out_dir: str | Path, config: FactoryConfig, *, log: Any = None
             old = json.loads(saved.read_text())["config"]
         except (OSError, ValueError, KeyError):
             raise UserError(f"{saved} is not a factory.json this tool wrote") from None
-        if old != to_dict(config) and grows_only_nets(old, to_dict(config)):
-            say = log or (lambda msg: None)
-            say(f"factory: extending {out} from {old['nets']} to {config.nets} nets (the plan's first "
-                f"{old['nets']} are the same nets)")
-        elif old != to_dict(config):
-            diff = sorted(k for k in set(old) | set(to_dict(config)) if old.get(k) != to_dict(config).get(k))
-            raise UserError(f"{out} holds a factory built with another config (differs in {', '.join(diff)}); "
-                            "use another directory")
+        new = to_dict(config)
+        if old != new:
+            if not grows_only_nets(old, new):
+                raise UserError(f"{out} holds a factory built with another config (differs in "
+                                f"{', '.join(differing_keys(old, new))}); use another directory")
+            if log:
+                log(f"factory: extending {out} from {old['nets']} to {config.nets} nets (the plan's first "
+                    f"{old['nets']} are the same nets)")
     built, rejected = [], {}
     for spec in plan_nets(config):
         if not _built(spec, out):

@@ -26,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from risk_plugin.config import to_dict
+from risk_plugin.config import differing_keys, to_dict
 from risk_plugin.data.dataset import (
     DATASET_JSON,
     EPISODES_DIR,
@@ -390,8 +390,8 @@ def _check_same_config(out: Path, saved: dict[str, Any], new: dict[str, Any]) ->
     old_f, new_f = saved.get("factory"), new.get("factory")
     if old_f and new_f and {**saved, "factory": new_f} == new and grows_only_nets(old_f, new_f):
         return
-    diff = sorted(k for k in set(saved) | set(new) if saved.get(k) != new.get(k))
-    raise UserError(f"--resume: {out} was generated with a different config (differs in {', '.join(diff)})")
+    raise UserError(f"--resume: {out} was generated with a different config "
+                    f"(differs in {', '.join(differing_keys(saved, new))})")
 
 
 def _prepare_resume(out: Path, config: GenerateConfig, info: dict[str, Any], tasks: list[Task],
@@ -401,8 +401,7 @@ def _prepare_resume(out: Path, config: GenerateConfig, info: dict[str, Any], tas
     files, episodes of this plan finished after the manifest was last written); move anything else
     in episodes/ (a file this dataset did not write) aside into ``episodes/.unlisted/``, never
     deleting it. Returns the kept rows."""
-    saved = read_dataset_json(out)
-    _check_same_config(out, saved.get("config", {}), info["config"])
+    saved = read_dataset_json(out)  # its config was checked by generate() before the factory ran
     if saved.get("traffic", {}).get("sumocfg_sha256") != info.get("traffic", {}).get("sumocfg_sha256"):
         raise UserError(f"--resume: the sumocfg's inputs changed since {out} was generated")
     if saved.get("versions") != info["versions"]:

@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 
+from risk_plugin.config import differing_keys
 from risk_plugin.errors import UserError
 
 
@@ -133,7 +134,7 @@ def check_signature(path: Path, got: Any, want: Mapping[str, Any]) -> None:
     if got == want:
         return
     got = got if isinstance(got, dict) else {}
-    keys = sorted(k for k in set(got) | set(want) if got.get(k) != want.get(k))
+    keys = differing_keys(got, want)
     detail = []
     for key in keys:
         a, b = got.get(key), want.get(key)
