@@ -43,6 +43,9 @@ def add_generate(sub: argparse._SubParsersAction) -> None:
                         "write are moved to episodes/.unlisted/, never deleted")
     option(p, "--cameras", field="RecordConfig.cameras", convert=",".join, help="comma list of left,dash,right")
     option(p, "--image-size", type=int, field="RecordConfig.image_size", help="square image size in pixels")
+    p.add_argument("--radar", action="store_true",
+                   help="also record a radar of the other vehicles (range, closing speed, closest approach: "
+                        "RADAR_COLUMNS in docs/architecture.md) in each frame's state")
     option(p, "--scenarios", default=None, field="GenerateConfig.scenarios",
            default_text=default_of("GenerateConfig.scenarios"), help="comma list of built-in scenarios")
     g = p.add_argument_group("any SUMO traffic (--sumocfg)")
@@ -147,8 +150,10 @@ def config_from_args(args: argparse.Namespace) -> Any:
     """The :class:`GenerateConfig` an argparse namespace asks for (UserError on bad input)."""
     from risk_plugin.data.generate import GenerateConfig
     from risk_plugin.sim.frames import RecordConfig
+    from risk_plugin.sim.radar import RadarConfig
 
-    record = RecordConfig(cameras=csv_list(args.cameras), image_size=args.image_size)
+    record = RecordConfig(cameras=csv_list(args.cameras), image_size=args.image_size,
+                          radar=RadarConfig() if args.radar else None)
     if args.factory_nets is None:
         given = [f"--{n.replace('_', '-')}" for n in FACTORY_FLAGS if getattr(args, n) is not None]
         if given:

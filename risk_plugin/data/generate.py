@@ -296,7 +296,7 @@ def dataset_info(config: GenerateConfig, *, nets_dir: Path | None = None) -> dic
         "camera_rig": {"cameras": list(config.record.cameras), "all_cameras": list(CAMERA_NAMES),
                        "camera": to_dict(config.record.bridge_config().camera)},
         "step_length_s": STEP_LENGTH_S,
-        "state_columns": list(state_columns(config.record.cameras)),
+        "state_columns": list(state_columns(config.record.cameras, radar=config.record.radar is not None)),
         "action_columns": list(ACTION_COLUMNS),
         "source": "sumocfg" if config.traffic is not None else "scenario",
     }
@@ -385,6 +385,9 @@ def _move_aside(path: Path, ep_dir: Path) -> Path:
 def _check_same_config(out: Path, saved: dict[str, Any], new: dict[str, Any]) -> None:
     """Refuse to resume ``out`` under another config; a factory dataset may grow its ``--factory-nets``
     (the plan's first nets and their runs are the same, so the kept episodes stay valid)."""
+    record = saved.get("record")
+    if isinstance(record, dict) and "radar" not in record:  # written before the radar existed: it had none
+        saved = {**saved, "record": {**record, "radar": None}}
     if saved == new:
         return
     old_f, new_f = saved.get("factory"), new.get("factory")

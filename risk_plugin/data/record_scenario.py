@@ -41,15 +41,14 @@ def record_scenario_episode(
         if own_bridge and br is not None:
             br.close()
     frames = result.frames
-    cols = state_columns(cfg.cameras)
-    mounts = np.stack([f.mounts for f in frames])
+    cols = state_columns(cfg.cameras, radar=cfg.radar is not None)
     images = {c: np.stack([f.images[c] for f in frames]) for c in cfg.cameras} if br is not None else {}
     return EpisodeRecord(
         episode_id=episode_id, collided=result.collided, event_time_s=result.event_time_s,
         step_length_s=result.step_length_s, time_s=result.time_s, images=images,
-        state=np.concatenate([np.stack([f.estimate for f in frames]), mounts], axis=1).astype(np.float32),
+        state=np.stack([f.state_row for f in frames]),
         state_columns=cols,
-        state_true=np.concatenate([np.stack([f.truth for f in frames]), mounts], axis=1).astype(np.float32),
+        state_true=np.stack([f.true_row for f in frames]),
         state_true_columns=cols,
         action=result.action.astype(np.float32), action_columns=ACTION_COLUMNS,
         time_to_event_s=result.time_to_event_s.astype(np.float32),

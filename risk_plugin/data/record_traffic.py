@@ -388,8 +388,7 @@ class TrafficRun:
         times = np.asarray([f.time_s for f in frames], dtype=np.float64)
         n = max(int((times <= event + self.traffic.margin_s + 1e-9).sum()), 1)
         frames = frames[:n]
-        mounts = np.stack([f.mounts for f in frames])
-        cols = state_columns(self.record.cameras)
+        cols = state_columns(self.record.cameras, radar=self.record.radar is not None)
         self.stats.episodes += 1
         params = {
             "sumocfg": self.cfg.path.name, "run": self.spec.run, "sumo_seed": self.spec.seed,
@@ -406,9 +405,9 @@ class TrafficRun:
             episode_id=f"{self.spec.task_id}-{ego.index:05d}", collided=collided, event_time_s=float(event),
             step_length_s=FRAME_PERIOD_S, time_s=times[:n],
             images={c: np.stack([f.images[c] for f in frames]) for c in self.record.cameras},
-            state=np.concatenate([np.stack([f.estimate for f in frames]), mounts], axis=1).astype(np.float32),
+            state=np.stack([f.state_row for f in frames]),
             state_columns=cols,
-            state_true=np.concatenate([np.stack([f.truth for f in frames]), mounts], axis=1).astype(np.float32),
+            state_true=np.stack([f.true_row for f in frames]),
             state_true_columns=cols,
             action=np.asarray([f.action for f in frames], dtype=np.float32), action_columns=ACTION_COLUMNS,
             time_to_event_s=(event - times[:n]).astype(np.float32),

@@ -47,6 +47,7 @@ def dataset_facts(ds: Any, data_dir: str | Path, *, stride: int, horizon_s: floa
         "collided_episode_windows": int(np.asarray(getattr(ds, "episode_collided", labels)).sum()),
         "fingerprint": str(ds.fingerprint), "state_columns": list(getattr(ds, "state_columns", ())),
         "action_columns": list(getattr(ds, "action_columns", ())), "data_command": data_command(data_dir, info),
+        "radar": info.get("config", {}).get("record", {}).get("radar"),  # the RadarConfig it was recorded with
     }
 
 
@@ -60,6 +61,8 @@ def data_command(data_dir: str | Path, info: Mapping[str, Any] | None = None) ->
     argv = ["risk-plugin", "generate", "--out", str(data_dir), "--episodes", str(cfg.get("episodes")),
             "--seed", str(cfg.get("seed")), "--image-size", str(rec.get("image_size")),
             "--cameras", ",".join(rec.get("cameras", []))]
+    if rec.get("radar"):
+        argv.append("--radar")
     traffic = cfg.get("traffic")
     factory = cfg.get("factory")
     if factory and traffic:

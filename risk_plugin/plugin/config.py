@@ -14,6 +14,7 @@ import math
 from dataclasses import dataclass, field, replace
 
 from risk_plugin.errors import FieldError, UserError
+from risk_plugin.sim.radar import RadarConfig
 from risk_plugin.sim.sensors import SensorConfig
 
 REACTIONS = ("none", "brake")
@@ -95,6 +96,41 @@ def model_flag_time_constant(meta: dict) -> float:
     if isinstance(tau, bool) or not (isinstance(tau, int | float) and math.isfinite(tau) and tau >= 0):
         raise UserError(f"model.json: serving.flag_time_constant_s must be a finite number of seconds >= 0, got {tau!r}")
     return float(tau)
+
+
+def model_radar(meta: dict) -> RadarConfig | None:
+    """The radar a model must be served with: its ``model.json`` ``radar`` block (the dataset's
+    :class:`RadarConfig`), the default one for a model that reads radar columns without a block,
+    None for a model that reads none (the paper's inputs)."""
+    from risk_plugin.config import from_mapping
+    from risk_plugin.sim.radar import RADAR_COLUMNS, RadarConfig
+
+    block = meta.get("radar")
+    if block is None:
+        return RadarConfig() if set(meta.get("state_columns") or ()) & set(RADAR_COLUMNS) else None
+    if not isinstance(block, dict):
+        raise UserError(f"model.json: radar must be an object, got {block!r}")
+    try:
+        return from_mapping(RadarConfig, block, where="model.json radar")
+    except (ValueError, TypeError) as exc:
+        raise UserError(f"model.json: {exc}") from None
+
+
+def served_state_index(meta: dict, cameras: tuple[str, ...]) -> list[int] | None:
+    """Where the model's state columns (``model.json`` ``state_columns``, the dataset's) sit in the
+    row the frame loop serves (:func:`~risk_plugin.sim.frames.state_columns`); None when they are that
+    row. A column the plugin does not sense is refused in one line."""
+    from risk_plugin.sim.frames import state_columns
+
+    wanted = meta.get("state_columns")
+    served = list(state_columns(tuple(cameras), radar=model_radar(meta) is not None))
+    if not wanted or list(wanted) == served:
+        return None
+    missing = [c for c in wanted if c not in served]
+    if missing:
+        raise UserError(f"the model reads state column(s) {', '.join(missing)} that the plugin does not sense "
+                        f"(it serves {', '.join(served)})")
+    return [served.index(c) for c in wanted]
 
 
 def resolve_for_model(config: PluginConfig, meta: dict) -> PluginConfig:

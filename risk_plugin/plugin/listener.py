@@ -27,7 +27,13 @@ import numpy as np
 from traci.step import StepListener
 
 from render.poses import VehicleState
-from risk_plugin.plugin.config import PluginConfig, resolve_for_model, smoothed_risk
+from risk_plugin.plugin.config import (
+    PluginConfig,
+    model_radar,
+    resolve_for_model,
+    served_state_index,
+    smoothed_risk,
+)
 from risk_plugin.sim.equip import EquipPolicy, sensor_seed
 from risk_plugin.sim.frames import ActionFn, FrameLoop, RecordConfig, sumo_action
 
@@ -69,7 +75,9 @@ class RiskPlugin(StepListener):
         self.log = log
         self.cameras = tuple(model.config.cameras)
         self.seq_len = int(model.config.seq_len)
-        record = RecordConfig(cameras=self.cameras, image_size=int(model.config.image_size), sensors=config.sensors)
+        record = RecordConfig(cameras=self.cameras, image_size=int(model.config.image_size), sensors=config.sensors,
+                              radar=model_radar(model_meta))
+        self._state_index = served_state_index(model_meta, self.cameras)  # the model's columns of the served row
         self.frames = FrameLoop(sim, record=record, step_length_s=step_length_s, action_fn=action_fn,
                                 bridge=bridge, cameras=self.cameras)
         self.tracks: dict[str, _Track] = {}
@@ -159,7 +167,8 @@ class RiskPlugin(StepListener):
         t0 = time.perf_counter()
         images = torch.from_numpy(np.stack([np.stack([f[1] for f in self.tracks[v].frames], axis=1)
                                             for v in ready]))  # B,K,T,3,H,W
-        state = torch.from_numpy(np.stack([np.stack([f[2] for f in self.tracks[v].frames]) for v in ready]))
+        state = np.stack([np.stack([f[2] for f in self.tracks[v].frames]) for v in ready])
+        state = torch.from_numpy(state if self._state_index is None else state[..., self._state_index])
         action = torch.from_numpy(np.stack([np.stack([f[3] for f in self.tracks[v].frames]) for v in ready]))
         if self.cfg.samples and not self._fresh_masks and self._mask_bank is None:
             gen = torch.Generator().manual_seed(self.cfg.seed * 1_000_003)

@@ -33,6 +33,7 @@ from render.errors import RenderError
 from render.poses import VehicleState
 from risk_plugin.errors import FieldError, UserError
 from risk_plugin.sim.geometry import NearestSearch
+from risk_plugin.sim.radar import RADAR_COLUMNS, Radar, RadarConfig, kinematics
 from risk_plugin.sim.sensors import STATE_COLUMNS, SensorConfig, Sensors
 from risk_plugin.sim.session import snapshot
 
@@ -45,13 +46,15 @@ ActionFn = Callable[[Any, str, VehicleState, float], tuple[float, float]]
 
 @dataclass(frozen=True, kw_only=True)
 class RecordConfig:
-    """What an equipped vehicle senses: cameras, image size, sensor noise, render range."""
+    """What an equipped vehicle senses: cameras, image size, sensor noise, render range, and
+    optionally a radar of the other vehicles (:mod:`risk_plugin.sim.radar`; None: the paper's inputs)."""
 
     cameras: tuple[str, ...] = CAMERA_NAMES
     image_size: int = 64
     sensors: SensorConfig = field(default_factory=SensorConfig)
     range_m: float = 100.0
     renderer: str = "tiny"
+    radar: RadarConfig | None = None
 
     def __post_init__(self) -> None:
         unknown = [c for c in self.cameras if c not in CAMERA_NAMES]
@@ -70,9 +73,10 @@ class RecordConfig:
         return BridgeConfig(camera=self.camera_config(), range_m=self.range_m)
 
 
-def state_columns(cameras: tuple[str, ...]) -> tuple[str, ...]:
-    """The recorded/served state: the Kalman estimate, then each camera's mount in the vehicle frame."""
-    return (*STATE_COLUMNS, *mount_columns(tuple(cameras)))
+def state_columns(cameras: tuple[str, ...], *, radar: bool = False) -> tuple[str, ...]:
+    """The recorded/served state: the Kalman estimate, each camera's mount in the vehicle frame,
+    then the radar's columns when the vehicle has one."""
+    return (*STATE_COLUMNS, *mount_columns(tuple(cameras)), *(RADAR_COLUMNS if radar else ()))
 
 
 def open_bridge(net_file: str | Path, config: RecordConfig) -> Bridge:
@@ -109,6 +113,7 @@ class Contact:
     """Ground truth of one tracked vehicle so far (box geometry beside SUMO's collision list)."""
 
     distance_m: float = math.inf  # to the nearest other vehicle at the last tick
+    nearest_with: str | None = None  # which vehicle that was
     closest_m: float = math.inf
     closest_t: float | None = None
     closest_with: str | None = None
@@ -135,11 +140,20 @@ class VehicleFrame:
     mounts: np.ndarray  # camera mounts in the vehicle frame (mount_columns order)
     images: dict[str, np.ndarray] | None = None  # camera -> H×W×3 uint8, when observed with a bridge
     action: tuple[float, float] | None = None  # when observed
+    radar: np.ndarray | None = None  # RADAR_COLUMNS as measured, when the vehicle has a radar
+    radar_true: np.ndarray | None = None  # the same without noise
 
     @property
     def state_row(self) -> np.ndarray:
-        """The model's state input: estimate then mounts, float32."""
-        return np.concatenate([self.estimate, self.mounts]).astype(np.float32)
+        """The model's state input (:func:`state_columns`): estimate, mounts, radar; float32."""
+        return np.concatenate([self.estimate, self.mounts, *(() if self.radar is None else (self.radar,))]
+                              ).astype(np.float32)
+
+    @property
+    def true_row(self) -> np.ndarray:
+        """:attr:`state_row` with the exact values (the dataset's ``state_true``)."""
+        return np.concatenate([self.truth, self.mounts, *(() if self.radar_true is None else (self.radar_true,))]
+                              ).astype(np.float32)
 
 
 @dataclass
@@ -155,6 +169,7 @@ class Tick:
 @dataclass
 class _Tracked:
     sensors: Sensors | None
+    radar: Radar | None = None
     contact: Contact = field(default_factory=Contact)
     render_color: tuple[int, int, int, int] | None = None
     mounts: np.ndarray | None = None
@@ -181,7 +196,9 @@ class FrameLoop:
     # -- who is tracked ------------------------------------------------------------------------
     def spawn(self, vehicle_id: str, *, sensor_seed: int = 0) -> None:
         sensors = Sensors(self.record.sensors, seed=sensor_seed) if self.record is not None else None
-        self._tracked[vehicle_id] = _Tracked(sensors=sensors)
+        radar = Radar(self.record.radar, seed=sensor_seed) \
+            if self.record is not None and self.record.radar is not None else None
+        self._tracked[vehicle_id] = _Tracked(sensors=sensors, radar=radar)
 
     def remove(self, vehicle_id: str) -> Contact | None:
         tr = self._tracked.pop(vehicle_id, None)
@@ -231,8 +248,12 @@ class FrameLoop:
         watch = set(present) if observe is True else (set() if observe is False else set(observe) & set(present))
         if watch and self.bridge is not None:
             self.bridge.sync(states, [v for v in present if v in watch])
+        radar = None
+        if self.record.radar is not None:  # every vehicle's kinematics once a frame, for every radar
+            index = {s.vehicle_id: i for i, s in enumerate(states)}
+            radar = (index, *kinematics(states))
         for vid in present:
-            tick.vehicles[vid] = self._sense(vid, by_id[vid], t, observe=vid in watch)
+            tick.vehicles[vid] = self._sense(vid, by_id[vid], t, observe=vid in watch, radar=radar)
         return tick
 
     def _update_contacts(self, t: float, states: list[VehicleState], present: list[str]) -> None:
@@ -242,14 +263,14 @@ class FrameLoop:
         for vid in present:
             c = self._tracked[vid].contact
             d, who = nearest[vid]
-            c.distance_m = d
+            c.distance_m, c.nearest_with = d, who
             if d < c.closest_m:
                 c.closest_m, c.closest_t, c.closest_with = d, t, who
             if d == 0.0 and c.overlap_t is None:
                 c.overlap_t = t
                 c.hit_with = c.hit_with or who
 
-    def _sense(self, vid: str, s: VehicleState, t: float, *, observe: bool) -> VehicleFrame:
+    def _sense(self, vid: str, s: VehicleState, t: float, *, observe: bool, radar: tuple | None) -> VehicleFrame:
         tr = self._tracked[vid]
         assert tr.sensors is not None and self._camera_config is not None
         # Frames are 20 Hz by construction: the filter advances whole frame periods (more than one
@@ -261,10 +282,15 @@ class FrameLoop:
         if tr.mounts is None:  # the rig is fixed to the vehicle: its mounts never change
             m = camera_mounts(s.length_m, s.width_m, s.height_m, self._camera_config)
             tr.mounts = mount_vector({c: m[c] for c in self.cameras})
+        reading = reading_true = None
+        if radar is not None and tr.radar is not None:
+            index, centres, velocities, yaws = radar
+            near = index.get(tr.contact.nearest_with) if tr.contact.nearest_with is not None else None
+            reading, reading_true = tr.radar.read(index[vid], centres, velocities, yaws, near, tr.contact.distance_m)
         images = action = None
         if observe:
             if self.bridge is not None:
                 images = self.bridge.render(vid)
             action = self.action_fn(self.sim, vid, s, t)
         return VehicleFrame(vehicle_id=vid, time_s=t, state=s, estimate=estimate, truth=truth, mounts=tr.mounts,
-                            images=images, action=action)
+                            images=images, action=action, radar=reading, radar_true=reading_true)

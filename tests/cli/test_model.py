@@ -191,3 +191,33 @@ def test_train_online_labels_from_init_weights(trained, data, tiny, tmp_path):
     msg = one_line_error(*run_cli(["train", "--data", str(data), "--out", str(tmp_path / "o"), "--cameras", "left",
                                "--config", str(bad), "--init", str(parent), "--no-progress"])[::2])
     assert "--init" in msg and "filters" in msg and not (tmp_path / "o").exists()
+
+
+def test_a_model_trained_on_radar_data_is_served_with_that_radar(tiny, tmp_path):
+    """`generate --radar` → `train --state-columns` naming radar columns → the model.json names the
+    radar and its data command asks for it, and the plugin serves the model on a scenario."""
+    from risk_plugin.data.dataset import read_dataset_json
+    from risk_plugin.plugin.config import PluginConfig
+    from risk_plugin.plugin.risklog import read_log
+    from risk_plugin.plugin.run import RunConfig, run
+    from risk_plugin.sim.frames import state_columns
+    from risk_plugin.sim.radar import RadarConfig
+
+    data, out = tmp_path / "data", tmp_path / "m"
+    rc, _, err = run_cli(["generate", "--out", str(data), "--episodes", "4", "--seed", "2", "--cameras", "left",
+                          "--image-size", "32", "--radar", "--workers", "1", "--no-progress"])
+    assert rc == 0, err
+    cols = list(state_columns(("left",), radar=True))
+    assert read_dataset_json(data)["state_columns"] == cols
+    rc, _, err = run_cli(["train", "--data", str(data), "--out", str(out), "--cameras", "left", "--stride", "8",
+                          "--config", str(tiny), "--val-fraction", "0.25", "--mc-samples", "4",
+                          "--state-columns", "speed_mps,radar_range_m,cpa_time_s", "--no-progress"])
+    assert rc == 0, err
+    meta = json.loads((out / "model.json").read_text())
+    assert meta["radar"] == json.loads(json.dumps(RadarConfig().__dict__))
+    assert "--radar" in meta["data_command"].split()
+    assert meta["model_config"]["state_used"] == [cols.index(c) for c in ("speed_mps", "radar_range_m", "cpa_time_s")]
+    log = tmp_path / "risk.parquet"
+    result = run(RunConfig(scenario="from_right", model=str(out), log=str(log), plugin=PluginConfig(samples=2)))
+    rows = [r for r in read_log(log).to_pylist() if r["method"] == "dpm"]
+    assert result.evaluations > 0 and rows and all(0.0 <= r["p_mean"] <= 1.0 for r in rows)

@@ -97,6 +97,20 @@ def test_in_process_generation_layout_and_refusals(tmp_path):
         generate(_cfg(4, 12), out=out, workers=1, progress=False, resume=True)
     again = generate(cfg, out=out, workers=1, progress=False, resume=True)  # nothing left to do
     assert again["new_episodes"] == 0 and read_manifest(out) == rows
+    # a dataset written before the radar existed (no "radar" in its record) had none: it resumes,
+    # and asking for a radar now is another config
+    from dataclasses import replace
+
+    from risk_plugin.sim.radar import RadarConfig
+
+    ds_json = out / "dataset.json"
+    old = json.loads(ds_json.read_text())
+    del old["config"]["record"]["radar"]
+    ds_json.write_text(json.dumps(old))
+    assert generate(cfg, out=out, workers=1, progress=False, resume=True)["new_episodes"] == 0
+    with pytest.raises(UserError, match="different config .differs in record"):
+        generate(replace(cfg, record=replace(cfg.record, radar=RadarConfig())), out=out, workers=1, progress=False,
+                 resume=True)
     (tmp_path / "other").mkdir()
     (tmp_path / "other" / "notes.txt").write_text("mine")
     with pytest.raises(UserError, match="not a dataset"):

@@ -401,3 +401,44 @@ def test_the_model_chooses_the_flag_time_constant_unless_told():
             resolve_for_model(PluginConfig(), {"serving": {"flag_time_constant_s": bad}})
     with pytest.raises(UserError, match="serving must be an object"):
         resolve_for_model(PluginConfig(), {"serving": [0.7]})
+
+
+def test_the_model_names_the_radar_and_the_state_columns_it_reads():
+    """A model is served the radar its data was recorded with, and its state columns by name: the
+    paper's layout as is, any other order by index, a column the plugin does not sense refused."""
+    from risk_plugin.plugin.config import model_radar, served_state_index
+    from risk_plugin.sim.frames import state_columns
+    from risk_plugin.sim.radar import RadarConfig
+
+    paper = list(state_columns(("dash",)))
+    assert model_radar({"state_columns": paper}) is None and model_radar({}) is None
+    assert served_state_index({"state_columns": paper}, ("dash",)) is None
+    assert served_state_index({}, ("dash",)) is None  # a model that does not say: the served row as is
+    radar = list(state_columns(("dash",), radar=True))
+    assert model_radar({"state_columns": radar}) == RadarConfig()  # radar columns but no block: the default
+    assert model_radar({"state_columns": radar, "radar": {"range_m": 40.0}}) == RadarConfig(range_m=40.0)
+    assert served_state_index({"state_columns": radar}, ("dash",)) is None
+    shuffled = radar[::-1]
+    assert served_state_index({"state_columns": shuffled}, ("dash",)) == list(range(len(radar)))[::-1]
+    with pytest.raises(UserError, match="reads state column.s. lidar_m that the plugin does not sense"):
+        served_state_index({"state_columns": [*paper, "lidar_m"]}, ("dash",))
+    with pytest.raises(UserError, match="model.json radar: unknown key.s. range; allowed"):
+        model_radar({"radar": {"range": 40.0}})  # a typo is not a default
+    with pytest.raises(UserError, match="RadarConfig.range_m must be a positive number"):
+        model_radar({"radar": {"range_m": -1}})
+    with pytest.raises(UserError, match="radar must be an object"):
+        model_radar({"radar": 60})
+
+
+def test_a_model_reading_a_column_nobody_senses_is_refused_before_sumo_starts(tmp_path, tiny_model_dir):
+    from risk_plugin.sim.frames import state_columns
+
+    bad = tmp_path / "bad-model"
+    shutil.copytree(tiny_model_dir, bad)
+    meta = json.loads((bad / "model.json").read_text())
+    cols = [*state_columns(("dash",))[:-1], "lidar_m"]  # as many columns as the model reads, one unknown
+    (bad / "model.json").write_text(json.dumps({**meta, "state_columns": cols}))
+    log = tmp_path / "risk.parquet"
+    with pytest.raises(UserError, match="lidar_m that the plugin does not sense"):
+        run(RunConfig(scenario="from_right", model=str(bad), log=str(log), plugin=PluginConfig(samples=2)))
+    assert not log.exists()

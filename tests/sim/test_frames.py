@@ -77,23 +77,38 @@ def test_loop_asks_nothing_when_nothing_is_tracked_and_frames_every_kth_step(tmp
     assert all(f.images is None and f.action is None for f in frames)  # not observed
 
 
-def test_recording_and_serving_see_the_same_inputs(tmp_path, tiny_model_dir):
+@pytest.mark.parametrize("radar", [False, True], ids=["paper-inputs", "radar"])
+def test_recording_and_serving_see_the_same_inputs(tmp_path, tiny_model_dir, radar):
     """The same vehicle of the same SUMO run, recorded as a traffic episode and served by the
-    plugin: identical images, Kalman state and action in every frame (one code path)."""
+    plugin: identical images, Kalman state (and radar) and action in every frame (one code path)."""
+    from risk_plugin.config import to_dict
     from risk_plugin.data.record_traffic import TrafficConfig, TrafficRun, TrafficRunSpec
     from risk_plugin.model import checkpoint
+    from risk_plugin.model.dpm import DPM, ModelConfig
     from risk_plugin.plugin.config import PluginConfig
     from risk_plugin.plugin.listener import RiskPlugin
     from risk_plugin.plugin.risklog import RiskLog
     from risk_plugin.sim.equip import EquipPolicy
+    from risk_plugin.sim.frames import state_columns
+    from risk_plugin.sim.radar import RADAR_COLUMNS, RadarConfig
     from tests.helpers import build_tiny_net
 
     cfg = build_tiny_net(tmp_path, step_length_s=0.05)
-    record = RecordConfig(cameras=("dash",), image_size=32)
+    record = RecordConfig(cameras=("dash",), image_size=32, radar=RadarConfig() if radar else None)
     traffic = TrafficConfig(sumocfg=str(cfg), equip_ids=("ab.1",), end_s=25.0, max_episodes=1)
     episodes = list(TrafficRun(traffic, record, TrafficRunSpec(run=0, seed=5, id_prefix="t")))
     assert len(episodes) == 1
     ep = episodes[0]
+    assert ep.state_columns == state_columns(("dash",), radar=radar)
+    if radar:  # a model trained on radar data: the plugin gives it a radar of the same config
+        cols = state_columns(("dash",), radar=True)
+        assert ep.state_columns[-len(RADAR_COLUMNS):] == RADAR_COLUMNS
+        assert np.isfinite(ep.state).all() and not np.array_equal(ep.state, ep.state_true)  # measured: noisy
+        assert ep.state_true[:, cols.index("radar_count")].max() >= 2  # it really sees the other cars
+        tiny_model_dir = tmp_path / "radar_model"
+        mcfg = ModelConfig(cameras=("dash",), image_size=32, state_dim=len(cols), action_dim=2, stem_stride=8,
+                           filters=4, stem_channels=4, lstm_hidden=8, head_hidden=8)
+        checkpoint.save(tiny_model_dir, DPM(mcfg), {"state_columns": list(cols), "radar": to_dict(RadarConfig())})
 
     model, meta = checkpoint.load(tiny_model_dir)
     served = {}
