@@ -39,7 +39,7 @@ def _traffic_cfg() -> Path:
 
 
 def _timed(model: Any, bridge: Any, *, equipped: int | None, samples: int, sim_s: float, seed: int,
-           equip: EquipPolicy | None = None) -> dict:
+           equip: EquipPolicy | None = None, model_meta: dict | None = None) -> dict:
     from risk_plugin.sim.session import SessionConfig, SumoSession
 
     cfg = SessionConfig(sumocfg=str(_traffic_cfg()), step_length_s=0.05, seed=seed,
@@ -51,7 +51,7 @@ def _timed(model: Any, bridge: Any, *, equipped: int | None, samples: int, sim_s
         lid = None
         if equipped is not None:
             equip = equip or EquipPolicy(probability=1.0 if equipped else 0.0, seed=seed, max_equipped=equipped)
-            plugin = RiskPlugin(s.sim, model=model, model_meta={}, bridge=bridge, equip=equip, log=_NullLog(),
+            plugin = RiskPlugin(s.sim, model=model, model_meta=model_meta or {}, bridge=bridge, equip=equip, log=_NullLog(),
                                 config=PluginConfig(samples=samples, ttc_baseline=False, seed=seed),
                                 step_length_s=0.05)
             lid = s.sim.addStepListener(plugin)
@@ -99,14 +99,15 @@ def bench_step(*, repeats: int = 3, model_dir: str | None = None, sim_s: float =
     from risk_plugin.model.shipped import resolve_model_dir
     from risk_plugin.sim.frames import RecordConfig, open_bridge
 
-    model, _ = load(resolve_model_dir(model_dir))
+    model, meta = load(resolve_model_dir(model_dir))  # the meta says what it reads (a radar) and how it flags
     cams = tuple(model.config.cameras)
     net = Path(str(resources.files("sumo_nets") / "intersection.net.xml"))
     rows: list[dict] = []
     with open_bridge(net, RecordConfig(cameras=cams, image_size=int(model.config.image_size))) as bridge:
-        _timed(model, bridge, equipped=1, samples=100, sim_s=1.0, seed=0)  # warm-up
+        _timed(model, bridge, equipped=1, samples=100, sim_s=1.0, seed=0, model_meta=meta)  # warm-up
         for n in (1, 4, 16):
-            runs = [_timed(model, bridge, equipped=n, samples=100, sim_s=sim_s, seed=r) for r in range(repeats)]
+            runs = [_timed(model, bridge, equipped=n, samples=100, sim_s=sim_s, seed=r, model_meta=meta)
+                    for r in range(repeats)]
             rtf = statistics.median(r["sim_s"] / r["wall_s"] for r in runs)
             rows.append({"bench": "step", "figure": "realtime_factor", "value": round(rtf, 3), "unit": "sim_s/wall_s",
                          "equipped": n, "mean_equipped_measured": round(statistics.mean(r["mean_equipped"] for r in runs), 2),
@@ -122,7 +123,8 @@ def bench_step(*, repeats: int = 3, model_dir: str | None = None, sim_s: float =
         order = list(kinds)
         for r in range(n_idle):  # interleaved, order rotated: a slow spell hits each kind alike
             for kind in order[r % len(order):] + order[:r % len(order)]:
-                walls[kind].append(_timed(model, bridge, samples=100, sim_s=idle_sim_s, seed=r, **kinds[kind])["wall_s"])
+                walls[kind].append(_timed(model, bridge, samples=100, sim_s=idle_sim_s, seed=r, model_meta=meta,
+                                          **kinds[kind])["wall_s"])
         for figure, kind in (("idle_overhead_ratio", "idle"), ("idle_overhead_ratio_waiting", "waiting")):
             # median of the ratios of runs taken side by side (same seed, seconds apart), not the ratio
             # of medians: the machine's drift over the minutes of the loop cancels within a pair

@@ -106,6 +106,9 @@ def model_card_markdown(meta: Mapping[str, Any], *, n_params: int, weights_bytes
            if cfg.uses_state and cfg.state_used and meta.get("state_columns") else "")
         + (f", action columns {','.join(meta.get('action_columns') or [])}" if cfg.uses_action else "")
         + " (normalisation statistics are stored in the checkpoint). `predict`/`run` refuse anything else.",
+        *([f"- Its state includes a radar of the other vehicles (`radar` in model.json: {_radar_text(meta['radar'])}): "
+           "the plugin senses it from SUMO's exact positions and speeds plus that noise. A real radar's missed "
+           "targets, clutter and occlusion were never trained on."] if meta.get("radar") else []),
         ("- The label is the episode outcome, given to every window of its last 5 s; early windows of a collision "
          "episode can be genuinely ambiguous, and a window from more than 5 s before an event was never trained on."
          if ds.get("label_rule", "episode") == "episode" else
@@ -136,3 +139,8 @@ def _dropout_text(cfg: Any, served_as: dict[str, str]) -> str:
     if served_as.get("trained_mc_scope") == "gal" and cfg.mc_scope == "head":
         return f"Trained with {gal}; served with {head}, the same weights."
     return (gal if cfg.mc_scope == "gal" else head) + "."
+
+
+def _radar_text(radar: dict) -> str:
+    return (f"range {radar.get('range_m')} m, look-ahead {radar.get('horizon_s')} s, noise {radar.get('position_std_m')} m "
+            f"and {radar.get('velocity_std_mps')} m/s per target")

@@ -122,7 +122,7 @@ def test_old_checkpoint_without_state_used_reads_all_columns(tmp_path) -> None:
 
 def test_shipped_models_read_the_columns_they_were_trained_on() -> None:
     """The paper model's model.json predates state_used: it loads reading every column. The traffic
-    model reads speed and acceleration only."""
+    model reads speed, acceleration and the radar's columns."""
     d = shipped_model_dir("paper")
     assert "state_used" not in json.loads((d / checkpoint.META).read_text())["model_config"]
     model, meta = checkpoint.load(d)
@@ -131,8 +131,10 @@ def test_shipped_models_read_the_columns_they_were_trained_on() -> None:
     assert model.state_branch.ih.weight.shape[1] == cfg.state_dim + cfg.action_dim == cfg.state_input_dim
     model, meta = checkpoint.load(shipped_model_dir("traffic"))
     cfg = meta["model_config"]
-    assert [meta["state_columns"][i] for i in cfg.state_used] == ["speed_mps", "accel_mps2"]
-    assert model.state_branch.ih.weight.shape[1] == 2 + cfg.action_dim == cfg.state_input_dim
+    from risk_plugin.sim.radar import RADAR_COLUMNS
+
+    assert [meta["state_columns"][i] for i in cfg.state_used] == ["speed_mps", "accel_mps2", *RADAR_COLUMNS]
+    assert model.state_branch.ih.weight.shape[1] == 2 + len(RADAR_COLUMNS) + cfg.action_dim == cfg.state_input_dim
 
 
 def _data(**over):
