@@ -108,7 +108,7 @@ def test_in_process_generation_layout_and_refusals(tmp_path):
     del old["config"]["record"]["radar"]
     ds_json.write_text(json.dumps(old))
     assert generate(cfg, out=out, workers=1, progress=False, resume=True)["new_episodes"] == 0
-    with pytest.raises(UserError, match="different config .differs in record"):
+    with pytest.raises(UserError, match="different config .differs in record.radar.$"):
         generate(replace(cfg, record=replace(cfg.record, radar=RadarConfig())), out=out, workers=1, progress=False,
                  resume=True)
     (tmp_path / "other").mkdir()
