@@ -42,3 +42,12 @@ def to_dict(obj: Any) -> dict[str, Any]:
 def differing_keys(a: dict[str, Any], b: dict[str, Any]) -> list[str]:
     """The top-level keys whose values differ between two config dicts (either side may lack one), sorted."""
     return sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k))
+
+
+def differing_fields(a: dict[str, Any], b: dict[str, Any]) -> list[str]:
+    """:func:`differing_keys`, one level down where both sides are sections: ``record.radar``, not ``record``."""
+    out: list[str] = []
+    for k in differing_keys(a, b):
+        x, y = a.get(k), b.get(k)
+        out += [f"{k}.{sub}" for sub in differing_keys(x, y)] if isinstance(x, dict) and isinstance(y, dict) else [k]
+    return out

@@ -26,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from risk_plugin.config import differing_keys, to_dict
+from risk_plugin.config import differing_fields, to_dict
 from risk_plugin.data.dataset import (
     DATASET_JSON,
     EPISODES_DIR,
@@ -393,12 +393,8 @@ def _check_same_config(out: Path, saved: dict[str, Any], new: dict[str, Any]) ->
     old_f, new_f = saved.get("factory"), new.get("factory")
     if old_f and new_f and {**saved, "factory": new_f} == new and grows_only_nets(old_f, new_f):
         return
-    # one level down where both sides are sections (record.radar, factory.nets): the field, not the section
-    fields = [f"{k}.{sub}" if isinstance(saved.get(k), dict) and isinstance(new.get(k), dict) else k
-              for k in differing_keys(saved, new)
-              for sub in (differing_keys(saved[k], new[k]) if isinstance(saved.get(k), dict)
-                          and isinstance(new.get(k), dict) else [None])]
-    raise UserError(f"--resume: {out} was generated with a different config (differs in {', '.join(fields)})")
+    raise UserError(f"--resume: {out} was generated with a different config "
+                    f"(differs in {', '.join(differing_fields(saved, new))})")
 
 
 def _prepare_resume(out: Path, config: GenerateConfig, info: dict[str, Any], tasks: list[Task],

@@ -14,7 +14,7 @@ import math
 from dataclasses import dataclass, field, replace
 
 from risk_plugin.errors import FieldError, UserError
-from risk_plugin.sim.radar import RadarConfig
+from risk_plugin.sim.radar import RADAR_COLUMNS, RadarConfig
 from risk_plugin.sim.sensors import SensorConfig
 
 REACTIONS = ("none", "brake")
@@ -103,17 +103,13 @@ def model_radar(meta: dict) -> RadarConfig | None:
     :class:`RadarConfig`), the default one for a model that reads radar columns without a block,
     None for a model that reads none (the paper's inputs)."""
     from risk_plugin.config import from_mapping
-    from risk_plugin.sim.radar import RADAR_COLUMNS, RadarConfig
 
     block = meta.get("radar")
     if block is None:
         return RadarConfig() if set(meta.get("state_columns") or ()) & set(RADAR_COLUMNS) else None
     if not isinstance(block, dict):
         raise UserError(f"model.json: radar must be an object, got {block!r}")
-    try:
-        return from_mapping(RadarConfig, block, where="model.json radar")
-    except (ValueError, TypeError) as exc:
-        raise UserError(f"model.json: {exc}") from None
+    return from_mapping(RadarConfig, block, where="model.json radar")  # a bad field: one UserError naming it
 
 
 def served_state_index(meta: dict, cameras: tuple[str, ...]) -> list[int] | None:
