@@ -288,7 +288,7 @@ def run_task(task: Task, config: GenerateConfig, out_dir: str) -> dict[str, Any]
 def dataset_info(config: GenerateConfig, *, nets_dir: Path | None = None) -> dict[str, Any]:
     """dataset.json body: resolved config, versions, camera rig, columns, step length."""
     from render.camera import CAMERA_NAMES
-    from risk_plugin.sim.frames import ACTION_COLUMNS, state_columns
+    from risk_plugin.sim.frames import ACTION_COLUMNS, record_state_columns
 
     info: dict[str, Any] = {
         "config": to_dict(config),
@@ -296,7 +296,7 @@ def dataset_info(config: GenerateConfig, *, nets_dir: Path | None = None) -> dic
         "camera_rig": {"cameras": list(config.record.cameras), "all_cameras": list(CAMERA_NAMES),
                        "camera": to_dict(config.record.bridge_config().camera)},
         "step_length_s": STEP_LENGTH_S,
-        "state_columns": list(state_columns(config.record.cameras, radar=config.record.radar is not None)),
+        "state_columns": list(record_state_columns(config.record)),
         "action_columns": list(ACTION_COLUMNS),
         "source": "sumocfg" if config.traffic is not None else "scenario",
     }
@@ -386,8 +386,8 @@ def _check_same_config(out: Path, saved: dict[str, Any], new: dict[str, Any]) ->
     """Refuse to resume ``out`` under another config; a factory dataset may grow its ``--factory-nets``
     (the plan's first nets and their runs are the same, so the kept episodes stay valid)."""
     record = saved.get("record")
-    if isinstance(record, dict) and "radar" not in record:  # written before the radar existed: it had none
-        saved = {**saved, "record": {**record, "radar": None}}
+    if isinstance(record, dict):  # written before the radar / the road existed: it had none
+        saved = {**saved, "record": {"radar": None, "road": False, **record}}
     if saved == new:
         return
     old_f, new_f = saved.get("factory"), new.get("factory")

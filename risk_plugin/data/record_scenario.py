@@ -13,7 +13,7 @@ import numpy as np
 from render.bridge import Bridge
 from risk_plugin.data.episode_io import EpisodeRecord
 from risk_plugin.sim.episode import ACTION_COLUMNS, run_episode
-from risk_plugin.sim.frames import RecordConfig, open_bridge, state_columns
+from risk_plugin.sim.frames import RecordConfig, open_bridge, record_state_columns
 from risk_plugin.sim.scenarios import ScenarioParams, default_net_file
 
 
@@ -41,7 +41,7 @@ def record_scenario_episode(
         if own_bridge and br is not None:
             br.close()
     frames = result.frames
-    cols = state_columns(cfg.cameras, radar=cfg.radar is not None)
+    cols = record_state_columns(cfg)
     images = {c: np.stack([f.images[c] for f in frames]) for c in cfg.cameras} if br is not None else {}
     return EpisodeRecord(
         episode_id=episode_id, collided=result.collided, event_time_s=result.event_time_s,

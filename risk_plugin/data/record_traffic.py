@@ -46,7 +46,7 @@ from risk_plugin.sim.frames import (
     RecordConfig,
     VehicleFrame,
     open_bridge,
-    state_columns,
+    record_state_columns,
 )
 from risk_plugin.sim.sumocfg import cfg_value, read_sumocfg, step_plan
 
@@ -388,7 +388,7 @@ class TrafficRun:
         times = np.asarray([f.time_s for f in frames], dtype=np.float64)
         n = max(int((times <= event + self.traffic.margin_s + 1e-9).sum()), 1)
         frames = frames[:n]
-        cols = state_columns(self.record.cameras, radar=self.record.radar is not None)
+        cols = record_state_columns(self.record)
         self.stats.episodes += 1
         params = {
             "sumocfg": self.cfg.path.name, "run": self.spec.run, "sumo_seed": self.spec.seed,

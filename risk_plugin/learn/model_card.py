@@ -109,6 +109,10 @@ def model_card_markdown(meta: Mapping[str, Any], *, n_params: int, weights_bytes
         *([f"- Its state includes a radar of the other vehicles (`radar` in model.json: {_radar_text(meta['radar'])}): "
            "the plugin senses it from SUMO's exact positions and speeds plus that noise. A real radar's missed "
            "targets, clutter and occlusion were never trained on."] if meta.get("radar") else []),
+        *(["- Its state includes the right of way at the junction ahead (`road` in model.json: distance, priority / "
+           "yield / stop / red, foes, SUMO's `isOpen`, distance to the next signal), read exact from SUMO, as an HD "
+           "map and the signal's phase (V2X) would give it. A map that is wrong or a phase that is not received "
+           "were never trained on."] if meta.get("road") else []),
         ("- The label is the episode outcome, given to every window of its last 5 s; early windows of a collision "
          "episode can be genuinely ambiguous, and a window from more than 5 s before an event was never trained on."
          if ds.get("label_rule", "episode") == "episode" else

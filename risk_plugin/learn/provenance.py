@@ -48,6 +48,7 @@ def dataset_facts(ds: Any, data_dir: str | Path, *, stride: int, horizon_s: floa
         "fingerprint": str(ds.fingerprint), "state_columns": list(getattr(ds, "state_columns", ())),
         "action_columns": list(getattr(ds, "action_columns", ())), "data_command": data_command(data_dir, info),
         "radar": info.get("config", {}).get("record", {}).get("radar"),  # the RadarConfig it was recorded with
+        "road": bool(info.get("config", {}).get("record", {}).get("road")),  # ROAD_COLUMNS recorded
     }
 
 
@@ -63,6 +64,8 @@ def data_command(data_dir: str | Path, info: Mapping[str, Any] | None = None) ->
             "--cameras", ",".join(rec.get("cameras", []))]
     if rec.get("radar"):
         argv.append("--radar")
+    if rec.get("road"):
+        argv.append("--road")
     traffic = cfg.get("traffic")
     factory = cfg.get("factory")
     if factory and traffic:

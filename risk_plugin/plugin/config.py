@@ -15,6 +15,7 @@ from dataclasses import dataclass, field, replace
 
 from risk_plugin.errors import FieldError, UserError
 from risk_plugin.sim.radar import RADAR_COLUMNS, RadarConfig
+from risk_plugin.sim.road import ROAD_COLUMNS
 from risk_plugin.sim.sensors import SensorConfig
 
 REACTIONS = ("none", "brake")
@@ -112,6 +113,15 @@ def model_radar(meta: dict) -> RadarConfig | None:
     return from_mapping(RadarConfig, block, where="model.json radar")  # a bad field: one UserError naming it
 
 
+def model_road(meta: dict) -> bool:
+    """Whether a model must be served the road's columns (:mod:`risk_plugin.sim.road`): its
+    ``model.json`` says ``"road": true`` or its state columns include them."""
+    road = meta.get("road", False)
+    if not isinstance(road, bool):
+        raise UserError(f"model.json: road must be true or false, got {road!r}")
+    return road or bool(set(meta.get("state_columns") or ()) & set(ROAD_COLUMNS))
+
+
 def served_state_index(meta: dict, cameras: tuple[str, ...]) -> list[int] | None:
     """Where the model's state columns (``model.json`` ``state_columns``, the dataset's) sit in the
     row the frame loop serves (:func:`~risk_plugin.sim.frames.state_columns`); None when they are that
@@ -119,7 +129,7 @@ def served_state_index(meta: dict, cameras: tuple[str, ...]) -> list[int] | None
     from risk_plugin.sim.frames import state_columns
 
     wanted = meta.get("state_columns")
-    served = list(state_columns(tuple(cameras), radar=model_radar(meta) is not None))
+    served = list(state_columns(tuple(cameras), radar=model_radar(meta) is not None, road=model_road(meta)))
     if not wanted or list(wanted) == served:
         return None
     missing = [c for c in wanted if c not in served]

@@ -34,6 +34,7 @@ from render.poses import VehicleState
 from risk_plugin.errors import FieldError, UserError
 from risk_plugin.sim.geometry import NearestSearch
 from risk_plugin.sim.radar import RADAR_COLUMNS, Radar, RadarConfig, kinematics
+from risk_plugin.sim.road import ROAD_COLUMNS, Road
 from risk_plugin.sim.sensors import STATE_COLUMNS, SensorConfig, Sensors
 from risk_plugin.sim.session import snapshot
 
@@ -47,7 +48,8 @@ ActionFn = Callable[[Any, str, VehicleState, float], tuple[float, float]]
 @dataclass(frozen=True, kw_only=True)
 class RecordConfig:
     """What an equipped vehicle senses: cameras, image size, sensor noise, render range, and
-    optionally a radar of the other vehicles (:mod:`risk_plugin.sim.radar`; None: the paper's inputs)."""
+    optionally a radar of the other vehicles (:mod:`risk_plugin.sim.radar`; None: the paper's inputs)
+    and the right of way at the junction ahead (:mod:`risk_plugin.sim.road`)."""
 
     cameras: tuple[str, ...] = CAMERA_NAMES
     image_size: int = 64
@@ -55,6 +57,7 @@ class RecordConfig:
     range_m: float = 100.0
     renderer: str = "tiny"
     radar: RadarConfig | None = None
+    road: bool = False
 
     def __post_init__(self) -> None:
         unknown = [c for c in self.cameras if c not in CAMERA_NAMES]
@@ -73,10 +76,16 @@ class RecordConfig:
         return BridgeConfig(camera=self.camera_config(), range_m=self.range_m)
 
 
-def state_columns(cameras: tuple[str, ...], *, radar: bool = False) -> tuple[str, ...]:
+def state_columns(cameras: tuple[str, ...], *, radar: bool = False, road: bool = False) -> tuple[str, ...]:
     """The recorded/served state: the Kalman estimate, each camera's mount in the vehicle frame,
-    then the radar's columns when the vehicle has one."""
-    return (*STATE_COLUMNS, *mount_columns(tuple(cameras)), *(RADAR_COLUMNS if radar else ()))
+    then the radar's columns when the vehicle has one, then the road's."""
+    return (*STATE_COLUMNS, *mount_columns(tuple(cameras)), *(RADAR_COLUMNS if radar else ()),
+            *(ROAD_COLUMNS if road else ()))
+
+
+def record_state_columns(record: RecordConfig) -> tuple[str, ...]:
+    """:func:`state_columns` of what ``record`` senses."""
+    return state_columns(record.cameras, radar=record.radar is not None, road=record.road)
 
 
 def open_bridge(net_file: str | Path, config: RecordConfig) -> Bridge:
@@ -142,18 +151,21 @@ class VehicleFrame:
     action: tuple[float, float] | None = None  # when observed
     radar: np.ndarray | None = None  # RADAR_COLUMNS as measured, when the vehicle has a radar
     radar_true: np.ndarray | None = None  # the same without noise
+    road: np.ndarray | None = None  # ROAD_COLUMNS (map facts: exact), when the vehicle reads the road
 
     @property
     def state_row(self) -> np.ndarray:
-        """The model's state input (:func:`state_columns`): estimate, mounts, radar; float32."""
-        return np.concatenate([self.estimate, self.mounts, *(() if self.radar is None else (self.radar,))]
-                              ).astype(np.float32)
+        """The model's state input (:func:`state_columns`): estimate, mounts, radar, road; float32."""
+        return self._row(self.estimate, self.radar)
 
     @property
     def true_row(self) -> np.ndarray:
         """:attr:`state_row` with the exact values (the dataset's ``state_true``)."""
-        return np.concatenate([self.truth, self.mounts, *(() if self.radar_true is None else (self.radar_true,))]
-                              ).astype(np.float32)
+        return self._row(self.truth, self.radar_true)
+
+    def _row(self, kalman: np.ndarray, radar: np.ndarray | None) -> np.ndarray:
+        parts = [kalman, self.mounts, *(() if radar is None else (radar,)), *(() if self.road is None else (self.road,))]
+        return np.concatenate(parts).astype(np.float32)
 
 
 @dataclass
@@ -170,6 +182,7 @@ class Tick:
 class _Tracked:
     sensors: Sensors | None
     radar: Radar | None = None
+    road: Road | None = None
     contact: Contact = field(default_factory=Contact)
     render_color: tuple[int, int, int, int] | None = None
     mounts: np.ndarray | None = None
@@ -198,7 +211,8 @@ class FrameLoop:
         sensors = Sensors(self.record.sensors, seed=sensor_seed) if self.record is not None else None
         radar = Radar(self.record.radar, seed=sensor_seed) \
             if self.record is not None and self.record.radar is not None else None
-        self._tracked[vehicle_id] = _Tracked(sensors=sensors, radar=radar)
+        road = Road() if self.record is not None and self.record.road else None
+        self._tracked[vehicle_id] = _Tracked(sensors=sensors, radar=radar, road=road)
 
     def remove(self, vehicle_id: str) -> Contact | None:
         tr = self._tracked.pop(vehicle_id, None)
@@ -287,10 +301,12 @@ class FrameLoop:
             index, centres, velocities, yaws = radar
             near = index.get(tr.contact.nearest_with) if tr.contact.nearest_with is not None else None
             reading, reading_true = tr.radar.read(index[vid], centres, velocities, yaws, near, tr.contact.distance_m)
+        road = tr.road.read(self.sim, vid) if tr.road is not None else None
         images = action = None
         if observe:
             if self.bridge is not None:
                 images = self.bridge.render(vid)
             action = self.action_fn(self.sim, vid, s, t)
         return VehicleFrame(vehicle_id=vid, time_s=t, state=s, estimate=estimate, truth=truth, mounts=tr.mounts,
-                            images=images, action=action, radar=reading, radar_true=reading_true)
+                            images=images, action=action, radar=reading, radar_true=reading_true,
+                            road=road)

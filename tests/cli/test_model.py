@@ -193,9 +193,10 @@ def test_train_online_labels_from_init_weights(trained, data, tiny, tmp_path):
     assert "--init" in msg and "filters" in msg and not (tmp_path / "o").exists()
 
 
-def test_a_model_trained_on_radar_data_is_served_with_that_radar(tiny, tmp_path):
-    """`generate --radar` → `train --state-columns` naming radar columns → the model.json names the
-    radar and its data command asks for it, and the plugin serves the model on a scenario."""
+def test_a_model_trained_on_radar_and_road_data_is_served_with_them(tiny, tmp_path):
+    """`generate --radar --road` → `train --state-columns` naming radar and road columns → the
+    model.json names the radar and the road and its data command asks for both, and the plugin
+    serves the model on a scenario."""
     from risk_plugin.data.dataset import read_dataset_json
     from risk_plugin.plugin.config import PluginConfig
     from risk_plugin.plugin.risklog import read_log
@@ -205,18 +206,27 @@ def test_a_model_trained_on_radar_data_is_served_with_that_radar(tiny, tmp_path)
 
     data, out = tmp_path / "data", tmp_path / "m"
     rc, _, err = run_cli(["generate", "--out", str(data), "--episodes", "4", "--seed", "2", "--cameras", "left",
-                          "--image-size", "32", "--radar", "--workers", "1", "--no-progress"])
+                          "--image-size", "32", "--radar", "--road", "--workers", "1", "--no-progress"])
     assert rc == 0, err
-    cols = list(state_columns(("left",), radar=True))
+    cols = list(state_columns(("left",), radar=True, road=True))
     assert read_dataset_json(data)["state_columns"] == cols
     rc, _, err = run_cli(["train", "--data", str(data), "--out", str(out), "--cameras", "left", "--stride", "8",
                           "--config", str(tiny), "--val-fraction", "0.25", "--mc-samples", "4",
-                          "--state-columns", "speed_mps,radar_range_m,cpa_time_s", "--no-progress"])
+                          "--state-columns", "speed_mps,radar_range_m,cpa_time_s,link_major,junction_dist_m", "--no-progress"])
     assert rc == 0, err
     meta = json.loads((out / "model.json").read_text())
     assert meta["radar"] == json.loads(json.dumps(RadarConfig().__dict__))
-    assert "--radar" in meta["data_command"].split()
-    assert meta["model_config"]["state_used"] == [cols.index(c) for c in ("speed_mps", "radar_range_m", "cpa_time_s")]
+    assert meta["road"] is True
+    assert {"--radar", "--road"} <= set(meta["data_command"].split())
+    used = ("speed_mps", "radar_range_m", "cpa_time_s", "link_major", "junction_dist_m")
+    assert meta["model_config"]["state_used"] == [cols.index(c) for c in used]
+    # the scenario's ego drives the priority road toward the junction: the road's columns say so
+    from risk_plugin.data.episode_io import read_episode
+
+    ep = read_episode(next((data / "episodes").glob("from_right-*.h5")))
+    entered = int(np.argmax(ep.state[:, cols.index("in_junction")] == 1.0))
+    assert entered > 0 and ep.state[0, cols.index("link_major")] == 1.0
+    assert (np.diff(ep.state[:entered, cols.index("junction_dist_m")]) <= 1e-6).all()  # it only comes closer
     log = tmp_path / "risk.parquet"
     result = run(RunConfig(scenario="from_right", model=str(out), log=str(log), plugin=PluginConfig(samples=2)))
     rows = [r for r in read_log(log).to_pylist() if r["method"] == "dpm"]

@@ -105,12 +105,14 @@ def test_in_process_generation_layout_and_refusals(tmp_path):
 
     ds_json = out / "dataset.json"
     old = json.loads(ds_json.read_text())
-    del old["config"]["record"]["radar"]
+    del old["config"]["record"]["radar"], old["config"]["record"]["road"]  # nor the road
     ds_json.write_text(json.dumps(old))
     assert generate(cfg, out=out, workers=1, progress=False, resume=True)["new_episodes"] == 0
     with pytest.raises(UserError, match="different config .differs in record.radar.$"):
         generate(replace(cfg, record=replace(cfg.record, radar=RadarConfig())), out=out, workers=1, progress=False,
                  resume=True)
+    with pytest.raises(UserError, match="different config .differs in record.road.$"):
+        generate(replace(cfg, record=replace(cfg.record, road=True)), out=out, workers=1, progress=False, resume=True)
     (tmp_path / "other").mkdir()
     (tmp_path / "other" / "notes.txt").write_text("mine")
     with pytest.raises(UserError, match="not a dataset"):

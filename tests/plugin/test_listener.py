@@ -430,6 +430,25 @@ def test_the_model_names_the_radar_and_the_state_columns_it_reads():
         model_radar({"radar": 60})
 
 
+def test_the_model_says_whether_it_reads_the_road():
+    """The road's columns are served to a model that says ``"road": true`` or reads one of them,
+    after the radar's; anything but true/false is refused in one line."""
+    from risk_plugin.plugin.config import model_road, served_state_index
+    from risk_plugin.sim.frames import state_columns
+    from risk_plugin.sim.road import ROAD_COLUMNS
+
+    assert model_road({}) is False and model_road({"state_columns": list(state_columns(("dash",), radar=True))}) is False
+    both = list(state_columns(("dash",), radar=True, road=True))
+    assert both[-len(ROAD_COLUMNS):] == list(ROAD_COLUMNS)
+    assert model_road({"state_columns": both}) is True and model_road({"road": True}) is True
+    assert served_state_index({"state_columns": both, "road": True}, ("dash",)) is None
+    # a model that reads speed, one radar and one road column: their places in the served row
+    picked = ["speed_mps", "cpa_time_s", "link_yield"]
+    assert served_state_index({"state_columns": picked}, ("dash",)) == [both.index(c) for c in picked]
+    with pytest.raises(UserError, match="model.json: road must be true or false, got 'yes'"):
+        model_road({"road": "yes"})
+
+
 def test_a_model_reading_a_column_nobody_senses_is_refused_before_sumo_starts(tmp_path, tiny_model_dir):
     from risk_plugin.sim.frames import state_columns
 

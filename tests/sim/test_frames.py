@@ -77,8 +77,9 @@ def test_loop_asks_nothing_when_nothing_is_tracked_and_frames_every_kth_step(tmp
     assert all(f.images is None and f.action is None for f in frames)  # not observed
 
 
-@pytest.mark.parametrize("radar", [False, True], ids=["paper-inputs", "radar"])
-def test_recording_and_serving_see_the_same_inputs(tmp_path, tiny_model_dir, radar):
+@pytest.mark.parametrize(("radar", "road"), [(False, False), (True, False), (True, True)],
+                         ids=["paper-inputs", "radar", "radar+road"])
+def test_recording_and_serving_see_the_same_inputs(tmp_path, tiny_model_dir, radar, road):
     """The same vehicle of the same SUMO run, recorded as a traffic episode and served by the
     plugin: identical images, Kalman state (and radar) and action in every frame (one code path)."""
     from risk_plugin.config import to_dict
@@ -94,21 +95,28 @@ def test_recording_and_serving_see_the_same_inputs(tmp_path, tiny_model_dir, rad
     from tests.helpers import build_tiny_net
 
     cfg = build_tiny_net(tmp_path, step_length_s=0.05)
-    record = RecordConfig(cameras=("dash",), image_size=32, radar=RadarConfig() if radar else None)
+    record = RecordConfig(cameras=("dash",), image_size=32, radar=RadarConfig() if radar else None, road=road)
     traffic = TrafficConfig(sumocfg=str(cfg), equip_ids=("ab.1",), end_s=25.0, max_episodes=1)
     episodes = list(TrafficRun(traffic, record, TrafficRunSpec(run=0, seed=5, id_prefix="t")))
     assert len(episodes) == 1
     ep = episodes[0]
-    assert ep.state_columns == state_columns(("dash",), radar=radar)
+    assert ep.state_columns == state_columns(("dash",), radar=radar, road=road)
     if radar:  # a model trained on radar data: the plugin gives it a radar of the same config
-        cols = state_columns(("dash",), radar=True)
-        assert ep.state_columns[-len(RADAR_COLUMNS):] == RADAR_COLUMNS
+        cols = state_columns(("dash",), radar=True, road=road)
+        assert RADAR_COLUMNS == cols[cols.index("radar_range_m"):][:len(RADAR_COLUMNS)]
         assert np.isfinite(ep.state).all() and not np.array_equal(ep.state, ep.state_true)  # measured: noisy
         assert ep.state_true[:, cols.index("radar_count")].max() >= 2  # it really sees the other cars
+        if road:  # map facts: exact in both; ab.1 drives the priority road aj -> jb, its route ending on jb
+            k = cols.index("junction_dist_m")
+            assert np.array_equal(ep.state[:, k:], ep.state_true[:, k:])
+            on_aj = ep.state[:, k + 1] == 0.0
+            assert ep.state[on_aj, cols.index("link_major")].max() == 1.0
+            assert ep.state[:, cols.index("link_yield")].max() == 0.0
         tiny_model_dir = tmp_path / "radar_model"
         mcfg = ModelConfig(cameras=("dash",), image_size=32, state_dim=len(cols), action_dim=2, stem_stride=8,
                            filters=4, stem_channels=4, lstm_hidden=8, head_hidden=8)
-        checkpoint.save(tiny_model_dir, DPM(mcfg), {"state_columns": list(cols), "radar": to_dict(RadarConfig())})
+        checkpoint.save(tiny_model_dir, DPM(mcfg), {"state_columns": list(cols), "radar": to_dict(RadarConfig()),
+                                                    **({"road": True} if road else {})})
 
     model, meta = checkpoint.load(tiny_model_dir)
     served = {}
