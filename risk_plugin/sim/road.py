@@ -16,14 +16,21 @@ sensor reads exactly that from SUMO for the next junction on the vehicle's route
   four (all 0 when no link is ahead): priority or green (SUMO link states ``G M O``), must yield
   (``g m o Z``), must stop or equal rank (``s w =``: stop sign, all-way stop, right before left),
   red or yellow (``r R u y Y``);
-- ``link_foe``: the link crosses or merges with other streams (SUMO ``hasFoe``);
-- ``link_open``: SUMO's junction model lets the vehicle enter now, given the approaching foes it
-  knows of (``isOpen``; what a V2X intersection manager would answer);
+- ``link_foe``: foes are approaching the link now (SUMO's ``hasFoe``, live);
+- ``link_open``: SUMO's junction model would let a vehicle enter it now, given the foes approaching
+  (``isOpen`` for a default vehicle, live; what a V2X intersection manager would answer);
 - ``signal_dist_m``: distance to the next traffic light on the route (``range_m`` when none is
   within it): whether the junction ahead is signalised, which the link state alone does not say
   (a green light and a priority road are both ``link_major``).
 
 Map facts are exact (no noise): the dataset's ``state`` and ``state_true`` agree on these columns.
+
+Reading must not change the traffic. ``vehicle.getNextLinks`` does: it asks each link whether it is
+open *for that vehicle*, which draws from the vehicle's random stream for ``jmIgnoreFoeProb`` (the
+careless drivers'), so the same seed then gives other trajectories and other collisions (measured:
+recorded with it, only 375 of the pre-pass's 434 collisions of 48 nets happened again). So the link is found from the
+route (the lane's links to the route's next edge, ``lane.getLinks``, asked for no vehicle), and
+``tests/sim/test_road.py`` checks that a run read by this sensor is the run unread, bit for bit.
 """
 from __future__ import annotations
 
@@ -72,11 +79,30 @@ class Road:
             row[1] = 1.0
             row[2:8] = self._crossing
             return row
-        links = v.getNextLinks(vehicle_id)
-        if links:
+        route, at = v.getRoute(vehicle_id), int(v.getRouteIndex(vehicle_id))
+        if 0 <= at < len(route) - 1:
             row[0] = min(max(float(sim.lane.getLength(lane)) - float(v.getLanePosition(vehicle_id)), 0.0), self.range_m)
-            row[2:8] = self._crossing = link_columns(links[0])
-        else:  # the route ends on this lane: no junction ahead
+            row[2:8] = self._crossing = link_columns(_link_to(sim, lane, str(route[at + 1])))
+        else:  # the route ends on this edge: no junction ahead
             row[0] = self.range_m
             self._crossing = np.zeros(6, dtype=np.float64)
         return row
+
+
+def _link_to(sim: Any, lane: str, next_edge: str) -> tuple | None:
+    """The link from ``lane`` into ``next_edge`` (SUMO's ``(lane, hasPrio, isOpen, hasFoe, via, state,
+    direction, length)``); from another lane of the same edge when this one does not lead there (the
+    vehicle will change lanes first); None when none does."""
+    def into(from_lane: str) -> tuple | None:
+        for link in sim.lane.getLinks(from_lane):
+            if str(link[0]).rsplit("_", 1)[0] == next_edge:  # lane ids are <edge>_<index>
+                return tuple(link)
+        return None
+
+    found = into(lane)
+    if found is None:
+        edge = lane.rsplit("_", 1)[0]
+        for i in range(int(sim.edge.getLaneNumber(edge))):
+            if f"{edge}_{i}" != lane and (found := into(f"{edge}_{i}")) is not None:
+                break
+    return found

@@ -34,21 +34,34 @@ def test_no_link_and_an_unknown_state_set_nothing():
 
 class _Vehicle:
     def __init__(self) -> None:
-        self.lane, self.pos, self.links, self.tls = "aj_0", 30.0, (_link("m", foe=True),), ()
+        self.lane, self.pos, self.route, self.at, self.tls = "aj_0", 30.0, ("aj", "jb"), 0, ()
 
     def getLaneID(self, vid): return self.lane
     def getLanePosition(self, vid): return self.pos
-    def getNextLinks(self, vid): return self.links
+    def getRoute(self, vid): return self.route
+    def getRouteIndex(self, vid): return self.at
     def getNextTLS(self, vid): return self.tls
 
 
 class _Lane:
-    def getLength(self, lane): return {"aj_0": 80.0, "long_0": 250.0}[lane]
+    """aj's right lane turns into jc only; its left lane goes on into jb (a minor road: must yield)."""
+
+    links = {"aj_0": (("jc_0", False, True, False, ":j_0_0", "m", "r", 9.0),),
+             "aj_1": (("jb_0", False, True, True, ":j_1_0", "m", "s", 12.0),
+                      ("jb_1", False, True, True, ":j_1_1", "m", "s", 12.0)),
+             "long_0": (("x_0", True, True, False, ":k_0_0", "M", "s", 5.0),)}
+
+    def getLength(self, lane): return {"aj_0": 80.0, "aj_1": 80.0, "long_0": 250.0}[lane]
+    def getLinks(self, lane): return self.links[lane]
+
+
+class _Edge:
+    def getLaneNumber(self, edge): return {"aj": 2, "long": 1}[edge]
 
 
 class _Sim:
     def __init__(self) -> None:
-        self.vehicle, self.lane = _Vehicle(), _Lane()
+        self.vehicle, self.lane, self.edge = _Vehicle(), _Lane(), _Edge()
 
 
 def _read(road: Road, sim: _Sim) -> dict[str, float]:
@@ -56,28 +69,37 @@ def _read(road: Road, sim: _Sim) -> dict[str, float]:
 
 
 def test_distances_and_the_link_kept_while_crossing():
-    """30 m along an 80-m minor lane: 50 m to the junction, must yield; inside the junction the
-    distance is 0 and the link crossed is still the one approached (SUMO already lists the next
-    junction's); past it on the last lane of the route nothing is ahead."""
+    """30 m along an 80-m lane: 50 m to the junction. The right lane only turns off the route, so the
+    link is the left lane's into the route's next edge (a minor road: must yield, a foe coming);
+    inside the junction the distance is 0 and the link crossed is still the one approached; on the
+    route's last edge nothing is ahead."""
     sim, road = _Sim(), Road()
     r = _read(road, sim)
     assert r == {"junction_dist_m": 50.0, "in_junction": 0.0, "link_major": 0.0, "link_yield": 1.0,
                  "link_stop": 0.0, "link_red": 0.0, "link_foe": 1.0, "link_open": 1.0, "signal_dist_m": ROAD_RANGE_M}
-    sim.vehicle.lane, sim.vehicle.links = ":j_0_0", (_link("G"),)  # in the junction; the next one is green
+    sim.vehicle.route = ("aj", "jc")  # the same lane on a route that turns right: its own link
+    assert (_read(road, sim)["link_foe"], _read(road, sim)["link_yield"]) == (0.0, 1.0)
+    sim.vehicle.route = ("aj", "jb")
+    _read(road, sim)
+    sim.vehicle.lane = ":j_1_0"  # in the junction
     r = _read(road, sim)
-    assert (r["junction_dist_m"], r["in_junction"], r["link_yield"], r["link_major"]) == (0.0, 1.0, 1.0, 0.0)
-    sim.vehicle.lane, sim.vehicle.pos, sim.vehicle.links = "aj_0", 79.0, ()  # the route ends here
+    assert (r["junction_dist_m"], r["in_junction"], r["link_yield"], r["link_foe"]) == (0.0, 1.0, 1.0, 1.0)
+    sim.vehicle.lane, sim.vehicle.pos, sim.vehicle.at = "aj_1", 79.0, 1  # the route's last edge
     r = _read(road, sim)
     assert r["junction_dist_m"] == ROAD_RANGE_M and sum(r[c] for c in ROAD_COLUMNS[1:8]) == 0.0
-    sim.vehicle.lane, sim.vehicle.links = ":j_1_0", ()  # a junction entered without an approach seen
+    sim.vehicle.lane = ":j_1_0"  # a junction entered without an approach seen
     assert sum(_read(road, sim)[c] for c in ROAD_COLUMNS[2:8]) == 0.0
+    sim.vehicle.lane, sim.vehicle.pos, sim.vehicle.at = "aj_0", 30.0, 0
+    sim.vehicle.route = ("aj", "elsewhere")  # no lane of aj leads there
+    r = _read(road, sim)
+    assert r["junction_dist_m"] == 50.0 and sum(r[c] for c in ROAD_COLUMNS[2:8]) == 0.0
 
 
 def test_far_junctions_and_signals_are_capped_at_the_range():
     """10 m along a 250-m lane: 240 m to go, read as 100; a signal 42.5 m ahead reads 42.5, one
     180 m ahead as none (100)."""
     sim, road = _Sim(), Road()
-    sim.vehicle.lane, sim.vehicle.pos = "long_0", 10.0
+    sim.vehicle.lane, sim.vehicle.pos, sim.vehicle.route = "long_0", 10.0, ("long", "x")
     sim.vehicle.tls = (("tl", 3, 42.5, "r"),)
     r = _read(road, sim)
     assert (r["junction_dist_m"], r["signal_dist_m"]) == (ROAD_RANGE_M, 42.5)
@@ -161,3 +183,35 @@ def test_a_real_traffic_light_reads_red_and_its_distance(tmp_path):
     green = [r for r in approach if r["link_major"] == 1.0 or r["link_yield"] == 1.0]
     assert red and green and len(red) + len(green) == len(approach)  # every approach frame has one signal state
     assert min(r["junction_dist_m"] for r in red) < 5.0  # a car waited at the stop line
+
+
+def _positions(cfg, *, read) -> list[tuple]:
+    """Every vehicle's position after every step of 60 s, reading ``read(sim, vid)`` for each first."""
+    out = []
+    with SumoSession(SessionConfig(sumocfg=str(cfg), step_length_s=0.05, seed=3)) as s:
+        while s.time_s < 60.0 - 1e-9:
+            s.step()
+            ids = s.sim.vehicle.getIDList()
+            for vid in ids:
+                read(s.sim, vid)
+            out.append(tuple((vid, s.sim.vehicle.getPosition(vid)) for vid in ids))
+    return out
+
+
+def test_reading_the_road_leaves_the_traffic_as_it_was(tmp_path):
+    """Drivers that ignore foes at random (jmIgnoreFoeProb 0.5) draw from their random stream when a
+    link is asked whether it is open for them. The road sensor asks no such question: a run read by
+    it every step is the unread run, position for position. (``vehicle.getNextLinks`` fails this on
+    this very run: the reason the sensor goes by the route and ``lane.getLinks``.)"""
+    from tests.helpers import build_tiny_net
+
+    flows = ('<vType id="careless" jmIgnoreFoeProb="0.5" jmIgnoreFoeSpeed="100" impatience="1" sigma="0.9"/>'
+             '<flow id="ab" begin="0" end="60" period="3" from="aj" to="jb" departSpeed="max"/>'
+             '<flow id="cb" type="careless" begin="1" end="60" period="4" from="cj" to="jb" departSpeed="max"/>'
+             '<flow id="ca" type="careless" begin="2" end="60" period="5" from="cj" to="ja" departSpeed="max"/>')
+    cfg = build_tiny_net(tmp_path, flows=flows)
+    roads: dict[str, Road] = {}
+    unread = _positions(cfg, read=lambda sim, vid: None)
+    read = _positions(cfg, read=lambda sim, vid: roads.setdefault(vid, Road()).read(sim, vid))
+    assert len(unread) == 1200 and sum(len(step) for step in unread) > 5000
+    assert read == unread
