@@ -359,6 +359,7 @@ def dataset_stats(data_dir: str | os.PathLike[str]) -> dict[str, Any]:
         s["collided_share"] = round(s["collided"] / s["episodes"], 4) if s["episodes"] else None
     # what each episode is: a scenario episode, or (traffic, --select events) collision / near_miss / calm
     kinds: dict[str, dict[str, int]] = {}
+    replay_mismatches = 0  # events: the recording run must repeat the pre-pass's traffic exactly
     for r in rows:
         kind = "scenario" if r["source"] == "scenario" else \
             str(json.loads(r["parameters"] or "{}").get("kind", "traffic"))
@@ -366,6 +367,8 @@ def dataset_stats(data_dir: str | os.PathLike[str]) -> dict[str, Any]:
         k["episodes"] += 1
         k["collided"] += int(bool(r["collided"]))
         k["frames"] += int(r["n_frames"])
+        if kind in ("collision", "near_miss", "calm") and bool(r["collided"]) != (kind == "collision"):
+            replay_mismatches += 1
     n = len(rows)
     frames = sum(int(r["n_frames"]) for r in rows)
     size = sum(int(r["bytes"]) for r in rows)
@@ -387,6 +390,7 @@ def dataset_stats(data_dir: str | os.PathLike[str]) -> dict[str, Any]:
         "step_length_s": expect.step_length_s,
         "per_scenario": dict(sorted(per.items())),
         "per_kind": dict(sorted(kinds.items())),
+        "replay_mismatches": replay_mismatches,
         "file_problems": (problems := file_problems(data_dir, rows)),
         "hint": file_problems_hint(data_dir, problems),
     }
@@ -403,6 +407,10 @@ def format_stats(stats: dict[str, Any]) -> str:
     if len(stats.get("per_kind", {})) > 1:
         lines.append("by kind: " + ", ".join(f"{k} {v['episodes']} episodes ({v['collided']} collided, {v['frames']} "
                                              f"frames)" for k, v in stats["per_kind"].items()))
+    if stats.get("replay_mismatches"):
+        lines.append(f"replay: {stats['replay_mismatches']} event episode(s) did not repeat the pre-pass's outcome "
+                     "(a collision that did not happen again, or one that did where none was): the recording run's "
+                     "traffic differed from the pre-pass's, so something in it changed SUMO")
     if stats["bytes_per_frame"] is not None:
         lines.append(f"bytes/frame {stats['bytes_per_frame']:.0f} (all arrays, compressed) vs raw uint8 images "
                      f"{stats['raw_bytes_per_frame']} ({len(stats['cameras'])}×{stats['image_size']}²×3): "

@@ -164,8 +164,13 @@ def test_recorded_episodes_are_the_selected_windows(recorded):
 def test_generate_factory_dataset_and_resume(tmp_path):
     from risk_plugin.data.generate import GenerateConfig, generate
 
+    # recorded with every sensor (radar and road): reading them must not change the traffic, or the
+    # recording run would not repeat the pre-pass's collisions
+    from risk_plugin.data.dataset import dataset_stats
+    from risk_plugin.sim.radar import RadarConfig
+
     cfg = GenerateConfig(
-        episodes=2, seed=0, record=TINY,
+        episodes=2, seed=0, record=replace(TINY, radar=RadarConfig(), road=True),
         factory=replace(NET, nets=2),
         traffic=TrafficConfig(sumocfg="", select="events", end_s=20.0, before_s=BEFORE_S, calm_probability=0.3))
     out = tmp_path / "data"
@@ -190,6 +195,7 @@ def test_generate_factory_dataset_and_resume(tmp_path):
             assert p["sumocfg"] == "scenario.sumocfg" and r["delay_s"] is None
             assert r["n_frames"] <= (BEFORE_S + 1.0) / 0.05 + 1  # only the window, not the whole drive
     assert any(r["collided"] for rs in by_scenario.values() for r in rs)
+    assert dataset_stats(out)["replay_mismatches"] == 0
     info = read_dataset_json(out)
     assert info["source"] == "factory" and info["factory"]["nets"] == nets["built"]
     assert info["config"]["factory"]["nets"] == 2 and info["config"]["traffic"]["select"] == "events"
