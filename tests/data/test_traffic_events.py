@@ -162,11 +162,10 @@ def test_recorded_episodes_are_the_selected_windows(recorded):
 
 # -- generate over the factory, resume ------------------------------------------------------------
 def test_generate_factory_dataset_and_resume(tmp_path):
-    from risk_plugin.data.generate import GenerateConfig, generate
-
     # recorded with every sensor (radar and road): reading them must not change the traffic, or the
     # recording run would not repeat the pre-pass's collisions
     from risk_plugin.data.dataset import dataset_stats
+    from risk_plugin.data.generate import GenerateConfig, generate
     from risk_plugin.sim.radar import RadarConfig
 
     cfg = GenerateConfig(
