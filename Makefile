@@ -33,14 +33,15 @@ lint: $(STAMP)
 # The traffic model and its by-net table (docs/traffic.md): hours on 2 cores; every step resumes.
 TRAFFIC ?= traffic_out
 RADAR_COLUMNS = radar_range_m,radar_closing_mps,cpa_time_s,cpa_miss_m,cpa_rel_speed_mps,cpa_x_m,cpa_y_m,radar_count
+ROAD_COLUMNS = junction_dist_m,in_junction,link_major,link_yield,link_stop,link_red,link_foe,link_open,signal_dist_m
 traffic-data: $(STAMP)
 	$(VENV)/bin/risk-plugin generate --out $(TRAFFIC)/data --seed 0 --factory-nets 48 --factory-seed 0 \
 	  --junction-types priority,traffic_light,right_before_left --insert-until 240 --before 6 \
-	  --calm-probability 0.25 --image-size 32 --radar --episodes 160 --workers 2 --resume
+	  --calm-probability 0.25 --image-size 32 --radar --road --episodes 160 --workers 2 --resume
 
 traffic-model: traffic-data
 	$(VENV)/bin/risk-plugin train --data $(TRAFFIC)/data --out $(TRAFFIC)/model --labels online --stride 2 \
-	  --config configs/traffic_model.toml --state-columns speed_mps,accel_mps2,$(RADAR_COLUMNS) --mc-samples 30 --threads 2 \
+	  --config configs/traffic_model.toml --state-columns speed_mps,accel_mps2,$(RADAR_COLUMNS),$(ROAD_COLUMNS) --mc-samples 30 --threads 2 \
 	  --seed 0 --resume --serve-mc-scope head --serve-flag-time-constant 0.7213475
 
 traffic-eval: $(STAMP)

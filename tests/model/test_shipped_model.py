@@ -91,13 +91,16 @@ def test_the_default_model_is_the_traffic_model_and_the_paper_model_is_reachable
     traffic, paper = read_meta(resolve_model_dir(None)), read_meta(resolve_model_dir("paper"))
     assert resolve_model_dir(None) == resolve_model_dir("traffic") == shipped_model_dir()
     assert traffic["model_config"].image_size == 32 and paper["model_config"].image_size == 64
-    # the traffic model reads speed, acceleration and its radar: no net's absolute coordinates
+    # the traffic model reads speed, acceleration, its radar and the road: no net's absolute coordinates
     from risk_plugin.sim.radar import RADAR_COLUMNS, RadarConfig
+    from risk_plugin.sim.road import ROAD_COLUMNS
 
     cols = traffic["state_columns"]
-    assert [cols[i] for i in traffic["model_config"].state_used] == ["speed_mps", "accel_mps2", *RADAR_COLUMNS]
-    assert traffic["radar"] == vars(RadarConfig()) and "--radar" in traffic["data_command"].split()
-    assert "radar" not in paper  # the paper model reads the paper's inputs
+    assert [cols[i] for i in traffic["model_config"].state_used] == ["speed_mps", "accel_mps2", *RADAR_COLUMNS,
+                                                                      *ROAD_COLUMNS]
+    assert traffic["radar"] == vars(RadarConfig()) and traffic["road"] is True
+    assert {"--radar", "--road"} <= set(traffic["data_command"].split())
+    assert "radar" not in paper and "road" not in paper  # the paper model reads the paper's inputs
     assert traffic["train_config"]["sample_weights"] is False  # class-balanced (docs/traffic.md §3)
     card = (shipped_model_dir() / "MODEL_CARD.md").read_text()
     assert "## By net: held-out factory nets" in card and "--factory-nets 48" in card
