@@ -66,7 +66,7 @@ class Road:
 
     def __init__(self, *, range_m: float = ROAD_RANGE_M) -> None:
         self.range_m = float(range_m)
-        self._crossing = np.zeros(6, dtype=np.float64)  # the link columns of the junction being crossed
+        self._crossing = link_columns(None)  # the link columns of the junction being crossed
 
     def read(self, sim: Any, vehicle_id: str) -> np.ndarray:
         """One frame's :data:`ROAD_COLUMNS` for ``vehicle_id`` of a running simulation (libsumo or traci)."""
@@ -85,7 +85,7 @@ class Road:
             row[2:8] = self._crossing = link_columns(_link_to(sim, lane, str(route[at + 1])))
         else:  # the route ends on this edge: no junction ahead
             row[0] = self.range_m
-            self._crossing = np.zeros(6, dtype=np.float64)
+            self._crossing = link_columns(None)
         return row
 
 
