@@ -6,7 +6,7 @@ PY := $(VENV)/bin/python
 PIP := $(PY) -m pip
 STAMP := $(VENV)/.installed
 
-.PHONY: venv demo test test-all lint clean traffic-data traffic-model traffic-eval traffic-table
+.PHONY: venv demo test test-all lint clean traffic-data traffic-model traffic-calibrate traffic-eval traffic-table
 
 $(STAMP): pyproject.toml Makefile
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -44,11 +44,20 @@ traffic-model: traffic-data
 	  --config configs/traffic_model.toml --state-columns speed_mps,accel_mps2,$(RADAR_COLUMNS),$(ROAD_COLUMNS) --mc-samples 30 --threads 2 \
 	  --seed 0 --resume --serve-mc-scope head --serve-flag-time-constant 0.7213475
 
+# p fitted to whole runs on 8 more nets (factory seed 2: neither trained nor judged on), and the
+# lowest flag threshold within 20 false flags per equipped hour there
+traffic-calibrate: traffic-model
+	$(VENV)/bin/risk-plugin traffic-eval --out $(TRAFFIC)/calibration_eval --model $(TRAFFIC)/model \
+	  --nets 8 --factory-seed 2 --junction-types priority,traffic_light,right_before_left --insert-until 240 \
+	  --end 300 --equip-probability 0.4 --samples 30 --every 10
+	$(VENV)/bin/risk-plugin calibrate --model $(TRAFFIC)/model --evals $(TRAFFIC)/calibration_eval \
+	  --out $(TRAFFIC)/calibrated --max-false-flags-per-hour 20
+
 traffic-eval: $(STAMP)
-	$(VENV)/bin/risk-plugin traffic-eval --out $(TRAFFIC)/eval --model $(or $(MODEL),$(TRAFFIC)/model) \
+	$(VENV)/bin/risk-plugin traffic-eval --out $(TRAFFIC)/eval --model $(or $(MODEL),$(TRAFFIC)/calibrated) \
 	  --nets 8 --factory-seed 1 --insert-until 240 --end 300 --equip-probability 0.4 --samples 30 --every 10 --card
 
-traffic-table: traffic-model traffic-eval
+traffic-table: traffic-calibrate traffic-eval
 
 clean:
 	rm -rf $(VENV) demo_out .pytest_cache

@@ -39,6 +39,7 @@ OWNERS: dict[str, str] = {
     "GridTrafficConfig": "risk_plugin.bench.grid_traffic",
     "DelaySweepConfig": "risk_plugin.sim.delay_sweep",
     "PluginEvalConfig": "risk_plugin.plugin.evaluation",
+    "CalibrateConfig": "risk_plugin.plugin.calibrate",
 }
 
 

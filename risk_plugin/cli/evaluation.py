@@ -132,3 +132,57 @@ def _cmd_traffic_eval(args: argparse.Namespace) -> int:
 
         print(format_report(report), end="")
     return 0
+
+
+# -- calibrate ----------------------------------------------------------------------------------
+def add_calibrate(sub: argparse._SubParsersAction) -> None:
+    p = add_command(sub, "calibrate", help="fit a model's risk to whole traffic runs and choose its flag threshold",
+                    description="Reads the risk logs of one or more traffic-eval directories of --model (whole runs: "
+                                "every equipped vehicle's predictions and the collisions that followed) and fits Platt "
+                                "scaling of each MC pass's logit, so that p_mean is the chance of a collision within "
+                                "the horizon on those runs. Then picks the flag rule: on each prediction, or on the "
+                                "model's own average of them, the lowest threshold whose false flags per equipped-"
+                                "vehicle hour and share of calm frames flagged stay within --max-false-flags-per-hour "
+                                "and --max-calm-flagged-share there; of the two, the one that warns of more "
+                                "collisions. Writes a new model directory: the same weights, model.json calibration "
+                                "and serving, and its card. Fit on nets you will not judge it on: traffic-eval "
+                                "refuses the factory seed it was calibrated with.")
+    option(p, "--model", default=None, field="CalibrateConfig.model", default_text="the shipped model",
+           help="model directory or name")
+    p.add_argument("--evals", required=True, type=csv_list, help="comma list of traffic-eval directories of --model")
+    p.add_argument("--out", required=True, help="the calibrated model's directory")
+    option(p, "--max-false-flags-per-hour", type=float, field="CalibrateConfig.max_false_flags_per_hour",
+           help="the operating point: false flags per equipped-vehicle hour on those runs")
+    option(p, "--max-calm-flagged-share", type=float, field="CalibrateConfig.max_calm_flagged_share",
+           help="the operating point: share of calm vehicles' frames flagged on those runs")
+    p.add_argument("--json", action="store_true", help="print what was written as one JSON object")
+    p.set_defaults(func=_cmd_calibrate)
+
+
+def _cmd_calibrate(args: argparse.Namespace) -> int:
+    import sys
+
+    from risk_plugin.cli.model import command_line
+    from risk_plugin.plugin.calibrate import CalibrateConfig, calibrate
+
+    cfg = CalibrateConfig(model=args.model, evals=tuple(args.evals),
+                          max_false_flags_per_hour=args.max_false_flags_per_hour,
+                          max_calm_flagged_share=args.max_calm_flagged_share)
+    written = calibrate(cfg, out=args.out, command=command_line(args, ["risk-plugin", "calibrate"]),
+                        log=lambda m: print(m, file=sys.stderr, flush=True))
+    if args.json:
+        print_json(written)
+    else:
+        from risk_plugin.plugin.traffic_eval import fmt_value as fmt
+
+        c, choice = written["calibration"], written["calibration"]["flag_threshold_choice"]
+        print(f"calibration scale {c['scale']:.4f} bias {c['bias']:.4f}: mean p {c['mean_p_before']:.4f} -> "
+              f"{c['mean_p_after']:.4f} (collision within {c['horizon_s']:g} s: {c['positive_share']:.4f} of "
+              f"{c['rows']} rows)")
+        tau = choice["time_constant_s"]
+        print(f"flag on {f'the {tau:g}-s average of p_mean' if tau else 'each p_mean'} >= {choice['threshold']:g}: "
+              f"{choice['warned_collisions']} / {choice['collisions']} "
+              f"collisions warned, lead {fmt(choice['mean_lead_time_s'], '.2f')} s, "
+              f"{choice['false_flags_per_hour']:.1f} false flags / h, {fmt(choice['calm_flagged_share'], '.4f')} of "
+              f"calm frames flagged")
+    return 0

@@ -120,6 +120,7 @@ def _add_plugin_args(p: argparse.ArgumentParser, *, model_field: str) -> None:
     option(p, "--samples", type=int, field="PluginConfig.samples", help="MC-dropout passes per prediction (0: the deterministic net; at most 10,000)")
     option(p, "--every", type=int, field="PluginConfig.every", help="predict every K-th 20 Hz frame")
     option(p, "--flag-threshold", type=float, field="PluginConfig.flag_threshold",
+           default_text="the model's (model.json serving.flag_threshold), else 0.5",
            help="risk.flag = 1 when p_mean >= this")
     option(p, "--flag-time-constant", type=float, field="PluginConfig.flag_time_constant_s",
            default_text="the model's (model.json serving.flag_time_constant_s), else 0",
@@ -128,6 +129,7 @@ def _add_plugin_args(p: argparse.ArgumentParser, *, model_field: str) -> None:
     option(p, "--react", field="PluginConfig.react", choices=("none", "brake"), help="reaction to a confident flag")
     option(p, "--react-source", field="PluginConfig.react_source", choices=("dpm", "ttc"), help="which warning brakes")
     option(p, "--react-quantile", type=float, field="PluginConfig.react_quantile_threshold",
+           default_text="the model's (model.json serving.react_quantile_threshold), else 0.5",
            help="brake when p_q05 >= this")
     option(p, "--brake-decel", type=float, field="PluginConfig.brake_decel_mps2", help="braking deceleration m/s^2")
     option(p, "--brake-release", type=float, field="PluginConfig.brake_release_s",
@@ -271,7 +273,7 @@ def _add_sweep(sub: argparse._SubParsersAction) -> None:
     # A list here (swept with --sumocfg): replaces the plugin's single --flag-threshold.
     option(p, "--flag-threshold", dest="flag_thresholds", type=float_list,
            field=("TrafficSweepConfig.flag_thresholds", "PluginConfig.flag_threshold"),
-           default=default_of(f"{TRAFFIC_SWEEP}.flag_thresholds"),
+           default=None, default_text="the model's (model.json serving.flag_threshold), else 0.5",
            help="risk.flag = 1 when p_mean >= this; with --sumocfg a list to sweep, e.g. 0.3,0.5,0.7")
     p.set_defaults(func=_cmd_sweep, seed=default_of("PluginConfig.seed"),
                    flag_threshold=default_of("PluginConfig.flag_threshold"))
@@ -290,16 +292,18 @@ def _sweep_config(args: argparse.Namespace) -> Any:
             raise UserError(f"--sumocfg sweeps your own traffic and {'/'.join(mixed)} the built-in scenarios: "
                             "give one or the other")
         return TrafficSweepConfig(sumocfgs=tuple(args.sumocfg), seeds=args.seeds, scales=args.scale,
-                                  equip_probabilities=args.equip_probability, flag_thresholds=args.flag_thresholds,
+                                  equip_probabilities=args.equip_probability,
+                                  flag_thresholds=None if args.flag_thresholds is None else tuple(args.flag_thresholds),
                                   variants=csv_list(args.variants), end_s=args.end, model=args.model, plugin=plugin)
     only = [f for f in ("--scale", "--equip-probability", "--end") if f in given]
     if only:
         raise UserError(f"{only[0]} needs --sumocfg (the built-in scenarios bring their own traffic)")
-    if len(args.flag_thresholds) != 1:
+    if args.flag_thresholds is not None and len(args.flag_thresholds) != 1:
         raise UserError("--flag-threshold takes one value for the built-in scenarios (a list needs --sumocfg), "
                         f"got {len(args.flag_thresholds)}")
+    threshold = None if args.flag_thresholds is None else args.flag_thresholds[0]  # None: the model's own
     return SweepConfig(scenarios=csv_list(args.scenarios), delays_s=args.delays, seeds=args.seeds, model=args.model,
-                       plugin=replace(plugin, flag_threshold=args.flag_thresholds[0]),
+                       plugin=replace(plugin, flag_threshold=threshold),
                        variants=csv_list(args.variants))
 
 
@@ -417,12 +421,13 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 
 from risk_plugin.cli.bench import add_bench  # noqa: E402
 from risk_plugin.cli.data import add_dataset, add_factory, add_generate  # noqa: E402
-from risk_plugin.cli.evaluation import add_delay_sweep, add_plugin_eval, add_traffic_eval  # noqa: E402
+from risk_plugin.cli.evaluation import add_calibrate, add_delay_sweep, add_plugin_eval, add_traffic_eval  # noqa: E402
 from risk_plugin.cli.model import add_cv, add_experiment, add_predict, add_train  # noqa: E402
 
 COMMANDS: tuple[Callable[[argparse._SubParsersAction], None], ...] = (
     _add_simulate, _add_run, _add_sweep, _add_report, add_bench, _add_demo, add_factory, add_generate, add_dataset, add_train,
-    add_cv, add_experiment, add_predict, add_delay_sweep, add_plugin_eval, add_traffic_eval)
+    add_cv, add_experiment, add_predict, add_delay_sweep, add_plugin_eval, add_traffic_eval,
+    add_calibrate)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -27,7 +27,9 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-N_BINS = 15
+from risk_plugin.model.calibration import N_BINS, expected_calibration_error, reliability_diagram
+
+__all__ = ["N_BINS", "expected_calibration_error", "reliability_diagram"]  # they live with the calibration
 
 
 @dataclass
@@ -63,30 +65,6 @@ def predict(model: Any, ds: Dataset, *, n_samples: int = 0, seed: int, batch_siz
         ids.extend(str(e) for e in batch["episode_id"])
     return Predictions(np.concatenate(ps).astype(np.float64), np.concatenate(stds).astype(np.float64),
                        np.concatenate(ys), np.concatenate(ttes), ids)
-
-
-def expected_calibration_error(labels: np.ndarray, p: np.ndarray, n_bins: int = N_BINS) -> float:
-    """Positive-class ECE with ``n_bins`` equal-width bins (see the module docstring)."""
-    rel = reliability_diagram(labels, p, n_bins)
-    n = sum(b["count"] for b in rel)
-    if n == 0:
-        return math.nan
-    return float(sum(b["count"] / n * abs(b["frac_pos"] - b["mean_p"]) for b in rel if b["count"]))
-
-
-def reliability_diagram(labels: np.ndarray, p: np.ndarray, n_bins: int = N_BINS) -> list[dict[str, float]]:
-    """Per bin: edges, count, mean predicted probability and observed positive fraction (NaN if empty)."""
-    y = np.asarray(labels, dtype=np.float64).reshape(-1)
-    p = np.asarray(p, dtype=np.float64).reshape(-1)
-    idx = np.minimum((p * n_bins).astype(int), n_bins - 1)
-    out = []
-    for k in range(n_bins):
-        sel = idx == k
-        cnt = int(sel.sum())
-        out.append({"lo": k / n_bins, "hi": (k + 1) / n_bins, "count": cnt,
-                    "mean_p": float(p[sel].mean()) if cnt else math.nan,
-                    "frac_pos": float(y[sel].mean()) if cnt else math.nan})
-    return out
 
 
 def _collision_episodes(labels: np.ndarray, p: np.ndarray, tte: np.ndarray,

@@ -24,7 +24,7 @@ META = "model.json"
 FORMAT = "risk-plugin-dpm"
 FORMAT_VERSION = 1
 RESERVED = ("format", "format_version", "project_version", "torch_version", "model_config", "cameras",
-            "inputs", "image_size", "seq_len", "normalization", "tensors")
+            "inputs", "image_size", "seq_len", "normalization", "tensors", "calibration")
 
 # which config fields decide the shape of which weights (for messages that name the culprit)
 _SHAPE_FIELDS: tuple[tuple[str, tuple[str, ...]], ...] = (
@@ -47,11 +47,14 @@ def _fields_for(name: str, cfg: ModelConfig) -> str:
     return "the model config"
 
 
-def save(directory: str | Path, model: DPM, meta: Mapping[str, Any] | None = None) -> Path:
+def save(directory: str | Path, model: DPM, meta: Mapping[str, Any] | None = None, *,
+         calibration_provenance: Mapping[str, Any] | None = None) -> Path:
     """Write ``model.safetensors`` + ``model.json`` into ``directory`` (created if needed); returns it.
 
     ``meta`` adds JSON-able entries, e.g. ``training_data_fingerprint``, ``metrics``, ``train_config``;
-    keys that the checkpoint itself defines (``RESERVED``) are refused. Both files are written to
+    keys that the checkpoint itself defines (``RESERVED``) are refused. The model's calibration
+    (:mod:`risk_plugin.model.calibration`) is written as ``calibration``, with
+    ``calibration_provenance`` (where it was fitted) beside it. Both files are written to
     temporary names and renamed, so a crash never leaves a half-written checkpoint under the real names.
     """
     from safetensors.torch import save as st_save
@@ -78,6 +81,9 @@ def save(directory: str | Path, model: DPM, meta: Mapping[str, Any] | None = Non
         "tensors": {k: list(v.shape) for k, v in tensors.items()},
         **meta,
     }
+    if not model.calibration.is_identity:  # it travels with the weights it was fitted for
+        doc["calibration"] = {"scale": model.calibration.scale, "bias": model.calibration.bias,
+                              **(calibration_provenance or {})}
     try:
         text = json.dumps(doc, indent=2, sort_keys=False, allow_nan=False)
     except (TypeError, ValueError) as exc:
@@ -85,6 +91,20 @@ def save(directory: str | Path, model: DPM, meta: Mapping[str, Any] | None = Non
     atomic_write_bytes(directory / WEIGHTS, st_save(tensors, metadata={"format": FORMAT}))
     atomic_write_bytes(directory / META, (text + "\n").encode())
     return directory
+
+
+def weights_sha256(directory: str | Path) -> str:
+    """sha256 of the checkpoint's weights file: what a risk log's figures were produced by."""
+    import hashlib
+
+    path = Path(directory) / WEIGHTS
+    if not path.is_file():
+        raise UserError(f"checkpoint {directory}: missing {WEIGHTS}")
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
 
 
 def read_meta(directory: str | Path) -> dict[str, Any]:
@@ -167,6 +187,9 @@ def load(directory: str | Path, *, device: str | torch.device = "cpu") -> tuple[
         if not same:
             raise UserError(f"checkpoint {directory}: normalization {key} in {META} does not match {WEIGHTS} "
                             f"(files from different checkpoints?)")
+    from risk_plugin.model.calibration import from_meta
+
+    model.calibration = from_meta(doc)  # a bad block is one UserError
     return model.to(device).eval(), doc
 
 

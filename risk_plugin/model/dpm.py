@@ -38,6 +38,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from risk_plugin.model.calibration import IDENTITY, Calibration
+
 INPUTS = ("images", "images+state", "images+state+action")
 MC_SCOPES = ("gal", "head")
 
@@ -266,6 +268,9 @@ class DPM(nn.Module):
     def __init__(self, config: ModelConfig):
         super().__init__()
         self.config = cfg = config
+        # the map mc_predict puts each pass's logit through (model.json "calibration"; not a weight:
+        # training never sees it, and the identity leaves the probabilities as trained)
+        self.calibration: Calibration = IDENTITY
         k, g = len(cfg.cameras), cfg.grid
         # patchify stem: one stride=kernel=stem_stride conv per camera (grouped), before any dropout
         ch = 3
@@ -502,7 +507,9 @@ def _autocast(bf16: bool, device: torch.device) -> contextlib.AbstractContextMan
 
 def mc_predict(model: DPM, batch: Mapping[str, Tensor], n_samples: int, *, seed: int, bf16: bool = False,
                max_rows: int | None = None, masks: Masks | None = None) -> Tensor:
-    """Collision probabilities ``[n_samples, B]`` (``[1, B]`` for ``n_samples=0``), float32.
+    """Collision probabilities ``[n_samples, B]`` (``[1, B]`` for ``n_samples=0``), float32, each
+    pass through ``model.calibration`` (:mod:`risk_plugin.model.calibration`; the identity unless
+    the checkpoint carries one).
 
     All passes of all sequences run as one batched computation of ``n_samples * B`` rows with
     per-pass masks (no Python loop over passes). Masks are drawn up front from a
@@ -541,7 +548,11 @@ def mc_predict(model: DPM, batch: Mapping[str, Tensor], n_samples: int, *, seed:
                             masks={k: v[i:i + per_chunk] for k, v in masks.items()})
                       for i in range(0, n_samples, per_chunk)]
             logits = chunks[0] if len(chunks) == 1 else torch.cat(chunks, dim=0)
-    return torch.sigmoid(logits.float())
+    logits = logits.float()
+    cal = model.calibration
+    if not cal.is_identity:  # every pass through the same monotone map: p_mean, p_std, quantiles all calibrated
+        logits = logits * cal.scale + cal.bias
+    return torch.sigmoid(logits)
 
 
 def mc_memory_bytes(cfg: ModelConfig, n_samples: int, *, batch: int = 1, max_rows: int | None = None) -> int:

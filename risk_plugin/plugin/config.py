@@ -19,6 +19,7 @@ from risk_plugin.sim.road import ROAD_COLUMNS
 from risk_plugin.sim.sensors import SensorConfig
 
 REACTIONS = ("none", "brake")
+DEFAULT_FLAG_THRESHOLD = 0.5  # a model that names no operating point of its own
 MAX_SAMPLES = 10_000  # see the module docstring: memory per vehicle grows with it, accuracy does not need more
 SOURCES = ("dpm", "ttc")
 
@@ -27,7 +28,10 @@ SOURCES = ("dpm", "ttc")
 class PluginConfig:
     samples: int = 100
     every: int = 1  # predict every k-th 20 Hz frame
-    flag_threshold: float = 0.5  # risk.flag = p_mean >= this
+    # risk.flag = p_mean (or its average, below) >= this. None: the model's own operating point
+    # (model.json "serving": {"flag_threshold": ...}, chosen on traffic by `risk-plugin calibrate`),
+    # DEFAULT_FLAG_THRESHOLD where it names none (see resolve_for_model)
+    flag_threshold: float | None = None
     # > 0: the flag is drawn on an exponential average of each vehicle's p_mean over its predictions
     # with this time constant, not on one prediction alone (most false flags in traffic are p_mean
     # crossing the threshold for a single prediction: docs/traffic.md §4). 0: off. None: the model's
@@ -36,8 +40,10 @@ class PluginConfig:
     flag_time_constant_s: float | None = None
     react: str = "none"
     react_source: str = "dpm"  # which warning triggers the reaction: the DPM or SUMO's TTC
-    react_quantile_threshold: float = 0.5  # brake when p_q05 >= this ("flagged with confidence"),
-    # then hold the brake while risk.flag stays up (p_mean >= flag_threshold)
+    # brake when p_q05 >= this ("flagged with confidence"), then hold the brake while risk.flag stays
+    # up. None: the model's own (model.json serving.react_quantile_threshold; a calibrated model's is
+    # its flag threshold), DEFAULT_FLAG_THRESHOLD where it names none
+    react_quantile_threshold: float | None = None
     brake_decel_mps2: float = 6.0
     brake_release_s: float = 2.0  # a braked vehicle moves again once its warning has been clear this long
     color_by_risk: bool = True
@@ -77,8 +83,11 @@ class PluginConfig:
             raise bad("flag_time_constant_s", f"must be a finite number of seconds >= 0 (0: no smoothing; "
                                               f"not given: the model's own), got {tau}")
         for name in ("flag_threshold", "react_quantile_threshold"):
-            if not 0.0 <= getattr(self, name) <= 1.0:
-                raise bad(name, f"must be in [0, 1], got {getattr(self, name)}")
+            value = getattr(self, name)
+            if value is None:  # the model's own (resolve_for_model)
+                continue
+            if isinstance(value, bool) or not (isinstance(value, int | float) and 0.0 <= value <= 1.0):
+                raise bad(name, f"must be in [0, 1], got {value}")
         if not self.brake_decel_mps2 > 0:
             raise bad("brake_decel_mps2", f"must be > 0 m/s^2 (brake deceleration), got {self.brake_decel_mps2}")
         if not self.brake_release_s >= 0:
@@ -88,12 +97,25 @@ class PluginConfig:
                                          f"collision falls below it), got {self.ttc_threshold_s}")
 
 
-def model_flag_time_constant(meta: dict) -> float:
-    """The flag time constant a model's ``model.json`` asks to be served with (``serving``), 0 if none."""
+def _serving(meta: dict) -> dict:
     serving = meta.get("serving") or {}
     if not isinstance(serving, dict):
         raise UserError(f"model.json: serving must be an object, got {serving!r}")
-    tau = serving.get("flag_time_constant_s", 0.0)
+    return serving
+
+
+def model_flag_threshold(meta: dict, key: str = "flag_threshold") -> float:
+    """The flag threshold (or ``key``: ``react_quantile_threshold``) a model's ``model.json`` asks
+    to be served with (``serving``), else ``DEFAULT_FLAG_THRESHOLD``."""
+    t = _serving(meta).get(key, DEFAULT_FLAG_THRESHOLD)
+    if isinstance(t, bool) or not (isinstance(t, int | float) and 0.0 <= t <= 1.0):
+        raise UserError(f"model.json: serving.{key} must be a number in [0, 1], got {t!r}")
+    return float(t)
+
+
+def model_flag_time_constant(meta: dict) -> float:
+    """The flag time constant a model's ``model.json`` asks to be served with (``serving``), 0 if none."""
+    tau = _serving(meta).get("flag_time_constant_s", 0.0)
     if isinstance(tau, bool) or not (isinstance(tau, int | float) and math.isfinite(tau) and tau >= 0):
         raise UserError(f"model.json: serving.flag_time_constant_s must be a finite number of seconds >= 0, got {tau!r}")
     return float(tau)
@@ -141,9 +163,12 @@ def served_state_index(meta: dict, cameras: tuple[str, ...]) -> list[int] | None
 
 def resolve_for_model(config: PluginConfig, meta: dict) -> PluginConfig:
     """``config`` with every model-dependent default (None) replaced by the model's own value."""
-    if config.flag_time_constant_s is not None:
-        return config
-    return replace(config, flag_time_constant_s=model_flag_time_constant(meta))
+    if config.flag_time_constant_s is None:
+        config = replace(config, flag_time_constant_s=model_flag_time_constant(meta))
+    for key in ("flag_threshold", "react_quantile_threshold"):
+        if getattr(config, key) is None:
+            config = replace(config, **{key: model_flag_threshold(meta, key)})
+    return config
 
 
 def _memory_note(samples: int) -> str:

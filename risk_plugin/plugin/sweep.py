@@ -66,6 +66,8 @@ class SweepConfig:
     variants: tuple[str, ...] = VARIANTS
 
     def __post_init__(self) -> None:
+        if self.plugin.flag_threshold is None:  # resolved here, so the sweep's saved config names it
+            object.__setattr__(self, "plugin", replace(self.plugin, flag_threshold=_model_threshold(self.model)))
         if not self.scenarios:
             raise FieldError("SweepConfig", "scenarios", "must name at least one scenario")
         for s in self.scenarios:
@@ -108,8 +110,13 @@ def run_point(point: dict[str, Any], config: SweepConfig, log_dir: str | None = 
 
 
 # -- the user's sumocfgs ------------------------------------------------------------------------
-def _default_thresholds() -> tuple[float, ...]:
-    return (PluginConfig().flag_threshold,)
+def _model_threshold(model: str | None) -> float:
+    """The flag threshold ``model`` (a directory or name) asks to be served with."""
+    from risk_plugin.model.checkpoint import read_meta
+    from risk_plugin.model.shipped import resolve_model_dir
+    from risk_plugin.plugin.config import model_flag_threshold
+
+    return model_flag_threshold(read_meta(resolve_model_dir(model)))
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -119,7 +126,7 @@ class TrafficSweepConfig:
     ``scales`` multiply the sumocfg's demand (SUMO's ``--scale``); ``equip_probabilities`` are the
     shares of departing vehicles that carry the plugin (seeded per vehicle, the same vehicles in
     every variant); ``flag_thresholds`` are the DPM's flag threshold (``risk.flag``, and how long a
-    ``dpm`` brake holds); ``end_s`` ends each run (None: when the sumocfg's traffic is over).
+    ``dpm`` brake holds; None: the model's own operating point); ``end_s`` ends each run (None: when the sumocfg's traffic is over).
     ``plugin`` holds everything else (samples, reaction quantile, TTC threshold, ...); its own
     ``flag_threshold``, ``react``, ``react_source`` and ``seed`` are set per run.
     """
@@ -128,7 +135,7 @@ class TrafficSweepConfig:
     seeds: tuple[int, ...] = (0,)
     scales: tuple[float, ...] = (1.0,)
     equip_probabilities: tuple[float, ...] = (0.5,)
-    flag_thresholds: tuple[float, ...] = field(default_factory=_default_thresholds)
+    flag_thresholds: tuple[float, ...] | None = None  # None: the model's own (model.json serving.flag_threshold)
     variants: tuple[str, ...] = VARIANTS
     end_s: float | None = None
     model: str | None = None
@@ -141,6 +148,8 @@ class TrafficSweepConfig:
         def number(x: Any) -> bool:
             return isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(x)
 
+        if self.flag_thresholds is None:
+            object.__setattr__(self, "flag_thresholds", (_model_threshold(self.model),))
         lists = {"sumocfgs": "sumocfg", "seeds": "seed", "scales": "demand scale",
                  "equip_probabilities": "equipped share", "flag_thresholds": "flag threshold", "variants": "variant"}
         for name, what in lists.items():

@@ -51,7 +51,7 @@ class TrafficEvalConfig:
         object.__setattr__(self, "trained_junction_types", tuple(self.trained_junction_types))
 
 
-def _score_rows(table: Any, *, every: int) -> dict[str, Any]:
+def score_rows(table: Any, *, every: int) -> dict[str, Any]:
     """score_log per method, plus calm share flagged and mean p_std (DPM rows)."""
     from risk_plugin.plugin.risklog import score_log
 
@@ -72,6 +72,14 @@ def _score_rows(table: Any, *, every: int) -> dict[str, Any]:
         out[method]["calm_rows"] = int(calm.sum())
         out[method]["calm_flagged_share"] = float(flagged[calm].mean()) if calm.any() else None
         out[method]["mean_p_std"] = float(np.mean(d["p_std"][m].astype(np.float64))) if m.any() else None
+    if "dpm" in out:  # is p the chance it claims to be, in this traffic? (TTC's score is no probability)
+        from risk_plugin.model.calibration import expected_calibration_error
+
+        m = d["method"] == "dpm"
+        p = table.column("p_mean").to_numpy(zero_copy_only=False)[m].astype(np.float64)
+        y = (np.nan_to_num(d["time_to_collision_s"][m].astype(np.float64), nan=np.inf) <= HORIZON_S).astype(float)
+        out["dpm"].update(mean_p=float(p.mean()), positive_share=float(y.mean()),
+                          brier=float(np.mean((p - y) ** 2)), ece=float(expected_calibration_error(y, p)))
     return out
 
 
@@ -94,9 +102,11 @@ def flag_scores(table: Any, time_constant_s: float) -> np.ndarray:
     return score
 
 
-def _by_threshold(table: Any, *, every: int, time_constant_s: float = 0.0) -> list[dict[str, Any]]:
+def _by_threshold(table: Any, *, every: int, time_constant_s: float = 0.0,
+                  served: float | None = None) -> list[dict[str, Any]]:
     """The DPM's flags re-drawn at other thresholds (``flagged = score >= t``, the score as the plugin
-    drew its flag: :func:`flag_scores`) from the logged ``p_mean``: the trade-off between warned
+    drew its flag: :func:`flag_scores`; ``served``, the threshold the runs flagged at, among them)
+    from the logged ``p_mean``: the trade-off between warned
     collisions and false flags, with no rerun. AUROC and AP do not depend on the threshold."""
     import pyarrow as pa
     import pyarrow.compute as pc
@@ -106,9 +116,9 @@ def _by_threshold(table: Any, *, every: int, time_constant_s: float = 0.0) -> li
         return []
     score = pa.array(flag_scores(dpm, time_constant_s).astype(np.float32))  # the log keeps p_mean in float32
     out = []
-    for t in THRESHOLDS:
+    for t in sorted({*THRESHOLDS, *((float(served),) if served is not None else ())}):
         flagged = pc.greater_equal(score, pa.scalar(t, pa.float32()))
-        s = _score_rows(dpm.set_column(dpm.column_names.index("flagged"), "flagged", flagged), every=every).get("dpm", {})
+        s = score_rows(dpm.set_column(dpm.column_names.index("flagged"), "flagged", flagged), every=every).get("dpm", {})
         out.append({"threshold": t, **{k: s.get(k) for k in ("warned_collisions", "collisions", "mean_lead_time_s",
                                                               "false_flags_per_hour", "calm_flagged_share")}})
     return out
@@ -127,16 +137,28 @@ def _run_net(config: TrafficEvalConfig, sumocfg: Path, log: Path, model: Any, me
                               "collisions")}
 
 
+def _refuse_calibration_nets(meta: dict[str, Any], factory: Any) -> None:
+    """A model calibrated on nets of this factory seed would be judged on what it was fitted to."""
+    for fitted in ((meta.get("calibration") or {}).get("fitted_on") or []):
+        if isinstance(fitted, dict) and fitted.get("seed") == factory.seed:
+            raise UserError(f"the model was calibrated on nets of factory seed {factory.seed} ({fitted.get('dir')}): "
+                            f"judge it on another --factory-seed")
+
+
 def run_traffic_eval(config: TrafficEvalConfig, *, out: str | Path, log: Any = None) -> dict[str, Any]:
     """See the module docstring; returns the pooled report (also written to ``out``)."""
     import pyarrow as pa
 
+    from risk_plugin.model.checkpoint import weights_sha256
+    from risk_plugin.model.shipped import resolve_model_dir
     from risk_plugin.plugin.risklog import read_log
     from risk_plugin.plugin.run import load_model_for_run
 
     say = log or (lambda m: None)
     out = check_output_dir(out, what="--out")
     model, meta = load_model_for_run(config.model, None)
+    _refuse_calibration_nets(meta, config.factory)
+    model_dir = resolve_model_dir(config.model)
     # the model's serving defaults (e.g. its flag time constant) are part of what is evaluated
     config = replace(config, plugin=resolve_for_model(config.plugin, meta))
     runs_dir = out / "runs"
@@ -166,15 +188,19 @@ def run_traffic_eval(config: TrafficEvalConfig, *, out: str | Path, log: Any = N
         table = read_log(log_path)
         ids = pa.array([f"{net_id}/{v}" for v in table.column("vehicle_id").to_pylist()], type=pa.string())
         table = table.set_column(table.column_names.index("vehicle_id"), "vehicle_id", ids)
-        summary["scores"] = _score_rows(table, every=config.plugin.every)
+        summary["scores"] = score_rows(table, every=config.plugin.every)
         per_net[net_id] = summary
         tables["all"].append(table)
         tables["in" if spec.junction_type in config.trained_junction_types else "out"].append(table)
-    pooled = {name: _score_rows(pa.concat_tables(ts), every=config.plugin.every) if ts else {}
+    pooled = {name: score_rows(pa.concat_tables(ts), every=config.plugin.every) if ts else {}
               for name, ts in tables.items()}
     by_threshold = _by_threshold(pa.concat_tables(tables["all"]), every=config.plugin.every,
-                                 time_constant_s=config.plugin.flag_time_constant_s or 0.0)
+                                 time_constant_s=config.plugin.flag_time_constant_s or 0.0,
+                                 served=config.plugin.flag_threshold)
     report = {"config": signature, "model": str(meta.get("dir") or config.model or "shipped"),
+              "model_weights_sha256": weights_sha256(model_dir),
+              "model_calibration": ({"scale": model.calibration.scale, "bias": model.calibration.bias}
+                                    if not model.calibration.is_identity else None),
               "horizon_s": HORIZON_S, "nets": per_net, "pooled": pooled["all"],
               "in_distribution": pooled["in"], "out_of_distribution": pooled["out"],
               "dpm_by_threshold": by_threshold,
@@ -184,7 +210,7 @@ def run_traffic_eval(config: TrafficEvalConfig, *, out: str | Path, log: Any = N
     return report
 
 
-def _f(v: Any, fmt: str = ".3f") -> str:
+def fmt_value(v: Any, fmt: str = ".3f") -> str:
     return "–" if v is None or (isinstance(v, float) and math.isnan(v)) else format(v, fmt)
 
 
@@ -197,16 +223,27 @@ def format_report(report: dict[str, Any]) -> str:
             s = scores.get(method)
             if not s:
                 continue
-            lines.append(f"| {name} | {kind} | {jtype} | {method} | {_f(s['auroc'])} | {_f(s['average_precision'])} | "
-                         f"{s['warned_collisions']} / {s['collisions']} | {_f(s['mean_lead_time_s'], '.2f')} | "
-                         f"{_f(s['false_flags_per_hour'], '.1f')} | {_f(s['calm_flagged_share'], '.4f')} | "
-                         f"{_f(s['mean_p_std'], '.4f')} |")
+            lines.append(f"| {name} | {kind} | {jtype} | {method} | {fmt_value(s['auroc'])} | {fmt_value(s['average_precision'])} | "
+                         f"{s['warned_collisions']} / {s['collisions']} | {fmt_value(s['mean_lead_time_s'], '.2f')} | "
+                         f"{fmt_value(s['false_flags_per_hour'], '.1f')} | {fmt_value(s['calm_flagged_share'], '.4f')} | "
+                         f"{fmt_value(s['mean_p_std'], '.4f')} |")
 
     for net_id, n in report["nets"].items():
         rows(net_id, n["kind"], n["junction_type"], n["scores"])
     rows("**all held-out nets**", "", "", report["pooled"])
     rows("seen junction types", "", "", report["in_distribution"])
     rows("unseen junction types", "", "", report["out_of_distribution"])
+    cal = [(name, (report.get(key) or {}).get("dpm") or {}) for name, key in (
+        ("all held-out nets", "pooled"), ("seen junction types", "in_distribution"),
+        ("unseen junction types", "out_of_distribution"))]
+    cal = [(name, s) for name, s in cal if s.get("mean_p") is not None]
+    if cal:
+        lines += ["", f"Is the DPM's p_mean the chance it claims? Against a collision within "
+                      f"{report.get('horizon_s', HORIZON_S):g} s, every logged prediction:", "",
+                  "| rows | mean p_mean | share followed by a collision | Brier | ECE (15 bins) |", "|---|---|---|---|---|"]
+        for name, s in cal:
+            lines.append(f"| {name} | {s['mean_p']:.4f} | {s['positive_share']:.4f} | {s['brier']:.4f} | "
+                         f"{s['ece']:.4f} |")
     if report.get("dpm_by_threshold"):
         tau = (report.get("config", {}).get("plugin", {}) or {}).get("flag_time_constant_s") or 0.0
         drawn = f"p_mean's {tau:g}-s exponential average, as the plugin drew them" if tau else "p_mean"
@@ -216,8 +253,8 @@ def format_report(report: dict[str, Any]) -> str:
                   "|---|---|---|---|---|"]
         for r in report["dpm_by_threshold"]:
             lines.append(f"| {r['threshold']:g} | {r['warned_collisions']} / {r['collisions']} | "
-                         f"{_f(r['mean_lead_time_s'], '.2f')} | {_f(r['false_flags_per_hour'], '.1f')} | "
-                         f"{_f(r['calm_flagged_share'], '.4f')} |")
+                         f"{fmt_value(r['mean_lead_time_s'], '.2f')} | {fmt_value(r['false_flags_per_hour'], '.1f')} | "
+                         f"{fmt_value(r['calm_flagged_share'], '.4f')} |")
     return "\n".join(lines) + "\n"
 
 
@@ -227,22 +264,28 @@ CARD_END = "<!-- traffic-eval: end -->"
 
 def write_card_section(model_dir: str | Path, report: dict[str, Any], command: str) -> Path:
     """Put the by-net table into the model's MODEL_CARD.md (between markers: a rerun replaces it)."""
-    card = Path(model_dir) / "MODEL_CARD.md"
-    if not card.is_file():
-        raise UserError(f"{card} not found: --card needs a model directory with its card")
-    text = card.read_text()
-    if CARD_BEGIN in text and CARD_END in text:
-        text = text[:text.index(CARD_BEGIN)].rstrip() + "\n" + text[text.index(CARD_END) + len(CARD_END):].lstrip("\n")
     c = report["config"]
     f = c["factory"]
     tau = c["plugin"].get("flag_time_constant_s") or 0.0
     flag_on = f"p_mean's exponential average (time constant {tau:g} s)" if tau else "p_mean"
-    section = (f"{CARD_BEGIN}\n## By net: held-out factory nets, DPM vs SUMO's TTC on the same runs\n\n"
+    section = (f"## By net: held-out factory nets, DPM vs SUMO's TTC on the same runs\n\n"
                f"`{command}`\n\n{f['nets']} nets of factory seed {f['seed']} (never trained on), kinds "
                f"{', '.join(f['kinds'])}, junction types {', '.join(f['junction_types'])} (trained on: "
                f"{', '.join(c['trained_junction_types'])}); {c['equip_probability']:.0%} of vehicles equipped, "
                f"{c['plugin']['samples']} MC passes, horizon {report['horizon_s']:g} s, flag at {flag_on} >= "
                f"{c['plugin']['flag_threshold']}; TTC flags at TTC <= {c['plugin']['ttc_threshold_s']} s.\n\n"
-               f"{format_report(report)}{CARD_END}\n")
-    atomic_write_text(card, text.rstrip() + "\n\n" + section)
+               f"{format_report(report)}")
+    return put_card_section(model_dir, CARD_BEGIN, CARD_END, section)
+
+
+def put_card_section(model_dir: str | Path, begin: str, end: str, section: str) -> Path:
+    """Put ``section`` between the markers ``begin``/``end`` at the end of the model's MODEL_CARD.md
+    (an earlier section between them is replaced: a rerun leaves one)."""
+    card = Path(model_dir) / "MODEL_CARD.md"
+    if not card.is_file():
+        raise UserError(f"{card} not found: needs a model directory with its card")
+    text = card.read_text()
+    if begin in text and end in text:
+        text = text[:text.index(begin)].rstrip() + "\n" + text[text.index(end) + len(end):].lstrip("\n")
+    atomic_write_text(card, text.rstrip() + f"\n\n{begin}\n{section.rstrip()}\n{end}\n")
     return card

@@ -61,7 +61,7 @@ def test_help_shows_every_default():
     assert not missing
     _, out, _ = run_cli(["run", "--help"])
     text = " ".join(out.split("options:", 1)[1].split())  # the option list, not the usage line
-    for flag, shown in (("--samples SAMPLES", "100"), ("--react-quantile REACT_QUANTILE", "0.5"),
+    for flag, shown in (("--samples SAMPLES", "100"), ("--brake-decel BRAKE_DECEL", "6.0"),
                         ("--brake-release BRAKE_RELEASE", "2.0"), ("--delay DELAY", "1.0")):
         assert text.split(flag, 1)[1].split("(default: ", 1)[1].startswith(f"{shown})"), flag
     _, out, _ = run_cli(["generate", "--help"])

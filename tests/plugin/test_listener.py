@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from risk_plugin.errors import UserError
+from risk_plugin.errors import FieldError, UserError
 from risk_plugin.plugin.config import PluginConfig
 from risk_plugin.plugin.listener import risk_color
 from risk_plugin.plugin.risklog import read_log
@@ -401,6 +401,28 @@ def test_the_model_chooses_the_flag_time_constant_unless_told():
             resolve_for_model(PluginConfig(), {"serving": {"flag_time_constant_s": bad}})
     with pytest.raises(UserError, match="serving must be an object"):
         resolve_for_model(PluginConfig(), {"serving": [0.7]})
+
+
+def test_the_model_chooses_the_flag_threshold_unless_told():
+    from risk_plugin.plugin.config import DEFAULT_FLAG_THRESHOLD, resolve_for_model
+
+    asks = {"serving": {"flag_threshold": 0.042}}  # a calibrated model's own operating point
+    assert PluginConfig().flag_threshold is None
+    assert resolve_for_model(PluginConfig(), asks).flag_threshold == 0.042
+    assert resolve_for_model(PluginConfig(), {}).flag_threshold == DEFAULT_FLAG_THRESHOLD == 0.5
+    assert resolve_for_model(PluginConfig(flag_threshold=0.3), asks).flag_threshold == 0.3
+    for bad in (-0.1, 1.5, "low", True, None):
+        with pytest.raises(UserError, match="serving.flag_threshold must be a number in \\[0, 1\\]"):
+            resolve_for_model(PluginConfig(), {"serving": {"flag_threshold": bad}})
+    with pytest.raises(FieldError, match="flag_threshold"):
+        PluginConfig(flag_threshold=1.2)
+    # the brake's quantile threshold the same way
+    assert resolve_for_model(PluginConfig(), {"serving": {"react_quantile_threshold": 0.042}}).react_quantile_threshold \
+        == 0.042
+    assert resolve_for_model(PluginConfig(), {}).react_quantile_threshold == 0.5
+    assert resolve_for_model(PluginConfig(react_quantile_threshold=0.9), asks).react_quantile_threshold == 0.9
+    with pytest.raises(UserError, match="serving.react_quantile_threshold must be a number"):
+        resolve_for_model(PluginConfig(), {"serving": {"react_quantile_threshold": 2}})
 
 
 def test_the_model_names_the_radar_and_the_state_columns_it_reads():

@@ -10,7 +10,7 @@ import pytest
 
 from risk_plugin.errors import UserError
 from risk_plugin.plugin.risklog import COLUMNS, TRUTH_COLUMNS, RiskLog, read_log
-from risk_plugin.plugin.traffic_eval import THRESHOLDS, _score_rows, format_report
+from risk_plugin.plugin.traffic_eval import THRESHOLDS, format_report, score_rows
 
 # (vehicle, time) -> (p_mean, flagged, p_std) per method. Vehicle a collides at t = 4 s (a row after
 # it, at t = 5, is no calm row: a is a colliding vehicle); b and c never collide.
@@ -45,7 +45,7 @@ def table(tmp_path):
 def test_scores_by_hand(table):
     # every=2: one row stands for 0.1 s of equipped driving; 13 rows per method = 1.3 s
     hours = 13 * 0.1 / 3600
-    got = _score_rows(table, every=2)
+    got = score_rows(table, every=2)
     assert set(got) == {"dpm", "ttc"}
     # dpm: positives a@0..3 (ttc 4..1 s) p 0.3 0.6 0.8 0.9; negatives 0.05 0.1x6 0.2 0.7.
     # AUROC: 0.3 and 0.6 beat 8 of 9 negatives, 0.8 and 0.9 all 9 -> 34/36.
@@ -56,7 +56,13 @@ def test_scores_by_hand(table):
         "method": "dpm", "rows": 13, "positives": 4, "auroc": pytest.approx(34 / 36),
         "average_precision": pytest.approx((1 + 1 + 0.75 + 0.8) / 4), "collisions": 1, "warned_collisions": 1,
         "mean_lead_time_s": pytest.approx(3.0), "false_flags_per_hour": pytest.approx(1 / hours),
-        "calm_rows": 8, "calm_flagged_share": 1 / 8, "mean_p_std": pytest.approx(1.1 / 13, rel=1e-6)}
+        "calm_rows": 8, "calm_flagged_share": 1 / 8, "mean_p_std": pytest.approx(1.1 / 13, rel=1e-6),
+        # is p the chance it claims? 4 of 13 rows are followed by a collision within 5 s; the 13 p sum
+        # to 4.15; squared errors 0.7² 0.4² 0.2² 0.1² (a, y 1) + 0.05² 0.1²x6 0.2² 0.7² (y 0) = 1.2925.
+        # ECE, 15 bins: 0.05 and the six 0.1s (y 0) in two bins, each other p alone in its bin:
+        # (0.05 + 6 x 0.1 + 0.2 + |0.3-1| + |0.6-1| + 0.7 + |0.8-1| + |0.9-1|) / 13 = 2.95 / 13
+        "mean_p": pytest.approx(4.15 / 13, rel=1e-6), "positive_share": 4 / 13,
+        "brier": pytest.approx(1.2925 / 13, rel=1e-6), "ece": pytest.approx(2.95 / 13, rel=1e-6)}
     # ttc: positives 0.0 0.2 0.5 1.0; negatives 0.0x7, 0.3x2. AUROC: 0.0 ties 7 (3.5), 0.2 beats 7,
     # 0.5 and 1.0 beat 9 -> 28.5/36. AP: thresholds 1.0 (P 1, R 1/4), 0.5 (1, 1/2), 0.3 (1/2, 1/2),
     # 0.2 (3/5, 3/4), 0.0 (4/13, 1). a first flagged at t=2 -> lead 2 s; c rises twice: 2 false flags,
@@ -74,16 +80,16 @@ def test_scores_without_calm_rows_or_positives(table):
     import pyarrow.compute as pc
 
     only_a = table.filter(pc.equal(table.column("vehicle_id"), "a"))
-    got = _score_rows(only_a, every=1)
+    got = score_rows(only_a, every=1)
     assert got["dpm"]["calm_rows"] == 0 and got["dpm"]["calm_flagged_share"] is None
     assert got["dpm"]["mean_p_std"] == pytest.approx(0.9 / 5, rel=1e-6)
     calm = table.filter(pc.not_equal(table.column("vehicle_id"), "a"))
-    got = _score_rows(calm, every=1)
+    got = score_rows(calm, every=1)
     # one class only: no AUROC/AP (None, not NaN); the calm numbers are as before
     assert got["dpm"]["auroc"] is None and got["dpm"]["average_precision"] is None
     assert got["dpm"]["mean_lead_time_s"] is None and got["dpm"]["collisions"] == 0
     assert (got["dpm"]["calm_rows"], got["dpm"]["calm_flagged_share"]) == (8, 1 / 8)
-    assert _score_rows(table.slice(0, 0), every=1) == {}
+    assert score_rows(table.slice(0, 0), every=1) == {}
 
 
 def _s(method, auroc, ap, warned, coll, lead, ff, calm, pstd):
@@ -165,8 +171,13 @@ def test_run_traffic_eval_pools_resumes_and_refuses_another_config(tmp_path, tin
     # what was written is what was returned
     assert json.loads((out / "traffic_eval.json").read_text()) == json.loads(json.dumps(report, default=str))
     md = (out / "traffic_eval.md").read_text()
-    # header, 2 nets x 2 methods, pooled, seen, unseen; then the threshold table (blank, caption, blank, header)
-    assert md == format_report(report) and len(md.splitlines()) == 2 + 4 + 2 + 2 + 2 + 5 + len(THRESHOLDS)
+    # header, 2 nets x 2 methods, pooled, seen, unseen; then the calibration table (blank, caption,
+    # blank, header and pooled / seen / unseen) and the threshold table (blank, caption, blank, header)
+    assert md == format_report(report) and len(md.splitlines()) == 2 + 4 + 2 + 2 + 2 + 5 + 3 + 5 + len(THRESHOLDS)
+    a, b = (report["nets"][n]["scores"]["dpm"] for n in nets)
+    for key in ("mean_p", "positive_share", "brier"):  # row means: they pool weighted by rows
+        assert report["pooled"]["dpm"][key] * report["pooled"]["dpm"]["rows"] == pytest.approx(
+            a[key] * a["rows"] + b[key] * b["rows"], rel=1e-6)
     # the threshold table re-draws the DPM's flags: at the run's own threshold it equals the pooled score
     at_run = next(r for r in report["dpm_by_threshold"] if r["threshold"] == 0.5)
     assert at_run["false_flags_per_hour"] == report["pooled"]["dpm"]["false_flags_per_hour"]

@@ -1,0 +1,244 @@
+"""``risk-plugin calibrate``: fit a model's risk to whole traffic runs and choose its operating point.
+
+Input: a model and one or more ``traffic-eval`` directories of that model (its risk logs of whole
+runs on factory nets: every equipped vehicle, every prediction, the collisions that followed).
+Output: a new model directory, the same weights with
+
+* ``model.json`` ``calibration``: Platt scaling of each pass's logit
+  (:mod:`risk_plugin.model.calibration`), fitted so that ``p_mean`` is the chance of a collision
+  within the horizon on those runs, and where it was fitted (the nets' factory, rows, collisions);
+* ``serving``: the flag rule (``flag_threshold`` on the calibrated ``p_mean``, or on its average with
+  ``flag_time_constant_s``: the model's own or 0) that warns of the most collisions on those runs
+  while its false flags per equipped-vehicle hour and its share of calm frames flagged stay within
+  bounds (:func:`choose_operating_point`); ``react_quantile_threshold`` the same threshold. What it
+  warns of there is recorded beside it.
+
+Fit on nets the model will not be judged on: ``traffic-eval`` refuses to judge a model on the
+factory seed it was calibrated with.
+"""
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from risk_plugin.errors import FieldError, UserError
+from risk_plugin.plugin.risklog import HORIZON_S
+
+MODEL_CARD = "MODEL_CARD.md"
+THRESHOLD_GRID = tuple(float(t) for t in np.round(np.geomspace(1e-3, 0.999, 120), 6))
+
+
+@dataclass(frozen=True, kw_only=True)
+class CalibrateConfig:
+    model: str | None = None  # directory or name (None: the shipped model)
+    evals: tuple[str, ...]  # traffic-eval output directories of that model
+    # the operating point's bounds on the runs: false flags per equipped-vehicle hour, and the share
+    # of calm vehicles' frames flagged (the issue's targets)
+    max_false_flags_per_hour: float = 20.0
+    max_calm_flagged_share: float = 0.005
+
+    def __post_init__(self) -> None:
+        if isinstance(self.evals, str) or not self.evals:
+            raise FieldError("CalibrateConfig", "evals", "must name at least one traffic-eval directory")
+        object.__setattr__(self, "evals", tuple(self.evals))
+        f = self.max_false_flags_per_hour
+        if isinstance(f, bool) or not (isinstance(f, int | float) and math.isfinite(f) and f >= 0):
+            raise FieldError("CalibrateConfig", "max_false_flags_per_hour", f"must be a finite number >= 0, got {f!r}")
+        c = self.max_calm_flagged_share
+        if isinstance(c, bool) or not (isinstance(c, int | float) and 0 <= c <= 1):
+            raise FieldError("CalibrateConfig", "max_calm_flagged_share", f"must be in [0, 1], got {c!r}")
+
+
+def read_eval_logs(eval_dir: str | Path, weights_sha256: str) -> tuple[Any, dict[str, Any]]:
+    """The DPM rows of a traffic-eval directory's risk logs (vehicle ids qualified by net) and its
+    report. Refuses, in one line, a directory that is not a finished traffic-eval of these weights."""
+    import pyarrow as pa
+    import pyarrow.compute as pc
+
+    from risk_plugin.plugin.risklog import read_log
+
+    eval_dir = Path(eval_dir)
+    report_path = eval_dir / "traffic_eval.json"
+    if not report_path.is_file():
+        raise UserError(f"{eval_dir}: no traffic_eval.json (not a finished `risk-plugin traffic-eval` directory)")
+    try:
+        report = json.loads(report_path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise UserError(f"{report_path} is not valid JSON: {exc}") from None
+    got = report.get("model_weights_sha256")
+    if got is None:
+        raise UserError(f"{report_path} does not name the weights it evaluated (an evaluation older than "
+                        f"`calibrate`: rerun the same traffic-eval command; finished nets are kept)")
+    if got != weights_sha256:
+        raise UserError(f"{eval_dir} evaluated other weights (sha256 {got[:12]}…, this model {weights_sha256[:12]}…)")
+    tables = []
+    for net_id in sorted(report.get("nets") or {}):
+        log = eval_dir / "runs" / f"{net_id}.parquet"
+        if not log.is_file():
+            raise UserError(f"{eval_dir}: the risk log of net {net_id} is missing ({log})")
+        t = read_log(log)
+        if "time_to_collision_s" not in t.column_names:
+            raise UserError(f"{log} has no ground truth (its run did not finish)")
+        t = t.filter(pc.equal(t.column("method"), "dpm"))
+        ids = pa.array([f"{eval_dir.name}/{net_id}/{v}" for v in t.column("vehicle_id").to_pylist()], pa.string())
+        tables.append(t.set_column(t.column_names.index("vehicle_id"), "vehicle_id", ids))
+    if not tables:
+        raise UserError(f"{eval_dir}: the evaluation holds no net")
+    return pa.concat_tables(tables), report
+
+
+def _scores_at(table: Any, score: np.ndarray, threshold: float, every: int) -> dict[str, Any]:
+    """What the DPM warns of on ``table``'s runs when it flags at ``score >= threshold``."""
+    import pyarrow as pa
+
+    from risk_plugin.plugin.traffic_eval import score_rows
+
+    flagged = pa.array(score >= threshold, pa.bool_())
+    s = score_rows(table.set_column(table.column_names.index("flagged"), "flagged", flagged), every=every)["dpm"]
+    return {k: s.get(k) for k in ("warned_collisions", "collisions", "mean_lead_time_s", "false_flags_per_hour",
+                                  "calm_flagged_share")}
+
+
+def choose_operating_point(table: Any, p: np.ndarray, *, every: int, time_constants_s: tuple[float, ...],
+                           max_false_flags_per_hour: float, max_calm_flagged_share: float) -> dict[str, Any]:
+    """The flag rule to serve: for each time constant (the flag on ``p``'s exponential average, 0 on
+    each prediction, as the plugin draws it), the lowest threshold of ``THRESHOLD_GRID`` whose flags
+    stay within both bounds on ``table``'s runs; of those, the one that warns of the most collisions,
+    then the one that warns earliest. Returns it with what it warns of there and every candidate."""
+    import pyarrow as pa
+
+    from risk_plugin.plugin.traffic_eval import flag_scores
+
+    rows = table.set_column(table.column_names.index("p_mean"), "p_mean", pa.array(p.astype(np.float64)))
+    candidates = []
+    for tau in time_constants_s:
+        score = flag_scores(rows, tau)
+        for t in THRESHOLD_GRID:  # upwards: the first that meets both bounds is the lowest
+            s = _scores_at(rows, score, t, every)
+            calm = s["calm_flagged_share"] or 0.0
+            if s["false_flags_per_hour"] <= max_false_flags_per_hour and calm <= max_calm_flagged_share:
+                candidates.append({"threshold": t, "time_constant_s": tau, **s})
+                break
+    if not candidates:
+        raise UserError(f"calibrate: even at threshold {THRESHOLD_GRID[-1]} the model's flags exceed "
+                        f"{max_false_flags_per_hour:g} false flags per hour or {max_calm_flagged_share:g} of calm "
+                        f"frames on these runs")
+    best = max(candidates, key=lambda c: (c["warned_collisions"], c["mean_lead_time_s"] or 0.0))
+    return {**best, "max_false_flags_per_hour": max_false_flags_per_hour,
+            "max_calm_flagged_share": max_calm_flagged_share, "candidates": candidates}
+
+
+def calibrate(config: CalibrateConfig, *, out: str | Path, command: str | None = None,
+              log: Any = None) -> dict[str, Any]:
+    """See the module docstring. Returns what was written into ``out``'s ``model.json``."""
+    from risk_plugin.files import atomic_write_text, check_output_dir
+    from risk_plugin.model import checkpoint
+    from risk_plugin.model.calibration import Calibration, fit_platt, from_meta
+    from risk_plugin.model.shipped import resolve_model_dir
+    from risk_plugin.plugin.config import model_flag_time_constant
+    from risk_plugin.plugin.traffic_eval import put_card_section
+
+    say = log or (lambda m: None)
+    src = resolve_model_dir(config.model)
+    out = check_output_dir(out, what="--out")
+    if out.resolve() == src.resolve():
+        raise UserError(f"--out {out} is the model's own directory: write the calibrated model elsewhere")
+    model, meta = checkpoint.load(src)
+    sha = checkpoint.weights_sha256(src)
+    tables, factories = [], []
+    evaluated_with: Calibration | None = None
+    every = None
+    for e in config.evals:
+        table, report = read_eval_logs(e, sha)
+        cal = from_meta({"calibration": report.get("model_calibration")})
+        if evaluated_with is not None and cal != evaluated_with:
+            raise UserError(f"{e} evaluated the weights with another calibration than {config.evals[0]}")
+        evaluated_with = cal
+        ev = int(((report.get("config") or {}).get("plugin") or {}).get("every", 1))
+        if every is not None and ev != every:
+            raise UserError(f"{e} predicted every {ev} frames, {config.evals[0]} every {every}: calibrate on one kind")
+        every = ev
+        tables.append(table)
+        factories.append({"dir": str(e), **((report.get("config") or {}).get("factory") or {})})
+        say(f"calibrate: {e}: {table.num_rows} DPM rows")
+    import pyarrow as pa
+
+    rows = pa.concat_tables(tables)
+    p = rows.column("p_mean").to_numpy(zero_copy_only=False).astype(np.float64)
+    ttc = np.nan_to_num(rows.column("time_to_collision_s").to_numpy(zero_copy_only=False).astype(float), nan=np.inf)
+    y = ttc <= HORIZON_S
+    fit = fit_platt(p, y)
+    assert evaluated_with is not None and every is not None
+    total = fit.after(evaluated_with)  # the logs' p already went through the calibration they were run with
+    p_cal = fit.apply(p)
+    tau = model_flag_time_constant(meta)
+    choice = choose_operating_point(rows, p_cal, every=every, time_constants_s=(0.0, tau) if tau else (0.0,),
+                                    max_false_flags_per_hour=config.max_false_flags_per_hour,
+                                    max_calm_flagged_share=config.max_calm_flagged_share)
+    fitted = {
+        "fitted_on": factories, "rows": int(len(p)), "positive_rows": int(y.sum()),
+        "horizon_s": HORIZON_S, "mean_p_before": float(p.mean()), "mean_p_after": float(p_cal.mean()),
+        "positive_share": float(y.mean()), "command": command,
+        "flag_threshold_choice": choice,
+    }
+    say(f"calibrate: scale {total.scale:.4f}, bias {total.bias:.4f}; mean p {p.mean():.4f} -> {p_cal.mean():.4f} "
+        f"(collision within {HORIZON_S:g} s: {y.mean():.4f}); threshold {choice['threshold']}")
+    model.calibration = total
+    keep = {k: v for k, v in meta.items() if k not in checkpoint.RESERVED}
+    # brake on "p_q05 above the operating point", as the uncalibrated default brakes on p_q05 >= 0.5
+    keep["serving"] = {**(meta.get("serving") or {}), "flag_threshold": choice["threshold"],
+                       "flag_time_constant_s": choice["time_constant_s"],
+                       "react_quantile_threshold": choice["threshold"]}
+    keep["calibrated_from"] = {"dir": str(src), "command": meta.get("command")}
+    checkpoint.save(out, model, keep, calibration_provenance=fitted)
+    written = checkpoint.read_meta(out)
+    card = src / MODEL_CARD
+    if card.is_file():  # the source's card, with what the calibration did appended (a rerun replaces it)
+        atomic_write_text(out / MODEL_CARD, card.read_text())
+        put_card_section(out, CARD_BEGIN, CARD_END, card_section(written["calibration"], written["serving"]))
+    return {"calibration": written["calibration"], "serving": written["serving"]}
+
+
+CARD_BEGIN = "<!-- calibrate: begin -->"
+CARD_END = "<!-- calibrate: end -->"
+
+
+def _rule_name(time_constant_s: float) -> str:
+    return f"the {time_constant_s:g}-s average" if time_constant_s else "each prediction"
+
+
+def card_section(cal: dict[str, Any], serving: dict[str, Any]) -> str:
+    """The model card's account of its calibration: where it was fitted, what it changed, what the
+    chosen threshold warns of on those runs."""
+    from risk_plugin.plugin.traffic_eval import fmt_value
+
+    c = cal["flag_threshold_choice"]
+    tau = c["time_constant_s"]
+    on = f"'s {tau:g}-s exponential average" if tau else " of each prediction"
+    tried = "; ".join(f"{_rule_name(k['time_constant_s'])}: threshold {k['threshold']:g}, "
+                      f"{k['warned_collisions']} of {k['collisions']} warned" for k in c.get("candidates", []))
+    nets = "; ".join(f"{f.get('nets')} nets of factory seed {f.get('seed')} ({', '.join(f.get('junction_types') or [])})"
+                     for f in cal["fitted_on"])
+    return (f"## Calibration to traffic\n\n`{cal.get('command')}`\n\n"
+            f"Each MC pass's logit goes through `{cal['scale']:.4f} * logit {'-' if cal['bias'] < 0 else '+'} "
+            f"{abs(cal['bias']):.4f}` (Platt scaling, "
+            f"fitted on {cal['rows']} predictions of whole runs on {nets}), so that `p` is the chance of a collision "
+            f"within {cal['horizon_s']:g} s in traffic like that: there {cal['positive_share']:.4f} of predictions "
+            f"were followed by one; the mean `p` went from {cal['mean_p_before']:.4f} to {cal['mean_p_after']:.4f}. "
+            f"The map is monotone: it keeps the order of one pass's risks (`p_mean` averages mapped passes, so "
+            f"its order, and AUROC, can move a little).\n\n"
+            f"Served flag: `p_mean`{on} >= {serving['flag_threshold']:g}, the rule that warned of the most "
+            f"collisions on those runs with at most {c['max_false_flags_per_hour']:g} false flags per equipped-vehicle "
+            f"hour and {c['max_calm_flagged_share']:g} of calm frames flagged ({tried}): there it warned of "
+            f"{c['warned_collisions']} of "
+            f"{c['collisions']} collisions, {fmt_value(c['mean_lead_time_s'], '.2f')} s ahead on average, with "
+            f"{c['false_flags_per_hour']:.1f} false flags per hour and {fmt_value(c['calm_flagged_share'], '.4f')} of calm "
+            f"frames flagged. These are fitted figures; judge the model on other nets (`traffic-eval`).\n\n"
+            f"The validation metrics above are the uncalibrated model's (written by `train`, at 0.5), and the "
+            f"serving that 'What it is' describes is the uncalibrated model's: this section replaces both "
+            f"for what is served.\n")

@@ -1,0 +1,154 @@
+"""`risk-plugin calibrate` on traffic-eval directories written by hand: the fitted map, the chosen
+threshold (the lowest of the grid within the false-flag bound), the written model and card, the
+one-line refusals, and traffic-eval's refusal of the nets a model was calibrated on."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pyarrow as pa
+import pytest
+
+from risk_plugin.errors import UserError
+from risk_plugin.model.calibration import Calibration
+from risk_plugin.model.checkpoint import load, read_meta, weights_sha256
+from risk_plugin.plugin.calibrate import THRESHOLD_GRID, CalibrateConfig, calibrate, read_eval_logs
+from risk_plugin.plugin.risklog import RiskLog
+from risk_plugin.plugin.traffic_eval import score_rows
+from tests.helpers import one_line_error, run_cli
+
+EVERY = 10  # a logged prediction stands for 0.5 s of driving
+
+
+def _net_log(path, rng, *, colliders, calm):
+    """One net's risk log: ``colliders`` vehicles whose p climbs over the 5 s before their collision
+    at t = 20 s, ``calm`` vehicles with a low p and now and then a spike."""
+    log = RiskLog(path)
+    collisions = {}
+    for i in range(colliders + calm):
+        vid = f"v{i}"
+        for k in range(60):  # 30 s, one row per 0.5 s
+            t = 0.5 * k
+            if i < colliders:
+                if t > 20:
+                    break
+                p = 0.3 + 0.65 * max(0.0, 1 - (20 - t) / 6) + 0.02 * rng.random()
+            else:
+                p = 0.05 + 0.1 * rng.random() + (0.5 * rng.random() if rng.random() < 0.05 else 0.0)
+            log.append(time_s=t, vehicle_id=vid, method="dpm", p_mean=p, p_std=0.01, p_q05=p, p_q95=p,
+                       mode="certain", flagged=p >= 0.5, n_samples=10, latency_ms=1.0)
+        if i < colliders:
+            collisions[vid] = 20.0
+    log.close(collisions)
+
+
+def _eval_dir(root, model_dir, *, seed=7, sha=None, calibration=None, rng_seed=0):
+    rng = np.random.default_rng(rng_seed)
+    (root / "runs").mkdir(parents=True)
+    nets = {"grid-0000": {}, "spider-0001": {}}
+    for n in nets:
+        _net_log(root / "runs" / f"{n}.parquet", rng, colliders=4, calm=40)
+    report = {"config": {"plugin": {"every": EVERY}, "factory": {"nets": 2, "seed": seed,
+                                                                 "junction_types": ["priority"]}},
+              "model_weights_sha256": sha or weights_sha256(model_dir), "model_calibration": calibration,
+              "nets": nets}
+    (root / "traffic_eval.json").write_text(json.dumps(report))
+    return root
+
+
+def test_calibrate_fits_the_runs_and_picks_the_lowest_threshold_within_the_bound(tmp_path, tiny_model_dir):
+    (tiny_model_dir / "MODEL_CARD.md").write_text("# Model card\n\nuntrained\n")
+    ev = _eval_dir(tmp_path / "eval", tiny_model_dir)
+    out = tmp_path / "calibrated"
+    written = calibrate(CalibrateConfig(model=str(tiny_model_dir), evals=(str(ev),), max_false_flags_per_hour=30,
+                                        max_calm_flagged_share=0.01), out=out, command="risk-plugin calibrate ...")
+    cal = written["calibration"]
+    # a logistic fit with an intercept matches the observed rate exactly: mean fitted p = share of positives
+    assert cal["mean_p_after"] == pytest.approx(cal["positive_share"], abs=1e-9)
+    rows, _ = read_eval_logs(ev, weights_sha256(tiny_model_dir))
+    y = np.nan_to_num(rows.column("time_to_collision_s").to_numpy(zero_copy_only=False), nan=np.inf) <= 5
+    assert cal["rows"] == rows.num_rows == 2 * (4 * 41 + 40 * 60) and cal["positive_rows"] == int(y.sum())
+    # 8 colliders, 11 rows each within 5 s of their collision (t = 15, 15.5, .., 20)
+    assert cal["positive_rows"] == 8 * 11
+    # the threshold (the model names no flag time constant: on each prediction): re-drawn here from
+    # the calibrated p, it keeps within 30 false flags an hour and 1 % of calm frames, and every lower
+    # value of the grid breaks one of the two
+    fit = Calibration(scale=cal["scale"], bias=cal["bias"])
+    p = fit.apply(rows.column("p_mean").to_numpy(zero_copy_only=False))
+    t = written["serving"]["flag_threshold"]
+    assert written["serving"]["flag_time_constant_s"] == 0.0
+    i = THRESHOLD_GRID.index(t)
+
+    def scores(threshold):
+        tb = rows.set_column(rows.column_names.index("flagged"), "flagged", pa.array(p >= threshold))
+        s = score_rows(tb, every=EVERY)["dpm"]
+        return s["false_flags_per_hour"], s["calm_flagged_share"]
+
+    assert scores(t)[0] <= 30 and scores(t)[1] <= 0.01
+    assert all(ff > 30 or calm > 0.01 for ff, calm in map(scores, THRESHOLD_GRID[:i]))
+    assert cal["flag_threshold_choice"]["false_flags_per_hour"] == pytest.approx(scores(t)[0])
+    # the written model: the same weights, served with the map and the threshold
+    model, meta = load(out)
+    assert model.calibration == fit and weights_sha256(out) == weights_sha256(tiny_model_dir)
+    assert meta["serving"]["flag_threshold"] == t and meta["calibration"]["fitted_on"][0]["seed"] == 7
+    card = (out / "MODEL_CARD.md").read_text()
+    assert card.startswith("# Model card") and "## Calibration to traffic" in card and f"threshold {t:g}" in card
+    assert meta["serving"]["react_quantile_threshold"] == t  # it brakes on p_q05 above the same point
+    # calibrating again on logs of the calibrated model composes the two maps
+    ev2 = _eval_dir(tmp_path / "eval2", out, calibration={"scale": fit.scale, "bias": fit.bias}, rng_seed=1)
+    again = calibrate(CalibrateConfig(model=str(out), evals=(str(ev2),)), out=tmp_path / "twice")["calibration"]
+    assert again["mean_p_after"] == pytest.approx(again["positive_share"], abs=1e-9)
+    assert read_meta(tmp_path / "twice")["calibration"]["scale"] == again["scale"]
+
+
+def test_the_served_rule_is_the_one_that_warns_most(tmp_path, tiny_model_dir):
+    """A model that flags on a 2-s average is offered that rule and the raw flag; what is served is
+    the candidate with the most warned collisions (then the longer lead), each at its own lowest
+    threshold within the bounds."""
+    meta = json.loads((tiny_model_dir / "model.json").read_text())
+    (tiny_model_dir / "model.json").write_text(json.dumps({**meta, "serving": {"flag_time_constant_s": 2.0}}))
+    ev = _eval_dir(tmp_path / "eval", tiny_model_dir)
+    written = calibrate(CalibrateConfig(model=str(tiny_model_dir), evals=(str(ev),), max_false_flags_per_hour=60,
+                                        max_calm_flagged_share=0.02), out=tmp_path / "out")
+    choice = written["calibration"]["flag_threshold_choice"]
+    cands = choice["candidates"]
+    assert [c["time_constant_s"] for c in cands] == [0.0, 2.0]
+    assert all(c["false_flags_per_hour"] <= 60 and c["calm_flagged_share"] <= 0.02 for c in cands)
+    best = max(cands, key=lambda c: (c["warned_collisions"], c["mean_lead_time_s"] or 0.0))
+    assert (choice["time_constant_s"], choice["threshold"]) == (best["time_constant_s"], best["threshold"])
+    assert written["serving"] == {"flag_time_constant_s": best["time_constant_s"], "flag_threshold": best["threshold"],
+                                  "react_quantile_threshold": best["threshold"]}
+
+
+def test_calibrate_refuses_in_one_line(tmp_path, tiny_model_dir):
+    good = _eval_dir(tmp_path / "good", tiny_model_dir)
+    other = _eval_dir(tmp_path / "other", tiny_model_dir, sha="0" * 64)
+    (tmp_path / "empty").mkdir()
+    cases = [
+        (["--evals", str(other)], "evaluated other weights"),
+        (["--evals", str(tmp_path / "empty")], "no traffic_eval.json"),
+        (["--evals", str(good), "--max-false-flags-per-hour", "-1"], "--max-false-flags-per-hour must be"),
+        (["--evals", str(good), "--max-calm-flagged-share", "2"], "--max-calm-flagged-share must be in [0, 1]"),
+        (["--evals", str(good), "--out", str(tiny_model_dir)], "the model's own directory"),
+    ]
+    for args, needle in cases:
+        argv = ["calibrate", "--model", str(tiny_model_dir), "--out", str(tmp_path / "out"), *args]
+        if "--out" in args:
+            argv = ["calibrate", "--model", str(tiny_model_dir), *args]
+        rc, _, err = run_cli(argv)
+        assert needle in one_line_error(rc, err), (args, err)
+    assert not (tmp_path / "out").exists()  # nothing written on a refusal
+    rc, stdout, err = run_cli(["calibrate", "--model", str(tiny_model_dir), "--evals", str(good),
+                               "--out", str(tmp_path / "out")])
+    assert rc == 0, err
+    assert stdout.startswith("calibration scale") and "\nflag on each p_mean >= " in stdout
+
+
+def test_traffic_eval_refuses_the_nets_the_model_was_calibrated_on():
+    from risk_plugin.data.factory import FactoryConfig
+    from risk_plugin.plugin.traffic_eval import _refuse_calibration_nets
+
+    meta = {"calibration": {"scale": 1.0, "bias": -2.0, "fitted_on": [{"dir": "cal", "seed": 2}]}}
+    _refuse_calibration_nets(meta, FactoryConfig(nets=2, seed=1))  # other nets: fine
+    with pytest.raises(UserError, match="calibrated on nets of factory seed 2"):
+        _refuse_calibration_nets(meta, FactoryConfig(nets=2, seed=2))
