@@ -149,7 +149,8 @@ def add_calibrate(sub: argparse._SubParsersAction) -> None:
                                 "refuses the factory seed it was calibrated with.")
     option(p, "--model", default=None, field="CalibrateConfig.model", default_text="the shipped model",
            help="model directory or name")
-    p.add_argument("--evals", required=True, type=csv_list, help="comma list of traffic-eval directories of --model")
+    option(p, "--evals", required=True, type=csv_list, default=None, field="CalibrateConfig.evals",
+           help="comma list of traffic-eval directories of --model")
     p.add_argument("--out", required=True, help="the calibrated model's directory")
     option(p, "--max-false-flags-per-hour", type=float, field="CalibrateConfig.max_false_flags_per_hour",
            help="the operating point: false flags per equipped-vehicle hour on those runs")

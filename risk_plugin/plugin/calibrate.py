@@ -70,6 +70,8 @@ def read_eval_logs(eval_dir: str | Path, weights_sha256: str) -> tuple[Any, dict
         report = json.loads(report_path.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise UserError(f"{report_path} is not valid JSON: {exc}") from None
+    if not isinstance(report, dict) or not isinstance(report.get("nets"), dict):
+        raise UserError(f"{report_path} is not a traffic-eval report (no nets)")
     got = report.get("model_weights_sha256")
     if got is None:
         raise UserError(f"{report_path} does not name the weights it evaluated (an evaluation older than "

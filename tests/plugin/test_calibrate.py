@@ -124,7 +124,14 @@ def test_calibrate_refuses_in_one_line(tmp_path, tiny_model_dir):
     good = _eval_dir(tmp_path / "good", tiny_model_dir)
     other = _eval_dir(tmp_path / "other", tiny_model_dir, sha="0" * 64)
     (tmp_path / "empty").mkdir()
+    (tmp_path / "broken").mkdir()
+    (tmp_path / "broken" / "traffic_eval.json").write_text("{not json")
+    (tmp_path / "listed").mkdir()
+    (tmp_path / "listed" / "traffic_eval.json").write_text("[1]")
     cases = [
+        (["--evals", ""], "--evals must name at least one traffic-eval directory"),
+        (["--evals", str(tmp_path / "broken")], "is not valid JSON"),
+        (["--evals", str(tmp_path / "listed")], "is not a traffic-eval report"),
         (["--evals", str(other)], "evaluated other weights"),
         (["--evals", str(tmp_path / "empty")], "no traffic_eval.json"),
         (["--evals", str(good), "--max-false-flags-per-hour", "-1"], "--max-false-flags-per-hour must be"),
