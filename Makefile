@@ -44,14 +44,17 @@ traffic-model: traffic-data
 	  --config configs/traffic_model.toml --state-columns speed_mps,accel_mps2,$(RADAR_COLUMNS),$(ROAD_COLUMNS) --mc-samples 30 --threads 2 \
 	  --seed 0 --resume --serve-mc-scope head --serve-flag-time-constant 0.7213475
 
-# p fitted to whole runs on 8 more nets (factory seed 2: neither trained nor judged on), and the
-# lowest flag threshold within 20 false flags per equipped hour there
+# p fitted to whole runs on 16 more nets (factory seeds 2 and 3: neither trained nor judged on), and
+# the flag rule within 20 false flags per equipped hour and 0.5 % of calm frames flagged there
+CALIBRATION_EVAL = $(VENV)/bin/risk-plugin traffic-eval --model $(TRAFFIC)/model --nets 8 \
+	  --junction-types priority,traffic_light,right_before_left --insert-until 240 --end 300 \
+	  --equip-probability 0.4 --samples 30 --every 10
 traffic-calibrate: traffic-model
-	$(VENV)/bin/risk-plugin traffic-eval --out $(TRAFFIC)/calibration_eval --model $(TRAFFIC)/model \
-	  --nets 8 --factory-seed 2 --junction-types priority,traffic_light,right_before_left --insert-until 240 \
-	  --end 300 --equip-probability 0.4 --samples 30 --every 10
-	$(VENV)/bin/risk-plugin calibrate --model $(TRAFFIC)/model --evals $(TRAFFIC)/calibration_eval \
-	  --out $(TRAFFIC)/calibrated --max-false-flags-per-hour 20
+	$(CALIBRATION_EVAL) --out $(TRAFFIC)/calibration_eval --factory-seed 2
+	$(CALIBRATION_EVAL) --out $(TRAFFIC)/calibration_eval3 --factory-seed 3
+	$(VENV)/bin/risk-plugin calibrate --model $(TRAFFIC)/model \
+	  --evals $(TRAFFIC)/calibration_eval,$(TRAFFIC)/calibration_eval3 --out $(TRAFFIC)/calibrated \
+	  --max-false-flags-per-hour 20 --max-calm-flagged-share 0.005
 
 traffic-eval: $(STAMP)
 	$(VENV)/bin/risk-plugin traffic-eval --out $(TRAFFIC)/eval --model $(or $(MODEL),$(TRAFFIC)/calibrated) \

@@ -143,7 +143,7 @@ def calibrate(config: CalibrateConfig, *, out: str | Path, command: str | None =
     from risk_plugin.model.calibration import Calibration, fit_platt, from_meta
     from risk_plugin.model.shipped import resolve_model_dir
     from risk_plugin.plugin.config import model_flag_time_constant
-    from risk_plugin.plugin.traffic_eval import put_card_section
+    from risk_plugin.plugin.traffic_eval import FRAME_S, put_card_section
 
     say = log or (lambda m: None)
     src = resolve_model_dir(config.model)
@@ -184,7 +184,8 @@ def calibrate(config: CalibrateConfig, *, out: str | Path, command: str | None =
                                     max_calm_flagged_share=config.max_calm_flagged_share)
     fitted = {
         "fitted_on": factories, "rows": int(len(p)), "positive_rows": int(y.sum()),
-        "horizon_s": HORIZON_S, "mean_p_before": float(p.mean()), "mean_p_after": float(p_cal.mean()),
+        "horizon_s": HORIZON_S, "prediction_interval_s": every * FRAME_S,
+        "mean_p_before": float(p.mean()), "mean_p_after": float(p_cal.mean()),
         "positive_share": float(y.mean()), "command": command,
         "flag_threshold_choice": choice,
     }
@@ -240,7 +241,9 @@ def card_section(cal: dict[str, Any], serving: dict[str, Any]) -> str:
             f"{c['warned_collisions']} of "
             f"{c['collisions']} collisions, {fmt_value(c['mean_lead_time_s'], '.2f')} s ahead on average, with "
             f"{c['false_flags_per_hour']:.1f} false flags per hour and {fmt_value(c['calm_flagged_share'], '.4f')} of calm "
-            f"frames flagged. These are fitted figures; judge the model on other nets (`traffic-eval`).\n\n"
+            f"frames flagged, at one prediction every {cal['prediction_interval_s']:g} s (a flag on each of more "
+            f"frequent predictions can rise more often). These are fitted figures; judge the model on other nets "
+            f"(`traffic-eval`).\n\n"
             f"The validation metrics above are the uncalibrated model's (written by `train`, at 0.5), and the "
             f"serving that 'What it is' describes is the uncalibrated model's: this section replaces both "
             f"for what is served.\n")
