@@ -104,13 +104,13 @@ def test_the_default_model_is_the_traffic_model_and_the_paper_model_is_reachable
     assert traffic["train_config"]["sample_weights"] is False  # class-balanced (docs/traffic.md §3)
     card = (shipped_model_dir() / "MODEL_CARD.md").read_text()
     assert "## By net: held-out factory nets" in card and "--factory-nets 48" in card
-    # calibrated to whole traffic runs on nets of factory seed 2 (neither the training's 0 nor the
+    # calibrated to whole traffic runs on nets of factory seeds 2 and 3 (neither the training's 0 nor the
     # by-net table's 1), and served with the flag rule chosen there (docs/traffic.md §4)
     from risk_plugin.model.calibration import IDENTITY, from_meta
     from risk_plugin.plugin.config import model_flag_threshold, model_flag_time_constant
 
     cal = traffic["calibration"]
-    assert [f["seed"] for f in cal["fitted_on"]] == [2] and "seed 1" not in str(cal["fitted_on"])
+    assert [f["seed"] for f in cal["fitted_on"]] == [2, 3]
     assert from_meta(traffic).bias < 0 and cal["mean_p_after"] == pytest.approx(cal["positive_share"], abs=1e-6)
     assert model_flag_threshold(traffic) == cal["flag_threshold_choice"]["threshold"] < 0.5
     assert model_flag_threshold(traffic, "react_quantile_threshold") == model_flag_threshold(traffic)
