@@ -26,7 +26,6 @@ if TYPE_CHECKING:
     from risk_plugin.learn.train import TrainConfig, TrainHistory
     from risk_plugin.model.dpm import ModelConfig
 
-MODEL_CARD = "MODEL_CARD.md"
 
 
 @dataclass(frozen=True)
@@ -96,7 +95,7 @@ class TrainResult:
         hist = self.history
         return {
             "out": str(self.out),
-            "files": [str(self.out / checkpoint.WEIGHTS), str(self.out / checkpoint.META), str(self.out / MODEL_CARD)],
+            "files": [str(self.out / checkpoint.WEIGHTS), str(self.out / checkpoint.META), str(self.out / checkpoint.CARD)],
             "cameras": list(self.model_config.cameras), "inputs": self.model_config.inputs,
             "image_size": self.model_config.image_size,
             "windows": self.windows, "train_windows": self.train_windows, "val_windows": self.val_windows,
@@ -232,7 +231,7 @@ def train_model(req: TrainRequest, *, progress: bool = True) -> TrainResult:
     weights_bytes = (out / checkpoint.WEIGHTS).stat().st_size
     n_params = count_parameters(model)
     # the card is written from model.json as saved, so it shows exactly what the checkpoint records
-    (out / MODEL_CARD).write_text(model_card_markdown(checkpoint.read_meta(out), n_params=n_params,
+    (out / checkpoint.CARD).write_text(model_card_markdown(checkpoint.read_meta(out), n_params=n_params,
                                                       weights_bytes=weights_bytes))
     return TrainResult(
         out=out, model_config=model.config, label_rule=req.label_rule, windows=len(ds), train_windows=len(tr),

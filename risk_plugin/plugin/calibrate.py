@@ -29,7 +29,6 @@ import numpy as np
 from risk_plugin.errors import FieldError, UserError
 from risk_plugin.plugin.risklog import HORIZON_S
 
-MODEL_CARD = "MODEL_CARD.md"
 THRESHOLD_GRID = tuple(float(t) for t in np.round(np.geomspace(1e-3, 0.999, 120), 6))
 
 
@@ -94,18 +93,6 @@ def read_eval_logs(eval_dir: str | Path, weights_sha256: str) -> tuple[Any, dict
     return pa.concat_tables(tables), report
 
 
-def _scores_at(table: Any, score: np.ndarray, threshold: float, every: int) -> dict[str, Any]:
-    """What the DPM warns of on ``table``'s runs when it flags at ``score >= threshold``."""
-    import pyarrow as pa
-
-    from risk_plugin.plugin.traffic_eval import score_rows
-
-    flagged = pa.array(score >= threshold, pa.bool_())
-    s = score_rows(table.set_column(table.column_names.index("flagged"), "flagged", flagged), every=every)["dpm"]
-    return {k: s.get(k) for k in ("warned_collisions", "collisions", "mean_lead_time_s", "false_flags_per_hour",
-                                  "calm_flagged_share")}
-
-
 def choose_operating_point(table: Any, p: np.ndarray, *, every: int, time_constants_s: tuple[float, ...],
                            max_false_flags_per_hour: float, max_calm_flagged_share: float) -> dict[str, Any]:
     """The flag rule to serve: for each time constant (the flag on ``p``'s exponential average, 0 on
@@ -114,14 +101,14 @@ def choose_operating_point(table: Any, p: np.ndarray, *, every: int, time_consta
     then the one that warns earliest. Returns it with what it warns of there and every candidate."""
     import pyarrow as pa
 
-    from risk_plugin.plugin.traffic_eval import flag_scores
+    from risk_plugin.plugin.traffic_eval import flag_outcome, flag_scores
 
     rows = table.set_column(table.column_names.index("p_mean"), "p_mean", pa.array(p.astype(np.float64)))
     candidates = []
     for tau in time_constants_s:
         score = flag_scores(rows, tau)
         for t in THRESHOLD_GRID:  # upwards: the first that meets both bounds is the lowest
-            s = _scores_at(rows, score, t, every)
+            s = flag_outcome(rows, pa.array(score >= t, pa.bool_()), every=every)
             calm = s["calm_flagged_share"] or 0.0
             if s["false_flags_per_hour"] <= max_false_flags_per_hour and calm <= max_calm_flagged_share:
                 candidates.append({"threshold": t, "time_constant_s": tau, **s})
@@ -200,9 +187,9 @@ def calibrate(config: CalibrateConfig, *, out: str | Path, command: str | None =
     keep["calibrated_from"] = {"dir": str(src), "command": meta.get("command")}
     checkpoint.save(out, model, keep, calibration_provenance=fitted)
     written = checkpoint.read_meta(out)
-    card = src / MODEL_CARD
+    card = src / checkpoint.CARD
     if card.is_file():  # the source's card, with what the calibration did appended (a rerun replaces it)
-        atomic_write_text(out / MODEL_CARD, card.read_text())
+        atomic_write_text(out / checkpoint.CARD, card.read_text())
         put_card_section(out, CARD_BEGIN, CARD_END, card_section(written["calibration"], written["serving"]))
     return {"calibration": written["calibration"], "serving": written["serving"]}
 

@@ -152,15 +152,6 @@ class BirdsEye:
         return path
 
 
-def _served_threshold(plugin: PluginConfig, model: str | None) -> float:
-    """The flag threshold the runs used: the config's, else the model's own (model.json serving)."""
-    from risk_plugin.model.checkpoint import read_meta
-    from risk_plugin.model.shipped import resolve_model_dir
-    from risk_plugin.plugin.config import resolve_for_model
-
-    return float(resolve_for_model(plugin, read_meta(resolve_model_dir(model))).flag_threshold)
-
-
 def run_demo(*, out: str | Path, seed: int = 0, workers: int = 2, samples: int = 100,
              model: str | None = "paper", progress: bool = True,
              delays_s: tuple[float, ...] = DEMO_DELAYS) -> dict[str, Any]:
@@ -186,7 +177,7 @@ def run_demo(*, out: str | Path, seed: int = 0, workers: int = 2, samples: int =
             pick["miss"] = r
     logs = {f"{r['scenario']} delay {r['delay_s']} s ({'collides' if r['collided'] else 'no collision'})":
             Path(r["log"]) for r in pick.values()}
-    plot = risk_over_time(logs, out / "risk_over_time.png", threshold=_served_threshold(plugin, model))
+    plot = risk_over_time(logs, out / "risk_over_time.png", threshold=cfg.plugin.flag_threshold)  # resolved for the model
     # the birds-eye video of the colliding episode
     video_row = pick.get("collision") or rows[0]
     eye = BirdsEye(default_net_file())

@@ -19,12 +19,7 @@ from pathlib import Path
 from typing import Any
 
 from risk_plugin.errors import FieldError, UserError
-from risk_plugin.plugin.config import (
-    PluginConfig,
-    model_flag_threshold,
-    model_flag_time_constant,
-    served_state_index,
-)
+from risk_plugin.plugin.config import PluginConfig, resolve_for_model, served_state_index
 from risk_plugin.plugin.listener import RiskPlugin
 from risk_plugin.plugin.risklog import RiskLog, parts_dir, read_log, score_log
 from risk_plugin.sim.equip import EquipPolicy
@@ -73,9 +68,7 @@ def load_model_for_run(model_dir: str | None, cameras: tuple[str, ...] | None) -
     model, meta = load(resolve_model_dir(model_dir))
     if cameras is not None:
         check_compatible(meta, cameras=tuple(cameras))
-    model_flag_time_constant(meta)  # a bad serving block is refused here, before SUMO starts
-    model_flag_threshold(meta)
-    model_flag_threshold(meta, "react_quantile_threshold")
+    resolve_for_model(PluginConfig(), meta)  # a bad serving block is refused here, before SUMO starts
     served_state_index(meta, tuple(model.config.cameras))  # and state columns the plugin cannot sense
     model.eval()
     return model, meta

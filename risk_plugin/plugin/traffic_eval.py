@@ -117,11 +117,19 @@ def _by_threshold(table: Any, *, every: int, time_constant_s: float = 0.0,
     score = pa.array(flag_scores(dpm, time_constant_s).astype(np.float32))  # the log keeps p_mean in float32
     out = []
     for t in sorted({*THRESHOLDS, *((float(served),) if served is not None else ())}):
-        flagged = pc.greater_equal(score, pa.scalar(t, pa.float32()))
-        s = score_rows(dpm.set_column(dpm.column_names.index("flagged"), "flagged", flagged), every=every).get("dpm", {})
-        out.append({"threshold": t, **{k: s.get(k) for k in ("warned_collisions", "collisions", "mean_lead_time_s",
-                                                              "false_flags_per_hour", "calm_flagged_share")}})
+        out.append({"threshold": t, **flag_outcome(dpm, pc.greater_equal(score, pa.scalar(t, pa.float32())),
+                                                   every=every)})
     return out
+
+
+FLAG_OUTCOME = ("warned_collisions", "collisions", "mean_lead_time_s", "false_flags_per_hour", "calm_flagged_share")
+
+
+def flag_outcome(dpm: Any, flagged: Any, *, every: int) -> dict[str, Any]:
+    """What the DPM rows ``dpm`` warn of when their flags are ``flagged`` (one bool per row) instead
+    of the logged ones: warned collisions, lead, false flags per hour, calm share flagged."""
+    s = score_rows(dpm.set_column(dpm.column_names.index("flagged"), "flagged", flagged), every=every).get("dpm", {})
+    return {k: s.get(k) for k in FLAG_OUTCOME}
 
 
 def _run_net(config: TrafficEvalConfig, sumocfg: Path, log: Path, model: Any, meta: Any) -> dict[str, Any]:
@@ -281,7 +289,9 @@ def write_card_section(model_dir: str | Path, report: dict[str, Any], command: s
 def put_card_section(model_dir: str | Path, begin: str, end: str, section: str) -> Path:
     """Put ``section`` between the markers ``begin``/``end`` at the end of the model's MODEL_CARD.md
     (an earlier section between them is replaced: a rerun leaves one)."""
-    card = Path(model_dir) / "MODEL_CARD.md"
+    from risk_plugin.model.checkpoint import CARD
+
+    card = Path(model_dir) / CARD
     if not card.is_file():
         raise UserError(f"{card} not found: needs a model directory with its card")
     text = card.read_text()
