@@ -54,7 +54,7 @@ traffic-calibrate: traffic-model
 	$(CALIBRATION_EVAL) --out $(TRAFFIC)/calibration_eval3 --factory-seed 3
 	$(VENV)/bin/risk-plugin calibrate --model $(TRAFFIC)/model \
 	  --evals $(TRAFFIC)/calibration_eval,$(TRAFFIC)/calibration_eval3 --out $(TRAFFIC)/calibrated \
-	  --max-false-flags-per-hour 20 --max-calm-flagged-share 0.005
+	  --max-false-flags-per-hour 20 --max-calm-flagged-share 0.005 --confidence 0.9
 
 traffic-eval: $(STAMP)
 	$(VENV)/bin/risk-plugin traffic-eval --out $(TRAFFIC)/eval --model $(or $(MODEL),$(TRAFFIC)/calibrated) \

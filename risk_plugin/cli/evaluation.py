@@ -143,7 +143,8 @@ def add_calibrate(sub: argparse._SubParsersAction) -> None:
                                 "the horizon on those runs. Then picks the flag rule: on each prediction, or on the "
                                 "model's own average of them, the lowest threshold whose false flags per equipped-"
                                 "vehicle hour and share of calm frames flagged stay within --max-false-flags-per-hour "
-                                "and --max-calm-flagged-share there; of the two, the one that warns of more "
+                                "and --max-calm-flagged-share with --confidence over nets like those (a bootstrap "
+                                "of the nets); of the two, the one that warns of more "
                                 "collisions. Writes a new model directory: the same weights, model.json calibration "
                                 "and serving, and its card. Fit on nets you will not judge it on: traffic-eval "
                                 "refuses the factory seed it was calibrated with.")
@@ -156,6 +157,12 @@ def add_calibrate(sub: argparse._SubParsersAction) -> None:
            help="the operating point: false flags per equipped-vehicle hour on those runs")
     option(p, "--max-calm-flagged-share", type=float, field="CalibrateConfig.max_calm_flagged_share",
            help="the operating point: share of calm vehicles' frames flagged on those runs")
+    option(p, "--confidence", type=float, field="CalibrateConfig.confidence",
+           help="both bounds must hold with this confidence over nets like those (the quantile of the pooled "
+                "rates over a bootstrap of the nets); 0: on the runs' point estimates")
+    option(p, "--bootstrap-resamples", type=int, field="CalibrateConfig.bootstrap_resamples",
+           help="draws of the nets for --confidence")
+    option(p, "--seed", type=int, field="CalibrateConfig.seed", help="the bootstrap's seed")
     p.add_argument("--json", action="store_true", help="print what was written as one JSON object")
     p.set_defaults(func=_cmd_calibrate)
 
@@ -168,7 +175,8 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
 
     cfg = CalibrateConfig(model=args.model, evals=tuple(args.evals),
                           max_false_flags_per_hour=args.max_false_flags_per_hour,
-                          max_calm_flagged_share=args.max_calm_flagged_share)
+                          max_calm_flagged_share=args.max_calm_flagged_share, confidence=args.confidence,
+                          bootstrap_resamples=args.bootstrap_resamples, seed=args.seed)
     written = calibrate(cfg, out=args.out, command=command_line(args, ["risk-plugin", "calibrate"]),
                         log=lambda m: print(m, file=sys.stderr, flush=True))
     if args.json:
@@ -185,5 +193,7 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
               f"{choice['warned_collisions']} / {choice['collisions']} "
               f"collisions warned, lead {fmt(choice['mean_lead_time_s'], '.2f')} s, "
               f"{choice['false_flags_per_hour']:.1f} false flags / h, {fmt(choice['calm_flagged_share'], '.4f')} of "
-              f"calm frames flagged")
+              f"calm frames flagged" + (f" (at {choice['confidence']:g} over the {choice['nets']} nets: "
+                                         f"{choice['false_flags_per_hour_bound']:.1f} / h, "
+                                         f"{choice['calm_flagged_share_bound']:.4f})" if choice["confidence"] else ""))
     return 0

@@ -10,8 +10,9 @@ Output: a new model directory, the same weights with
 * ``serving``: the flag rule (``flag_threshold`` on the calibrated ``p_mean``, or on its average with
   ``flag_time_constant_s``: the model's own or 0) that warns of the most collisions on those runs
   while its false flags per equipped-vehicle hour and its share of calm frames flagged stay within
-  bounds (:func:`choose_operating_point`); ``react_quantile_threshold`` the same threshold. What it
-  warns of there is recorded beside it.
+  bounds with a confidence over nets like those (a bootstrap of the nets, so that the bounds are not
+  met on these nets alone: :func:`choose_operating_point`); ``react_quantile_threshold`` the same
+  threshold. What it warns of there is recorded beside it.
 
 Fit on nets the model will not be judged on: ``traffic-eval`` refuses to judge a model on the
 factory seed it was calibrated with.
@@ -40,6 +41,11 @@ class CalibrateConfig:
     # of calm vehicles' frames flagged (the issue's targets)
     max_false_flags_per_hour: float = 20.0
     max_calm_flagged_share: float = 0.005
+    # the bounds must hold with this confidence over nets like the calibration nets (a bootstrap over
+    # the nets: see choose_operating_point); 0: on the point estimates of these runs
+    confidence: float = 0.9
+    bootstrap_resamples: int = 2000
+    seed: int = 0  # the bootstrap's draws
 
     def __post_init__(self) -> None:
         if isinstance(self.evals, str) or not self.evals:
@@ -51,6 +57,14 @@ class CalibrateConfig:
         c = self.max_calm_flagged_share
         if isinstance(c, bool) or not (isinstance(c, int | float) and 0 <= c <= 1):
             raise FieldError("CalibrateConfig", "max_calm_flagged_share", f"must be in [0, 1], got {c!r}")
+        q = self.confidence
+        if isinstance(q, bool) or not (isinstance(q, int | float) and 0 <= q < 1):
+            raise FieldError("CalibrateConfig", "confidence", f"must be in [0, 1) (0: the point estimates), got {q!r}")
+        n = self.bootstrap_resamples
+        if isinstance(n, bool) or not isinstance(n, int) or n < 100:
+            raise FieldError("CalibrateConfig", "bootstrap_resamples", f"must be an integer >= 100, got {n!r}")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int):
+            raise FieldError("CalibrateConfig", "seed", f"must be an integer, got {self.seed!r}")
 
 
 def read_eval_logs(eval_dir: str | Path, weights_sha256: str) -> tuple[Any, dict[str, Any]]:
@@ -94,32 +108,56 @@ def read_eval_logs(eval_dir: str | Path, weights_sha256: str) -> tuple[Any, dict
 
 
 def choose_operating_point(table: Any, p: np.ndarray, *, every: int, time_constants_s: tuple[float, ...],
-                           max_false_flags_per_hour: float, max_calm_flagged_share: float) -> dict[str, Any]:
+                           max_false_flags_per_hour: float, max_calm_flagged_share: float,
+                           confidence: float = 0.0, bootstrap_resamples: int = 2000, seed: int = 0) -> dict[str, Any]:
     """The flag rule to serve: for each time constant (the flag on ``p``'s exponential average, 0 on
     each prediction, as the plugin draws it), the lowest threshold of ``THRESHOLD_GRID`` whose flags
     stay within both bounds on ``table``'s runs; of those, the one that warns of the most collisions,
-    then the one that warns earliest. Returns it with what it warns of there and every candidate."""
+    then the one that warns earliest. Returns it with what it warns of there and every candidate.
+
+    With ``confidence`` > 0 a threshold must keep within the bounds with that confidence over nets
+    like these, not only on these: the ``confidence`` quantile of the pooled rates over
+    ``bootstrap_resamples`` draws of the nets with replacement (the same draws for every threshold,
+    from ``seed``). A threshold chosen on the point estimates sits at the edge of the bounds, where
+    about half the draws of new nets exceed them; nets differ far more than the counts within one."""
     import pyarrow as pa
 
-    from risk_plugin.plugin.traffic_eval import flag_outcome, flag_scores
+    from risk_plugin.plugin.traffic_eval import NetFlagCounts, flag_outcome, flag_scores, pooled_rates
 
     rows = table.set_column(table.column_names.index("p_mean"), "p_mean", pa.array(p.astype(np.float64)))
+    counts = NetFlagCounts(rows)
+    n_nets = len(counts.net_names)
+    draws = None
+    if confidence:
+        rng = np.random.default_rng(seed)
+        draws = rng.multinomial(n_nets, np.full(n_nets, 1.0 / n_nets), size=bootstrap_resamples).astype(np.float64)
     candidates = []
     for tau in time_constants_s:
         score = flag_scores(rows, tau)
         for t in THRESHOLD_GRID:  # upwards: the first that meets both bounds is the lowest
-            s = flag_outcome(rows, pa.array(score >= t, pa.bool_()), every=every)
-            calm = s["calm_flagged_share"] or 0.0
-            if s["false_flags_per_hour"] <= max_false_flags_per_hour and calm <= max_calm_flagged_share:
-                candidates.append({"threshold": t, "time_constant_s": tau, **s})
+            flagged = score >= t
+            ff, calm = counts.counts(flagged)
+            ff_rate, calm_share = (float(x[0]) for x in pooled_rates(counts, ff, calm, every=every))
+            bound = {}
+            if draws is not None:
+                ff_b, calm_b = pooled_rates(counts, ff, calm, every=every, weights=draws)
+                bound = {"false_flags_per_hour_bound": float(np.quantile(ff_b, confidence)),
+                         "calm_flagged_share_bound": float(np.quantile(calm_b, confidence))}
+                ff_rate, calm_share = bound["false_flags_per_hour_bound"], bound["calm_flagged_share_bound"]
+            if ff_rate <= max_false_flags_per_hour and calm_share <= max_calm_flagged_share:
+                s = flag_outcome(rows, pa.array(flagged, pa.bool_()), every=every)
+                candidates.append({"threshold": t, "time_constant_s": tau, **s, **bound})
                 break
     if not candidates:
-        raise UserError(f"calibrate: even at threshold {THRESHOLD_GRID[-1]} the model's flags exceed "
+        on = f"the {confidence:g} bound of " if confidence else ""
+        raise UserError(f"calibrate: even at threshold {THRESHOLD_GRID[-1]} {on}the model's flags exceed "
                         f"{max_false_flags_per_hour:g} false flags per hour or {max_calm_flagged_share:g} of calm "
                         f"frames on these runs")
     best = max(candidates, key=lambda c: (c["warned_collisions"], c["mean_lead_time_s"] or 0.0))
     return {**best, "max_false_flags_per_hour": max_false_flags_per_hour,
-            "max_calm_flagged_share": max_calm_flagged_share, "candidates": candidates}
+            "max_calm_flagged_share": max_calm_flagged_share, "confidence": confidence,
+            "bootstrap_resamples": bootstrap_resamples if confidence else 0, "nets": n_nets,
+            "candidates": candidates}
 
 
 def calibrate(config: CalibrateConfig, *, out: str | Path, command: str | None = None,
@@ -168,7 +206,9 @@ def calibrate(config: CalibrateConfig, *, out: str | Path, command: str | None =
     tau = model_flag_time_constant(meta)
     choice = choose_operating_point(rows, p_cal, every=every, time_constants_s=(0.0, tau) if tau else (0.0,),
                                     max_false_flags_per_hour=config.max_false_flags_per_hour,
-                                    max_calm_flagged_share=config.max_calm_flagged_share)
+                                    max_calm_flagged_share=config.max_calm_flagged_share,
+                                    confidence=config.confidence, bootstrap_resamples=config.bootstrap_resamples,
+                                    seed=config.seed)
     fitted = {
         "fitted_on": factories, "rows": int(len(p)), "positive_rows": int(y.sum()),
         "horizon_s": HORIZON_S, "prediction_interval_s": every * FRAME_S,
@@ -212,6 +252,11 @@ def card_section(cal: dict[str, Any], serving: dict[str, Any]) -> str:
     on = f"'s {tau:g}-s exponential average" if tau else " of each prediction"
     tried = "; ".join(f"{_rule_name(k['time_constant_s'])}: threshold {k['threshold']:g}, "
                       f"{k['warned_collisions']} of {k['collisions']} warned" for k in c.get("candidates", []))
+    held = ""
+    if c.get("confidence"):  # the bounds held with that confidence over draws of the nets, not only on them
+        held = (f" with {c['confidence']:g} confidence over nets like those ({c['bootstrap_resamples']} bootstrap "
+                f"draws of the {c['nets']} nets: at most {c['false_flags_per_hour_bound']:.1f} per hour and "
+                f"{c['calm_flagged_share_bound']:.4f} of calm frames)")
     nets = "; ".join(f"{f.get('nets')} nets of factory seed {f.get('seed')} ({', '.join(f.get('junction_types') or [])})"
                      for f in cal["fitted_on"])
     return (f"## Calibration to traffic\n\n`{cal.get('command')}`\n\n"
@@ -224,7 +269,7 @@ def card_section(cal: dict[str, Any], serving: dict[str, Any]) -> str:
             f"its order, and AUROC, can move a little).\n\n"
             f"Served flag: `p_mean`{on} >= {serving['flag_threshold']:g}, the rule that warned of the most "
             f"collisions on those runs with at most {c['max_false_flags_per_hour']:g} false flags per equipped-vehicle "
-            f"hour and {c['max_calm_flagged_share']:g} of calm frames flagged ({tried}): there it warned of "
+            f"hour and {c['max_calm_flagged_share']:g} of calm frames flagged{held} ({tried}): there it warned of "
             f"{c['warned_collisions']} of "
             f"{c['collisions']} collisions, {fmt_value(c['mean_lead_time_s'], '.2f')} s ahead on average, with "
             f"{c['false_flags_per_hour']:.1f} false flags per hour and {fmt_value(c['calm_flagged_share'], '.4f')} of calm "

@@ -132,6 +132,69 @@ def flag_outcome(dpm: Any, flagged: Any, *, every: int) -> dict[str, Any]:
     return {k: s.get(k) for k in FLAG_OUTCOME}
 
 
+class NetFlagCounts:
+    """What a threshold's flags do on each net of some DPM rows, counted with no loop over vehicles,
+    so that a threshold search and a bootstrap over nets stay cheap: per net, its rows, its false
+    flags (rising edges not followed by a collision within the horizon, as ``score_log`` counts
+    them) and its calm vehicles' rows and flagged rows (as ``score_rows``). Nets are the vehicle
+    ids' prefix before the last ``/`` (``read_eval_logs`` qualifies ids by directory and net)."""
+
+    def __init__(self, table: Any) -> None:
+        vids = np.asarray(table.column("vehicle_id").to_pylist(), dtype=object)
+        times = table.column("time_s").to_numpy(zero_copy_only=False).astype(np.float64)
+        ttc = table.column("time_to_collision_s").to_numpy(zero_copy_only=False).astype(np.float64)
+        _, vehicle = np.unique(vids, return_inverse=True)
+        self.order = np.lexsort((times, vehicle))  # by vehicle, then time
+        veh = vehicle[self.order]
+        self.first = np.concatenate([[True], veh[1:] != veh[:-1]])
+        self.positive = (np.nan_to_num(ttc, nan=np.inf) <= HORIZON_S)[self.order]
+        colliding = np.zeros(int(vehicle.max()) + 1 if len(vehicle) else 0, dtype=bool)
+        colliding[vehicle[np.isfinite(ttc)]] = True
+        self.calm = ~colliding[veh]
+        net_names, net = np.unique(np.asarray([v.rsplit("/", 1)[0] for v in vids.tolist()], dtype=object),
+                                   return_inverse=True)
+        self.net_names = [str(n) for n in net_names]
+        self.net = net[self.order]
+        n = len(self.net_names)
+        self.rows = np.bincount(self.net, minlength=n).astype(np.float64)
+        self.calm_rows = np.bincount(self.net, weights=self.calm, minlength=n)
+
+    def counts(self, flagged: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(false flags, calm rows flagged) per net, for one bool per row of the table (its order)."""
+        f = np.asarray(flagged, dtype=bool)[self.order]
+        rising = f & ~(np.concatenate([[False], f[:-1]]) & ~self.first)
+        n = len(self.net_names)
+        return (np.bincount(self.net, weights=rising & ~self.positive, minlength=n),
+                np.bincount(self.net, weights=f & self.calm, minlength=n))
+
+
+def pooled_rates(counts: NetFlagCounts, false_flags: np.ndarray, calm_flagged: np.ndarray, *, every: int,
+                 weights: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """False flags per equipped-vehicle hour and share of calm frames flagged, pooled over nets, for
+    each row of ``weights`` (how often each net is drawn; None: each net once)."""
+    w = np.ones((1, len(counts.rows))) if weights is None else np.atleast_2d(weights)
+    hours = np.maximum(w @ counts.rows * every * FRAME_S / 3600.0, 1e-12)
+    calm_rows = w @ counts.calm_rows
+    calm = np.divide(w @ calm_flagged, calm_rows, out=np.zeros_like(calm_rows), where=calm_rows > 0)
+    return (w @ false_flags) / hours, calm
+
+
+def net_bootstrap_interval(table: Any, *, every: int, level: float = 0.9, resamples: int = 2000,
+                           seed: int = 0) -> dict[str, Any]:
+    """How far the pooled false flags per hour and calm share flagged of ``table``'s logged flags
+    (one method's rows) could move on another draw of nets like these: the central ``level``
+    interval over ``resamples`` bootstrap draws of its nets (with replacement)."""
+    counts = NetFlagCounts(table)
+    n = len(counts.net_names)
+    draws = np.random.default_rng(seed).multinomial(n, np.full(n, 1.0 / n), size=resamples).astype(np.float64)
+    ff, calm = counts.counts(table.column("flagged").to_numpy(zero_copy_only=False).astype(bool))
+    ff_b, calm_b = pooled_rates(counts, ff, calm, every=every, weights=draws)
+    q = ((1 - level) / 2, (1 + level) / 2)
+    return {"level": level, "resamples": resamples, "nets": n,
+            "false_flags_per_hour": [float(x) for x in np.quantile(ff_b, q)],
+            "calm_flagged_share": [float(x) for x in np.quantile(calm_b, q)]}
+
+
 def _run_net(config: TrafficEvalConfig, sumocfg: Path, log: Path, model: Any, meta: Any) -> dict[str, Any]:
     from risk_plugin.plugin.run import RunConfig, run
     from risk_plugin.sim.equip import EquipPolicy
@@ -205,11 +268,18 @@ def run_traffic_eval(config: TrafficEvalConfig, *, out: str | Path, log: Any = N
     by_threshold = _by_threshold(pa.concat_tables(tables["all"]), every=config.plugin.every,
                                  time_constant_s=config.plugin.flag_time_constant_s or 0.0,
                                  served=config.plugin.flag_threshold)
+    import pyarrow.compute as pc
+
+    everything = pa.concat_tables(tables["all"])
+    intervals = {m: net_bootstrap_interval(everything.filter(pc.equal(everything.column("method"), m)),
+                                           every=config.plugin.every, seed=config.seed)
+                 for m in ("dpm", "ttc") if m in pooled["all"]}
     report = {"config": signature, "model": str(meta.get("dir") or config.model or "shipped"),
               "model_weights_sha256": weights_sha256(model_dir),
               "model_calibration": ({"scale": model.calibration.scale, "bias": model.calibration.bias}
                                     if not model.calibration.is_identity else None),
               "horizon_s": HORIZON_S, "nets": per_net, "pooled": pooled["all"],
+              "pooled_interval": intervals,
               "in_distribution": pooled["in"], "out_of_distribution": pooled["out"],
               "dpm_by_threshold": by_threshold,
               "rejected_nets": built.rejected}
@@ -241,6 +311,13 @@ def format_report(report: dict[str, Any]) -> str:
     rows("**all held-out nets**", "", "", report["pooled"])
     rows("seen junction types", "", "", report["in_distribution"])
     rows("unseen junction types", "", "", report["out_of_distribution"])
+    spans = [(m, i) for m, i in (report.get("pooled_interval") or {}).items() if i]
+    if spans:
+        lines += ["", "How far the pooled figures could move on other nets like these (central "
+                      f"{spans[0][1]['level']:.0%} interval over {spans[0][1]['resamples']} bootstrap draws of the "
+                      f"{spans[0][1]['nets']} nets):", ""]
+        lines += [f"- {m}: false flags / h {i['false_flags_per_hour'][0]:.1f} – {i['false_flags_per_hour'][1]:.1f}; "
+                  f"calm flagged {i['calm_flagged_share'][0]:.4f} – {i['calm_flagged_share'][1]:.4f}" for m, i in spans]
     cal = [(name, (report.get(key) or {}).get("dpm") or {}) for name, key in (
         ("all held-out nets", "pooled"), ("seen junction types", "in_distribution"),
         ("unseen junction types", "out_of_distribution"))]

@@ -20,9 +20,9 @@ from tests.helpers import one_line_error, run_cli
 EVERY = 10  # a logged prediction stands for 0.5 s of driving
 
 
-def _net_log(path, rng, *, colliders, calm):
+def _net_log(path, rng, *, colliders, calm, spike=0.05):
     """One net's risk log: ``colliders`` vehicles whose p climbs over the 5 s before their collision
-    at t = 20 s, ``calm`` vehicles with a low p and now and then a spike."""
+    at t = 20 s, ``calm`` vehicles with a low p and a spike on a ``spike`` share of frames."""
     log = RiskLog(path)
     collisions = {}
     for i in range(colliders + calm):
@@ -34,7 +34,7 @@ def _net_log(path, rng, *, colliders, calm):
                     break
                 p = 0.3 + 0.65 * max(0.0, 1 - (20 - t) / 6) + 0.02 * rng.random()
             else:
-                p = 0.05 + 0.1 * rng.random() + (0.5 * rng.random() if rng.random() < 0.05 else 0.0)
+                p = 0.05 + 0.1 * rng.random() + (0.5 * rng.random() if rng.random() < spike else 0.0)
             log.append(time_s=t, vehicle_id=vid, method="dpm", p_mean=p, p_std=0.01, p_q05=p, p_q95=p,
                        mode="certain", flagged=p >= 0.5, n_samples=10, latency_ms=1.0)
         if i < colliders:
@@ -42,12 +42,12 @@ def _net_log(path, rng, *, colliders, calm):
     log.close(collisions)
 
 
-def _eval_dir(root, model_dir, *, seed=7, sha=None, calibration=None, rng_seed=0):
+def _eval_dir(root, model_dir, *, seed=7, sha=None, calibration=None, rng_seed=0, spikes=(0.05, 0.05)):
     rng = np.random.default_rng(rng_seed)
     (root / "runs").mkdir(parents=True)
     nets = {"grid-0000": {}, "spider-0001": {}}
-    for n in nets:
-        _net_log(root / "runs" / f"{n}.parquet", rng, colliders=4, calm=40)
+    for n, spike in zip(nets, spikes, strict=True):
+        _net_log(root / "runs" / f"{n}.parquet", rng, colliders=4, calm=40, spike=spike)
     report = {"config": {"plugin": {"every": EVERY}, "factory": {"nets": 2, "seed": seed,
                                                                  "junction_types": ["priority"]}},
               "model_weights_sha256": sha or weights_sha256(model_dir), "model_calibration": calibration,
@@ -61,7 +61,7 @@ def test_calibrate_fits_the_runs_and_picks_the_lowest_threshold_within_the_bound
     ev = _eval_dir(tmp_path / "eval", tiny_model_dir)
     out = tmp_path / "calibrated"
     written = calibrate(CalibrateConfig(model=str(tiny_model_dir), evals=(str(ev),), max_false_flags_per_hour=30,
-                                        max_calm_flagged_share=0.01), out=out, command="risk-plugin calibrate ...")
+                                        max_calm_flagged_share=0.01, confidence=0), out=out, command="risk-plugin calibrate ...")
     cal = written["calibration"]
     # a logistic fit with an intercept matches the observed rate exactly: mean fitted p = share of positives
     assert cal["mean_p_after"] == pytest.approx(cal["positive_share"], abs=1e-9)
@@ -109,7 +109,7 @@ def test_the_served_rule_is_the_one_that_warns_most(tmp_path, tiny_model_dir):
     (tiny_model_dir / "model.json").write_text(json.dumps({**meta, "serving": {"flag_time_constant_s": 2.0}}))
     ev = _eval_dir(tmp_path / "eval", tiny_model_dir)
     written = calibrate(CalibrateConfig(model=str(tiny_model_dir), evals=(str(ev),), max_false_flags_per_hour=60,
-                                        max_calm_flagged_share=0.02), out=tmp_path / "out")
+                                        max_calm_flagged_share=0.02, confidence=0), out=tmp_path / "out")
     choice = written["calibration"]["flag_threshold_choice"]
     cands = choice["candidates"]
     assert [c["time_constant_s"] for c in cands] == [0.0, 2.0]
@@ -118,6 +118,69 @@ def test_the_served_rule_is_the_one_that_warns_most(tmp_path, tiny_model_dir):
     assert (choice["time_constant_s"], choice["threshold"]) == (best["time_constant_s"], best["threshold"])
     assert written["serving"] == {"flag_time_constant_s": best["time_constant_s"], "flag_threshold": best["threshold"],
                                   "react_quantile_threshold": best["threshold"]}
+
+
+def test_net_counts_agree_with_score_rows(tmp_path, tiny_model_dir):
+    """The threshold search's per-net counts, pooled or for one net, are what score_rows reports for
+    the same flags (false flags per hour, calm share flagged)."""
+    from risk_plugin.plugin.traffic_eval import NetFlagCounts, pooled_rates
+
+    ev = _eval_dir(tmp_path / "eval", tiny_model_dir, spikes=(0.02, 0.2))
+    rows, _ = read_eval_logs(ev, weights_sha256(tiny_model_dir))
+    counts = NetFlagCounts(rows)
+    assert counts.net_names == ["eval/grid-0000", "eval/spider-0001"]
+    assert counts.rows.tolist() == [4 * 41 + 40 * 60] * 2 and counts.calm_rows.tolist() == [40 * 60] * 2
+    p = rows.column("p_mean").to_numpy(zero_copy_only=False)
+    for threshold in (0.2, 0.35, 0.5, 0.9):
+        flagged = p >= threshold
+        ff, calm = counts.counts(flagged)
+        table = rows.set_column(rows.column_names.index("flagged"), "flagged", pa.array(flagged))
+        s = score_rows(table, every=EVERY)["dpm"]
+        ff_rate, calm_share = pooled_rates(counts, ff, calm, every=EVERY)
+        assert ff_rate[0] == pytest.approx(s["false_flags_per_hour"]) and calm_share[0] == pytest.approx(
+            s["calm_flagged_share"])
+        for i, name in enumerate(counts.net_names):  # one net alone: a draw that holds only that net
+            one = score_rows(table.filter(pa.compute.starts_with(table.column("vehicle_id"), name + "/")),
+                             every=EVERY)["dpm"]
+            w = np.eye(2)[i]
+            assert pooled_rates(counts, ff, calm, every=EVERY, weights=w)[0][0] == pytest.approx(
+                one["false_flags_per_hour"])
+
+
+def test_confidence_holds_the_bounds_on_the_worse_net(tmp_path, tiny_model_dir):
+    """Two nets, one with ten times the other's spikes. Drawing 2 nets from 2 gives both copies of the
+    worse one a quarter of the time, so the 0.9 quantile of the pooled rates is the worse net's own
+    rate: the served threshold is the lowest at which each net alone keeps within both bounds, above
+    the threshold of the point estimates."""
+    ev = _eval_dir(tmp_path / "eval", tiny_model_dir, spikes=(0.02, 0.2))
+    rows, _ = read_eval_logs(ev, weights_sha256(tiny_model_dir))
+
+    def served(confidence):
+        cfg = CalibrateConfig(model=str(tiny_model_dir), evals=(str(ev),), max_false_flags_per_hour=40,
+                              max_calm_flagged_share=0.02, confidence=confidence)
+        return calibrate(cfg, out=tmp_path / f"out{confidence}")["calibration"]
+
+    cal = served(0.9)
+    fit = Calibration(scale=cal["scale"], bias=cal["bias"])
+    p = fit.apply(rows.column("p_mean").to_numpy(zero_copy_only=False))
+
+    def worst_net(threshold):
+        table = rows.set_column(rows.column_names.index("flagged"), "flagged", pa.array(p >= threshold))
+        nets = [score_rows(table.filter(pa.compute.starts_with(table.column("vehicle_id"), f"eval/{n}/")),
+                           every=EVERY)["dpm"] for n in ("grid-0000", "spider-0001")]
+        return max(s["false_flags_per_hour"] for s in nets), max(s["calm_flagged_share"] for s in nets)
+
+    choice = cal["flag_threshold_choice"]
+    t = choice["threshold"]
+    ff, calm = worst_net(t)
+    assert choice["confidence"] == 0.9 and choice["nets"] == 2 and choice["bootstrap_resamples"] == 2000
+    assert choice["false_flags_per_hour_bound"] == pytest.approx(ff) and choice["calm_flagged_share_bound"] == (
+        pytest.approx(calm))
+    assert ff <= 40 and calm <= 0.02
+    assert all(f > 40 or c > 0.02 for f, c in map(worst_net, THRESHOLD_GRID[:THRESHOLD_GRID.index(t)]))
+    point = served(0)["flag_threshold_choice"]
+    assert point["threshold"] < t and "false_flags_per_hour_bound" not in point
+    assert choice["false_flags_per_hour"] <= point["false_flags_per_hour"]  # pooled, at the higher threshold
 
 
 def test_calibrate_refuses_in_one_line(tmp_path, tiny_model_dir):
@@ -137,6 +200,8 @@ def test_calibrate_refuses_in_one_line(tmp_path, tiny_model_dir):
         (["--evals", str(good), "--max-false-flags-per-hour", "-1"], "--max-false-flags-per-hour must be"),
         (["--evals", str(good), "--max-calm-flagged-share", "2"], "--max-calm-flagged-share must be in [0, 1]"),
         (["--evals", str(good), "--out", str(tiny_model_dir)], "the model's own directory"),
+        (["--evals", str(good), "--confidence", "1"], "--confidence must be in [0, 1)"),
+        (["--evals", str(good), "--bootstrap-resamples", "5"], "--bootstrap-resamples must be an integer >= 100"),
     ]
     for args, needle in cases:
         argv = ["calibrate", "--model", str(tiny_model_dir), "--out", str(tmp_path / "out"), *args]

@@ -168,12 +168,23 @@ def test_run_traffic_eval_pools_resumes_and_refuses_another_config(tmp_path, tin
         assert pooled["mean_p_std"] == pytest.approx(
             (a["mean_p_std"] * a["rows"] + b["mean_p_std"] * b["rows"]) / pooled["rows"], rel=1e-6)
     assert report["pooled"]["ttc"]["mean_p_std"] == 0.0
+    # how far the pooled figures move over draws of the nets: drawing 2 of 2 with replacement gives
+    # one net twice a quarter of the time each, so the central 90 % interval runs from the lower net's
+    # own rate to the higher's
+    for method in ("dpm", "ttc"):
+        span = report["pooled_interval"][method]
+        assert (span["level"], span["nets"]) == (0.9, 2)
+        for key in ("false_flags_per_hour", "calm_flagged_share"):
+            own = sorted(s[method][key] or 0.0 for s in per)
+            assert span[key] == pytest.approx(own), (method, key)
     # what was written is what was returned
     assert json.loads((out / "traffic_eval.json").read_text()) == json.loads(json.dumps(report, default=str))
     md = (out / "traffic_eval.md").read_text()
-    # header, 2 nets x 2 methods, pooled, seen, unseen; then the calibration table (blank, caption,
-    # blank, header and pooled / seen / unseen) and the threshold table (blank, caption, blank, header)
-    assert md == format_report(report) and len(md.splitlines()) == 2 + 4 + 2 + 2 + 2 + 5 + 3 + 5 + len(THRESHOLDS)
+    # header, 2 nets x 2 methods, pooled, seen, unseen; the intervals (blank, caption, blank, one per
+    # method); then the calibration table (blank, caption, blank, header and pooled / seen / unseen) and
+    # the threshold table (blank, caption, blank, header)
+    assert md == format_report(report) and len(md.splitlines()) == (2 + 4 + 2 + 2 + 2 + 5 + 3 + 2 + 3 + 5
+                                                                     + len(THRESHOLDS))
     a, b = (report["nets"][n]["scores"]["dpm"] for n in nets)
     for key in ("mean_p", "positive_share", "brier"):  # row means: they pool weighted by rows
         assert report["pooled"]["dpm"][key] * report["pooled"]["dpm"]["rows"] == pytest.approx(
