@@ -6,7 +6,7 @@ PY := $(VENV)/bin/python
 PIP := $(PY) -m pip
 STAMP := $(VENV)/.installed
 
-.PHONY: venv demo test test-all lint clean traffic-data traffic-model traffic-calibrate traffic-eval traffic-table
+.PHONY: venv demo test test-all lint clean traffic-data traffic-model traffic-calibrate traffic-eval traffic-eval-fresh traffic-table
 
 $(STAMP): pyproject.toml Makefile
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -60,7 +60,12 @@ traffic-eval: $(STAMP)
 	$(VENV)/bin/risk-plugin traffic-eval --out $(TRAFFIC)/eval --model $(or $(MODEL),$(TRAFFIC)/calibrated) \
 	  --nets 8 --factory-seed 1 --insert-until 240 --end 300 --equip-probability 0.4 --samples 30 --every 10 --card
 
-traffic-table: traffic-calibrate traffic-eval
+# the same judging on 8 nets of factory seed 4, first used for the confidence rule (docs/traffic.md §4)
+traffic-eval-fresh: $(STAMP)
+	$(VENV)/bin/risk-plugin traffic-eval --out $(TRAFFIC)/eval4 --model $(or $(MODEL),$(TRAFFIC)/calibrated) \
+	  --nets 8 --factory-seed 4 --insert-until 240 --end 300 --equip-probability 0.4 --samples 30 --every 10
+
+traffic-table: traffic-calibrate traffic-eval traffic-eval-fresh
 
 clean:
 	rm -rf $(VENV) demo_out .pytest_cache

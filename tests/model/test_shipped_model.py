@@ -113,6 +113,12 @@ def test_the_default_model_is_the_traffic_model_and_the_paper_model_is_reachable
     assert [f["seed"] for f in cal["fitted_on"]] == [2, 3]
     assert from_meta(traffic).bias < 0 and cal["mean_p_after"] == pytest.approx(cal["positive_share"], abs=1e-6)
     assert model_flag_threshold(traffic) == cal["flag_threshold_choice"]["threshold"] < 0.5
+    # the bounds held with 0.9 confidence over draws of the 16 calibration nets, not only on them
+    choice = cal["flag_threshold_choice"]
+    assert (choice["confidence"], choice["nets"]) == (0.9, 16)
+    assert choice["false_flags_per_hour_bound"] <= choice["max_false_flags_per_hour"]
+    assert choice["calm_flagged_share_bound"] <= choice["max_calm_flagged_share"]
+    assert choice["false_flags_per_hour"] <= choice["false_flags_per_hour_bound"]
     assert model_flag_threshold(traffic, "react_quantile_threshold") == model_flag_threshold(traffic)
     assert model_flag_time_constant(traffic) == cal["flag_threshold_choice"]["time_constant_s"]
     assert "## Calibration to traffic" in card and card.index("## Calibration to traffic") < card.index("## By net")
