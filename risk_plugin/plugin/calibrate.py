@@ -143,7 +143,9 @@ def choose_operating_point(table: Any, p: np.ndarray, *, every: int, time_consta
                 ff_b, calm_b = pooled_rates(counts, ff, calm, every=every, weights=draws)
                 bound = {"false_flags_per_hour_bound": float(np.quantile(ff_b, confidence)),
                          "calm_flagged_share_bound": float(np.quantile(calm_b, confidence))}
-                ff_rate, calm_share = bound["false_flags_per_hour_bound"], bound["calm_flagged_share_bound"]
+                # the bound and the runs' own figures must both hold (a quantile can fall below the latter)
+                ff_rate = max(ff_rate, bound["false_flags_per_hour_bound"])
+                calm_share = max(calm_share, bound["calm_flagged_share_bound"])
             if ff_rate <= max_false_flags_per_hour and calm_share <= max_calm_flagged_share:
                 s = flag_outcome(rows, pa.array(flagged, pa.bool_()), every=every)
                 candidates.append({"threshold": t, "time_constant_s": tau, **s, **bound})
