@@ -122,15 +122,18 @@ def choose_operating_point(table: Any, p: np.ndarray, *, every: int, time_consta
     about half the draws of new nets exceed them; nets differ far more than the counts within one."""
     import pyarrow as pa
 
-    from risk_plugin.plugin.traffic_eval import NetFlagCounts, flag_outcome, flag_scores, pooled_rates
+    from risk_plugin.plugin.traffic_eval import (
+        NetFlagCounts,
+        flag_outcome,
+        flag_scores,
+        net_draws,
+        pooled_rates,
+    )
 
     rows = table.set_column(table.column_names.index("p_mean"), "p_mean", pa.array(p.astype(np.float64)))
     counts = NetFlagCounts(rows)
     n_nets = len(counts.net_names)
-    draws = None
-    if confidence:
-        rng = np.random.default_rng(seed)
-        draws = rng.multinomial(n_nets, np.full(n_nets, 1.0 / n_nets), size=bootstrap_resamples).astype(np.float64)
+    draws = net_draws(n_nets, resamples=bootstrap_resamples, seed=seed) if confidence else None
     candidates = []
     for tau in time_constants_s:
         score = flag_scores(rows, tau)

@@ -179,6 +179,12 @@ def pooled_rates(counts: NetFlagCounts, false_flags: np.ndarray, calm_flagged: n
     return (w @ false_flags) / hours, calm
 
 
+def net_draws(nets: int, *, resamples: int, seed: int) -> np.ndarray:
+    """``resamples`` bootstrap draws of ``nets`` nets with replacement: how often each is drawn, one
+    row per draw (the weights of :func:`pooled_rates`)."""
+    return np.random.default_rng(seed).multinomial(nets, np.full(nets, 1.0 / nets), size=resamples).astype(np.float64)
+
+
 def net_bootstrap_interval(table: Any, *, every: int, level: float = 0.9, resamples: int = 2000,
                            seed: int = 0) -> dict[str, Any]:
     """How far the pooled false flags per hour and calm share flagged of ``table``'s logged flags
@@ -186,7 +192,7 @@ def net_bootstrap_interval(table: Any, *, every: int, level: float = 0.9, resamp
     interval over ``resamples`` bootstrap draws of its nets (with replacement)."""
     counts = NetFlagCounts(table)
     n = len(counts.net_names)
-    draws = np.random.default_rng(seed).multinomial(n, np.full(n, 1.0 / n), size=resamples).astype(np.float64)
+    draws = net_draws(n, resamples=resamples, seed=seed)
     ff, calm = counts.counts(table.column("flagged").to_numpy(zero_copy_only=False).astype(bool))
     ff_b, calm_b = pooled_rates(counts, ff, calm, every=every, weights=draws)
     q = ((1 - level) / 2, (1 + level) / 2)
@@ -219,6 +225,7 @@ def _refuse_calibration_nets(meta: dict[str, Any], factory: Any) -> None:
 def run_traffic_eval(config: TrafficEvalConfig, *, out: str | Path, log: Any = None) -> dict[str, Any]:
     """See the module docstring; returns the pooled report (also written to ``out``)."""
     import pyarrow as pa
+    import pyarrow.compute as pc
 
     from risk_plugin.model.checkpoint import weights_sha256
     from risk_plugin.model.shipped import resolve_model_dir
@@ -265,12 +272,10 @@ def run_traffic_eval(config: TrafficEvalConfig, *, out: str | Path, log: Any = N
         tables["in" if spec.junction_type in config.trained_junction_types else "out"].append(table)
     pooled = {name: score_rows(pa.concat_tables(ts), every=config.plugin.every) if ts else {}
               for name, ts in tables.items()}
-    by_threshold = _by_threshold(pa.concat_tables(tables["all"]), every=config.plugin.every,
+    everything = pa.concat_tables(tables["all"])
+    by_threshold = _by_threshold(everything, every=config.plugin.every,
                                  time_constant_s=config.plugin.flag_time_constant_s or 0.0,
                                  served=config.plugin.flag_threshold)
-    import pyarrow.compute as pc
-
-    everything = pa.concat_tables(tables["all"])
     intervals = {m: net_bootstrap_interval(everything.filter(pc.equal(everything.column("method"), m)),
                                            every=config.plugin.every, seed=config.seed)
                  for m in ("dpm", "ttc") if m in pooled["all"]}
