@@ -249,6 +249,10 @@ def add_train(sub: argparse._SubParsersAction) -> None:
                         "(what the plugin asks every step)")
     p.add_argument("--init", default=None, metavar="MODEL",
                    help="start from this model directory's weights (same model config, cameras and inputs)")
+    p.add_argument("--split-from", default=None, metavar="SPLIT",
+                   help="continue this model directory's (or split.json file's) validation split on a corpus "
+                        "grown since: its training episodes stay training, its validation episodes stay held "
+                        "out, only the new episodes are drawn (use with --init on the grown corpus)")
     _add_model_train_args(p, mc_default=100)
     p.set_defaults(func=cmd_train)
 
@@ -262,6 +266,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     req = TrainRequest(data_dir=args.data, out=args.out, model=res.model, train=res.train, seed=args.seed,
                        stride=args.stride, horizon_s=args.horizon, max_windows=args.max_windows,
                        label_rule=args.labels, mc_samples=args.mc_samples, init_dir=args.init,
+                       split_from=args.split_from,
                        command=command_line(args, ["risk-plugin", "train"]), force=args.force,
                        resume=args.resume, state_columns=csv_list(args.state_columns) if args.state_columns else (),
                        serve_mc_scope=args.serve_mc_scope, serve_flag_time_constant_s=args.serve_flag_time_constant)

@@ -12,10 +12,19 @@ early-stopping set and ``train``'s own hold-out all follow one rule:
   class when window labels are given.
 * ``fold_validation_split``: a fold's early-stopping set, carved out of its training part with the
   fold's own policy (episodes, or random windows under the random-window split).
+* ``grow_split``: the hold-out of a corpus grown in place (``generate --resume`` with more nets),
+  continuing an earlier training's split: its training episodes stay training, its validation
+  episodes stay validation, and only the new episodes are drawn. Why: ``hold_out_episodes`` of a
+  larger episode set is another permutation, so a model fine-tuned on the grown corpus from the
+  earlier weights (``train --init``) would be validated on episodes those weights were fitted to.
+* ``Split`` / ``read_split``: the episode lists ``train`` writes to ``split.json`` beside every model.
 """
 from __future__ import annotations
 
+import json
 from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -27,6 +36,78 @@ if TYPE_CHECKING:
 
 SPLITS = ("episodes", "random-windows")
 SPLIT_CHOICES = (*SPLITS, "both")
+SPLIT_FILE = "split.json"
+SPLIT_FORMAT = "risk-plugin-split"
+
+
+@dataclass(frozen=True)
+class Split:
+    """Which episodes a model was fitted to (``training``) and validated on (``validation``)."""
+
+    training: tuple[str, ...]
+    validation: tuple[str, ...]
+
+    def __post_init__(self) -> None:
+        both = set(self.training) & set(self.validation)
+        if both:
+            raise UserError(f"a split holds {len(both)} episode(s) in both training and validation, "
+                            f"e.g. {sorted(both)[0]!r}")
+
+    def to_dict(self, **provenance: object) -> dict[str, object]:
+        return {"format": SPLIT_FORMAT, "format_version": 1, **provenance,
+                "training": sorted(self.training), "validation": sorted(self.validation)}
+
+
+def split_of(episode_ids: Sequence[str], train_idx: Sequence[int], val_idx: Sequence[int]) -> Split:
+    """The episode lists of window indices ``train_idx`` / ``val_idx`` into ``episode_ids``."""
+    ids = [str(e) for e in episode_ids]
+    return Split(tuple(sorted({ids[int(i)] for i in train_idx})), tuple(sorted({ids[int(i)] for i in val_idx})))
+
+
+def read_split(path: str | Path) -> Split:
+    """The ``split.json`` at ``path`` (or in the model directory ``path``); one-line errors."""
+    p = Path(path)
+    if p.is_dir():
+        p = p / SPLIT_FILE
+    if not p.is_file():
+        raise UserError(f"--split-from {path}: no {SPLIT_FILE} there (every training since the split file "
+                        "was introduced writes one beside its model)")
+    try:
+        raw = json.loads(p.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise UserError(f"--split-from {p}: not readable JSON ({err})") from None
+    if not isinstance(raw, dict) or raw.get("format") != SPLIT_FORMAT:
+        raise UserError(f"--split-from {p}: not a {SPLIT_FORMAT} file")
+    lists = [raw.get(k) for k in ("training", "validation")]
+    if not all(isinstance(v, list) and all(isinstance(e, str) for e in v) for v in lists):
+        raise UserError(f"--split-from {p}: 'training' and 'validation' must be lists of episode ids")
+    return Split(tuple(lists[0]), tuple(lists[1]))  # type: ignore[arg-type]
+
+
+def grow_split(episode_ids: Sequence[str], fraction: float, *, seed: int, base: Split,
+               labels: Sequence[float] | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(train, holdout) window indices that continue ``base`` on a grown corpus.
+
+    ``base``'s training episodes are trained on and its validation episodes held out; the episodes
+    ``base`` does not name (the corpus's new ones) are drawn by ``hold_out_episodes`` (``fraction``
+    per class, seeded); one new episode alone is trained on. Every episode of ``base`` must be in
+    ``episode_ids``: a split continues only on the corpus it was drawn on or one grown from it.
+    """
+    ids = [str(e) for e in episode_ids]
+    present = set(ids)
+    named = set(base.training) | set(base.validation)
+    missing = sorted(named - present)
+    if missing:
+        raise UserError(f"--split-from: {len(missing)} of its {len(named)} episodes are not in this dataset "
+                        f"(e.g. {missing[0]!r}); a split continues only on its corpus or one grown from it")
+    held = set(base.validation)
+    new_pos = [i for i, e in enumerate(ids) if e not in named]
+    if len({ids[i] for i in new_pos}) >= 2:
+        new_labels = None if labels is None else [labels[i] for i in new_pos]
+        _, new_held = hold_out_episodes([ids[i] for i in new_pos], fraction, seed=seed, labels=new_labels)
+        held.update(ids[new_pos[int(j)]] for j in new_held)
+    mask = np.array([e in held for e in ids])
+    return np.flatnonzero(~mask), np.flatnonzero(mask)
 
 
 def hold_out_episodes(episode_ids: Sequence[str], fraction: float, *, seed: int,

@@ -10,6 +10,7 @@ does), and write ``model.safetensors`` + ``model.json`` (provenance, metrics, hi
 """
 from __future__ import annotations
 
+import json
 import math
 import time
 from dataclasses import dataclass, replace
@@ -19,7 +20,7 @@ from typing import TYPE_CHECKING, Any
 from risk_plugin.errors import FieldError, UserError
 from risk_plugin.learn.model_card import model_card_markdown
 from risk_plugin.learn.provenance import dataset_facts, hardware_info
-from risk_plugin.learn.splits import hold_out_episodes
+from risk_plugin.learn.splits import SPLIT_FILE, grow_split, hold_out_episodes, read_split, split_of
 from risk_plugin.learn.window_data import model_for, open_windows, verify_data
 
 if TYPE_CHECKING:
@@ -35,7 +36,9 @@ class TrainRequest:
     ``model`` is the base ModelConfig: its cameras and inputs choose the windows, and the image size
     and state/action widths are replaced by the data's. ``seed`` seeds the ``max_windows`` subset,
     the validation hold-out, the initialisation, the dropout masks and the MC passes of the metrics.
-    ``init_dir``: start from that model directory's weights. ``command`` is recorded in the checkpoint.
+    ``init_dir``: start from that model directory's weights. ``split_from``: continue that model's
+    validation split (its ``split.json``; ``splits.grow_split``) instead of drawing one, for a corpus
+    grown since it was trained. ``command`` is recorded in the checkpoint.
     ``force``: replace a model already in ``out`` (without it, one is refused before any work).
     """
 
@@ -50,6 +53,7 @@ class TrainRequest:
     label_rule: str = "episode"
     mc_samples: int = 100
     init_dir: str | None = None
+    split_from: str | None = None
     command: str = ""
     force: bool = False  # overwrite a model already in ``out`` (else refused before any work)
     resume: bool = False  # continue the interrupted training in ``out`` from its last finished epoch
@@ -173,11 +177,21 @@ def train_model(req: TrainRequest, *, progress: bool = True) -> TrainResult:
     mcfg = model_for(req.model, ds, cameras, inputs, req.state_columns)
     init_state, init_prov = init_weights_from(req.init_dir, mcfg, ds) if req.init_dir else (None, None)
     facts = dataset_facts(ds, req.data_dir, stride=req.stride, horizon_s=req.horizon_s, max_windows=req.max_windows)
-    if req.train.val_fraction > 0:
+    if req.split_from is not None:
+        tr, va = grow_split(ds.episode_ids, req.train.val_fraction, seed=req.seed,
+                            base=read_split(req.split_from), labels=ds.labels)
+    elif req.train.val_fraction > 0:
         tr, va = hold_out_episodes(ds.episode_ids, req.train.val_fraction, seed=req.seed, labels=ds.labels)
     else:
         tr, va = list(range(len(ds))), []
+    split = split_of(ds.episode_ids, tr, va)
     verify_data(req.data_dir, progress=progress)  # after the cheap checks, before any training
+    from risk_plugin.files import atomic_write_text
+
+    split_from = str(Path(req.split_from).resolve()) if req.split_from is not None else None
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(out / SPLIT_FILE, json.dumps(split.to_dict(seed=req.seed, val_fraction=req.train.val_fraction,
+                                                                 split_from=split_from)) + "\n")
     val_ds = Subset(ds, list(map(int, va))) if len(va) else None
     fit_cfg = req.train if val_ds is not None else replace(req.train, val_fraction=0.0)
     model, hist = train(mcfg, Subset(ds, list(map(int, tr))), val_ds, fit_cfg, seed=req.seed,
@@ -221,6 +235,8 @@ def train_model(req: TrainRequest, *, progress: bool = True) -> TrainResult:
         "metrics": {"validation": metrics, "mc_samples": req.mc_samples,
                     **({"validation_paper_windows": paper_metrics} if paper_metrics else {})},
         "history": hist.to_dict(), **({"init_from": init_prov} if init_prov else {}),
+        "split": {"file": SPLIT_FILE, "training_episodes": len(split.training),
+                  "validation_episodes": len(split.validation), "from": split_from},
         "hardware": hardware_info(), "trained_s": round(t_train, 1),
         **({"served_as": served_as} if served_as else {}),
         **({"serving": {"flag_time_constant_s": float(req.serve_flag_time_constant_s)}}
