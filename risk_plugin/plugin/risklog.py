@@ -336,37 +336,86 @@ class Score:
         return {k: (None if isinstance(v, float) and math.isnan(v) else v) for k, v in self.__dict__.items()}
 
 
+class FlagTimeline:
+    """One method's rows of a risk log ordered by vehicle, then time: the single definition of what
+    a flag does, counted with no loop over vehicles. ``score_log``, ``traffic-eval``'s calm share and
+    ``calibrate``'s threshold search (``traffic_eval.NetFlagCounts``) all count through it.
+
+    A row is *positive* when a collision follows within ``horizon_s``; a vehicle is *calm* when none
+    of its rows has a collision ahead. For a bool per row (the table's order), a *false flag* is a
+    rising edge (flagged, and the vehicle's previous row was not) on a row that is not positive; a
+    colliding vehicle is *warned* when it is flagged within ``horizon_s`` before its collision, the
+    lead being the collision time less the first such row's time."""
+
+    def __init__(self, vehicle_ids: Any, time_s: Any, time_to_collision_s: Any, *, horizon_s: float = HORIZON_S
+                 ) -> None:
+        vids = np.asarray(vehicle_ids, dtype=object)
+        times = np.asarray(time_s, dtype=np.float64)
+        ttc = np.asarray(time_to_collision_s, dtype=np.float64)
+        self.vehicle_names, vehicle = np.unique(vids, return_inverse=True)
+        self.order = np.lexsort((times, vehicle))
+        self.vehicle = vehicle[self.order]
+        self.time = times[self.order]
+        self.first = np.concatenate([[True], self.vehicle[1:] != self.vehicle[:-1]])
+        ttc_sorted = ttc[self.order]
+        self.positive = np.nan_to_num(ttc_sorted, nan=np.inf) <= horizon_s
+        self.horizon_s = horizon_s
+        # each colliding vehicle's collision: its first row with a collision ahead, plus that time
+        ahead = np.flatnonzero(np.isfinite(ttc_sorted))
+        colliders, first_ahead = np.unique(self.vehicle[ahead], return_index=True)
+        self.collision_time = np.full(len(self.vehicle_names), np.nan)
+        self.collision_time[colliders] = (self.time + ttc_sorted)[ahead[first_ahead]]
+        self.calm = np.isnan(self.collision_time)[self.vehicle]
+
+    @classmethod
+    def of(cls, table: Any, *, horizon_s: float = HORIZON_S) -> FlagTimeline:
+        return cls(table.column("vehicle_id").to_pylist(),
+                   table.column("time_s").to_numpy(zero_copy_only=False),
+                   table.column("time_to_collision_s").to_numpy(zero_copy_only=False), horizon_s=horizon_s)
+
+    @property
+    def collisions(self) -> int:
+        return int(np.isfinite(self.collision_time).sum())
+
+    def sorted_flags(self, flagged: Any) -> np.ndarray:
+        return np.asarray(flagged, dtype=bool)[self.order]
+
+    def false_flags(self, flagged: Any) -> np.ndarray:
+        """Per row in vehicle-then-time order: a rising edge not followed by a collision in time."""
+        f = self.sorted_flags(flagged)
+        rising = f & ~(np.concatenate([[False], f[:-1]]) & ~self.first)
+        return rising & ~self.positive
+
+    def leads_s(self, flagged: Any) -> np.ndarray:
+        """The warning lead of each warned colliding vehicle, in vehicle order."""
+        f = self.sorted_flags(flagged)
+        t_coll = self.collision_time[self.vehicle]
+        with np.errstate(invalid="ignore"):
+            warn = f & (self.time >= t_coll - self.horizon_s) & (self.time <= t_coll)
+        rows = np.flatnonzero(warn)
+        warned, first = np.unique(self.vehicle[rows], return_index=True)
+        return self.collision_time[warned] - self.time[rows[first]]
+
+
 def score_log(table: Any, *, eval_interval_s: float, horizon_s: float = HORIZON_S) -> list[Score]:
     """AP / AUROC of the risk against 'collides within the horizon', warning lead time before each
     collision (first flag within the horizon before it), and false flags (rising edges not followed
-    by a collision within the horizon) per hour of equipped driving."""
+    by a collision within the horizon) per hour of equipped driving (:class:`FlagTimeline`)."""
     from sklearn.metrics import average_precision_score, roc_auc_score
 
     d = {c: table.column(c).to_numpy(zero_copy_only=False) for c in table.column_names}
     out = []
     for method in sorted(set(d["method"].tolist())):
         m = d["method"] == method
-        t, vid, p, flag = d["time_s"][m], d["vehicle_id"][m], d["p_mean"][m], d["flagged"][m].astype(bool)
-        ttc = d["time_to_collision_s"][m].astype(np.float64)
-        y = np.nan_to_num(ttc, nan=np.inf) <= horizon_s
+        p, flag = d["p_mean"][m], d["flagged"][m].astype(bool)
+        timeline = FlagTimeline(d["vehicle_id"][m], d["time_s"][m], d["time_to_collision_s"][m], horizon_s=horizon_s)
+        y = np.nan_to_num(d["time_to_collision_s"][m].astype(np.float64), nan=np.inf) <= horizon_s
         ap = float(average_precision_score(y, p)) if 0 < y.sum() < len(y) else math.nan
         auc = float(roc_auc_score(y, p)) if 0 < y.sum() < len(y) else math.nan
-        leads, n_coll, false_flags = [], 0, 0
-        for v in sorted(set(vid.tolist())):
-            sel = vid == v
-            order = np.argsort(t[sel])
-            tv, fv, tcv = t[sel][order], flag[sel][order], ttc[sel][order]
-            rising = fv & ~np.concatenate([[False], fv[:-1]])
-            false_flags += int(np.sum(rising & ~(np.nan_to_num(tcv, nan=np.inf) <= horizon_s)))
-            if np.isfinite(tcv).any():
-                n_coll += 1
-                t_coll = float(tv[np.isfinite(tcv)][0] + tcv[np.isfinite(tcv)][0])
-                warn = fv & (tv >= t_coll - horizon_s) & (tv <= t_coll)
-                if warn.any():
-                    leads.append(t_coll - float(tv[warn][0]))
-        hours = max(len(t) * eval_interval_s / 3600.0, 1e-12)
-        out.append(Score(method=method, rows=int(len(t)), positives=int(y.sum()), average_precision=ap, auroc=auc,
-                         collisions=n_coll, warned_collisions=len(leads),
-                         mean_lead_time_s=float(np.mean(leads)) if leads else math.nan,
-                         false_flags_per_hour=false_flags / hours))
+        leads = timeline.leads_s(flag)
+        hours = max(len(p) * eval_interval_s / 3600.0, 1e-12)
+        out.append(Score(method=method, rows=int(len(p)), positives=int(y.sum()), average_precision=ap, auroc=auc,
+                         collisions=timeline.collisions, warned_collisions=len(leads),
+                         mean_lead_time_s=float(np.mean(leads)) if len(leads) else math.nan,
+                         false_flags_per_hour=int(timeline.false_flags(flag).sum()) / hours))
     return out

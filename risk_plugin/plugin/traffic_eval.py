@@ -60,15 +60,15 @@ def score_rows(table: Any, *, every: int) -> dict[str, Any]:
         return out
     for s in score_log(table, eval_interval_s=every * FRAME_S):
         out[s.method] = s.as_dict()
+    from risk_plugin.plugin.risklog import FlagTimeline
+
     d = {c: table.column(c).to_numpy(zero_copy_only=False) for c in ("method", "vehicle_id", "flagged", "p_std",
-                                                                      "time_to_collision_s")}
+                                                                      "time_to_collision_s", "time_s")}
     for method in out:
         m = d["method"] == method
-        ttc = d["time_to_collision_s"][m].astype(np.float64)
-        vids = d["vehicle_id"][m]
-        colliding = {v for v, t in zip(vids.tolist(), ttc.tolist(), strict=True) if math.isfinite(t)}
-        calm = np.array([v not in colliding for v in vids.tolist()], dtype=bool)
-        flagged = d["flagged"][m].astype(bool)
+        timeline = FlagTimeline(d["vehicle_id"][m], d["time_s"][m], d["time_to_collision_s"][m])
+        flagged = timeline.sorted_flags(d["flagged"][m])
+        calm = timeline.calm
         out[method]["calm_rows"] = int(calm.sum())
         out[method]["calm_flagged_share"] = float(flagged[calm].mean()) if calm.any() else None
         out[method]["mean_p_std"] = float(np.mean(d["p_std"][m].astype(np.float64))) if m.any() else None
@@ -135,37 +135,28 @@ def flag_outcome(dpm: Any, flagged: Any, *, every: int) -> dict[str, Any]:
 class NetFlagCounts:
     """What a threshold's flags do on each net of some DPM rows, counted with no loop over vehicles,
     so that a threshold search and a bootstrap over nets stay cheap: per net, its rows, its false
-    flags (rising edges not followed by a collision within the horizon, as ``score_log`` counts
-    them) and its calm vehicles' rows and flagged rows (as ``score_rows``). Nets are the vehicle
-    ids' prefix before the last ``/`` (``read_eval_logs`` qualifies ids by directory and net)."""
+    flags and its calm vehicles' rows and flagged rows, as ``score_log`` and ``score_rows`` count
+    them (one :class:`~risk_plugin.plugin.risklog.FlagTimeline`). Nets are the vehicle ids' prefix
+    before the last ``/`` (``read_eval_logs`` qualifies ids by directory and net)."""
 
     def __init__(self, table: Any) -> None:
-        vids = np.asarray(table.column("vehicle_id").to_pylist(), dtype=object)
-        times = table.column("time_s").to_numpy(zero_copy_only=False).astype(np.float64)
-        ttc = table.column("time_to_collision_s").to_numpy(zero_copy_only=False).astype(np.float64)
-        _, vehicle = np.unique(vids, return_inverse=True)
-        self.order = np.lexsort((times, vehicle))  # by vehicle, then time
-        veh = vehicle[self.order]
-        self.first = np.concatenate([[True], veh[1:] != veh[:-1]])
-        self.positive = (np.nan_to_num(ttc, nan=np.inf) <= HORIZON_S)[self.order]
-        colliding = np.zeros(int(vehicle.max()) + 1 if len(vehicle) else 0, dtype=bool)
-        colliding[vehicle[np.isfinite(ttc)]] = True
-        self.calm = ~colliding[veh]
-        net_names, net = np.unique(np.asarray([v.rsplit("/", 1)[0] for v in vids.tolist()], dtype=object),
-                                   return_inverse=True)
+        from risk_plugin.plugin.risklog import FlagTimeline
+
+        self.timeline = FlagTimeline.of(table)
+        names = [str(v).rsplit("/", 1)[0] for v in self.timeline.vehicle_names.tolist()]
+        net_names, vehicle_net = np.unique(np.asarray(names, dtype=object), return_inverse=True)
         self.net_names = [str(n) for n in net_names]
-        self.net = net[self.order]
+        self.net = vehicle_net[self.timeline.vehicle]
         n = len(self.net_names)
         self.rows = np.bincount(self.net, minlength=n).astype(np.float64)
-        self.calm_rows = np.bincount(self.net, weights=self.calm, minlength=n)
+        self.calm_rows = np.bincount(self.net, weights=self.timeline.calm, minlength=n)
 
     def counts(self, flagged: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(false flags, calm rows flagged) per net, for one bool per row of the table (its order)."""
-        f = np.asarray(flagged, dtype=bool)[self.order]
-        rising = f & ~(np.concatenate([[False], f[:-1]]) & ~self.first)
+        t = self.timeline
         n = len(self.net_names)
-        return (np.bincount(self.net, weights=rising & ~self.positive, minlength=n),
-                np.bincount(self.net, weights=f & self.calm, minlength=n))
+        return (np.bincount(self.net, weights=t.false_flags(flagged), minlength=n),
+                np.bincount(self.net, weights=t.sorted_flags(flagged) & t.calm, minlength=n))
 
 
 def pooled_rates(counts: NetFlagCounts, false_flags: np.ndarray, calm_flagged: np.ndarray, *, every: int,

@@ -14,6 +14,7 @@ from risk_plugin.errors import UserError
 from risk_plugin.plugin.risklog import (
     COLUMNS,
     LogWriteError,
+    FlagTimeline,
     RiskLog,
     lock_path,
     parts_dir,
@@ -60,6 +61,31 @@ def test_scores_by_hand(tmp_path):
     assert s.false_flags_per_hour == pytest.approx(1 / (20 / 3600))
     # ranking: 0.9 (x3, pos), 0.6 (neg), 0.2 (x7 a: 2 pos + 5 neg), 0.1 (x9 neg)
     assert 0.0 < s.average_precision < 1.0 and 0.5 < s.auroc < 1.0
+
+
+def test_flag_timeline_by_hand_on_shuffled_rows():
+    """Rows in any order: what counts is each vehicle's own time order. Vehicle ``a`` collides at
+    t = 6.5 (first row ahead of it: t = 1 with 5.5 s to go), flagged at t = 1 (5.5 s ahead: beyond
+    the 5-s horizon, so a false flag), off at 2, on again at 3 (lead 3.5 s) and 4. Vehicle ``b`` never
+    collides: flagged at 0 and 1 (one rising edge), off at 2, on at 3. ``c`` is flagged at t = 0 right
+    after ``b``'s flagged row at 1 in the table: a vehicle's first row is a rising edge even when the
+    row before it in vehicle order is flagged."""
+    rows = [("b", 3.0, False, True), ("a", 1.0, True, True), ("c", 0.0, False, True), ("a", 4.0, True, True),
+            ("b", 0.0, False, True), ("a", 0.0, False, False), ("a", 2.0, True, False), ("b", 1.0, False, True),
+            ("a", 3.0, True, True), ("b", 2.0, False, False)]
+    vid = [r[0] for r in rows]
+    t = [r[1] for r in rows]
+    ttc = [6.5 - ti if ahead else math.nan for _, ti, ahead, _ in rows]
+    flagged = np.array([r[3] for r in rows])
+    tl = FlagTimeline(vid, t, ttc, horizon_s=5.0)
+    assert tl.collisions == 1 and tl.collision_time.tolist()[0] == 6.5 and math.isnan(tl.collision_time[1])
+    # sorted: a@0..4, b@0..3, c@0; a's rows at 2, 3, 4 are within 5 s of 6.5 (positive), a@1 is not
+    assert tl.positive.tolist() == [False, False, True, True, True] + [False] * 5
+    assert tl.calm.tolist() == [False] * 5 + [True] * 5
+    # rising edges: a@1, a@3, b@0, b@3, c@0; a@3 is followed by the collision within 5 s
+    assert tl.false_flags(flagged).tolist() == [False, True, False, False, False, True, False, False, True, True]
+    np.testing.assert_allclose(tl.leads_s(flagged), [3.5])
+    assert tl.leads_s(np.zeros(len(rows), bool)).size == 0
 
 
 def test_bad_log_name(tmp_path):
