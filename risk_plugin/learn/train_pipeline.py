@@ -123,7 +123,9 @@ def init_weights_from(path: str, mcfg: Any, ds: Any) -> tuple[dict[str, Any], di
 
     model, meta = checkpoint.load(path)
     theirs, ours = asdict(meta["model_config"]), asdict(mcfg)
-    diff = [f"{k} {theirs[k]!r} (this run: {ours[k]!r})" for k in ours if theirs.get(k) != ours[k]]
+    # mc_scope says where the MC masks sit, not what the weights are: a model trained "gal" and saved
+    # to be served "head" (train --serve-mc-scope) continues as a "gal" training of the same weights
+    diff = [f"{k} {theirs[k]!r} (this run: {ours[k]!r})" for k in ours if theirs.get(k) != ours[k] and k != "mc_scope"]
     if diff:
         raise UserError(f"--init {path}: its model config differs: {'; '.join(diff[:4])}")
     for key in ("state_columns", "action_columns"):

@@ -104,7 +104,8 @@ def test_train_writes_its_split_and_continues_another(tmp_path: Path) -> None:
         assert rc == 0, err
         return json.loads((out / SPLIT_FILE).read_text())
 
-    first = train(tmp_path / "m1")
+    # saved to be served "head": --init continues it as the "gal" training it was (mc_scope is no weight)
+    first = train(tmp_path / "m1", "--serve-mc-scope", "head")
     assert first["split_from"] is None and len(first["training"]) + len(first["validation"]) == 8
     assert len(first["validation"]) == 2 and set(first["training"]).isdisjoint(first["validation"])
     meta = checkpoint.read_meta(tmp_path / "m1")

@@ -13,8 +13,8 @@ import pytest
 from risk_plugin.errors import UserError
 from risk_plugin.plugin.risklog import (
     COLUMNS,
-    LogWriteError,
     FlagTimeline,
+    LogWriteError,
     RiskLog,
     lock_path,
     parts_dir,
