@@ -57,7 +57,10 @@ def model_card_markdown(meta: Mapping[str, Any], *, n_params: int, weights_bytes
          "episodes."),
         f"- Split by episode: {ds.get('train_episodes')} episodes ({ds.get('train_windows')} windows) for training, "
         f"{ds.get('val_episodes')} episodes ({ds.get('val_windows')} windows) held out for early stopping and the "
-        "metrics below.", "",
+        "metrics below."
+        + (f" The split continues `{(meta.get('split') or {}).get('from')}`'s (`train --split-from`): its training "
+           "episodes stay training, its held-out episodes stay held out, only episodes it did not name were drawn."
+           if (meta.get("split") or {}).get("from") else ""), "",
         "## Training", "",
         f"- Command: `{meta.get('command')}`",
         *([f"- Started from the weights of `{meta['init_from']['dir']}`, which was trained by "

@@ -124,6 +124,8 @@ def test_train_writes_its_split_and_continues_another(tmp_path: Path) -> None:
     assert set(kept) <= set(grown["training"]) and set(first["validation"]) <= set(grown["validation"])
     assert len(grown["validation"]) == 3  # the 3 episodes the older split lacks: one of them drawn (0.25 of 3 -> 1)
     assert checkpoint.read_meta(tmp_path / "m3")["split"]["from"] == str(older.resolve())
+    assert f"The split continues `{older.resolve()}`'s" in (tmp_path / "m3" / checkpoint.CARD).read_text()
+    assert "The split continues" not in (tmp_path / "m1" / checkpoint.CARD).read_text()
 
     # a split that names episodes this corpus lacks: one line, exit 2, no model written
     other = tmp_path / "other"
