@@ -102,6 +102,14 @@ def test_the_default_model_is_the_traffic_model_and_the_paper_model_is_reachable
     assert {"--radar", "--road"} <= set(traffic["data_command"].split())
     assert "radar" not in paper and "road" not in paper  # the paper model reads the paper's inputs
     assert traffic["train_config"]["sample_weights"] is False  # class-balanced (docs/traffic.md §3)
+    # its split (rebuilt from the corpus and checked against training_data_fingerprint) travels with it,
+    # so a fine-tune on a grown corpus (train --init traffic --split-from traffic) validates cleanly
+    from risk_plugin.learn.splits import read_split
+
+    split = read_split(shipped_model_dir())
+    assert (len(split.training), len(split.validation)) == (traffic["dataset"]["train_episodes"],
+                                                            traffic["dataset"]["val_episodes"])
+    assert sum(e.startswith(("from_", "headon_")) for e in split.training + split.validation) == 160
     card = (shipped_model_dir() / "MODEL_CARD.md").read_text()
     assert "## By net: held-out factory nets" in card and "--factory-nets 48" in card
     # calibrated to whole traffic runs on nets of factory seeds 2 and 3 (neither the training's 0 nor the
