@@ -173,15 +173,16 @@ def train_model(req: TrainRequest, *, progress: bool = True) -> TrainResult:
             raise UserError(f"--out {out} holds an interrupted training ({RESUME_FILE}); pass --resume to continue "
                             "it, or --force to start over")
         (out / RESUME_FILE).unlink()
+    base_split = read_split(req.split_from) if req.split_from is not None else None  # a bad file fails at once
     cameras, inputs = req.model.cameras, req.model.inputs
     ds = open_windows(req.data_dir, cameras, inputs, seq_len=req.model.seq_len, stride=req.stride,
                       horizon_s=req.horizon_s, max_windows=req.max_windows, seed=req.seed, label_rule=req.label_rule)
     mcfg = model_for(req.model, ds, cameras, inputs, req.state_columns)
     init_state, init_prov = init_weights_from(req.init_dir, mcfg, ds) if req.init_dir else (None, None)
     facts = dataset_facts(ds, req.data_dir, stride=req.stride, horizon_s=req.horizon_s, max_windows=req.max_windows)
-    if req.split_from is not None:
-        tr, va = grow_split(ds.episode_ids, req.train.val_fraction, seed=req.seed,
-                            base=read_split(req.split_from), labels=ds.labels)
+    if base_split is not None:
+        tr, va = grow_split(ds.episode_ids, req.train.val_fraction, seed=req.seed, base=base_split,
+                            labels=ds.labels)
     elif req.train.val_fraction > 0:
         tr, va = hold_out_episodes(ds.episode_ids, req.train.val_fraction, seed=req.seed, labels=ds.labels)
     else:
@@ -208,7 +209,6 @@ def train_model(req: TrainRequest, *, progress: bool = True) -> TrainResult:
         served_as = {"trained_mc_scope": model.config.mc_scope, "served_mc_scope": req.serve_mc_scope}
         model = served.eval()
     metrics = paper_metrics = None
-    ids = [str(e) for e in ds.episode_ids]
     if val_ds is not None:
         metrics = evaluate(model, val_ds, n_samples=req.mc_samples, seed=req.seed, bf16=req.train.bf16,
                            num_workers=req.train.num_workers)
@@ -216,7 +216,7 @@ def train_model(req: TrainRequest, *, progress: bool = True) -> TrainResult:
             from risk_plugin.data.dataset import read_manifest
             from risk_plugin.data.windows import WindowDataset
 
-            val_ids = sorted({ids[int(i)] for i in va})
+            val_ids = list(split.validation)
             # in a dataset of traffic and the paper's scenarios, the paper's windows are the scenarios'
             scenario_ids = {r["episode_id"] for r in read_manifest(req.data_dir) if r["source"] == "scenario"}
             paper_ids = [e for e in val_ids if e in scenario_ids] if len(scenario_ids) < len(ds.episodes) else val_ids
@@ -226,7 +226,7 @@ def train_model(req: TrainRequest, *, progress: bool = True) -> TrainResult:
             paper_metrics = evaluate(model, paper_val, n_samples=req.mc_samples, seed=req.seed,
                                      bf16=req.train.bf16, num_workers=req.train.num_workers)
     facts.update({"train_windows": len(tr), "val_windows": len(va),
-                  "train_episodes": len({ids[int(i)] for i in tr}), "val_episodes": len({ids[int(i)] for i in va})})
+                  "train_episodes": len(split.training), "val_episodes": len(split.validation)})
     meta = {
         "training_data_fingerprint": hist.fingerprint, "dataset_fingerprint": str(ds.fingerprint),
         "dataset_dir": facts["dir"], "dataset": facts, "state_columns": facts["state_columns"],
