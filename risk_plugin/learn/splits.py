@@ -36,7 +36,7 @@ if TYPE_CHECKING:
 
 SPLITS = ("episodes", "random-windows")
 SPLIT_CHOICES = (*SPLITS, "both")
-SPLIT_FILE = "split.json"
+SPLIT_FILE = "split.json"  # model.checkpoint.SPLIT, not imported here: that module loads torch
 SPLIT_FORMAT = "risk-plugin-split"
 
 

@@ -131,7 +131,8 @@ def init_weights_from(path: str, mcfg: Any, ds: Any) -> tuple[dict[str, Any], di
     for key in ("state_columns", "action_columns"):
         if list(meta.get(key) or []) != list(getattr(ds, key, ()) or []) and meta.get(key) is not None:
             raise UserError(f"--init {path}: its {key.replace('_', ' ')} differ from the dataset's")
-    prov = {"dir": str(Path(path).resolve()), "command": meta.get("command"),
+    # the directory as given, like `command` (an absolute path would name this machine)
+    prov = {"dir": str(path), "command": meta.get("command"),
             "data_command": meta.get("data_command"), "training_data_fingerprint": meta.get("training_data_fingerprint"),
             "init_from": (meta.get("init_from") or {}).get("dir")}
     return model.state_dict(), prov
@@ -191,7 +192,7 @@ def train_model(req: TrainRequest, *, progress: bool = True) -> TrainResult:
     verify_data(req.data_dir, progress=progress)  # after the cheap checks, before any training
     from risk_plugin.files import atomic_write_text
 
-    split_from = str(Path(req.split_from).resolve()) if req.split_from is not None else None
+    split_from = str(req.split_from) if req.split_from is not None else None  # as given (see _init_state)
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_text(out / SPLIT_FILE, json.dumps(split.to_dict(seed=req.seed, val_fraction=req.train.val_fraction,
                                                                  split_from=split_from)) + "\n")

@@ -22,6 +22,7 @@ from risk_plugin.model.dpm import DPM, ModelConfig
 WEIGHTS = "model.safetensors"
 META = "model.json"
 CARD = "MODEL_CARD.md"  # written beside them by train (learn.model_card) and extended by calibrate / traffic-eval
+SPLIT = "split.json"  # train's episode split (learn.splits); travels with the weights so `train --split-from` works
 FORMAT = "risk-plugin-dpm"
 FORMAT_VERSION = 1
 RESERVED = ("format", "format_version", "project_version", "torch_version", "model_config", "cameras",

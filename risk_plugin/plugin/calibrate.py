@@ -232,6 +232,9 @@ def calibrate(config: CalibrateConfig, *, out: str | Path, command: str | None =
     keep["calibrated_from"] = {"dir": str(src), "command": meta.get("command")}
     checkpoint.save(out, model, keep, calibration_provenance=fitted)
     written = checkpoint.read_meta(out)
+    split = src / checkpoint.SPLIT
+    if split.is_file():  # the same weights: a fine-tune of the calibrated model can keep their split
+        atomic_write_text(out / checkpoint.SPLIT, split.read_text())
     card = src / checkpoint.CARD
     if card.is_file():  # the source's card, with what the calibration did appended (a rerun replaces it)
         atomic_write_text(out / checkpoint.CARD, card.read_text())

@@ -62,6 +62,12 @@ def test_a_split_of_another_corpus_is_refused() -> None:
         Split(training=("a", "b"), validation=("b",))
 
 
+def test_the_split_file_is_the_one_that_travels_with_a_model() -> None:
+    from risk_plugin.model import checkpoint
+
+    assert SPLIT_FILE == checkpoint.SPLIT  # calibrate (which may not import learn) copies checkpoint.SPLIT
+
+
 def test_read_split_refuses_what_is_not_a_split(tmp_path: Path) -> None:
     good = Split(training=("a",), validation=("b",))
     (tmp_path / SPLIT_FILE).write_text(json.dumps(good.to_dict(seed=0)))
@@ -114,7 +120,8 @@ def test_train_writes_its_split_and_continues_another(tmp_path: Path) -> None:
 
     again = train(tmp_path / "m2", "--init", str(tmp_path / "m1"), "--split-from", str(tmp_path / "m1"))
     assert (again["training"], again["validation"]) == (first["training"], first["validation"])
-    assert again["split_from"] == str((tmp_path / "m1").resolve())
+    assert again["split_from"] == str(tmp_path / "m1")  # as given, like the command: no machine's absolute path
+    assert checkpoint.read_meta(tmp_path / "m2")["init_from"]["dir"] == str(tmp_path / "m1")
 
     older = tmp_path / "older"
     older.mkdir()
@@ -123,8 +130,8 @@ def test_train_writes_its_split_and_continues_another(tmp_path: Path) -> None:
     grown = train(tmp_path / "m3", "--split-from", str(older))
     assert set(kept) <= set(grown["training"]) and set(first["validation"]) <= set(grown["validation"])
     assert len(grown["validation"]) == 3  # the 3 episodes the older split lacks: one of them drawn (0.25 of 3 -> 1)
-    assert checkpoint.read_meta(tmp_path / "m3")["split"]["from"] == str(older.resolve())
-    assert f"The split continues `{older.resolve()}`'s" in (tmp_path / "m3" / checkpoint.CARD).read_text()
+    assert checkpoint.read_meta(tmp_path / "m3")["split"]["from"] == str(older)
+    assert f"The split continues `{older}`'s" in (tmp_path / "m3" / checkpoint.CARD).read_text()
     assert "The split continues" not in (tmp_path / "m1" / checkpoint.CARD).read_text()
 
     # a split that names episodes this corpus lacks: one line, exit 2, no model written

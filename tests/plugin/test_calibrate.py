@@ -58,6 +58,7 @@ def _eval_dir(root, model_dir, *, seed=7, sha=None, calibration=None, rng_seed=0
 
 def test_calibrate_fits_the_runs_and_picks_the_lowest_threshold_within_the_bound(tmp_path, tiny_model_dir):
     (tiny_model_dir / "MODEL_CARD.md").write_text("# Model card\n\nuntrained\n")
+    (tiny_model_dir / "split.json").write_text('{"format": "risk-plugin-split"}\n')
     ev = _eval_dir(tmp_path / "eval", tiny_model_dir)
     out = tmp_path / "calibrated"
     written = calibrate(CalibrateConfig(model=str(tiny_model_dir), evals=(str(ev),), max_false_flags_per_hour=30,
@@ -94,6 +95,8 @@ def test_calibrate_fits_the_runs_and_picks_the_lowest_threshold_within_the_bound
     card = (out / "MODEL_CARD.md").read_text()
     assert card.startswith("# Model card") and "## Calibration to traffic" in card and f"threshold {t:g}" in card
     assert meta["serving"]["react_quantile_threshold"] == t  # it brakes on p_q05 above the same point
+    # the training split travels with the weights (a fine-tune of the calibrated model keeps it)
+    assert (out / "split.json").read_text() == (tiny_model_dir / "split.json").read_text()
     # calibrating again on logs of the calibrated model composes the two maps
     ev2 = _eval_dir(tmp_path / "eval2", out, calibration={"scale": fit.scale, "bias": fit.bias}, rng_seed=1)
     again = calibrate(CalibrateConfig(model=str(out), evals=(str(ev2),)), out=tmp_path / "twice")["calibration"]
