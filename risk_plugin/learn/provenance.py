@@ -37,7 +37,7 @@ def dataset_facts(ds: Any, data_dir: str | Path, *, stride: int, horizon_s: floa
     info = read_dataset_json(data_dir)
     labels = np.asarray(ds.labels, dtype=np.float64)
     return {
-        "dir": str(Path(data_dir).resolve()), "episodes": len(eps), "manifest_episodes": len(rows),
+        "dir": str(data_dir), "episodes": len(eps), "manifest_episodes": len(rows),
         "windows": len(ds), "collision_windows": int(labels.sum()),
         "collision_window_share": round(float(labels.mean()), 4) if len(labels) else None,
         "per_scenario": dict(sorted(per.items())), "image_size": int(ds.image_size),

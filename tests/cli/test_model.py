@@ -53,7 +53,7 @@ def test_train_writes_checkpoint_and_model_card(trained, data):
     assert meta["cameras"] == ["left"] and meta["image_size"] == 32 and meta["project_version"]
     assert meta["model_config"]["filters"] == 4 and meta["train_config"]["epochs"] == 1
     assert meta["training_data_fingerprint"] and meta["dataset_fingerprint"]
-    assert meta["dataset_dir"] == str(data.resolve())
+    assert meta["dataset_dir"] == str(data)  # as given, like the command
     assert meta["command"].startswith("risk-plugin train --data")
     assert "risk-plugin generate" in meta["data_command"] and "--episodes 8" in meta["data_command"]
     val = meta["metrics"]["validation"]
