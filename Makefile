@@ -39,7 +39,11 @@ traffic-data: $(STAMP)
 	  --junction-types priority,traffic_light,right_before_left --insert-until 240 --before 6 \
 	  --calm-probability 0.25 --image-size 32 --radar --road --episodes 160 --workers 2 --resume
 
-traffic-model: traffic-data
+# a file target: once the model is written, a rerun of a later step (calibrate, eval) does not
+# train again (train refuses an --out that holds a model); a killed training resumes (--resume)
+traffic-model: $(TRAFFIC)/model/model.json
+$(TRAFFIC)/model/model.json: | $(STAMP)
+	$(MAKE) traffic-data
 	$(VENV)/bin/risk-plugin train --data $(TRAFFIC)/data --out $(TRAFFIC)/model --labels online --stride 2 \
 	  --config configs/traffic_model.toml --state-columns speed_mps,accel_mps2,$(RADAR_COLUMNS),$(ROAD_COLUMNS) --mc-samples 30 --threads 2 \
 	  --seed 0 --resume --serve-mc-scope head --serve-flag-time-constant 0.7213475
@@ -65,7 +69,9 @@ traffic-eval-fresh: $(STAMP)
 	$(VENV)/bin/risk-plugin traffic-eval --out $(TRAFFIC)/eval4 --model $(or $(MODEL),$(TRAFFIC)/calibrated) \
 	  --nets 8 --factory-seed 4 --insert-until 240 --end 300 --equip-probability 0.4 --samples 30 --every 10
 
-traffic-table: traffic-calibrate traffic-eval traffic-eval-fresh
+# the two held-out evaluations after the calibration, side by side (each runs on about one core)
+traffic-table: traffic-calibrate
+	$(MAKE) -j2 traffic-eval traffic-eval-fresh
 
 clean:
 	rm -rf $(VENV) demo_out .pytest_cache
