@@ -192,7 +192,7 @@ def train_model(req: TrainRequest, *, progress: bool = True) -> TrainResult:
     verify_data(req.data_dir, progress=progress)  # after the cheap checks, before any training
     from risk_plugin.files import atomic_write_text
 
-    split_from = str(req.split_from) if req.split_from is not None else None  # as given (see _init_state)
+    split_from = str(req.split_from) if req.split_from is not None else None  # as given (see init_weights_from)
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_text(out / SPLIT_FILE, json.dumps(split.to_dict(seed=req.seed, val_fraction=req.train.val_fraction,
                                                                  split_from=split_from)) + "\n")
