@@ -40,6 +40,7 @@ OWNERS: dict[str, str] = {
     "DelaySweepConfig": "risk_plugin.sim.delay_sweep",
     "PluginEvalConfig": "risk_plugin.plugin.evaluation",
     "CalibrateConfig": "risk_plugin.plugin.calibrate",
+    "TrafficPoolConfig": "risk_plugin.plugin.traffic_pool",
 }
 
 

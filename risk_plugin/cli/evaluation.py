@@ -134,6 +134,49 @@ def _cmd_traffic_eval(args: argparse.Namespace) -> int:
     return 0
 
 
+# -- traffic-pool -------------------------------------------------------------------------------
+def add_traffic_pool(sub: argparse._SubParsersAction) -> None:
+    p = add_command(sub, "traffic-pool", help="pool several traffic-eval directories of one model into one table",
+                    description="Reads the risk logs of traffic-eval directories of one served model (the same "
+                                "weights, calibration and flag rule) on nets of other factory seeds and scores "
+                                "them as one set: per evaluation, pooled over all their nets, on seen and unseen "
+                                "junction types, DPM vs SUMO's TTC. Runs nothing. Writes OUT/traffic_pool.md and "
+                                ".json.")
+    option(p, "--evals", required=True, type=csv_list, default=None, field="TrafficPoolConfig.evals",
+           help="comma list of traffic-eval directories of one model")
+    p.add_argument("--out", required=True, help="the pooled report's directory")
+    option(p, "--seed", type=int, field="TrafficPoolConfig.seed", help="the net bootstrap's seed")
+    p.add_argument("--card", default=None, metavar="MODEL_DIR",
+                   help="also write the pooled table into MODEL_DIR's MODEL_CARD.md (replacing an earlier one); "
+                        "MODEL_DIR must hold the weights and calibration the evaluations judged")
+    p.add_argument("--json", action="store_true", help="print the report as one JSON object")
+    p.set_defaults(func=_cmd_traffic_pool)
+
+
+def _cmd_traffic_pool(args: argparse.Namespace) -> int:
+    from risk_plugin.plugin.traffic_pool import (
+        TrafficPoolConfig,
+        format_pool,
+        pool_traffic_evals,
+        write_pool_card_section,
+    )
+
+    if args.card is not None:  # refused before anything is written
+        from risk_plugin.model.shipped import resolve_model_dir
+
+        resolve_model_dir(args.card)
+    report = pool_traffic_evals(TrafficPoolConfig(evals=tuple(args.evals), seed=args.seed), out=args.out)
+    if args.card is not None:
+        from risk_plugin.cli.model import command_line
+
+        write_pool_card_section(args.card, report, command_line(args, ["risk-plugin", "traffic-pool"]))
+    if args.json:
+        print_json(report)
+    else:
+        print(format_pool(report), end="")
+    return 0
+
+
 # -- calibrate ----------------------------------------------------------------------------------
 def add_calibrate(sub: argparse._SubParsersAction) -> None:
     p = add_command(sub, "calibrate", help="fit a model's risk to whole traffic runs and choose its flag threshold",

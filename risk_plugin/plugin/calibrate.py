@@ -67,9 +67,11 @@ class CalibrateConfig:
             raise FieldError("CalibrateConfig", "seed", f"must be an integer, got {self.seed!r}")
 
 
-def read_eval_logs(eval_dir: str | Path, weights_sha256: str) -> tuple[Any, dict[str, Any]]:
-    """The DPM rows of a traffic-eval directory's risk logs (vehicle ids qualified by net) and its
-    report. Refuses, in one line, a directory that is not a finished traffic-eval of these weights."""
+def read_eval_logs(eval_dir: str | Path, weights_sha256: str, *, methods: tuple[str, ...] = ("dpm",),
+                   qualifier: str | None = None) -> tuple[Any, dict[str, Any]]:
+    """The ``methods``' rows of a traffic-eval directory's risk logs (vehicle ids qualified by
+    ``qualifier``, default the directory's name, and net) and its report. Refuses, in one line, a
+    directory that is not a finished traffic-eval of these weights."""
     import pyarrow as pa
     import pyarrow.compute as pc
 
@@ -99,8 +101,8 @@ def read_eval_logs(eval_dir: str | Path, weights_sha256: str) -> tuple[Any, dict
         t = read_log(log)
         if "time_to_collision_s" not in t.column_names:
             raise UserError(f"{log} has no ground truth (its run did not finish)")
-        t = t.filter(pc.equal(t.column("method"), "dpm"))
-        ids = pa.array([f"{eval_dir.name}/{net_id}/{v}" for v in t.column("vehicle_id").to_pylist()], pa.string())
+        t = t.filter(pc.is_in(t.column("method"), value_set=pa.array(list(methods), pa.string())))
+        ids = pa.array([f"{qualifier or eval_dir.name}/{net_id}/{v}" for v in t.column("vehicle_id").to_pylist()], pa.string())
         tables.append(t.set_column(t.column_names.index("vehicle_id"), "vehicle_id", ids))
     if not tables:
         raise UserError(f"{eval_dir}: the evaluation holds no net")

@@ -289,8 +289,17 @@ def fmt_value(v: Any, fmt: str = ".3f") -> str:
 
 
 def format_report(report: dict[str, Any]) -> str:
-    lines = ["| net | kind | junction | method | AUROC | AP | warned / collisions | mean lead s | false flags / h "
-             "| calm flagged | mean p_std |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+    return format_table([(net_id, n["kind"], n["junction_type"], n["scores"]) for net_id, n in report["nets"].items()],
+                        report)
+
+
+def format_table(named: list[tuple[str, str, str, dict[str, Any]]], report: dict[str, Any], *,
+                 first_column: str = "net", pooled_name: str = "**all held-out nets**") -> str:
+    """The markdown of a report: its ``named`` rows (name, kind, junction type, scores), then the
+    pooled, seen and unseen junction types' rows, the bootstrap interval, the calibration table and
+    the DPM at other thresholds (``traffic-eval``'s nets, or ``traffic-pool``'s evaluations)."""
+    lines = [f"| {first_column} | kind | junction | method | AUROC | AP | warned / collisions | mean lead s "
+             "| false flags / h | calm flagged | mean p_std |", "|---|---|---|---|---|---|---|---|---|---|---|"]
 
     def rows(name: str, kind: str, jtype: str, scores: dict[str, Any]) -> None:
         for method in ("dpm", "ttc"):
@@ -302,9 +311,9 @@ def format_report(report: dict[str, Any]) -> str:
                          f"{fmt_value(s['false_flags_per_hour'], '.1f')} | {fmt_value(s['calm_flagged_share'], '.4f')} | "
                          f"{fmt_value(s['mean_p_std'], '.4f')} |")
 
-    for net_id, n in report["nets"].items():
-        rows(net_id, n["kind"], n["junction_type"], n["scores"])
-    rows("**all held-out nets**", "", "", report["pooled"])
+    for name, kind, jtype, scores in named:
+        rows(name, kind, jtype, scores)
+    rows(pooled_name, "", "", report["pooled"])
     rows("seen junction types", "", "", report["in_distribution"])
     rows("unseen junction types", "", "", report["out_of_distribution"])
     spans = [(m, i) for m, i in (report.get("pooled_interval") or {}).items() if i]
