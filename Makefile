@@ -6,7 +6,7 @@ PY := $(VENV)/bin/python
 PIP := $(PY) -m pip
 STAMP := $(VENV)/.installed
 
-.PHONY: venv demo test test-all lint clean traffic-data traffic-model traffic-calibrate traffic-eval traffic-eval-fresh traffic-table
+.PHONY: venv demo test test-all lint clean traffic-data traffic-model traffic-calibrate traffic-eval traffic-eval4 traffic-eval5 traffic-pool traffic-table
 
 $(STAMP): pyproject.toml Makefile
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -60,18 +60,28 @@ traffic-calibrate: traffic-model
 	  --evals $(TRAFFIC)/calibration_eval,$(TRAFFIC)/calibration_eval3 --out $(TRAFFIC)/calibrated \
 	  --max-false-flags-per-hour 20 --max-calm-flagged-share 0.005 --confidence 0.9
 
+HELD_OUT_EVAL = $(VENV)/bin/risk-plugin traffic-eval --model $(or $(MODEL),$(TRAFFIC)/calibrated) \
+	  --nets 8 --insert-until 240 --end 300 --equip-probability 0.4 --samples 30 --every 10
+# judged on 8 nets of factory seed 1 (its by-net table goes into the model card) ...
 traffic-eval: $(STAMP)
-	$(VENV)/bin/risk-plugin traffic-eval --out $(TRAFFIC)/eval --model $(or $(MODEL),$(TRAFFIC)/calibrated) \
-	  --nets 8 --factory-seed 1 --insert-until 240 --end 300 --equip-probability 0.4 --samples 30 --every 10 --card
+	$(HELD_OUT_EVAL) --out $(TRAFFIC)/eval --factory-seed 1 --card
 
-# the same judging on 8 nets of factory seed 4, first used for the confidence rule (docs/traffic.md §4)
-traffic-eval-fresh: $(STAMP)
-	$(VENV)/bin/risk-plugin traffic-eval --out $(TRAFFIC)/eval4 --model $(or $(MODEL),$(TRAFFIC)/calibrated) \
-	  --nets 8 --factory-seed 4 --insert-until 240 --end 300 --equip-probability 0.4 --samples 30 --every 10
+# ... and of factory seeds 4 and 5 (docs/traffic.md §4)
+traffic-eval4: $(STAMP)
+	$(HELD_OUT_EVAL) --out $(TRAFFIC)/eval4 --factory-seed 4
 
-# the two held-out evaluations after the calibration, side by side (each runs on about one core)
+traffic-eval5: $(STAMP)
+	$(HELD_OUT_EVAL) --out $(TRAFFIC)/eval5 --factory-seed 5
+
+# the three as one set of 24 nets, into the model card (runs nothing)
+traffic-pool: $(STAMP)
+	$(VENV)/bin/risk-plugin traffic-pool --evals $(TRAFFIC)/eval,$(TRAFFIC)/eval4,$(TRAFFIC)/eval5 \
+	  --out $(TRAFFIC)/pooled --card $(or $(MODEL),$(TRAFFIC)/calibrated)
+
+# the held-out evaluations after the calibration, side by side (each runs on about one core), then pooled
 traffic-table: traffic-calibrate
-	$(MAKE) -j2 traffic-eval traffic-eval-fresh
+	$(MAKE) -j3 traffic-eval traffic-eval4 traffic-eval5
+	$(MAKE) traffic-pool
 
 clean:
 	rm -rf $(VENV) demo_out .pytest_cache
