@@ -67,18 +67,10 @@ class CalibrateConfig:
             raise FieldError("CalibrateConfig", "seed", f"must be an integer, got {self.seed!r}")
 
 
-def read_eval_logs(eval_dir: str | Path, weights_sha256: str, *, methods: tuple[str, ...] = ("dpm",),
-                   qualifier: str | None = None) -> tuple[Any, dict[str, Any]]:
-    """The ``methods``' rows of a traffic-eval directory's risk logs (vehicle ids qualified by
-    ``qualifier``, default the directory's name, and net) and its report. Refuses, in one line, a
-    directory that is not a finished traffic-eval of these weights."""
-    import pyarrow as pa
-    import pyarrow.compute as pc
-
-    from risk_plugin.plugin.risklog import read_log
-
-    eval_dir = Path(eval_dir)
-    report_path = eval_dir / "traffic_eval.json"
+def read_eval_report(eval_dir: str | Path) -> dict[str, Any]:
+    """A finished traffic-eval directory's report (``traffic_eval.json``), refused in one line when it
+    is missing, not JSON, holds no nets or does not name the weights it evaluated."""
+    report_path = Path(eval_dir) / "traffic_eval.json"
     if not report_path.is_file():
         raise UserError(f"{eval_dir}: no traffic_eval.json (not a finished `risk-plugin traffic-eval` directory)")
     try:
@@ -87,12 +79,34 @@ def read_eval_logs(eval_dir: str | Path, weights_sha256: str, *, methods: tuple[
         raise UserError(f"{report_path} is not valid JSON: {exc}") from None
     if not isinstance(report, dict) or not isinstance(report.get("nets"), dict):
         raise UserError(f"{report_path} is not a traffic-eval report (no nets)")
-    got = report.get("model_weights_sha256")
-    if got is None:
+    if report.get("model_weights_sha256") is None:
         raise UserError(f"{report_path} does not name the weights it evaluated (an evaluation older than "
                         f"`calibrate`: rerun the same traffic-eval command; finished nets are kept)")
+    return report
+
+
+def read_eval_logs(eval_dir: str | Path, weights_sha256: str, *, methods: tuple[str, ...] = ("dpm",),
+                   qualifier: str | None = None) -> tuple[Any, dict[str, Any]]:
+    """The ``methods``' rows of a traffic-eval directory's risk logs (:func:`eval_log_rows`) and its
+    report (:func:`read_eval_report`). Refuses, in one line, a directory that is not a finished
+    traffic-eval of these weights."""
+    report = read_eval_report(eval_dir)
+    got = report["model_weights_sha256"]
     if got != weights_sha256:
         raise UserError(f"{eval_dir} evaluated other weights (sha256 {got[:12]}…, this model {weights_sha256[:12]}…)")
+    return eval_log_rows(eval_dir, report, methods=methods, qualifier=qualifier), report
+
+
+def eval_log_rows(eval_dir: str | Path, report: dict[str, Any], *, methods: tuple[str, ...] = ("dpm",),
+                  qualifier: str | None = None) -> Any:
+    """The ``methods``' rows of the risk logs of ``report``'s nets (vehicle ids qualified by
+    ``qualifier``, default the directory's name, and net); a missing or unfinished log is refused."""
+    import pyarrow as pa
+    import pyarrow.compute as pc
+
+    from risk_plugin.plugin.risklog import read_log
+
+    eval_dir = Path(eval_dir)
     tables = []
     for net_id in sorted(report.get("nets") or {}):
         log = eval_dir / "runs" / f"{net_id}.parquet"
@@ -106,7 +120,7 @@ def read_eval_logs(eval_dir: str | Path, weights_sha256: str, *, methods: tuple[
         tables.append(t.set_column(t.column_names.index("vehicle_id"), "vehicle_id", ids))
     if not tables:
         raise UserError(f"{eval_dir}: the evaluation holds no net")
-    return pa.concat_tables(tables), report
+    return pa.concat_tables(tables)
 
 
 def choose_operating_point(table: Any, p: np.ndarray, *, every: int, time_constants_s: tuple[float, ...],

@@ -42,19 +42,6 @@ class TrafficPoolConfig:
             raise FieldError("TrafficPoolConfig", "seed", f"must be an integer, got {self.seed!r}")
 
 
-def _report_of(eval_dir: str) -> dict[str, Any]:
-    path = Path(eval_dir) / "traffic_eval.json"
-    if not path.is_file():
-        raise UserError(f"{eval_dir}: no traffic_eval.json (not a finished `risk-plugin traffic-eval` directory)")
-    try:
-        report = json.loads(path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise UserError(f"{path} is not valid JSON: {exc}") from None
-    if not isinstance(report, dict) or not isinstance(report.get("model_weights_sha256"), str):
-        raise UserError(f"{path} is not a traffic-eval report that names the weights it evaluated")
-    return report
-
-
 def _served(report: dict[str, Any]) -> dict[str, Any]:
     plugin = (report.get("config") or {}).get("plugin") or {}
     return {k: plugin.get(k) for k in SERVED_KEYS}
@@ -66,11 +53,11 @@ def pool_traffic_evals(config: TrafficPoolConfig, *, out: str | Path) -> dict[st
     import pyarrow.compute as pc
 
     from risk_plugin.files import atomic_write_text, check_output_dir
-    from risk_plugin.plugin.calibrate import read_eval_logs
+    from risk_plugin.plugin.calibrate import eval_log_rows, read_eval_report
     from risk_plugin.plugin.traffic_eval import _by_threshold, net_bootstrap_interval, score_rows
 
     out = check_output_dir(out, what="--out")
-    reports = [_report_of(e) for e in config.evals]
+    reports = [read_eval_report(e) for e in config.evals]
     first, name0 = reports[0], config.evals[0]
     trained = (first.get("config") or {}).get("trained_junction_types") or []
     seeds: dict[Any, str] = {}
@@ -93,7 +80,7 @@ def pool_traffic_evals(config: TrafficPoolConfig, *, out: str | Path) -> dict[st
     every = int(_served(first)["every"] or 1)
     evals, tables = [], {"all": [], "in": [], "out": []}
     for i, (e, r) in enumerate(zip(config.evals, reports, strict=True)):
-        table, _ = read_eval_logs(e, first["model_weights_sha256"], methods=("dpm", "ttc"), qualifier=f"{i}")
+        table = eval_log_rows(e, r, methods=("dpm", "ttc"), qualifier=f"{i}")  # weights checked above
         factory = (r.get("config") or {}).get("factory") or {}
         evals.append({"dir": e, "factory_seed": factory.get("seed"), "nets": len(r["nets"]),
                       "junction_types": factory.get("junction_types"), "scores": score_rows(table, every=every)})
