@@ -83,6 +83,9 @@ class RiskPlugin(StepListener):
                                 bridge=bridge, cameras=self.cameras)
         self.tracks: dict[str, _Track] = {}
         self.collisions: dict[str, float] = {}  # vehicle id -> first collision (SUMO or boxes)
+        # vehicle id -> first collision SUMO itself reported (its junction model misses some contacts,
+        # and SUMO's TTC can only foresee what that model calls a conflict: traffic-eval splits by it)
+        self.sumo_collisions: dict[str, float] = {}
         # PluginConfig.fresh_masks None: fresh for a Gal-scope model, one bank per run for a head-scope one
         self._fresh_masks = self.cfg.fresh_masks if self.cfg.fresh_masks is not None \
             else self.model.config.mc_scope == "gal"
@@ -153,6 +156,8 @@ class RiskPlugin(StepListener):
     def _note_collision(self, vid: str, contact: Any) -> None:
         if contact is not None and contact.hit_t is not None:
             self.collisions.setdefault(vid, contact.hit_t)
+            if contact.sumo_hit_t is not None:
+                self.sumo_collisions.setdefault(vid, contact.sumo_hit_t)
 
     def _predict(self, now: float, present: list[str], frame: int,
                  by_id: dict[str, VehicleState]) -> dict[str, Any]:

@@ -215,6 +215,7 @@ def run(config: RunConfig, *, model: Any = None, model_meta: dict[str, Any] | No
                        equipped=equipped,
                        collisions=dict(collisions), scores=scores,
                        extra={"brakes": dict(plugin.brakes) if plugin else {},
+                              "sumo_collisions": dict(plugin.sumo_collisions) if plugin else {},
                               "first_flag": _first_flags(written),
                               "warnings": watch.warnings(evaluated=equipped)})
     tmpdir.cleanup()

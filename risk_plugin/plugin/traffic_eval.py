@@ -10,6 +10,10 @@ summary under ``out/runs/`` (a killed evaluation resumes: finished nets are kept
 * calm traffic: the share of equipped frames flagged among vehicles that never collide;
 * uncertainty: the DPM's mean ``p_std`` on nets of junction types seen in training ("in
   distribution") and on the others ("out of distribution").
+* collisions by who saw them: SUMO itself reported the collision (within ``SUMO_MATCH_S`` of the
+  vehicles' first box contact), or only the boxes touched (SUMO's junction model missed it); each
+  kind scored with the calm vehicles (:func:`score_by_source`). SUMO's TTC can only foresee what its
+  own models call a conflict, so the DPM and TTC are compared on both.
 
 Everything lands in ``out/traffic_eval.json`` and ``out/traffic_eval.md``.
 """
@@ -202,7 +206,40 @@ def _run_net(config: TrafficEvalConfig, sumocfg: Path, log: Path, model: Any, me
     result = run(rc, model=model, model_meta=meta)
     s = result.summary()
     return {k: s[k] for k in ("simulated_s", "wall_s", "realtime_factor", "evaluations", "equipped_vehicles",
-                              "collisions")}
+                              "collisions", "sumo_collisions")}
+
+
+SUMO_MATCH_S = 1.0  # a collision SUMO reports this soon after the boxes first touch is that contact
+COLLISION_SOURCES = ("sumo", "contact")
+
+
+def collision_sources(summary: dict[str, Any], qualify: str = "") -> dict[str, str] | None:
+    """Each collision of one run summary by who saw it, keyed ``qualify + vehicle id``: ``"sumo"`` when
+    SUMO itself reported a collision of the vehicle within :data:`SUMO_MATCH_S` of its first contact,
+    else ``"contact"`` (only the boxes touched: grazes and junction crossings SUMO's junction model
+    misses). None for a summary of a run that did not record SUMO's own (older than the split)."""
+    sumo = summary.get("sumo_collisions")
+    if sumo is None:
+        return None
+    return {f"{qualify}{v}": "sumo" if v in sumo and float(sumo[v]) - float(t) <= SUMO_MATCH_S + 1e-9 else "contact"
+            for v, t in (summary.get("collisions") or {}).items()}
+
+
+def score_by_source(table: Any, sources: dict[str, str] | None, *, every: int) -> dict[str, Any] | None:
+    """Per collision source, :func:`score_rows` of the rows with the other source's colliders left out:
+    the calm vehicles and this source's colliders (warned, lead; AUROC and AP of those rows). None when
+    ``sources`` (keyed by the table's vehicle ids) is None."""
+    if sources is None:
+        return None
+    import pyarrow as pa
+    import pyarrow.compute as pc
+
+    out: dict[str, Any] = {}
+    for source in COLLISION_SOURCES:
+        other = pa.array(sorted(v for v, s in sources.items() if s != source), pa.string())
+        keep = pc.invert(pc.is_in(table.column("vehicle_id"), value_set=other))
+        out[source] = score_rows(table.filter(keep), every=every)
+    return out
 
 
 def _refuse_calibration_nets(meta: dict[str, Any], factory: Any) -> None:
@@ -243,6 +280,7 @@ def run_traffic_eval(config: TrafficEvalConfig, *, out: str | Path, log: Any = N
     specs = {s.net_id: s for s in plan_nets(config.factory)}
     per_net: dict[str, Any] = {}
     tables: dict[str, list[Any]] = {"all": [], "in": [], "out": []}
+    sources: dict[str, str] | None = {}
     for net_id in built.built:
         spec = specs[net_id]
         summary_path, log_path = runs_dir / f"{net_id}.json", runs_dir / f"{net_id}.parquet"
@@ -259,6 +297,8 @@ def run_traffic_eval(config: TrafficEvalConfig, *, out: str | Path, log: Any = N
         table = table.set_column(table.column_names.index("vehicle_id"), "vehicle_id", ids)
         summary["scores"] = score_rows(table, every=config.plugin.every)
         per_net[net_id] = summary
+        net_sources = collision_sources(summary, f"{net_id}/")
+        sources = None if sources is None or net_sources is None else {**sources, **net_sources}
         tables["all"].append(table)
         tables["in" if spec.junction_type in config.trained_junction_types else "out"].append(table)
     pooled = {name: score_rows(pa.concat_tables(ts), every=config.plugin.every) if ts else {}
@@ -278,6 +318,7 @@ def run_traffic_eval(config: TrafficEvalConfig, *, out: str | Path, log: Any = N
               "pooled_interval": intervals,
               "in_distribution": pooled["in"], "out_of_distribution": pooled["out"],
               "dpm_by_threshold": by_threshold,
+              "by_collision_source": score_by_source(everything, sources, every=config.plugin.every),
               "rejected_nets": built.rejected}
     atomic_write_text(out / "traffic_eval.json", json.dumps(report, indent=2, default=str) + "\n")
     atomic_write_text(out / "traffic_eval.md", format_report(report))
@@ -323,6 +364,7 @@ def format_table(named: list[tuple[str, str, str, dict[str, Any]]], report: dict
                       f"{spans[0][1]['nets']} nets):", ""]
         lines += [f"- {m}: false flags / h {i['false_flags_per_hour'][0]:.1f} – {i['false_flags_per_hour'][1]:.1f}; "
                   f"calm flagged {i['calm_flagged_share'][0]:.4f} – {i['calm_flagged_share'][1]:.4f}" for m, i in spans]
+    lines += source_lines(report.get("by_collision_source"))
     cal = [(name, (report.get(key) or {}).get("dpm") or {}) for name, key in (
         ("all held-out nets", "pooled"), ("seen junction types", "in_distribution"),
         ("unseen junction types", "out_of_distribution"))]
@@ -346,6 +388,28 @@ def format_table(named: list[tuple[str, str, str, dict[str, Any]]], report: dict
                          f"{fmt_value(r['mean_lead_time_s'], '.2f')} | {fmt_value(r['false_flags_per_hour'], '.1f')} | "
                          f"{fmt_value(r['calm_flagged_share'], '.4f')} |")
     return "\n".join(lines) + "\n"
+
+
+def source_lines(by_source: dict[str, Any] | None) -> list[str]:
+    """The markdown of :func:`score_by_source`'s split (nothing for evaluations that did not record it)."""
+    if not by_source:
+        return []
+    n = {src: ((by_source.get(src) or {}).get("dpm") or (by_source.get(src) or {}).get("ttc") or {}).get("collisions", 0)
+         for src in COLLISION_SOURCES}
+    lines = ["", f"Collisions by who saw them: SUMO itself reported {n['sumo']} (within {SUMO_MATCH_S:g} s of the "
+                 f"first box contact); only the boxes' contact saw the other {n['contact']} (SUMO's junction model "
+                 f"missed them, and SUMO's TTC foresees only what it calls a conflict). Each row scores the calm "
+                 f"vehicles with one kind of collider:", "",
+             "| collisions | method | warned / collisions | mean lead s | AUROC | AP |", "|---|---|---|---|---|---|"]
+    names = {"sumo": "SUMO reported", "contact": "contact only"}
+    for src in COLLISION_SOURCES:
+        for method in ("dpm", "ttc"):
+            s = (by_source.get(src) or {}).get(method)
+            if s:
+                lines.append(f"| {names[src]} | {method} | {s['warned_collisions']} / {s['collisions']} | "
+                             f"{fmt_value(s['mean_lead_time_s'], '.2f')} | {fmt_value(s['auroc'])} | "
+                             f"{fmt_value(s['average_precision'])} |")
+    return lines
 
 
 CARD_BEGIN = "<!-- traffic-eval: begin -->"

@@ -7,7 +7,9 @@ the same served model (weights, calibration and flag rule) on nets of other fact
 them as one set, exactly as ``traffic-eval`` scores one (:func:`~risk_plugin.plugin.traffic_eval.score_rows`
 on the concatenated rows, vehicles qualified by evaluation and net): per evaluation, pooled over all
 nets, on nets of junction types seen and unseen in training, the net-bootstrap interval of the
-false flags and calm share, the calibration table and the DPM at other thresholds. It runs nothing.
+false flags and calm share, the collisions SUMO reported apart from those only the boxes' contact saw
+(when every evaluation recorded it), the calibration table and the DPM at other thresholds. It runs
+nothing.
 
 Refused, in one line: an evaluation that is not finished, of other weights or another calibration
 or flag rule, predicting at another interval, or on a factory seed another evaluation already holds
@@ -54,7 +56,13 @@ def pool_traffic_evals(config: TrafficPoolConfig, *, out: str | Path) -> dict[st
 
     from risk_plugin.files import atomic_write_text, check_output_dir
     from risk_plugin.plugin.calibrate import eval_log_rows, read_eval_report
-    from risk_plugin.plugin.traffic_eval import _by_threshold, net_bootstrap_interval, score_rows
+    from risk_plugin.plugin.traffic_eval import (
+        _by_threshold,
+        collision_sources,
+        net_bootstrap_interval,
+        score_by_source,
+        score_rows,
+    )
 
     out = check_output_dir(out, what="--out")
     reports = [read_eval_report(e) for e in config.evals]
@@ -79,6 +87,7 @@ def pool_traffic_evals(config: TrafficPoolConfig, *, out: str | Path) -> dict[st
         seeds[seed] = e
     every = int(_served(first)["every"] or 1)
     evals, tables = [], {"all": [], "in": [], "out": []}
+    sources: dict[str, str] | None = {}
     for i, (e, r) in enumerate(zip(config.evals, reports, strict=True)):
         table = eval_log_rows(e, r, methods=("dpm", "ttc"), qualifier=f"{i}")  # weights checked above
         factory = (r.get("config") or {}).get("factory") or {}
@@ -89,6 +98,9 @@ def pool_traffic_evals(config: TrafficPoolConfig, *, out: str | Path) -> dict[st
         seen = pa.array([(r["nets"].get(n) or {}).get("junction_type") in trained for n in prefixes], pa.bool_())
         tables["in"].append(table.filter(seen))
         tables["out"].append(table.filter(pc.invert(seen)))
+        for net_id, summary in r["nets"].items():
+            net_sources = collision_sources(summary, f"{i}/{net_id}/")
+            sources = None if sources is None or net_sources is None else {**sources, **net_sources}
     pooled = {k: score_rows(pa.concat_tables(ts), every=every) for k, ts in tables.items()}
     everything = pa.concat_tables(tables["all"])
     served = _served(first)
@@ -104,6 +116,7 @@ def pool_traffic_evals(config: TrafficPoolConfig, *, out: str | Path) -> dict[st
         "dpm_by_threshold": _by_threshold(everything, every=every,
                                           time_constant_s=served["flag_time_constant_s"] or 0.0,
                                           served=served["flag_threshold"]),
+        "by_collision_source": score_by_source(everything, sources, every=every),
         "config": {"evals": list(config.evals), "seed": config.seed,
                    "plugin": {"flag_time_constant_s": served["flag_time_constant_s"]}},
     }

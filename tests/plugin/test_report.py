@@ -190,3 +190,26 @@ def test_report_refusals(tmp_path):
     for argv, line in cases:
         rc, _, err = run_cli(["report", *argv])
         assert line in one_line_error(rc, err), (argv, err)
+
+
+def test_run_records_which_collisions_sumo_itself_reported(tmp_path, tiny_model_dir, tiny_traffic):
+    """`sumo_collisions` holds exactly the equipped vehicles SUMO's own collision list named, at the
+    step it named them (a SUMO-only run of the same scenario and seed), never before their first
+    contact; traffic-eval's split reads them as SUMO-reported collisions."""
+    from risk_plugin.plugin.traffic_eval import collision_sources
+    from risk_plugin.sim.session import SessionConfig, SumoSession
+
+    res = run(RunConfig(sumocfg=str(tiny_traffic), model=str(tiny_model_dir), end_s=5.0, log=str(tmp_path / "r.parquet"),
+                        plugin=PluginConfig(samples=2, color_by_risk=False), equip=EquipPolicy(probability=1.0, seed=0)))
+    sumo_only: dict[str, float] = {}
+    with SumoSession(SessionConfig(sumocfg=str(tiny_traffic), step_length_s=0.05, seed=0)) as s:
+        while s.time_s < 5.0 - 1e-9:
+            s.step()
+            for pair in s.collisions():
+                for vid in pair:
+                    sumo_only.setdefault(vid, s.time_s)
+    recorded = res.extra["sumo_collisions"]
+    assert sumo_only and recorded == pytest.approx(sumo_only)
+    assert all(recorded[v] >= res.collisions[v] - 1e-9 for v in recorded)
+    assert res.summary()["sumo_collisions"] == recorded
+    assert collision_sources(res.summary()) == {v: "sumo" for v in res.collisions}

@@ -92,6 +92,32 @@ def test_scores_without_calm_rows_or_positives(table):
     assert score_rows(table.slice(0, 0), every=1) == {}
 
 
+def test_collision_sources_by_hand():
+    from risk_plugin.plugin.traffic_eval import collision_sources
+
+    # a: SUMO reported it 0.5 s after the boxes touched (the same collision); b: 1.5 s after (later
+    # than SUMO_MATCH_S: another event); c: SUMO never did
+    summary = {"collisions": {"a": 10.0, "b": 20.0, "c": 30.0}, "sumo_collisions": {"a": 10.5, "b": 21.5}}
+    assert collision_sources(summary, "net/") == {"net/a": "sumo", "net/b": "contact", "net/c": "contact"}
+    assert collision_sources({"collisions": {}, "sumo_collisions": {}}) == {}
+    assert collision_sources({"collisions": {"a": 1.0}}) is None  # a run from before the split
+
+
+def test_score_by_source_leaves_the_other_colliders_out(table):
+    import pyarrow.compute as pc
+
+    from risk_plugin.plugin.traffic_eval import score_by_source
+
+    calm = score_rows(table.filter(pc.not_equal(table.column("vehicle_id"), "a")), every=2)
+    got = score_by_source(table, {"a": "sumo"}, every=2)
+    # a (the one collider) is SUMO's: its kind scores as the whole table, the other kind as the calm
+    # vehicles alone (no collision, the same 8 calm rows and 1 false flag)
+    assert got == {"sumo": score_rows(table, every=2), "contact": calm}
+    assert got["contact"]["dpm"]["collisions"] == 0 and got["contact"]["dpm"]["calm_rows"] == 8
+    assert score_by_source(table, {"a": "contact"}, every=2) == {"sumo": calm, "contact": score_rows(table, every=2)}
+    assert score_by_source(table, None, every=2) is None
+
+
 def _s(method, auroc, ap, warned, coll, lead, ff, calm, pstd):
     return {"method": method, "auroc": auroc, "average_precision": ap, "warned_collisions": warned,
             "collisions": coll, "mean_lead_time_s": lead, "false_flags_per_hour": ff, "calm_flagged_share": calm,
@@ -181,10 +207,18 @@ def test_run_traffic_eval_pools_resumes_and_refuses_another_config(tmp_path, tin
     assert json.loads((out / "traffic_eval.json").read_text()) == json.loads(json.dumps(report, default=str))
     md = (out / "traffic_eval.md").read_text()
     # header, 2 nets x 2 methods, pooled, seen, unseen; the intervals (blank, caption, blank, one per
-    # method); then the calibration table (blank, caption, blank, header and pooled / seen / unseen) and
-    # the threshold table (blank, caption, blank, header)
-    assert md == format_report(report) and len(md.splitlines()) == (2 + 4 + 2 + 2 + 2 + 5 + 3 + 2 + 3 + 5
+    # method); the collisions by source (blank, caption, blank, header, 2 sources x 2 methods); then the
+    # calibration table (blank, caption, blank, header and pooled / seen / unseen) and the threshold
+    # table (blank, caption, blank, header)
+    assert md == format_report(report) and len(md.splitlines()) == (2 + 4 + 2 + 2 + 2 + 5 + 5 + 4 + 3 + 2 + 3 + 5
                                                                      + len(THRESHOLDS))
+    # every run recorded SUMO's own collisions: the two sources split the pooled collisions
+    assert all("sumo_collisions" in report["nets"][n] for n in nets)
+    by_source = report["by_collision_source"]
+    for method in ("dpm", "ttc"):
+        assert (by_source["sumo"][method]["collisions"] + by_source["contact"][method]["collisions"]
+                == report["pooled"][method]["collisions"])
+        assert by_source["sumo"][method]["calm_rows"] == report["pooled"][method]["calm_rows"]
     a, b = (report["nets"][n]["scores"]["dpm"] for n in nets)
     for key in ("mean_p", "positive_share", "brier"):  # row means: they pool weighted by rows
         assert report["pooled"]["dpm"][key] * report["pooled"]["dpm"]["rows"] == pytest.approx(

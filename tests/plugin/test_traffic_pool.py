@@ -37,8 +37,9 @@ def _net_log(path, *, warned: bool, calm_flags: int):
     log.close({"c-dpm": 20.0, "c-ttc": 20.0})
 
 
-def _eval_dir(root, model_dir, *, seed, nets, calibration=None, plugin=None, sha=None):
-    """A finished traffic-eval directory: ``nets`` maps net id to (junction type, warned, calm flags)."""
+def _eval_dir(root, model_dir, *, seed, nets, calibration=None, plugin=None, sha=None, sumo=None):
+    """A finished traffic-eval directory: ``nets`` maps net id to (junction type, warned, calm flags);
+    ``sumo``: whether SUMO itself reported each net's collision (None: runs from before that record)."""
     (root / "runs").mkdir(parents=True)
     for net_id, (_, warned, calm_flags) in nets.items():
         _net_log(root / "runs" / f"{net_id}.parquet", warned=warned, calm_flags=calm_flags)
@@ -48,6 +49,10 @@ def _eval_dir(root, model_dir, *, seed, nets, calibration=None, plugin=None, sha
               "model": str(model_dir), "model_weights_sha256": sha or weights_sha256(model_dir),
               "model_calibration": calibration, "horizon_s": 5.0,
               "nets": {n: {"kind": "grid", "junction_type": jt, "lanes": 1} for n, (jt, _, _) in nets.items()}}
+    if sumo is not None:
+        for summary in report["nets"].values():
+            summary["collisions"] = {"c-dpm": 20.0, "c-ttc": 20.0}
+            summary["sumo_collisions"] = {"c-dpm": 20.0, "c-ttc": 20.0} if sumo else {}
     (root / "traffic_eval.json").write_text(json.dumps(report))
     return root
 
@@ -79,6 +84,28 @@ def test_pooled_figures_are_those_worked_out_by_hand(tmp_path, tiny_model_dir):
     assert json.loads((tmp_path / "pooled" / "traffic_pool.json").read_text())["nets"] == 2
     md = (tmp_path / "pooled" / "traffic_pool.md").read_text()
     assert "| factory seed 1 | 1 nets |" in md and "**all 2 nets**" in md
+
+
+def test_collisions_split_by_who_saw_them(tmp_path, tiny_model_dir):
+    """The first evaluation's collision (warned 3 s ahead) is one SUMO reported, the second's (not
+    warned) only the boxes' contact saw: each kind is scored with both evaluations' calm vehicles."""
+    a = _eval_dir(tmp_path / "eval", tiny_model_dir, seed=1, nets={"grid-0000": ("priority", True, 2)}, sumo=True)
+    b = _eval_dir(tmp_path / "eval4", tiny_model_dir, seed=4, nets={"grid-0000": ("allway_stop", False, 0)},
+                  sumo=False)
+    report = pool_traffic_evals(TrafficPoolConfig(evals=(str(a), str(b))), out=tmp_path / "pooled")
+    sumo, contact = (report["by_collision_source"][k]["dpm"] for k in ("sumo", "contact"))
+    assert (sumo["collisions"], sumo["warned_collisions"], sumo["mean_lead_time_s"]) == (1, 1, pytest.approx(3.0))
+    assert (contact["collisions"], contact["warned_collisions"], contact["mean_lead_time_s"]) == (1, 0, None)
+    assert sumo["calm_rows"] == contact["calm_rows"] == 120  # both evaluations' calm vehicles, each time
+    assert sumo["rows"] == 202 - 41 and contact["rows"] == 202 - 41  # the other kind's collider left out
+    md = (tmp_path / "pooled" / "traffic_pool.md").read_text()
+    assert "SUMO itself reported 1 (within 1 s" in md and "only the boxes' contact saw the other 1" in md
+    assert "| SUMO reported | dpm | 1 / 1 | 3.00 |" in md and "| contact only | dpm | 0 / 1 | – |" in md
+    # an evaluation from before the record: no split (not a split of some nets passed off as all)
+    c = _eval_dir(tmp_path / "eval5", tiny_model_dir, seed=5, nets={"grid-0000": ("priority", True, 0)})
+    report = pool_traffic_evals(TrafficPoolConfig(evals=(str(a), str(c))), out=tmp_path / "pooled2")
+    assert report["by_collision_source"] is None
+    assert "who saw them" not in (tmp_path / "pooled2" / "traffic_pool.md").read_text()
 
 
 def test_card_section_is_written_once_and_only_for_the_judged_model(tmp_path, tiny_model_dir):
