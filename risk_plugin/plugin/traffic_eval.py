@@ -11,7 +11,7 @@ summary under ``out/runs/`` (a killed evaluation resumes: finished nets are kept
 * uncertainty: the DPM's mean ``p_std`` on nets of junction types seen in training ("in
   distribution") and on the others ("out of distribution").
 * collisions by who saw them: SUMO itself reported the collision (within ``SUMO_MATCH_S`` of the
-  vehicles' first box contact), or only the boxes touched (SUMO's junction model missed it); each
+  vehicle's first contact by either account), or only the boxes touched (SUMO's junction model missed it); each
   kind scored with the calm vehicles (:func:`score_by_source`). SUMO's TTC can only foresee what its
   own models call a conflict, so the DPM and TTC are compared on both.
 
@@ -397,7 +397,7 @@ def source_lines(by_source: dict[str, Any] | None) -> list[str]:
     n = {src: ((by_source.get(src) or {}).get("dpm") or (by_source.get(src) or {}).get("ttc") or {}).get("collisions", 0)
          for src in COLLISION_SOURCES}
     lines = ["", f"Collisions by who saw them: SUMO itself reported {n['sumo']} (within {SUMO_MATCH_S:g} s of the "
-                 f"first box contact); only the boxes' contact saw the other {n['contact']} (SUMO's junction model "
+                 f"first contact); only the boxes' contact saw the other {n['contact']} (SUMO's junction model "
                  f"missed them, and SUMO's TTC foresees only what it calls a conflict). Each row scores the calm "
                  f"vehicles with one kind of collider:", "",
              "| collisions | method | warned / collisions | mean lead s | AUROC | AP |", "|---|---|---|---|---|---|"]
