@@ -213,16 +213,17 @@ SUMO_MATCH_S = 1.0  # a collision SUMO reports this soon after the boxes first t
 COLLISION_SOURCES = ("sumo", "contact")
 
 
-def collision_sources(summary: dict[str, Any], qualify: str = "") -> dict[str, str] | None:
-    """Each collision of one run summary by who saw it, keyed ``qualify + vehicle id``: ``"sumo"`` when
-    SUMO itself reported a collision of the vehicle within :data:`SUMO_MATCH_S` of its first contact,
-    else ``"contact"`` (only the boxes touched: grazes and junction crossings SUMO's junction model
-    misses). None for a summary of a run that did not record SUMO's own (older than the split)."""
-    sumo = summary.get("sumo_collisions")
-    if sumo is None:
+def collision_sources(nets: dict[str, dict[str, Any]]) -> dict[str, str] | None:
+    """Each collision of the run summaries ``nets`` (net key -> summary) by who saw it, keyed
+    ``<net key>/<vehicle id>`` as the scored tables qualify vehicles: ``"sumo"`` when SUMO itself
+    reported a collision of the vehicle within :data:`SUMO_MATCH_S` of its first contact, else
+    ``"contact"`` (only the boxes touched: grazes and junction crossings SUMO's junction model misses).
+    None when some run did not record SUMO's own (older than the split): no split of part of the nets."""
+    if any(summary.get("sumo_collisions") is None for summary in nets.values()):
         return None
-    return {f"{qualify}{v}": "sumo" if v in sumo and float(sumo[v]) - float(t) <= SUMO_MATCH_S + 1e-9 else "contact"
-            for v, t in (summary.get("collisions") or {}).items()}
+    return {f"{net}/{v}": "sumo" if v in (sumo := summary["sumo_collisions"])
+            and float(sumo[v]) - float(t) <= SUMO_MATCH_S + 1e-9 else "contact"
+            for net, summary in nets.items() for v, t in (summary.get("collisions") or {}).items()}
 
 
 def score_by_source(table: Any, sources: dict[str, str] | None, *, every: int) -> dict[str, Any] | None:
@@ -280,7 +281,6 @@ def run_traffic_eval(config: TrafficEvalConfig, *, out: str | Path, log: Any = N
     specs = {s.net_id: s for s in plan_nets(config.factory)}
     per_net: dict[str, Any] = {}
     tables: dict[str, list[Any]] = {"all": [], "in": [], "out": []}
-    sources: dict[str, str] | None = {}
     for net_id in built.built:
         spec = specs[net_id]
         summary_path, log_path = runs_dir / f"{net_id}.json", runs_dir / f"{net_id}.parquet"
@@ -297,8 +297,6 @@ def run_traffic_eval(config: TrafficEvalConfig, *, out: str | Path, log: Any = N
         table = table.set_column(table.column_names.index("vehicle_id"), "vehicle_id", ids)
         summary["scores"] = score_rows(table, every=config.plugin.every)
         per_net[net_id] = summary
-        net_sources = collision_sources(summary, f"{net_id}/")
-        sources = None if sources is None or net_sources is None else {**sources, **net_sources}
         tables["all"].append(table)
         tables["in" if spec.junction_type in config.trained_junction_types else "out"].append(table)
     pooled = {name: score_rows(pa.concat_tables(ts), every=config.plugin.every) if ts else {}
@@ -318,7 +316,7 @@ def run_traffic_eval(config: TrafficEvalConfig, *, out: str | Path, log: Any = N
               "pooled_interval": intervals,
               "in_distribution": pooled["in"], "out_of_distribution": pooled["out"],
               "dpm_by_threshold": by_threshold,
-              "by_collision_source": score_by_source(everything, sources, every=config.plugin.every),
+              "by_collision_source": score_by_source(everything, collision_sources(per_net), every=config.plugin.every),
               "rejected_nets": built.rejected}
     atomic_write_text(out / "traffic_eval.json", json.dumps(report, indent=2, default=str) + "\n")
     atomic_write_text(out / "traffic_eval.md", format_report(report))

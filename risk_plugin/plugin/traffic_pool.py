@@ -87,7 +87,6 @@ def pool_traffic_evals(config: TrafficPoolConfig, *, out: str | Path) -> dict[st
         seeds[seed] = e
     every = int(_served(first)["every"] or 1)
     evals, tables = [], {"all": [], "in": [], "out": []}
-    sources: dict[str, str] | None = {}
     for i, (e, r) in enumerate(zip(config.evals, reports, strict=True)):
         table = eval_log_rows(e, r, methods=("dpm", "ttc"), qualifier=f"{i}")  # weights checked above
         factory = (r.get("config") or {}).get("factory") or {}
@@ -98,9 +97,6 @@ def pool_traffic_evals(config: TrafficPoolConfig, *, out: str | Path) -> dict[st
         seen = pa.array([(r["nets"].get(n) or {}).get("junction_type") in trained for n in prefixes], pa.bool_())
         tables["in"].append(table.filter(seen))
         tables["out"].append(table.filter(pc.invert(seen)))
-        for net_id, summary in r["nets"].items():
-            net_sources = collision_sources(summary, f"{i}/{net_id}/")
-            sources = None if sources is None or net_sources is None else {**sources, **net_sources}
     pooled = {k: score_rows(pa.concat_tables(ts), every=every) for k, ts in tables.items()}
     everything = pa.concat_tables(tables["all"])
     served = _served(first)
@@ -116,7 +112,9 @@ def pool_traffic_evals(config: TrafficPoolConfig, *, out: str | Path) -> dict[st
         "dpm_by_threshold": _by_threshold(everything, every=every,
                                           time_constant_s=served["flag_time_constant_s"] or 0.0,
                                           served=served["flag_threshold"]),
-        "by_collision_source": score_by_source(everything, sources, every=every),
+        "by_collision_source": score_by_source(  # vehicles qualified as eval_log_rows does: evaluation/net/id
+            everything, collision_sources({f"{i}/{n}": s for i, r in enumerate(reports) for n, s in r["nets"].items()}),
+            every=every),
         "config": {"evals": list(config.evals), "seed": config.seed,
                    "plugin": {"flag_time_constant_s": served["flag_time_constant_s"]}},
     }

@@ -212,4 +212,4 @@ def test_run_records_which_collisions_sumo_itself_reported(tmp_path, tiny_model_
     assert sumo_only and recorded == pytest.approx(sumo_only)
     assert all(recorded[v] >= res.collisions[v] - 1e-9 for v in recorded)
     assert res.summary()["sumo_collisions"] == recorded
-    assert collision_sources(res.summary()) == {v: "sumo" for v in res.collisions}
+    assert collision_sources({"net": res.summary()}) == {f"net/{v}": "sumo" for v in res.collisions}

@@ -98,9 +98,11 @@ def test_collision_sources_by_hand():
     # a: SUMO reported it 0.5 s after the boxes touched (the same collision); b: 1.5 s after (later
     # than SUMO_MATCH_S: another event); c: SUMO never did
     summary = {"collisions": {"a": 10.0, "b": 20.0, "c": 30.0}, "sumo_collisions": {"a": 10.5, "b": 21.5}}
-    assert collision_sources(summary, "net/") == {"net/a": "sumo", "net/b": "contact", "net/c": "contact"}
-    assert collision_sources({"collisions": {}, "sumo_collisions": {}}) == {}
-    assert collision_sources({"collisions": {"a": 1.0}}) is None  # a run from before the split
+    assert collision_sources({"net": summary}) == {"net/a": "sumo", "net/b": "contact", "net/c": "contact"}
+    assert collision_sources({"net": {"collisions": {}, "sumo_collisions": {}}}) == {}
+    # a run from before the split, alone or beside one that recorded it: no split of part of the nets
+    assert collision_sources({"net": {"collisions": {"a": 1.0}}}) is None
+    assert collision_sources({"net": summary, "old": {"collisions": {"a": 1.0}}}) is None
 
 
 def test_score_by_source_leaves_the_other_colliders_out(table):
