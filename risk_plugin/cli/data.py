@@ -49,6 +49,9 @@ def add_generate(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--road", action="store_true",
                    help="also record the right of way at the junction ahead (distance, priority / yield / stop / "
                         "red, foes, open: ROAD_COLUMNS in docs/architecture.md) in each frame's state")
+    p.add_argument("--conflict", action="store_true",
+                   help="also record where the vehicle's path crosses other vehicles' at the junction ahead "
+                        "(time gap, both times and distances, who yields: CONFLICT_COLUMNS in docs/architecture.md)")
     option(p, "--scenarios", default=None, field="GenerateConfig.scenarios",
            default_text=default_of("GenerateConfig.scenarios"), help="comma list of built-in scenarios")
     g = p.add_argument_group("any SUMO traffic (--sumocfg)")
@@ -156,7 +159,8 @@ def config_from_args(args: argparse.Namespace) -> Any:
     from risk_plugin.sim.radar import RadarConfig
 
     record = RecordConfig(cameras=csv_list(args.cameras), image_size=args.image_size,
-                          radar=RadarConfig() if args.radar else None, road=bool(args.road))
+                          radar=RadarConfig() if args.radar else None, road=bool(args.road),
+                          conflict=bool(args.conflict))
     if args.factory_nets is None:
         given = [f"--{n.replace('_', '-')}" for n in FACTORY_FLAGS if getattr(args, n) is not None]
         if given:

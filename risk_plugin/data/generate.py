@@ -386,8 +386,8 @@ def _check_same_config(out: Path, saved: dict[str, Any], new: dict[str, Any]) ->
     """Refuse to resume ``out`` under another config; a factory dataset may grow its ``--factory-nets``
     (the plan's first nets and their runs are the same, so the kept episodes stay valid)."""
     record = saved.get("record")
-    if isinstance(record, dict):  # written before the radar / the road existed: it had none
-        saved = {**saved, "record": {"radar": None, "road": False, **record}}
+    if isinstance(record, dict):  # written before the radar / the road / the conflicts existed: it had none
+        saved = {**saved, "record": {"radar": None, "road": False, "conflict": False, **record}}
     if saved == new:
         return
     old_f, new_f = saved.get("factory"), new.get("factory")

@@ -116,6 +116,11 @@ def model_card_markdown(meta: Mapping[str, Any], *, n_params: int, weights_bytes
            "yield / stop / red, foes, SUMO's `isOpen`, distance to the next signal), read exact from SUMO, as an HD "
            "map and the signal's phase (V2X) would give it. A map that is wrong or a phase that is not received "
            "were never trained on."] if meta.get("road") else []),
+        *(["- Its state includes where its path crosses other vehicles' at the junction ahead (`conflict` in "
+           "model.json: the most pressing foe's time gap, both times and distances to the conflict point, who must "
+           "yield), worked out from the map and every foe's exact lane position, speed and next turn, as V2X "
+           "cooperative awareness would give them. Foes that send nothing were never trained on."]
+          if meta.get("conflict") else []),
         ("- The label is the episode outcome, given to every window of its last 5 s; early windows of a collision "
          "episode can be genuinely ambiguous, and a window from more than 5 s before an event was never trained on."
          if ds.get("label_rule", "episode") == "episode" else

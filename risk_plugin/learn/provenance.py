@@ -49,6 +49,7 @@ def dataset_facts(ds: Any, data_dir: str | Path, *, stride: int, horizon_s: floa
         "action_columns": list(getattr(ds, "action_columns", ())), "data_command": data_command(data_dir, info),
         "radar": info.get("config", {}).get("record", {}).get("radar"),  # the RadarConfig it was recorded with
         "road": bool(info.get("config", {}).get("record", {}).get("road")),  # ROAD_COLUMNS recorded
+        "conflict": bool(info.get("config", {}).get("record", {}).get("conflict")),  # CONFLICT_COLUMNS recorded
     }
 
 
@@ -66,6 +67,8 @@ def data_command(data_dir: str | Path, info: Mapping[str, Any] | None = None) ->
         argv.append("--radar")
     if rec.get("road"):
         argv.append("--road")
+    if rec.get("conflict"):
+        argv.append("--conflict")
     traffic = cfg.get("traffic")
     factory = cfg.get("factory")
     if factory and traffic:

@@ -233,6 +233,7 @@ def train_model(req: TrainRequest, *, progress: bool = True) -> TrainResult:
         "dataset_dir": facts["dir"], "dataset": facts, "state_columns": facts["state_columns"],
         **({"radar": facts["radar"]} if facts.get("radar") else {}),  # what the plugin must sense to serve it
         **({"road": True} if facts.get("road") else {}),
+        **({"conflict": True} if facts.get("conflict") else {}),
         "action_columns": facts["action_columns"], "train_config": to_dict(req.train), "seed": req.seed,
         "command": req.command, "data_command": facts["data_command"],
         "metrics": {"validation": metrics, "mc_samples": req.mc_samples,

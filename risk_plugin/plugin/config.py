@@ -14,6 +14,7 @@ import math
 from dataclasses import dataclass, field, replace
 
 from risk_plugin.errors import FieldError, UserError
+from risk_plugin.sim.conflict import CONFLICT_COLUMNS
 from risk_plugin.sim.radar import RADAR_COLUMNS, RadarConfig
 from risk_plugin.sim.road import ROAD_COLUMNS
 from risk_plugin.sim.sensors import SensorConfig
@@ -144,6 +145,15 @@ def model_road(meta: dict) -> bool:
     return road or bool(set(meta.get("state_columns") or ()) & set(ROAD_COLUMNS))
 
 
+def model_conflict(meta: dict) -> bool:
+    """Whether a model must be served the conflicts' columns (:mod:`risk_plugin.sim.conflict`): its
+    ``model.json`` says ``"conflict": true`` or its state columns include them."""
+    conflict = meta.get("conflict", False)
+    if not isinstance(conflict, bool):
+        raise UserError(f"model.json: conflict must be true or false, got {conflict!r}")
+    return conflict or bool(set(meta.get("state_columns") or ()) & set(CONFLICT_COLUMNS))
+
+
 def served_state_index(meta: dict, cameras: tuple[str, ...]) -> list[int] | None:
     """Where the model's state columns (``model.json`` ``state_columns``, the dataset's) sit in the
     row the frame loop serves (:func:`~risk_plugin.sim.frames.state_columns`); None when they are that
@@ -151,7 +161,8 @@ def served_state_index(meta: dict, cameras: tuple[str, ...]) -> list[int] | None
     from risk_plugin.sim.frames import state_columns
 
     wanted = meta.get("state_columns")
-    served = list(state_columns(tuple(cameras), radar=model_radar(meta) is not None, road=model_road(meta)))
+    served = list(state_columns(tuple(cameras), radar=model_radar(meta) is not None, road=model_road(meta),
+                                conflict=model_conflict(meta)))
     if not wanted or list(wanted) == served:
         return None
     missing = [c for c in wanted if c not in served]

@@ -29,6 +29,7 @@ from traci.step import StepListener
 from render.poses import VehicleState
 from risk_plugin.plugin.config import (
     PluginConfig,
+    model_conflict,
     model_radar,
     model_road,
     resolve_for_model,
@@ -77,7 +78,8 @@ class RiskPlugin(StepListener):
         self.cameras = tuple(model.config.cameras)
         self.seq_len = int(model.config.seq_len)
         record = RecordConfig(cameras=self.cameras, image_size=int(model.config.image_size), sensors=config.sensors,
-                              radar=model_radar(model_meta), road=model_road(model_meta))
+                              radar=model_radar(model_meta), road=model_road(model_meta),
+                              conflict=model_conflict(model_meta))
         self._state_index = served_state_index(model_meta, self.cameras)  # the model's columns of the served row
         self.frames = FrameLoop(sim, record=record, step_length_s=step_length_s, action_fn=action_fn,
                                 bridge=bridge, cameras=self.cameras)

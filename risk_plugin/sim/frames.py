@@ -32,6 +32,7 @@ from render.camera import CAMERA_NAMES, CameraConfig, camera_mounts, mount_colum
 from render.errors import RenderError
 from render.poses import VehicleState
 from risk_plugin.errors import FieldError, UserError
+from risk_plugin.sim.conflict import CONFLICT_COLUMNS, ConflictMap
 from risk_plugin.sim.geometry import NearestSearch
 from risk_plugin.sim.radar import RADAR_COLUMNS, Radar, RadarConfig, kinematics
 from risk_plugin.sim.road import ROAD_COLUMNS, Road
@@ -49,7 +50,8 @@ ActionFn = Callable[[Any, str, VehicleState, float], tuple[float, float]]
 class RecordConfig:
     """What an equipped vehicle senses: cameras, image size, sensor noise, render range, and
     optionally a radar of the other vehicles (:mod:`risk_plugin.sim.radar`; None: the paper's inputs)
-    and the right of way at the junction ahead (:mod:`risk_plugin.sim.road`)."""
+    and the right of way at the junction ahead (:mod:`risk_plugin.sim.road`) and where its path there
+    crosses the other vehicles' (:mod:`risk_plugin.sim.conflict`)."""
 
     cameras: tuple[str, ...] = CAMERA_NAMES
     image_size: int = 64
@@ -58,6 +60,7 @@ class RecordConfig:
     renderer: str = "tiny"
     radar: RadarConfig | None = None
     road: bool = False
+    conflict: bool = False
 
     def __post_init__(self) -> None:
         unknown = [c for c in self.cameras if c not in CAMERA_NAMES]
@@ -76,16 +79,17 @@ class RecordConfig:
         return BridgeConfig(camera=self.camera_config(), range_m=self.range_m)
 
 
-def state_columns(cameras: tuple[str, ...], *, radar: bool = False, road: bool = False) -> tuple[str, ...]:
+def state_columns(cameras: tuple[str, ...], *, radar: bool = False, road: bool = False,
+                  conflict: bool = False) -> tuple[str, ...]:
     """The recorded/served state: the Kalman estimate, each camera's mount in the vehicle frame,
-    then the radar's columns when the vehicle has one, then the road's."""
+    then the radar's columns when the vehicle has one, then the road's, then the conflicts'."""
     return (*STATE_COLUMNS, *mount_columns(tuple(cameras)), *(RADAR_COLUMNS if radar else ()),
-            *(ROAD_COLUMNS if road else ()))
+            *(ROAD_COLUMNS if road else ()), *(CONFLICT_COLUMNS if conflict else ()))
 
 
 def record_state_columns(record: RecordConfig) -> tuple[str, ...]:
     """:func:`state_columns` of what ``record`` senses."""
-    return state_columns(record.cameras, radar=record.radar is not None, road=record.road)
+    return state_columns(record.cameras, radar=record.radar is not None, road=record.road, conflict=record.conflict)
 
 
 def open_bridge(net_file: str | Path, config: RecordConfig) -> Bridge:
@@ -152,10 +156,11 @@ class VehicleFrame:
     radar: np.ndarray | None = None  # RADAR_COLUMNS as measured, when the vehicle has a radar
     radar_true: np.ndarray | None = None  # the same without noise
     road: np.ndarray | None = None  # ROAD_COLUMNS (map facts: exact), when the vehicle reads the road
+    conflict: np.ndarray | None = None  # CONFLICT_COLUMNS (map and V2X: exact), when it reads the conflicts
 
     @property
     def state_row(self) -> np.ndarray:
-        """The model's state input (:func:`state_columns`): estimate, mounts, radar, road; float32."""
+        """The model's state input (:func:`state_columns`): estimate, mounts, radar, road, conflicts; float32."""
         return self._row(self.estimate, self.radar)
 
     @property
@@ -164,7 +169,8 @@ class VehicleFrame:
         return self._row(self.truth, self.radar_true)
 
     def _row(self, kalman: np.ndarray, radar: np.ndarray | None) -> np.ndarray:
-        parts = [kalman, self.mounts, *(() if radar is None else (radar,)), *(() if self.road is None else (self.road,))]
+        parts = [kalman, self.mounts, *(() if radar is None else (radar,)), *(() if self.road is None else (self.road,)),
+                 *(() if self.conflict is None else (self.conflict,))]
         return np.concatenate(parts).astype(np.float32)
 
 
@@ -205,6 +211,8 @@ class FrameLoop:
         self.frame_every = frame_every_steps(self.step_length_s)
         self._camera_config = record.camera_config() if record is not None else None
         self._tracked: dict[str, _Tracked] = {}
+        # the junctions' crossings are worked out once per junction and shared by every tracked vehicle
+        self._conflicts = ConflictMap(sim) if record is not None and record.conflict else None
 
     # -- who is tracked ------------------------------------------------------------------------
     def spawn(self, vehicle_id: str, *, sensor_seed: int = 0) -> None:
@@ -302,6 +310,7 @@ class FrameLoop:
             near = index.get(tr.contact.nearest_with) if tr.contact.nearest_with is not None else None
             reading, reading_true = tr.radar.read(index[vid], centres, velocities, yaws, near, tr.contact.distance_m)
         road = tr.road.read(self.sim, vid) if tr.road is not None else None
+        conflict = self._conflicts.read(vid) if self._conflicts is not None else None
         images = action = None
         if observe:
             if self.bridge is not None:
@@ -309,4 +318,4 @@ class FrameLoop:
             action = self.action_fn(self.sim, vid, s, t)
         return VehicleFrame(vehicle_id=vid, time_s=t, state=s, estimate=estimate, truth=truth, mounts=tr.mounts,
                             images=images, action=action, radar=reading, radar_true=reading_true,
-                            road=road)
+                            road=road, conflict=conflict)

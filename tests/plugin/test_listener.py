@@ -471,6 +471,25 @@ def test_the_model_says_whether_it_reads_the_road():
         model_road({"road": "yes"})
 
 
+def test_the_model_says_whether_it_reads_the_conflicts():
+    """The conflicts' columns are served after the road's to a model that says ``"conflict": true``
+    or reads one of them; anything but true/false is refused in one line."""
+    from risk_plugin.plugin.config import model_conflict, served_state_index
+    from risk_plugin.sim.conflict import CONFLICT_COLUMNS
+    from risk_plugin.sim.frames import state_columns
+
+    road = list(state_columns(("dash",), radar=True, road=True))
+    assert model_conflict({}) is False and model_conflict({"state_columns": road}) is False
+    every = list(state_columns(("dash",), radar=True, road=True, conflict=True))
+    assert every == [*road, *CONFLICT_COLUMNS]
+    assert model_conflict({"state_columns": every}) is True and model_conflict({"conflict": True}) is True
+    assert served_state_index({"state_columns": every, "road": True, "conflict": True}, ("dash",)) is None
+    picked = ["speed_mps", "link_yield", "conflict_gap_s"]
+    assert served_state_index({"state_columns": picked}, ("dash",)) == [every.index(c) for c in picked]
+    with pytest.raises(UserError, match="model.json: conflict must be true or false, got 1"):
+        model_conflict({"conflict": 1})
+
+
 def test_a_model_reading_a_column_nobody_senses_is_refused_before_sumo_starts(tmp_path, tiny_model_dir):
     from risk_plugin.sim.frames import state_columns
 

@@ -77,9 +77,10 @@ def test_loop_asks_nothing_when_nothing_is_tracked_and_frames_every_kth_step(tmp
     assert all(f.images is None and f.action is None for f in frames)  # not observed
 
 
-@pytest.mark.parametrize(("radar", "road"), [(False, False), (True, False), (True, True)],
-                         ids=["paper-inputs", "radar", "radar+road"])
-def test_recording_and_serving_see_the_same_inputs(tmp_path, tiny_model_dir, radar, road):
+@pytest.mark.parametrize(("radar", "road", "conflict"), [(False, False, False), (True, False, False),
+                                                         (True, True, False), (True, True, True)],
+                         ids=["paper-inputs", "radar", "radar+road", "radar+road+conflict"])
+def test_recording_and_serving_see_the_same_inputs(tmp_path, tiny_model_dir, radar, road, conflict):
     """The same vehicle of the same SUMO run, recorded as a traffic episode and served by the
     plugin: identical images, Kalman state (and radar) and action in every frame (one code path)."""
     from risk_plugin.config import to_dict
@@ -94,15 +95,21 @@ def test_recording_and_serving_see_the_same_inputs(tmp_path, tiny_model_dir, rad
     from risk_plugin.sim.radar import RADAR_COLUMNS, RadarConfig
     from tests.helpers import build_tiny_net
 
-    cfg = build_tiny_net(tmp_path, step_length_s=0.05)
-    record = RecordConfig(cameras=("dash",), image_size=32, radar=RadarConfig() if radar else None, road=road)
+    # with the conflicts, side-road cars also turn left across the main road ab.1 drives (cj -> ja)
+    flows = ('<flow id="ab" begin="0" end="600" period="4" from="aj" to="jb" departSpeed="max"/>'
+             '<flow id="ba" begin="1" end="600" period="5" from="bj" to="ja" departSpeed="max"/>'
+             '<flow id="cb" begin="2" end="600" period="7" from="cj" to="jb" departSpeed="max"/>'
+             '<flow id="ca" begin="3" end="600" period="3" from="cj" to="ja" departSpeed="max"/>') if conflict else None
+    cfg = build_tiny_net(tmp_path, step_length_s=0.05, flows=flows)
+    record = RecordConfig(cameras=("dash",), image_size=32, radar=RadarConfig() if radar else None, road=road,
+                          conflict=conflict)
     traffic = TrafficConfig(sumocfg=str(cfg), equip_ids=("ab.1",), end_s=25.0, max_episodes=1)
     episodes = list(TrafficRun(traffic, record, TrafficRunSpec(run=0, seed=5, id_prefix="t")))
     assert len(episodes) == 1
     ep = episodes[0]
-    assert ep.state_columns == state_columns(("dash",), radar=radar, road=road)
+    assert ep.state_columns == state_columns(("dash",), radar=radar, road=road, conflict=conflict)
     if radar:  # a model trained on radar data: the plugin gives it a radar of the same config
-        cols = state_columns(("dash",), radar=True, road=road)
+        cols = state_columns(("dash",), radar=True, road=road, conflict=conflict)
         assert RADAR_COLUMNS == cols[cols.index("radar_range_m"):][:len(RADAR_COLUMNS)]
         assert np.isfinite(ep.state).all() and not np.array_equal(ep.state, ep.state_true)  # measured: noisy
         assert ep.state_true[:, cols.index("radar_count")].max() >= 2  # it really sees the other cars
@@ -112,11 +119,16 @@ def test_recording_and_serving_see_the_same_inputs(tmp_path, tiny_model_dir, rad
             on_aj = ep.state[:, k + 1] == 0.0
             assert ep.state[on_aj, cols.index("link_major")].max() == 1.0
             assert ep.state[:, cols.index("link_yield")].max() == 0.0
+        if conflict:  # the side road's left-turners cross ab.1's path and must give way to it
+            gap, foe_yields = ep.state[:, cols.index("conflict_gap_s")], ep.state[:, cols.index("conflict_foe_yields")]
+            assert gap.min() < 10.0 and foe_yields[gap < 10.0].min() == 1.0
+            assert ep.state[:, cols.index("conflict_ego_yields")].max() == 0.0
         tiny_model_dir = tmp_path / "radar_model"
         mcfg = ModelConfig(cameras=("dash",), image_size=32, state_dim=len(cols), action_dim=2, stem_stride=8,
                            filters=4, stem_channels=4, lstm_hidden=8, head_hidden=8)
         checkpoint.save(tiny_model_dir, DPM(mcfg), {"state_columns": list(cols), "radar": to_dict(RadarConfig()),
-                                                    **({"road": True} if road else {})})
+                                                    **({"road": True} if road else {}),
+                                                    **({"conflict": True} if conflict else {})})
 
     model, meta = checkpoint.load(tiny_model_dir)
     served = {}

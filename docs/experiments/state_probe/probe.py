@@ -31,15 +31,17 @@ HORIZON_S = 5.0
 
 def net_features(sumocfg: Path, out: Path, *, end_s: float = 300.0) -> None:
     """One net's rows (``X``: BASE + 12 foe columns), times, vehicle ids and time to own collision."""
+    from risk_plugin.sim.conflict import CONFLICT_COLUMNS, ConflictMap
     from risk_plugin.sim.geometry import NearestSearch
     from risk_plugin.sim.radar import RadarConfig, kinematics, radar_row
     from risk_plugin.sim.road import Road
     from risk_plugin.sim.session import SessionConfig, SumoSession, snapshot
 
     cfg = RadarConfig()
-    rows, ids, times, hit, roads = [], [], [], {}, {}
+    rows, crows, ids, times, hit, roads = [], [], [], [], {}, {}
     with SumoSession(SessionConfig(sumocfg=str(sumocfg), step_length_s=0.05, seed=0)) as session:
         sim, k = session.sim, 0
+        conflicts = ConflictMap(sim)
         while session.time_s < end_s - 1e-9 and sim.simulation.getMinExpectedNumber() > 0:
             session.step()
             k, t = k + 1, session.time_s
@@ -80,18 +82,25 @@ def net_features(sumocfg: Path, out: Path, *, end_s: float = 300.0) -> None:
                         c = np.flatnonzero(conflict)[int(np.argmin(tt[conflict]))]
                         foe[4], foe[9], foe[11] = tt[c], miss[c], acc[j_all[c]]
                 rows.append(np.r_[spd[i], acc[i], base, road[i], foe])
+                crows.append(conflicts.read(vid))
                 ids.append(vid)
                 times.append(t)
     ids_a, times_a = np.array(ids), np.array(times)
     hit_t = np.array([hit.get(v, np.inf) for v in ids], dtype=np.float64)
     np.savez_compressed(out, X=np.array(rows, np.float32).reshape(-1, BASE + 12), t=times_a,
-                        ttc=hit_t - times_a, ids=ids_a)
+                        ttc=hit_t - times_a, ids=ids_a,
+                        C=np.array(crows, np.float32).reshape(-1, len(CONFLICT_COLUMNS)))
 
 
 def _gbm(x: np.ndarray, y: np.ndarray):
     from sklearn.ensemble import HistGradientBoostingClassifier
 
     return HistGradientBoostingClassifier(max_iter=300, learning_rate=0.1, random_state=0).fit(x, y)
+
+
+def _rows(z: dict) -> np.ndarray:
+    # the conflict columns, when the features were made with them, after the foe's
+    return np.c_[z["X"], z["C"]] if "C" in z else z["X"]
 
 
 def _training_rows(feat: Path, tag: str, *, nets: int | None = None, keep_calm: float = 0.3, seed: int = 0):
@@ -103,7 +112,7 @@ def _training_rows(feat: Path, tag: str, *, nets: int | None = None, keep_calm: 
         z = dict(np.load(f))
         y = z["ttc"] <= HORIZON_S
         keep = y | (rng.random(len(y)) < keep_calm)  # every positive, a sample of the calm rows
-        xs.append(z["X"][keep])
+        xs.append(_rows(z)[keep])
         ys.append(y[keep])
     return np.concatenate(xs), np.concatenate(ys), len(files)
 
@@ -131,7 +140,7 @@ def _matched(feat: Path, eval_dirs: list[str], also: list[str]):
                 idx.append(j)
             idx = np.array(idx)
             ok = idx >= 0
-            out["X"].append(z["X"][idx[ok]])
+            out["X"].append(_rows(z)[idx[ok]])
             ttc = np.nan_to_num(logs[0]["time_to_collision_s"].to_numpy(zero_copy_only=False).astype(float), nan=np.inf)
             out["y"].append(ttc[ok] <= HORIZON_S)
             out["unseen"].append(np.full(int(ok.sum()), summary["junction_type"] not in trained))
@@ -160,7 +169,12 @@ def judge(feat: Path, train_tag: str, eval_dirs: list[str], also: list[str], cur
     print(_line("DPM (--evals)", m["y"], m["unseen"], m["dpm"]))
     if m["also"] is not None:
         print(_line("DPM (--also)", m["y"], m["unseen"], m["also"]))
-    for name, cols in (("GBM, state columns", list(range(BASE))), ("GBM, state + foe columns", list(range(BASE + 12)))):
+    sets = [("GBM, state columns", list(range(BASE))), ("GBM, state + foe columns", list(range(BASE + 12)))]
+    if x.shape[1] > BASE + 12:
+        conflict = list(range(BASE + 12, x.shape[1]))
+        sets += [("GBM, state + conflict", list(range(BASE)) + conflict),
+                 ("GBM, state + foe + conflict", list(range(x.shape[1])))]
+    for name, cols in sets:
         print(_line(name, m["y"], m["unseen"], _gbm(x[:, cols], y).predict_proba(m["X"][:, cols])[:, 1]))
     if curve:
         for nets in (24, 36, 48, 60, 72):
