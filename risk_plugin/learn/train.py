@@ -359,6 +359,13 @@ def train(model_config: ModelConfig, train_ds: Dataset, val_ds: Dataset | None =
         model = DPM(model_config)
         if init_state is not None:
             model.load_state_dict(init_state)
+            # weights widened to new state columns (train_pipeline.init_weights_from) leave their
+            # normalisation NaN: those columns' statistics come from this training data
+            unknown = ~torch.isfinite(model.state_mean) if model_config.uses_state else None
+            if unknown is not None and bool(unknown.any()):
+                mean, std = _mean_std(scan.state_sum, scan.state_sq, tr_idx, scan.frames)
+                model.set_normalization(state_mean=torch.where(unknown, mean, model.state_mean),
+                                        state_std=torch.where(unknown, std, model.state_std))
         else:
             norm: dict[str, Tensor] = {}
             if model_config.uses_state:

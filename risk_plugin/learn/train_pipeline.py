@@ -116,26 +116,73 @@ class TrainResult:
 
 
 def init_weights_from(path: str, mcfg: Any, ds: Any) -> tuple[dict[str, Any], dict[str, Any]]:
-    """(state_dict, provenance) of ``--init``; a one-line error when it cannot start this training."""
+    """(state_dict, provenance) of ``--init``; a one-line error when it cannot start this training.
+
+    The weights may also start a net that reads *more* state columns than they were trained on (a
+    corpus re-recorded with a new sensor): every column they read keeps its weights, by name, and
+    each new one starts at zero weight, so the widened net first predicts exactly what they did; the
+    new columns' normalisation is left NaN for :func:`~risk_plugin.learn.train.train` to compute
+    from the training data."""
     from dataclasses import asdict
 
     from risk_plugin.model import checkpoint
 
     model, meta = checkpoint.load(path)
     theirs, ours = asdict(meta["model_config"]), asdict(mcfg)
+    new_columns = _widened_columns(meta, mcfg, ds)
     # mc_scope says where the MC masks sit, not what the weights are: a model trained "gal" and saved
     # to be served "head" (train --serve-mc-scope) continues as a "gal" training of the same weights
-    diff = [f"{k} {theirs[k]!r} (this run: {ours[k]!r})" for k in ours if theirs.get(k) != ours[k] and k != "mc_scope"]
+    same_anyway = {"mc_scope", *(("state_dim", "state_used") if new_columns else ())}
+    diff = [f"{k} {theirs[k]!r} (this run: {ours[k]!r})" for k in ours if theirs.get(k) != ours[k] and k not in same_anyway]
     if diff:
         raise UserError(f"--init {path}: its model config differs: {'; '.join(diff[:4])}")
-    for key in ("state_columns", "action_columns"):
+    for key in ("action_columns", *(() if new_columns else ("state_columns",))):
         if list(meta.get(key) or []) != list(getattr(ds, key, ()) or []) and meta.get(key) is not None:
             raise UserError(f"--init {path}: its {key.replace('_', ' ')} differ from the dataset's")
     # the directory as given, like `command` (an absolute path would name this machine)
     prov = {"dir": str(path), "command": meta.get("command"),
             "data_command": meta.get("data_command"), "training_data_fingerprint": meta.get("training_data_fingerprint"),
-            "init_from": (meta.get("init_from") or {}).get("dir")}
-    return model.state_dict(), prov
+            "init_from": (meta.get("init_from") or {}).get("dir"),
+            **({"new_state_columns": new_columns} if new_columns else {})}
+    state = model.state_dict()
+    return (_widen(state, meta, mcfg, list(ds.state_columns)) if new_columns else state), prov
+
+
+def _used_names(columns: list[str], used: tuple[int, ...]) -> list[str]:
+    return [columns[i] for i in used] if used else list(columns)
+
+
+def _widened_columns(meta: dict[str, Any], mcfg: Any, ds: Any) -> list[str]:
+    """The state columns this run reads that ``--init``'s weights never did, when those read a strict
+    subset of this run's (by name, from a dataset with all their columns); [] otherwise."""
+    old_cols, new_cols = list(meta.get("state_columns") or []), list(getattr(ds, "state_columns", ()) or [])
+    old_cfg = meta["model_config"]
+    if not (mcfg.uses_state and old_cfg.uses_state and old_cols and new_cols):
+        return []
+    old_used, new_used = _used_names(old_cols, old_cfg.state_used), _used_names(new_cols, mcfg.state_used)
+    if not set(old_used) < set(new_used) or not set(old_cols) <= set(new_cols):
+        return []
+    return [c for c in new_used if c not in old_used]
+
+
+def _widen(state: dict[str, Any], meta: dict[str, Any], mcfg: Any, new_cols: list[str]) -> dict[str, Any]:
+    import torch
+
+    old_cols, old_cfg = list(meta["state_columns"]), meta["model_config"]
+    old_used, new_used = _used_names(old_cols, old_cfg.state_used), _used_names(new_cols, mcfg.state_used)
+    out = dict(state)
+    w = state["state_branch.ih.weight"]  # [4 hidden, used state columns + action columns]
+    wide = torch.zeros(w.shape[0], len(new_used) + w.shape[1] - len(old_used), dtype=w.dtype)
+    for k, name in enumerate(old_used):
+        wide[:, new_used.index(name)] = w[:, k]
+    wide[:, len(new_used):] = w[:, len(old_used):]  # the action columns follow the state's
+    out["state_branch.ih.weight"] = wide
+    for key in ("state_mean", "state_std"):
+        full = torch.full((len(new_cols),), float("nan"), dtype=state[key].dtype)
+        for k, name in enumerate(old_cols):
+            full[new_cols.index(name)] = state[key][k]
+        out[key] = full
+    return out
 
 
 def check_model_out(path: str | Path, *, force: bool) -> Path:

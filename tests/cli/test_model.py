@@ -193,10 +193,11 @@ def test_train_online_labels_from_init_weights(trained, data, tiny, tmp_path):
     assert "--init" in msg and "filters" in msg and not (tmp_path / "o").exists()
 
 
-def test_a_model_trained_on_radar_and_road_data_is_served_with_them(tiny, tmp_path):
-    """`generate --radar --road` → `train --state-columns` naming radar and road columns → the
-    model.json names the radar and the road and its data command asks for both, and the plugin
-    serves the model on a scenario."""
+def test_a_model_trained_on_radar_road_and_conflict_data_is_served_with_them(tiny, tmp_path):
+    """`generate --radar --road --conflict` → `train --state-columns` naming radar, road and conflict
+    columns → the model.json names the three and its data command asks for them, and the plugin
+    serves the model on a scenario. A model trained on fewer of the columns starts a wider one
+    (`--init`): its columns keep their weights, the new ones start at zero."""
     from risk_plugin.data.dataset import read_dataset_json
     from risk_plugin.plugin.config import PluginConfig
     from risk_plugin.plugin.risklog import read_log
@@ -206,19 +207,21 @@ def test_a_model_trained_on_radar_and_road_data_is_served_with_them(tiny, tmp_pa
 
     data, out = tmp_path / "data", tmp_path / "m"
     rc, _, err = run_cli(["generate", "--out", str(data), "--episodes", "4", "--seed", "2", "--cameras", "left",
-                          "--image-size", "32", "--radar", "--road", "--workers", "1", "--no-progress"])
+                          "--image-size", "32", "--radar", "--road", "--conflict", "--workers", "1", "--no-progress"])
     assert rc == 0, err
-    cols = list(state_columns(("left",), radar=True, road=True))
+    cols = list(state_columns(("left",), radar=True, road=True, conflict=True))
     assert read_dataset_json(data)["state_columns"] == cols
     rc, _, err = run_cli(["train", "--data", str(data), "--out", str(out), "--cameras", "left", "--stride", "8",
                           "--config", str(tiny), "--val-fraction", "0.25", "--mc-samples", "4",
-                          "--state-columns", "speed_mps,radar_range_m,cpa_time_s,link_major,junction_dist_m", "--no-progress"])
+                          "--state-columns", "speed_mps,radar_range_m,cpa_time_s,link_major,junction_dist_m,"
+                          "conflict_gap_s,conflict_ego_yields", "--no-progress"])
     assert rc == 0, err
     meta = json.loads((out / "model.json").read_text())
     assert meta["radar"] == json.loads(json.dumps(RadarConfig().__dict__))
-    assert meta["road"] is True
-    assert {"--radar", "--road"} <= set(meta["data_command"].split())
-    used = ("speed_mps", "radar_range_m", "cpa_time_s", "link_major", "junction_dist_m")
+    assert meta["road"] is True and meta["conflict"] is True
+    assert {"--radar", "--road", "--conflict"} <= set(meta["data_command"].split())
+    used = ("speed_mps", "radar_range_m", "cpa_time_s", "link_major", "junction_dist_m", "conflict_gap_s",
+            "conflict_ego_yields")
     assert meta["model_config"]["state_used"] == [cols.index(c) for c in used]
     # the scenario's ego drives the priority road toward the junction: the road's columns say so
     from risk_plugin.data.episode_io import read_episode
@@ -231,3 +234,26 @@ def test_a_model_trained_on_radar_and_road_data_is_served_with_them(tiny, tmp_pa
     result = run(RunConfig(scenario="from_right", model=str(out), log=str(log), plugin=PluginConfig(samples=2)))
     rows = [r for r in read_log(log).to_pylist() if r["method"] == "dpm"]
     assert result.evaluations > 0 and rows and all(0.0 <= r["p_mean"] <= 1.0 for r in rows)
+    # widening: a parent that reads two columns starts a child that reads those and two conflict columns
+    parent, child = tmp_path / "narrow", tmp_path / "wide"
+    common = ["--data", str(data), "--cameras", "left", "--stride", "8", "--config", str(tiny), "--val-fraction",
+              "0.25", "--mc-samples", "4", "--no-progress"]
+    assert run_cli(["train", *common, "--out", str(parent), "--state-columns", "speed_mps,radar_range_m"])[0] == 0
+    rc, _, err = run_cli(["train", *common, "--out", str(child), "--init", str(parent), "--lr", "1e-9",
+                          "--state-columns", "speed_mps,conflict_gap_s,radar_range_m,conflict_ego_yields"])
+    assert rc == 0, err
+    from safetensors.numpy import load_file
+
+    a, b = load_file(str(parent / "model.safetensors")), load_file(str(child / "model.safetensors"))
+    wa, wb = a["state_branch.ih.weight"], b["state_branch.ih.weight"]  # [4 hidden, state used + action]
+    actions = wa.shape[1] - 2
+    assert wb.shape[1] == 4 + actions
+    assert np.allclose(wb[:, [0, 2]], wa[:, :2], atol=1e-6) and np.abs(wb[:, [1, 3]]).max() < 1e-6
+    assert np.allclose(wb[:, 4:], wa[:, 2:], atol=1e-6)  # the action columns follow the state's
+    i = [cols.index(c) for c in ("conflict_gap_s", "conflict_ego_yields")]
+    assert np.isfinite(b["state_mean"]).all() and np.isfinite(b["state_std"]).all()
+    assert not np.allclose(b["state_std"][i], 1.0)  # computed from the data, not left at the default
+    old = [k for k in range(len(cols)) if k not in i]
+    assert np.allclose(b["state_mean"][old], a["state_mean"][old]) and np.allclose(b["state_std"][old], a["state_std"][old])
+    wide_meta = json.loads((child / "model.json").read_text())
+    assert wide_meta["init_from"]["new_state_columns"] == ["conflict_gap_s", "conflict_ego_yields"]
