@@ -7,6 +7,8 @@ the *foe* (the radar's closest-approach target and the earliest conflict closer 
 acceleration, its own right of way and distance to its junction). A gradient-boosted classifier
 trained on the training nets' rows is then judged on held-out traffic-eval directories, on exactly
 the rows the DPM was logged on (matched by vehicle, the latest probe row at or before the log's).
+Each row also gets the conflict sensor's nine columns (``risk_plugin.sim.conflict``, key ``C``), and
+``judge`` reports the classifier with them too when the features have them.
 
     python docs/experiments/state_probe/probe.py features --out FEAT TRAINING_NETS_DIR EVAL_DIR/nets ...
     python docs/experiments/state_probe/probe.py judge --features FEAT --train data \\
