@@ -484,7 +484,7 @@ def test_the_model_says_whether_it_reads_the_conflicts():
     assert every == [*road, *CONFLICT_COLUMNS]
     assert model_conflict({"state_columns": every}) is True and model_conflict({"conflict": True}) is True
     assert served_state_index({"state_columns": every, "road": True, "conflict": True}, ("dash",)) is None
-    picked = ["speed_mps", "link_yield", "conflict_gap_s"]
+    picked = ["speed_mps", "cpa_time_s", "link_yield", "conflict_gap_s"]  # one of each sensor's
     assert served_state_index({"state_columns": picked}, ("dash",)) == [every.index(c) for c in picked]
     with pytest.raises(UserError, match="model.json: conflict must be true or false, got 1"):
         model_conflict({"conflict": 1})
