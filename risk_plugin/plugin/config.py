@@ -136,22 +136,23 @@ def model_radar(meta: dict) -> RadarConfig | None:
     return from_mapping(RadarConfig, block, where="model.json radar")  # a bad field: one UserError naming it
 
 
+def _reads_sensor(meta: dict, key: str, columns: tuple[str, ...]) -> bool:
+    flag = meta.get(key, False)
+    if not isinstance(flag, bool):
+        raise UserError(f"model.json: {key} must be true or false, got {flag!r}")
+    return flag or bool(set(meta.get("state_columns") or ()) & set(columns))
+
+
 def model_road(meta: dict) -> bool:
     """Whether a model must be served the road's columns (:mod:`risk_plugin.sim.road`): its
     ``model.json`` says ``"road": true`` or its state columns include them."""
-    road = meta.get("road", False)
-    if not isinstance(road, bool):
-        raise UserError(f"model.json: road must be true or false, got {road!r}")
-    return road or bool(set(meta.get("state_columns") or ()) & set(ROAD_COLUMNS))
+    return _reads_sensor(meta, "road", ROAD_COLUMNS)
 
 
 def model_conflict(meta: dict) -> bool:
     """Whether a model must be served the conflicts' columns (:mod:`risk_plugin.sim.conflict`): its
     ``model.json`` says ``"conflict": true`` or its state columns include them."""
-    conflict = meta.get("conflict", False)
-    if not isinstance(conflict, bool):
-        raise UserError(f"model.json: conflict must be true or false, got {conflict!r}")
-    return conflict or bool(set(meta.get("state_columns") or ()) & set(CONFLICT_COLUMNS))
+    return _reads_sensor(meta, "conflict", CONFLICT_COLUMNS)
 
 
 def served_state_index(meta: dict, cameras: tuple[str, ...]) -> list[int] | None:
