@@ -35,11 +35,12 @@ checks that a run read every frame is the run unread.
 """
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+
+from risk_plugin.sim.config_checks import require_numbers
 
 CONFLICT_COLUMNS: tuple[str, ...] = ("conflict_gap_s", "conflict_ego_time_s", "conflict_foe_time_s",
                                      "conflict_ego_dist_m", "conflict_foe_dist_m", "conflict_foe_speed_mps",
@@ -59,10 +60,7 @@ class ConflictConfig:
     overlap_within_s: float = 1.0
 
     def __post_init__(self) -> None:
-        for name in ("range_m", "horizon_s", "overlap_within_s"):
-            value = getattr(self, name)
-            if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
-                raise ValueError(f"ConflictConfig.{name} must be a positive number, got {value!r}")
+        require_numbers(self, positive=("range_m", "horizon_s", "overlap_within_s"))
 
 
 @dataclass(frozen=True)
@@ -151,6 +149,7 @@ class ConflictMap:
         self._junctions: dict[str, dict[tuple[str, str], Connection]] = {}
         self._crossings: dict[tuple[str, str], list[Crossing]] = {}
         self._by_via: dict[str, Connection] = {}
+        self._by_from: dict[str, tuple[Connection, ...]] = {}  # from-lane -> its connections, map order
         self._priority: dict[tuple[str, str], frozenset[str]] = {}
         self._tick: float | None = None
         self._on_lane: dict[str, tuple[str, ...]] = {}
@@ -183,6 +182,10 @@ class ConflictMap:
                     conns[(lane, to_lane)] = c
                     for v in chain:
                         self._by_via[v] = c
+        by_from: dict[str, list[Connection]] = {}
+        for c in conns.values():
+            by_from.setdefault(c.from_lane, []).append(c)
+        self._by_from.update((lane, tuple(cs)) for lane, cs in by_from.items())
         self._junctions[junction_id] = conns
         return conns
 
@@ -209,9 +212,7 @@ class ConflictMap:
 
     # -- the traffic (live) -----------------------------------------------------------------------
     def _vehicles_on(self, lane: str) -> tuple[str, ...]:
-        t = float(self.sim.simulation.getTime())
-        if t != self._tick:
-            self._tick, self._on_lane = t, {}
+        """The vehicles on ``lane`` this step (cached until :meth:`read` sees a new time)."""
         got = self._on_lane.get(lane)
         if got is None:
             got = self._on_lane[lane] = tuple(str(v) for v in self.sim.lane.getLastStepVehicleIDs(lane))
@@ -238,10 +239,11 @@ class ConflictMap:
             return None
         edge, nxt = lane.rsplit("_", 1)[0], str(route[at + 1])
         junction = str(sim.edge.getToJunction(edge))
-        conns = self._junction(junction)
-        for i in [int(lane.rsplit("_", 1)[1])] + list(range(int(sim.edge.getLaneNumber(edge)))):
-            for (frm, to), c in conns.items():
-                if frm == f"{edge}_{i}" and to.rsplit("_", 1)[0] == nxt:
+        self._junction(junction)
+        own = int(lane.rsplit("_", 1)[1])
+        for i in [own] + [k for k in range(int(sim.edge.getLaneNumber(edge))) if k != own]:
+            for c in self._by_from.get(f"{edge}_{i}", ()):
+                if c.to_lane.rsplit("_", 1)[0] == nxt:
                     return junction, c, left  # from another lane of the edge: it changes lanes first
         return None
 
@@ -252,6 +254,9 @@ class ConflictMap:
     def read(self, vehicle_id: str) -> np.ndarray:
         """One frame's :data:`CONFLICT_COLUMNS` for ``vehicle_id``."""
         cfg, sim = self.config, self.sim
+        t = float(sim.simulation.getTime())
+        if t != self._tick:  # a new step: the vehicles on each lane are read afresh
+            self._tick, self._on_lane = t, {}
         ahead = self._next_connection(vehicle_id)
         if ahead is None:
             return conflict_row(0.0, 0.0, 0.0, [], cfg)

@@ -28,6 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from render.poses import VehicleState
+from risk_plugin.sim.config_checks import require_numbers
 
 RADAR_COLUMNS: tuple[str, ...] = ("radar_range_m", "radar_closing_mps", "cpa_time_s", "cpa_miss_m",
                                   "cpa_rel_speed_mps", "cpa_x_m", "cpa_y_m", "radar_count")
@@ -44,14 +45,8 @@ class RadarConfig:
     velocity_std_mps: float = 0.3
 
     def __post_init__(self) -> None:
-        for name in ("range_m", "horizon_s", "count_within_m"):
-            value = getattr(self, name)
-            if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
-                raise ValueError(f"RadarConfig.{name} must be a positive number, got {value!r}")
-        for name in ("position_std_m", "velocity_std_mps"):
-            value = getattr(self, name)
-            if not (isinstance(value, int | float) and math.isfinite(value) and value >= 0):
-                raise ValueError(f"RadarConfig.{name} must be a number >= 0, got {value!r}")
+        require_numbers(self, positive=("range_m", "horizon_s", "count_within_m"),
+                        non_negative=("position_std_m", "velocity_std_mps"))
 
 
 def kinematics(states: Sequence[VehicleState]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -37,6 +37,7 @@ from filterpy.common import Q_discrete_white_noise
 from filterpy.kalman import KalmanFilter
 
 from render.poses import VehicleState
+from risk_plugin.sim.config_checks import require_numbers
 
 STATE_COLUMNS: tuple[str, ...] = ("x_m", "y_m", "heading_rad", "speed_mps", "accel_mps2")
 
@@ -53,13 +54,8 @@ class SensorConfig:
     yaw_accel_std_radps2: float = 1.0  # process noise of the heading filter
 
     def __post_init__(self) -> None:
-        for name in (
-            "gnss_std_m", "heading_std_rad", "wheel_speed_std_mps", "imu_accel_std_mps2",
-            "jerk_std_mps3", "yaw_accel_std_radps2",
-        ):
-            value = getattr(self, name)
-            if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
-                raise ValueError(f"SensorConfig.{name} must be a positive number, got {value!r}")
+        require_numbers(self, positive=("gnss_std_m", "heading_std_rad", "wheel_speed_std_mps",
+                                        "imu_accel_std_mps2", "jerk_std_mps3", "yaw_accel_std_radps2"))
 
 
 def _wrap(angle: float) -> float:
