@@ -6,7 +6,7 @@ PY := $(VENV)/bin/python
 PIP := $(PY) -m pip
 STAMP := $(VENV)/.installed
 
-.PHONY: venv demo test test-all lint clean traffic-data traffic-model traffic-calibrate traffic-eval traffic-eval4 traffic-eval5 traffic-pool traffic-table
+.PHONY: venv demo test test-all lint clean traffic-data traffic-model traffic-calibrate traffic-eval traffic-eval4 traffic-eval5 traffic-eval6 traffic-pool traffic-table
 
 $(STAMP): pyproject.toml Makefile
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -31,11 +31,31 @@ lint: $(STAMP)
 	$(VENV)/bin/ruff check .
 
 # The traffic model and its by-net table (docs/traffic.md): hours on 2 cores; every step resumes.
+# RECIPE picks how the model is made: `shipped` (the default: the shipped traffic model, 48 nets
+# from scratch) or `conflict` (candidate 5: the shipped weights widened to the conflict sensor's
+# columns and trained on 72 nets recorded with it; docs/traffic.md §3). Give each its own TRAFFIC.
+RECIPE ?= shipped
 TRAFFIC ?= traffic_out
 RADAR_COLUMNS = radar_range_m,radar_closing_mps,cpa_time_s,cpa_miss_m,cpa_rel_speed_mps,cpa_x_m,cpa_y_m,radar_count
 ROAD_COLUMNS = junction_dist_m,in_junction,link_major,link_yield,link_stop,link_red,link_foe,link_open,signal_dist_m
+CONFLICT_COLUMNS = conflict_gap_s,conflict_ego_time_s,conflict_foe_time_s,conflict_ego_dist_m,conflict_foe_dist_m,conflict_foe_speed_mps,conflict_ego_yields,conflict_foe_yields,conflict_count
+TRAIN_COLUMNS = speed_mps,accel_mps2,$(RADAR_COLUMNS),$(ROAD_COLUMNS)
+ifeq ($(RECIPE),shipped)
+DATA_FLAGS = --factory-nets 48
+TRAIN_FLAGS =
+CALIBRATION_TYPES = --junction-types priority,traffic_light,right_before_left
+else ifeq ($(RECIPE),conflict)
+SHIPPED_TRAFFIC_MODEL = risk_plugin/model/shipped_model
+DATA_FLAGS = --factory-nets 72 --conflict
+TRAIN_COLUMNS := $(TRAIN_COLUMNS),$(CONFLICT_COLUMNS)
+TRAIN_FLAGS = --init $(SHIPPED_TRAFFIC_MODEL) --split-from $(SHIPPED_TRAFFIC_MODEL) --epochs 1 --lr 0.0005
+CALIBRATION_TYPES =
+else
+$(error RECIPE must be shipped or conflict, got '$(RECIPE)')
+endif
+
 traffic-data: $(STAMP)
-	$(VENV)/bin/risk-plugin generate --out $(TRAFFIC)/data --seed 0 --factory-nets 48 --factory-seed 0 \
+	$(VENV)/bin/risk-plugin generate --out $(TRAFFIC)/data --seed 0 $(DATA_FLAGS) --factory-seed 0 \
 	  --junction-types priority,traffic_light,right_before_left --insert-until 240 --before 6 \
 	  --calm-probability 0.25 --image-size 32 --radar --road --episodes 160 --workers 2 --resume
 
@@ -45,13 +65,14 @@ traffic-model: $(TRAFFIC)/model/model.json
 $(TRAFFIC)/model/model.json: | $(STAMP)
 	$(MAKE) traffic-data
 	$(VENV)/bin/risk-plugin train --data $(TRAFFIC)/data --out $(TRAFFIC)/model --labels online --stride 2 \
-	  --config configs/traffic_model.toml --state-columns speed_mps,accel_mps2,$(RADAR_COLUMNS),$(ROAD_COLUMNS) --mc-samples 30 --threads 2 \
-	  --seed 0 --resume --serve-mc-scope head --serve-flag-time-constant 0.7213475
+	  --config configs/traffic_model.toml --state-columns $(TRAIN_COLUMNS) --mc-samples 30 --threads 2 \
+	  --seed 0 --resume --serve-mc-scope head --serve-flag-time-constant 0.7213475 $(TRAIN_FLAGS)
 
 # p fitted to whole runs on 16 more nets (factory seeds 2 and 3: neither trained nor judged on), and
 # the flag rule within 20 false flags per equipped hour and 0.5 % of calm frames flagged there
+# (the shipped model's calibration nets drew three junction types; candidate 5's draw all four)
 CALIBRATION_EVAL = $(VENV)/bin/risk-plugin traffic-eval --model $(TRAFFIC)/model --nets 8 \
-	  --junction-types priority,traffic_light,right_before_left --insert-until 240 --end 300 \
+	  $(CALIBRATION_TYPES) --insert-until 240 --end 300 \
 	  --equip-probability 0.4 --samples 30 --every 10
 traffic-calibrate: traffic-model
 	$(CALIBRATION_EVAL) --out $(TRAFFIC)/calibration_eval --factory-seed 2
@@ -72,6 +93,10 @@ traffic-eval4: $(STAMP)
 
 traffic-eval5: $(STAMP)
 	$(HELD_OUT_EVAL) --out $(TRAFFIC)/eval5 --factory-seed 5
+
+# ... and a fourth set no model was judged on before candidate 5's rule was written (factory seed 6)
+traffic-eval6: $(STAMP)
+	$(HELD_OUT_EVAL) --out $(TRAFFIC)/eval6 --factory-seed 6
 
 # the three as one set of 24 nets, into the model card (runs nothing)
 traffic-pool: $(STAMP)
