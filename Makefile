@@ -6,7 +6,8 @@ PY := $(VENV)/bin/python
 PIP := $(PY) -m pip
 STAMP := $(VENV)/.installed
 
-.PHONY: venv demo test test-all lint clean traffic-data traffic-model traffic-calibrate traffic-eval traffic-eval4 traffic-eval5 traffic-eval6 traffic-pool traffic-table
+.PHONY: venv demo test test-all lint clean traffic-data traffic-model traffic-calibrate traffic-eval traffic-eval4 traffic-eval5 traffic-eval6 traffic-pool traffic-table \
+	traffic-recalibrate traffic-eval7 traffic-eval8 traffic-eval9 traffic-pool-fresh traffic-table-fresh
 
 $(STAMP): pyproject.toml Makefile
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -107,6 +108,38 @@ traffic-pool: $(STAMP)
 traffic-table: traffic-calibrate
 	$(MAKE) -j3 traffic-eval traffic-eval4 traffic-eval5
 	$(MAKE) traffic-pool
+
+# The operating point chosen again on 32 nets (docs/traffic.md §3, "Candidate 5 on 32 calibration nets"):
+# the calibration command once more, on the calibrated model's runs of factory seeds 1, 4, 5 and 6,
+# with the same bounds; then judged on three factory seeds no model has run (7, 8, 9) and pooled.
+traffic-recalibrate: $(STAMP)
+	$(VENV)/bin/risk-plugin calibrate --model $(TRAFFIC)/calibrated \
+	  --evals $(TRAFFIC)/eval,$(TRAFFIC)/eval4,$(TRAFFIC)/eval5,$(TRAFFIC)/eval6 --out $(TRAFFIC)/recalibrated \
+	  --max-false-flags-per-hour 20 --max-calm-flagged-share 0.005 --confidence 0.9
+
+FRESH_EVAL = $(VENV)/bin/risk-plugin traffic-eval --model $(or $(MODEL),$(TRAFFIC)/recalibrated) \
+	  --nets 8 --insert-until 240 --end 300 --equip-probability 0.4 --samples 30 --every 10
+traffic-eval7: $(STAMP)
+	$(FRESH_EVAL) --out $(TRAFFIC)/eval7 --factory-seed 7 --card
+
+traffic-eval8: $(STAMP)
+	$(FRESH_EVAL) --out $(TRAFFIC)/eval8 --factory-seed 8
+
+traffic-eval9: $(STAMP)
+	$(FRESH_EVAL) --out $(TRAFFIC)/eval9 --factory-seed 9
+
+traffic-pool-fresh: $(STAMP)
+	$(VENV)/bin/risk-plugin traffic-pool --evals $(TRAFFIC)/eval7,$(TRAFFIC)/eval8,$(TRAFFIC)/eval9 \
+	  --out $(TRAFFIC)/pooled789 --card $(or $(MODEL),$(TRAFFIC)/recalibrated)
+
+# the whole chain: the table on seeds 1, 4, 5 and seed 6 (the first calibration's judgement), the
+# second calibration on those 32 nets, and the fresh table on seeds 7, 8, 9
+traffic-table-fresh:
+	$(MAKE) traffic-table
+	$(MAKE) traffic-eval6
+	$(MAKE) traffic-recalibrate
+	$(MAKE) -j3 traffic-eval7 traffic-eval8 traffic-eval9
+	$(MAKE) traffic-pool-fresh
 
 clean:
 	rm -rf $(VENV) demo_out .pytest_cache
