@@ -237,6 +237,12 @@ def calibrate(config: CalibrateConfig, *, out: str | Path, command: str | None =
         "positive_share": float(y.mean()), "command": command,
         "flag_threshold_choice": choice,
     }
+    before = meta.get("calibration")
+    if before and before.get("fitted_on"):
+        # this fit is composed onto the source's: keep where that one was fitted, so that a judgement
+        # on those nets is refused too (traffic_eval.calibration_seeds)
+        fitted["composed_onto"] = {k: before[k] for k in ("scale", "bias", "fitted_on", "rows", "command",
+                                                          "composed_onto") if k in before}
     say(f"calibrate: scale {total.scale:.4f}, bias {total.bias:.4f}; mean p {p.mean():.4f} -> {p_cal.mean():.4f} "
         f"(collision within {HORIZON_S:g} s: {y.mean():.4f}); threshold {choice['threshold']}")
     model.calibration = total
@@ -281,8 +287,18 @@ def card_section(cal: dict[str, Any], serving: dict[str, Any]) -> str:
         held = (f" with {c['confidence']:g} confidence over nets like those ({c['bootstrap_resamples']} bootstrap "
                 f"draws of the {c['nets']} nets: at most {c['false_flags_per_hour_bound']:.1f} per hour and "
                 f"{c['calm_flagged_share_bound']:.4f} of calm frames)")
-    nets = "; ".join(f"{f.get('nets')} nets of factory seed {f.get('seed')} ({', '.join(f.get('junction_types') or [])})"
-                     for f in cal["fitted_on"])
+    def where(fitted_on: list[dict[str, Any]]) -> str:
+        return "; ".join(f"{f.get('nets')} nets of factory seed {f.get('seed')} ({', '.join(f.get('junction_types') or [])})"
+                         for f in fitted_on)
+
+    nets = where(cal["fitted_on"])
+    earlier, block = [], cal.get("composed_onto")
+    while block:  # calibrate run on a calibrated model: this fit is composed onto that one
+        earlier.append(f"`{block['scale']:.4f} * logit {'-' if block['bias'] < 0 else '+'} {abs(block['bias']):.4f}`, "
+                       f"fitted on {where(block.get('fitted_on') or [])}")
+        block = block.get("composed_onto")
+    if earlier:
+        nets += f"; composed onto the calibration the runs were made with: {'; onto '.join(earlier)}"
     return (f"## Calibration to traffic\n\n`{cal.get('command')}`\n\n"
             f"Each MC pass's logit goes through `{cal['scale']:.4f} * logit {'-' if cal['bias'] < 0 else '+'} "
             f"{abs(cal['bias']):.4f}` (Platt scaling, "

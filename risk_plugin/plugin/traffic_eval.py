@@ -243,10 +243,21 @@ def score_by_source(table: Any, sources: dict[str, str] | None, *, every: int) -
     return out
 
 
+def calibration_nets(meta: dict[str, Any]) -> list[dict[str, Any]]:
+    """The nets (``fitted_on`` entries) a model's calibration was fitted on, with those of every
+    calibration it was composed onto (``calibrate`` on an already calibrated model)."""
+    out: list[dict[str, Any]] = []
+    block = meta.get("calibration")
+    while isinstance(block, dict):
+        out += [f for f in (block.get("fitted_on") or []) if isinstance(f, dict)]
+        block = block.get("composed_onto")
+    return out
+
+
 def _refuse_calibration_nets(meta: dict[str, Any], factory: Any) -> None:
     """A model calibrated on nets of this factory seed would be judged on what it was fitted to."""
-    for fitted in ((meta.get("calibration") or {}).get("fitted_on") or []):
-        if isinstance(fitted, dict) and fitted.get("seed") == factory.seed:
+    for fitted in calibration_nets(meta):
+        if fitted.get("seed") == factory.seed:
             raise UserError(f"the model was calibrated on nets of factory seed {factory.seed} ({fitted.get('dir')}): "
                             f"judge it on another --factory-seed")
 

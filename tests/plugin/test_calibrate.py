@@ -98,10 +98,23 @@ def test_calibrate_fits_the_runs_and_picks_the_lowest_threshold_within_the_bound
     # the training split travels with the weights (a fine-tune of the calibrated model keeps it)
     assert (out / "split.json").read_text() == (tiny_model_dir / "split.json").read_text()
     # calibrating again on logs of the calibrated model composes the two maps
-    ev2 = _eval_dir(tmp_path / "eval2", out, calibration={"scale": fit.scale, "bias": fit.bias}, rng_seed=1)
+    ev2 = _eval_dir(tmp_path / "eval2", out, calibration={"scale": fit.scale, "bias": fit.bias}, rng_seed=1, seed=8)
     again = calibrate(CalibrateConfig(model=str(out), evals=(str(ev2),)), out=tmp_path / "twice")["calibration"]
     assert again["mean_p_after"] == pytest.approx(again["positive_share"], abs=1e-9)
     assert read_meta(tmp_path / "twice")["calibration"]["scale"] == again["scale"]
+    # ... and keeps where the first map was fitted: judging the twice-calibrated model on either
+    # calibration's nets is refused, and its card names both fits
+    from risk_plugin.data.factory import FactoryConfig
+    from risk_plugin.plugin.traffic_eval import _refuse_calibration_nets, calibration_nets
+
+    twice = read_meta(tmp_path / "twice")
+    assert again["composed_onto"]["scale"] == cal["scale"] and again["composed_onto"]["fitted_on"] == cal["fitted_on"]
+    assert [f["seed"] for f in calibration_nets(twice)] == [8, 7]
+    for seed in (7, 8):
+        with pytest.raises(UserError, match=f"factory seed {seed}"):
+            _refuse_calibration_nets(twice, FactoryConfig(nets=2, seed=seed))
+    _refuse_calibration_nets(twice, FactoryConfig(nets=2, seed=9))
+    assert "composed onto the calibration the runs were made with" in (tmp_path / "twice" / "MODEL_CARD.md").read_text()
 
 
 def test_the_served_rule_is_the_one_that_warns_most(tmp_path, tiny_model_dir):
