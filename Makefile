@@ -32,27 +32,28 @@ lint: $(STAMP)
 	$(VENV)/bin/ruff check .
 
 # The traffic model and its by-net table (docs/traffic.md): hours on 2 cores; every step resumes.
-# RECIPE picks how the model is made: `shipped` (the default: the shipped traffic model, 48 nets
-# from scratch) or `conflict` (candidate 5: the shipped weights widened to the conflict sensor's
-# columns and trained on 72 nets recorded with it; docs/traffic.md §3). Give each its own TRAFFIC.
-RECIPE ?= shipped
+# RECIPE picks how the model is made: `conflict` (the default: the shipped traffic model, the
+# weights of `traffic48` widened to the conflict sensor's columns and trained on 72 nets recorded
+# with it) or `traffic48` (those weights: the default model before it, 48 nets from scratch;
+# docs/traffic.md §3). Give each its own TRAFFIC.
+RECIPE ?= conflict
 TRAFFIC ?= traffic_out
 RADAR_COLUMNS = radar_range_m,radar_closing_mps,cpa_time_s,cpa_miss_m,cpa_rel_speed_mps,cpa_x_m,cpa_y_m,radar_count
 ROAD_COLUMNS = junction_dist_m,in_junction,link_major,link_yield,link_stop,link_red,link_foe,link_open,signal_dist_m
 CONFLICT_COLUMNS = conflict_gap_s,conflict_ego_time_s,conflict_foe_time_s,conflict_ego_dist_m,conflict_foe_dist_m,conflict_foe_speed_mps,conflict_ego_yields,conflict_foe_yields,conflict_count
 TRAIN_COLUMNS = speed_mps,accel_mps2,$(RADAR_COLUMNS),$(ROAD_COLUMNS)
-ifeq ($(RECIPE),shipped)
+ifeq ($(RECIPE),traffic48)
 DATA_FLAGS = --factory-nets 48
 TRAIN_FLAGS =
 CALIBRATION_TYPES = --junction-types priority,traffic_light,right_before_left
 else ifeq ($(RECIPE),conflict)
-SHIPPED_TRAFFIC_MODEL = risk_plugin/model/shipped_model
+TRAFFIC48_MODEL = risk_plugin/model/traffic48_model
 DATA_FLAGS = --factory-nets 72 --conflict
 TRAIN_COLUMNS := $(TRAIN_COLUMNS),$(CONFLICT_COLUMNS)
-TRAIN_FLAGS = --init $(SHIPPED_TRAFFIC_MODEL) --split-from $(SHIPPED_TRAFFIC_MODEL) --epochs 1 --lr 0.0005
+TRAIN_FLAGS = --init $(TRAFFIC48_MODEL) --split-from $(TRAFFIC48_MODEL) --epochs 1 --lr 0.0005
 CALIBRATION_TYPES =
 else
-$(error RECIPE must be shipped or conflict, got '$(RECIPE)')
+$(error RECIPE must be conflict or traffic48, got '$(RECIPE)')
 endif
 
 traffic-data: $(STAMP)
@@ -71,7 +72,7 @@ $(TRAFFIC)/model/model.json: | $(STAMP)
 
 # p fitted to whole runs on 16 more nets (factory seeds 2 and 3: neither trained nor judged on), and
 # the flag rule within 20 false flags per equipped hour and 0.5 % of calm frames flagged there
-# (the shipped model's calibration nets drew three junction types; candidate 5's draw all four)
+# (traffic48's calibration nets drew three junction types; the shipped model's draw all four)
 CALIBRATION_EVAL = $(VENV)/bin/risk-plugin traffic-eval --model $(TRAFFIC)/model --nets 8 \
 	  $(CALIBRATION_TYPES) --insert-until 240 --end 300 \
 	  --equip-probability 0.4 --samples 30 --every 10
@@ -95,7 +96,7 @@ traffic-eval4: $(STAMP)
 traffic-eval5: $(STAMP)
 	$(HELD_OUT_EVAL) --out $(TRAFFIC)/eval5 --factory-seed 5
 
-# ... and a fourth set no model was judged on before candidate 5's rule was written (factory seed 6)
+# ... and a fourth set no model was judged on before the shipped model's rule was written (factory seed 6)
 traffic-eval6: $(STAMP)
 	$(HELD_OUT_EVAL) --out $(TRAFFIC)/eval6 --factory-seed 6
 

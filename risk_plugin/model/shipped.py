@@ -3,7 +3,10 @@
 ``--model`` takes a directory or the name of a shipped model:
 
 * ``traffic`` (the default): trained on generated traffic over many nets plus the paper's four
-  scenarios (``shipped_model/``; its card says how its data was made and how it scores by net);
+  scenarios, reading the conflict sensor (``shipped_model/``; its card says how its data was made
+  and how it scores by net);
+* ``traffic48``: the traffic model it was trained from, and the default before it (48 nets, no
+  conflicts; ``traffic48_model/``): ``make traffic-model RECIPE=conflict`` starts from its weights;
 * ``paper``: the paper-faithful model, trained on the four two-car scenarios only
   (``paper_model/``; ``docs/results.md`` reproduces the paper with it).
 """
@@ -14,7 +17,7 @@ from pathlib import Path
 
 from risk_plugin.errors import UserError
 
-SHIPPED = {"traffic": "shipped_model", "paper": "paper_model"}
+SHIPPED = {"traffic": "shipped_model", "traffic48": "traffic48_model", "paper": "paper_model"}
 DEFAULT_MODEL = "traffic"
 
 

@@ -91,15 +91,23 @@ def test_the_default_model_is_the_traffic_model_and_the_paper_model_is_reachable
     traffic, paper = read_meta(resolve_model_dir(None)), read_meta(resolve_model_dir("paper"))
     assert resolve_model_dir(None) == resolve_model_dir("traffic") == shipped_model_dir()
     assert traffic["model_config"].image_size == 32 and paper["model_config"].image_size == 64
-    # the traffic model reads speed, acceleration, its radar and the road: no net's absolute coordinates
+    # the traffic model reads speed, acceleration, its radar, the road and the conflicts: no net's
+    # absolute coordinates; the model it was widened from (by name traffic48) reads all but the conflicts
+    from risk_plugin.sim.conflict import CONFLICT_COLUMNS
     from risk_plugin.sim.radar import RADAR_COLUMNS, RadarConfig
     from risk_plugin.sim.road import ROAD_COLUMNS
 
     cols = traffic["state_columns"]
     assert [cols[i] for i in traffic["model_config"].state_used] == ["speed_mps", "accel_mps2", *RADAR_COLUMNS,
-                                                                      *ROAD_COLUMNS]
-    assert traffic["radar"] == vars(RadarConfig()) and traffic["road"] is True
-    assert {"--radar", "--road"} <= set(traffic["data_command"].split())
+                                                                      *ROAD_COLUMNS, *CONFLICT_COLUMNS]
+    assert traffic["radar"] == vars(RadarConfig()) and traffic["road"] is True and traffic["conflict"] is True
+    assert {"--radar", "--road", "--conflict"} <= set(traffic["data_command"].split())
+    before = read_meta(resolve_model_dir("traffic48"))
+    assert resolve_model_dir("traffic48") == shipped_model_dir("traffic48") != shipped_model_dir()
+    assert [before["state_columns"][i] for i in before["model_config"].state_used] == [
+        "speed_mps", "accel_mps2", *RADAR_COLUMNS, *ROAD_COLUMNS]
+    assert traffic["init_from"]["dir"] == "risk_plugin/model/traffic48_model"
+    assert traffic["init_from"]["new_state_columns"] == list(CONFLICT_COLUMNS)
     assert "radar" not in paper and "road" not in paper  # the paper model reads the paper's inputs
     assert traffic["train_config"]["sample_weights"] is False  # class-balanced (docs/traffic.md §3)
     # its split (rebuilt from the corpus and checked against training_data_fingerprint) travels with it,
@@ -111,19 +119,29 @@ def test_the_default_model_is_the_traffic_model_and_the_paper_model_is_reachable
                                                             traffic["dataset"]["val_episodes"])
     assert sum(e.startswith(("from_", "headon_")) for e in split.training + split.validation) == 160
     card = (shipped_model_dir() / "MODEL_CARD.md").read_text()
-    assert "## By net: held-out factory nets" in card and "--factory-nets 48" in card
-    # calibrated to whole traffic runs on nets of factory seeds 2 and 3 (neither the training's 0 nor the
-    # by-net table's 1), and served with the flag rule chosen there (docs/traffic.md §4)
+    assert "## By net: held-out factory nets" in card and "--factory-nets 72" in card
+    # traffic48's split continued onto the 72 nets: its episodes keep their side
+    from risk_plugin.learn.splits import read_split as _read
+
+    old_split = _read(shipped_model_dir("traffic48"))
+    assert set(old_split.training) <= set(split.training) and set(old_split.validation) <= set(split.validation)
+    # calibrated to whole traffic runs on nets of factory seeds 2 and 3, then again on its own runs of
+    # seeds 1, 4, 5 and 6 (never the training's 0 nor the by-net table's 7, 8, 9), and served with the
+    # flag rule chosen there (docs/traffic.md §3); traffic48 on seeds 2 and 3 alone
     from risk_plugin.model.calibration import IDENTITY, from_meta
     from risk_plugin.plugin.config import model_flag_threshold, model_flag_time_constant
+    from risk_plugin.plugin.traffic_eval import calibration_nets
 
     cal = traffic["calibration"]
-    assert [f["seed"] for f in cal["fitted_on"]] == [2, 3]
+    assert [f["seed"] for f in cal["fitted_on"]] == [1, 4, 5, 6]
+    assert [f["seed"] for f in cal["composed_onto"]["fitted_on"]] == [2, 3]
+    assert {f["seed"] for f in calibration_nets(traffic)}.isdisjoint({0, 7, 8, 9})
+    assert [f["seed"] for f in calibration_nets(before)] == [2, 3]
     assert from_meta(traffic).bias < 0 and cal["mean_p_after"] == pytest.approx(cal["positive_share"], abs=1e-6)
     assert model_flag_threshold(traffic) == cal["flag_threshold_choice"]["threshold"] < 0.5
-    # the bounds held with 0.9 confidence over draws of the 16 calibration nets, not only on them
+    # the bounds held with 0.9 confidence over draws of the 32 calibration nets, not only on them
     choice = cal["flag_threshold_choice"]
-    assert (choice["confidence"], choice["nets"]) == (0.9, 16)
+    assert (choice["confidence"], choice["nets"]) == (0.9, 32)
     assert choice["false_flags_per_hour_bound"] <= choice["max_false_flags_per_hour"]
     assert choice["calm_flagged_share_bound"] <= choice["max_calm_flagged_share"]
     assert choice["false_flags_per_hour"] <= choice["false_flags_per_hour_bound"]

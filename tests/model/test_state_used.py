@@ -122,22 +122,25 @@ def test_old_checkpoint_without_state_used_reads_all_columns(tmp_path) -> None:
 
 def test_shipped_models_read_the_columns_they_were_trained_on() -> None:
     """The paper model's model.json predates state_used: it loads reading every column. The traffic
-    model reads speed, acceleration, the radar's columns and the road's."""
+    model reads speed, acceleration, the radar's columns, the road's and the conflicts'; the one it
+    was widened from (traffic48) all but the conflicts'."""
     d = shipped_model_dir("paper")
     assert "state_used" not in json.loads((d / checkpoint.META).read_text())["model_config"]
     model, meta = checkpoint.load(d)
     cfg = meta["model_config"]
     assert cfg.state_used == ()
     assert model.state_branch.ih.weight.shape[1] == cfg.state_dim + cfg.action_dim == cfg.state_input_dim
-    model, meta = checkpoint.load(shipped_model_dir("traffic"))
-    cfg = meta["model_config"]
+    from risk_plugin.sim.conflict import CONFLICT_COLUMNS
     from risk_plugin.sim.radar import RADAR_COLUMNS
     from risk_plugin.sim.road import ROAD_COLUMNS
 
-    assert [meta["state_columns"][i] for i in cfg.state_used] == ["speed_mps", "accel_mps2", *RADAR_COLUMNS,
-                                                                  *ROAD_COLUMNS]
-    n_state = 2 + len(RADAR_COLUMNS) + len(ROAD_COLUMNS)
-    assert model.state_branch.ih.weight.shape[1] == n_state + cfg.action_dim == cfg.state_input_dim
+    for name, extra in (("traffic", CONFLICT_COLUMNS), ("traffic48", ())):
+        model, meta = checkpoint.load(shipped_model_dir(name))
+        cfg = meta["model_config"]
+        assert [meta["state_columns"][i] for i in cfg.state_used] == ["speed_mps", "accel_mps2", *RADAR_COLUMNS,
+                                                                      *ROAD_COLUMNS, *extra]
+        n_state = 2 + len(RADAR_COLUMNS) + len(ROAD_COLUMNS) + len(extra)
+        assert model.state_branch.ih.weight.shape[1] == n_state + cfg.action_dim == cfg.state_input_dim
 
 
 def _data(**over):
