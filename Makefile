@@ -83,8 +83,9 @@ traffic-calibrate: traffic-model
 	  --evals $(TRAFFIC)/calibration_eval,$(TRAFFIC)/calibration_eval3 --out $(TRAFFIC)/calibrated \
 	  --max-false-flags-per-hour 20 --max-calm-flagged-share 0.005 --confidence 0.9
 
-HELD_OUT_EVAL = $(VENV)/bin/risk-plugin traffic-eval --model $(or $(MODEL),$(TRAFFIC)/calibrated) \
-	  --nets 8 --insert-until 240 --end 300 --equip-probability 0.4 --samples 30 --every 10
+# every held-out judgement runs the same nets' kind of traffic: only the model and the seed change
+HELD_OUT_FLAGS = --nets 8 --insert-until 240 --end 300 --equip-probability 0.4 --samples 30 --every 10
+HELD_OUT_EVAL = $(VENV)/bin/risk-plugin traffic-eval --model $(or $(MODEL),$(TRAFFIC)/calibrated) $(HELD_OUT_FLAGS)
 # judged on 8 nets of factory seed 1 (its by-net table goes into the model card) ...
 traffic-eval: $(STAMP)
 	$(HELD_OUT_EVAL) --out $(TRAFFIC)/eval --factory-seed 1 --card
@@ -118,8 +119,7 @@ traffic-recalibrate: $(STAMP)
 	  --evals $(TRAFFIC)/eval,$(TRAFFIC)/eval4,$(TRAFFIC)/eval5,$(TRAFFIC)/eval6 --out $(TRAFFIC)/recalibrated \
 	  --max-false-flags-per-hour 20 --max-calm-flagged-share 0.005 --confidence 0.9
 
-FRESH_EVAL = $(VENV)/bin/risk-plugin traffic-eval --model $(or $(MODEL),$(TRAFFIC)/recalibrated) \
-	  --nets 8 --insert-until 240 --end 300 --equip-probability 0.4 --samples 30 --every 10
+FRESH_EVAL = $(VENV)/bin/risk-plugin traffic-eval --model $(or $(MODEL),$(TRAFFIC)/recalibrated) $(HELD_OUT_FLAGS)
 traffic-eval7: $(STAMP)
 	$(FRESH_EVAL) --out $(TRAFFIC)/eval7 --factory-seed 7 --card
 

@@ -240,7 +240,7 @@ def calibrate(config: CalibrateConfig, *, out: str | Path, command: str | None =
     before = meta.get("calibration")
     if before and before.get("fitted_on"):
         # this fit is composed onto the source's: keep where that one was fitted, so that a judgement
-        # on those nets is refused too (traffic_eval.calibration_seeds)
+        # on those nets is refused too (traffic_eval.calibration_nets)
         fitted["composed_onto"] = {k: before[k] for k in ("scale", "bias", "fitted_on", "rows", "command",
                                                           "composed_onto") if k in before}
     say(f"calibrate: scale {total.scale:.4f}, bias {total.bias:.4f}; mean p {p.mean():.4f} -> {p_cal.mean():.4f} "
@@ -287,6 +287,9 @@ def card_section(cal: dict[str, Any], serving: dict[str, Any]) -> str:
         held = (f" with {c['confidence']:g} confidence over nets like those ({c['bootstrap_resamples']} bootstrap "
                 f"draws of the {c['nets']} nets: at most {c['false_flags_per_hour_bound']:.1f} per hour and "
                 f"{c['calm_flagged_share_bound']:.4f} of calm frames)")
+    def affine(block: dict[str, Any]) -> str:
+        return f"`{block['scale']:.4f} * logit {'-' if block['bias'] < 0 else '+'} {abs(block['bias']):.4f}`"
+
     def where(fitted_on: list[dict[str, Any]]) -> str:
         return "; ".join(f"{f.get('nets')} nets of factory seed {f.get('seed')} ({', '.join(f.get('junction_types') or [])})"
                          for f in fitted_on)
@@ -294,14 +297,12 @@ def card_section(cal: dict[str, Any], serving: dict[str, Any]) -> str:
     nets = where(cal["fitted_on"])
     earlier, block = [], cal.get("composed_onto")
     while block:  # calibrate run on a calibrated model: this fit is composed onto that one
-        earlier.append(f"`{block['scale']:.4f} * logit {'-' if block['bias'] < 0 else '+'} {abs(block['bias']):.4f}`, "
-                       f"fitted on {where(block.get('fitted_on') or [])}")
+        earlier.append(f"{affine(block)}, fitted on {where(block.get('fitted_on') or [])}")
         block = block.get("composed_onto")
     if earlier:
         nets += f"; composed onto the calibration the runs were made with: {'; onto '.join(earlier)}"
     return (f"## Calibration to traffic\n\n`{cal.get('command')}`\n\n"
-            f"Each MC pass's logit goes through `{cal['scale']:.4f} * logit {'-' if cal['bias'] < 0 else '+'} "
-            f"{abs(cal['bias']):.4f}` (Platt scaling, "
+            f"Each MC pass's logit goes through {affine(cal)} (Platt scaling, "
             f"fitted on {cal['rows']} predictions of whole runs on {nets}), so that `p` is the chance of a collision "
             f"within {cal['horizon_s']:g} s in traffic like that: there {cal['positive_share']:.4f} of predictions "
             f"were followed by one; the mean `p` went from {cal['mean_p_before']:.4f} to {cal['mean_p_after']:.4f}. "
