@@ -48,8 +48,10 @@ class PluginConfig:
     brake_decel_mps2: float = 6.0
     brake_release_s: float = 2.0  # a braked vehicle moves again once its warning has been clear this long
     color_by_risk: bool = True
-    ttc_baseline: bool = True
+    ttc_baseline: bool = True  # False: no baseline at all (nor the SSM device)
     ttc_threshold_s: float = 1.5
+    # the baselines logged beside the DPM when ttc_baseline is on (plugin/baselines.py BASELINES)
+    baselines: tuple[str, ...] = ("ttc", "drac", "pet", "ttc2d")
     seed: int = 0
     bf16: bool = False
     # True: new MC-dropout masks for every vehicle and prediction (the paper's protocol). False: one
@@ -77,7 +79,13 @@ class PluginConfig:
             raise bad("react", f"must be one of {', '.join(REACTIONS)}, got {self.react!r}")
         if self.react_source not in SOURCES:
             raise bad("react_source", f"must be one of {', '.join(SOURCES)}, got {self.react_source!r}")
-        if self.react_source == "ttc" and not self.ttc_baseline:
+        from risk_plugin.plugin.baselines import BASELINES
+
+        object.__setattr__(self, "baselines", tuple(dict.fromkeys(self.baselines)))
+        unknown = [b for b in self.baselines if b not in BASELINES]
+        if unknown:
+            raise bad("baselines", f"unknown baseline {unknown[0]!r}: one of {', '.join(BASELINES)}")
+        if self.react_source == "ttc" and not (self.ttc_baseline and "ttc" in self.baselines):
             raise bad("react_source", "ttc needs the TTC baseline (SSM device)")
         tau = self.flag_time_constant_s
         if tau is not None and not (isinstance(tau, int | float) and math.isfinite(tau) and tau >= 0):

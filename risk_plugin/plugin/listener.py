@@ -88,6 +88,7 @@ class RiskPlugin(StepListener):
         # vehicle id -> first collision SUMO itself reported (its junction model misses some contacts,
         # and SUMO's TTC can only foresee what that model calls a conflict: traffic-eval splits by it)
         self.sumo_collisions: dict[str, float] = {}
+        self.contact_events: dict[str, list[Any]] = {}  # vehicle id -> its ContactEvents (sim/contacts.py)
         # PluginConfig.fresh_masks None: fresh for a Gal-scope model, one bank per run for a head-scope one
         self._fresh_masks = self.cfg.fresh_masks if self.cfg.fresh_masks is not None \
             else self.model.config.mc_scope == "gal"
@@ -149,20 +150,22 @@ class RiskPlugin(StepListener):
                 self.tracks[vid].frames.append((frame, stacked, vf.state_row, np.asarray(vf.action, dtype=np.float32)))
         due = phase == self.cfg.every - 1 if self.cfg.every > 1 else True
         by_id = {s.vehicle_id: s for s in tick.states}
-        verdicts = self._predict(tick.time_s, list(tick.vehicles), frame, by_id) if due else {}
+        verdicts = self._predict(tick.time_s, list(tick.vehicles), frame, by_id, tick.states) if due else {}
         if self.on_frame is not None:
             rendered = {vid: vf.images for vid, vf in tick.vehicles.items() if vf.images is not None}
             self.on_frame(tick.time_s, tick.states, rendered, verdicts)
         return True
 
     def _note_collision(self, vid: str, contact: Any) -> None:
+        if contact is not None and contact.events:
+            self.contact_events[vid] = contact.events  # the frame loop's own list: it grows in place
         if contact is not None and contact.hit_t is not None:
             self.collisions.setdefault(vid, contact.hit_t)
             if contact.sumo_hit_t is not None:
                 self.sumo_collisions.setdefault(vid, contact.sumo_hit_t)
 
     def _predict(self, now: float, present: list[str], frame: int,
-                 by_id: dict[str, VehicleState]) -> dict[str, Any]:
+                 by_id: dict[str, VehicleState], states: list[VehicleState]) -> dict[str, Any]:
         import torch
 
         from risk_plugin.model.dpm import mc_predict
@@ -207,7 +210,7 @@ class RiskPlugin(StepListener):
                             n_samples=self.cfg.samples, latency_ms=latency_ms)
             ttc_flag = False
             if self.cfg.ttc_baseline:
-                ttc_flag = self._log_ttc(now, vid)
+                ttc_flag = self._log_ttc(now, vid, by_id[vid], states)
             if self.cfg.react_source == "dpm":
                 # Hysteresis: brake on a confident flag, hold while the vehicle is still flagged.
                 # Releasing as soon as p_q05 dips (it flickers while a crossing car is in front)
@@ -246,15 +249,27 @@ class RiskPlugin(StepListener):
         elif tr.holding:
             self.sim.vehicle.setSpeed(vid, 0.0)
 
-    def _log_ttc(self, now: float, vid: str) -> bool:
-        """SUMO's SSM device on the same vehicle, logged as a method of its own."""
-        raw = self.sim.vehicle.getParameter(vid, "device.ssm.minTTC")
-        ttc = float(raw) if raw not in ("", None) else math.inf
-        score = float(min(max(1.0 - ttc / (2 * self.cfg.ttc_threshold_s), 0.0), 1.0)) if math.isfinite(ttc) else 0.0
-        flagged = ttc <= self.cfg.ttc_threshold_s
-        self.log.append(time_s=now, vehicle_id=vid, method="ttc", p_mean=score, p_std=0.0, p_q05=score, p_q95=score,
-                        mode="certain", flagged=flagged, n_samples=0, latency_ms=0.0)
-        return flagged
+    def _log_ttc(self, now: float, vid: str, state: VehicleState, states: list[VehicleState]) -> bool:
+        """The baselines (SUMO's SSM device, the 2-D TTC: plugin/baselines.py) on the same vehicle, each
+        logged as a method of its own with its raw measure; whether SUMO's TTC warns."""
+        from risk_plugin.plugin.baselines import BASELINES, baseline_threshold
+
+        ttc_flag = False
+        for name in self.cfg.baselines:
+            b = BASELINES[name]
+            value = b.read(self.sim, vid, state, states)
+            threshold = baseline_threshold(name, ttc_threshold_s=self.cfg.ttc_threshold_s)
+            flagged = b.warns(value, threshold)
+            if name == "ttc":  # the encoding report.ttc_encoded reads TTC thresholds back from
+                ttc = value if math.isfinite(value) else math.inf
+                score = float(min(max(1.0 - ttc / (2 * threshold), 0.0), 1.0)) if math.isfinite(ttc) else 0.0
+                ttc_flag = flagged
+            else:
+                score = b.risk_score(value, threshold)
+            self.log.append(time_s=now, vehicle_id=vid, method=name, p_mean=score, p_std=0.0, p_q05=score,
+                            p_q95=score, mode="certain", flagged=flagged, n_samples=0, latency_ms=0.0,
+                            measure=float(value))
+        return ttc_flag
 
     def close(self) -> None:
         """Stop tracking everyone; the ground truth gathered so far stays in ``collisions``."""

@@ -28,8 +28,11 @@ import numpy as np
 from risk_plugin.errors import UserError
 
 COLUMNS = ("time_s", "vehicle_id", "method", "p_mean", "p_std", "p_q05", "p_q95", "mode", "flagged",
-           "n_samples", "latency_ms")
+           "n_samples", "latency_ms", "measure")
 TRUTH_COLUMNS = ("collided_later", "time_to_collision_s")
+# the collision time by each truth (sim/contacts.py TRUTHS): "any" is time_to_collision_s itself
+TRUTH_TIME_COLUMNS = {"any": "time_to_collision_s", "rule": "time_to_rule_collision_s",
+                      "sumo": "time_to_sumo_collision_s"}
 HORIZON_S = 5.0  # the model's horizon: a warning counts if the collision follows within it
 FLUSH_S = 1.0  # the longest a logged row waits in memory before it is on disk (wall time)
 FLUSH_ROWS = 2000
@@ -43,6 +46,7 @@ def _schema() -> Any:
         ("time_s", pa.float64()), ("vehicle_id", pa.string()), ("method", pa.string()),
         ("p_mean", pa.float32()), ("p_std", pa.float32()), ("p_q05", pa.float32()), ("p_q95", pa.float32()),
         ("mode", pa.string()), ("flagged", pa.bool_()), ("n_samples", pa.int32()), ("latency_ms", pa.float32()),
+        ("measure", pa.float64()),
     ])
 
 
@@ -159,6 +163,7 @@ class RiskLog:
         return self.parts
 
     def append(self, **row: Any) -> None:
+        row.setdefault("measure", math.nan)  # a baseline's own value (TTC in s, DRAC in m/s²); NaN for the DPM
         for c in COLUMNS:
             self._rows[c].append(row[c])
         self.n_rows += 1
@@ -196,8 +201,10 @@ class RiskLog:
         self._next_part, self.rows_on_disk, self._rows, self._oldest = (
             self._next_part + 1, self.rows_on_disk + table.num_rows, empty, None)
 
-    def close(self, collisions: dict[str, float]) -> Path:
-        """Finish: ground truth from ``collisions`` (vehicle id → first collision time)."""
+    def close(self, collisions: dict[str, float], *, truths: dict[str, dict[str, float]] | None = None) -> Path:
+        """Finish: ground truth from ``collisions`` (vehicle id → first collision time, every contact), and
+        for each other truth in ``truths`` (``rule``, ``sumo``: vehicle id → its first collision by that
+        truth) the time to it, ``time_to_<truth>_collision_s`` (:data:`TRUTH_TIME_COLUMNS`)."""
         import pyarrow as pa
         import pyarrow.parquet as pq
 
@@ -214,11 +221,12 @@ class RiskLog:
             table = self._read_parts()
             times = table.column("time_s").to_numpy()
             vids = table.column("vehicle_id").to_pylist()
-            t_coll = np.array([collisions.get(v, math.nan) for v in vids], dtype=np.float64)
-            later = np.nan_to_num(t_coll, nan=-np.inf) >= times - 1e-9
-            ttc = np.where(later, t_coll - times, np.nan)
+            later, ttc = _time_to(collisions, vids, times)
             table = table.append_column("collided_later", pa.array(later, pa.bool_()))
             table = table.append_column("time_to_collision_s", pa.array(ttc, pa.float64()))
+            for truth, column in TRUTH_TIME_COLUMNS.items():
+                if truth != "any" and truths is not None and truth in truths:
+                    table = table.append_column(column, pa.array(_time_to(truths[truth], vids, times)[1], pa.float64()))
             try:
                 with atomic_path(self.path) as tmp:
                     if self.path.suffix == ".csv":
@@ -282,6 +290,32 @@ class RiskLog:
         kept = (f"the {self.rows_on_disk} rows written before are in {self.parts} (read_log reads them)"
                 if self.rows_on_disk else "no rows had been written yet")
         return LogWriteError(f"risk log {self.path}: {what} ({_reason(exc)}); {kept}")
+
+
+def _time_to(collisions: dict[str, float], vids: list[str], times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per row: whether its vehicle's collision is still ahead, and how long until it (NaN when none)."""
+    t_coll = np.array([collisions.get(v, math.nan) for v in vids], dtype=np.float64)
+    later = np.nan_to_num(t_coll, nan=-np.inf) >= times - 1e-9
+    return later, np.where(later, t_coll - times, np.nan)
+
+
+def with_truth(table: Any, truth: str) -> Any:
+    """``table`` scored against ``truth`` (``rule``, ``sumo``, ``any``): its ``time_to_collision_s`` and
+    ``collided_later`` are that truth's. A log that does not carry the truth is refused in one line."""
+    import pyarrow as pa
+
+    from risk_plugin.sim.contacts import check_truth
+
+    column = TRUTH_TIME_COLUMNS[check_truth(truth)]
+    if column == "time_to_collision_s":
+        return table
+    if column not in table.column_names:
+        raise UserError(f"the risk log has no {column} (written before the truth rule, or unfinished): "
+                        f"score it with --truth any")
+    ttc = table.column(column)
+    table = table.set_column(table.column_names.index("time_to_collision_s"), "time_to_collision_s", ttc)
+    later = pa.array(np.isfinite(ttc.to_numpy(zero_copy_only=False).astype(np.float64)), pa.bool_())
+    return table.set_column(table.column_names.index("collided_later"), "collided_later", later)
 
 
 def read_parts(folder: str | os.PathLike[str]) -> Any:

@@ -100,6 +100,7 @@ def run(config: RunConfig, *, model: Any = None, model_meta: dict[str, Any] | No
     """Run the plugin to the end (``end_s``, the scenario's end, or no vehicles left)."""
     import tempfile
 
+    from risk_plugin.sim.contacts import collision_times
     from risk_plugin.sim.episode import scenario_action
     from risk_plugin.sim.frames import RecordConfig, open_bridge
     from risk_plugin.sim.scenarios import EGO_ID, ScenarioDriver, default_net_file, sample_params
@@ -187,11 +188,16 @@ def run(config: RunConfig, *, model: Any = None, model_meta: dict[str, Any] | No
             if plugin is not None:
                 plugin.close()  # the ground truth of vehicles still driving joins the collisions
             collisions = plugin.collisions if plugin is not None else {}
+            contacts = [e.as_dict() for events in plugin.contact_events.values() for e in events] \
+                if plugin is not None else []
+            contacts.sort(key=lambda e: (e["time_s"], e["vehicle_id"], e["source"]))
+            truths = collision_times(contacts)
+            truths["sumo"] = dict(plugin.sumo_collisions) if plugin is not None else {}  # also an unplaced report
             if plugin is None:  # SUMO refused to start: nothing ran, nothing to log
                 log.abandon()
             else:
                 try:
-                    written = log.close(collisions)
+                    written = log.close(collisions, truths=truths)
                 except UserError as exc:  # the disk is full: the rows written before stay in the parts
                     if error is None:
                         error = exc
@@ -216,6 +222,7 @@ def run(config: RunConfig, *, model: Any = None, model_meta: dict[str, Any] | No
                        collisions=dict(collisions), scores=scores,
                        extra={"brakes": dict(plugin.brakes) if plugin else {},
                               "sumo_collisions": dict(plugin.sumo_collisions) if plugin else {},
+                              "rule_collisions": truths["rule"], "contacts": contacts,
                               "first_flag": _first_flags(written),
                               "warnings": watch.warnings(evaluated=equipped)})
     tmpdir.cleanup()

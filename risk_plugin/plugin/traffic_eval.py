@@ -206,7 +206,7 @@ def _run_net(config: TrafficEvalConfig, sumocfg: Path, log: Path, model: Any, me
     result = run(rc, model=model, model_meta=meta)
     s = result.summary()
     return {k: s[k] for k in ("simulated_s", "wall_s", "realtime_factor", "evaluations", "equipped_vehicles",
-                              "collisions", "sumo_collisions")}
+                              "collisions", "sumo_collisions", "rule_collisions", "contacts")}
 
 
 SUMO_MATCH_S = 1.0  # a collision SUMO reports this soon after the boxes first touch is that contact

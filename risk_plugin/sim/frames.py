@@ -33,6 +33,7 @@ from render.errors import RenderError
 from render.poses import VehicleState
 from risk_plugin.errors import FieldError, UserError
 from risk_plugin.sim.conflict import CONFLICT_COLUMNS, ConflictMap
+from risk_plugin.sim.contacts import ContactEvent, describe_contact
 from risk_plugin.sim.geometry import NearestSearch
 from risk_plugin.sim.radar import RADAR_COLUMNS, Radar, RadarConfig, kinematics
 from risk_plugin.sim.road import ROAD_COLUMNS, Road
@@ -133,12 +134,18 @@ class Contact:
     overlap_t: float | None = None  # first box overlap
     sumo_hit_t: float | None = None  # first collision SUMO reported
     hit_with: str | None = None
+    # every contact as first seen by each account and with each other vehicle (at most
+    # MAX_CONTACT_EVENTS: with collisions warned, vehicles drive on through each other)
+    events: list[ContactEvent] = field(default_factory=list)
 
     @property
     def hit_t(self) -> float | None:
         """The first collision by either account (SUMO misses grazes and wrong-way cars)."""
         hits = [t for t in (self.overlap_t, self.sumo_hit_t) if t is not None]
         return min(hits) if hits else None
+
+
+MAX_CONTACT_EVENTS = 8
 
 
 @dataclass(frozen=True)
@@ -247,12 +254,15 @@ class FrameLoop:
             return None
         sim = self.sim
         t = float(sim.simulation.getTime())
+        reported: list[tuple[str, str, str]] = []  # (tracked vehicle, other, SUMO's collision type)
         for c in sim.simulation.getCollisions():
             for me, other in ((c.collider, c.victim), (c.victim, c.collider)):
                 tr = self._tracked.get(me)
-                if tr is not None and tr.contact.sumo_hit_t is None:
-                    tr.contact.sumo_hit_t = t
-                    tr.contact.hit_with = tr.contact.hit_with or other
+                if tr is not None:
+                    reported.append((me, other, str(getattr(c, "type", ""))))
+                    if tr.contact.sumo_hit_t is None:
+                        tr.contact.sumo_hit_t = t
+                        tr.contact.hit_with = tr.contact.hit_with or other
         states = snapshot(sim)
         for i, s in enumerate(states):
             tr = self._tracked.get(s.vehicle_id)
@@ -262,7 +272,9 @@ class FrameLoop:
                 states[i] = replace(s, color=tr.render_color)
         by_id = {s.vehicle_id: s for s in states}
         present = [v for v in self._tracked if v in by_id]
-        self._update_contacts(t, states, present)
+        for me, other, sumo_type in reported:
+            self._note_event(me, other, t, by_id, source="sumo", sumo_type=sumo_type)
+        self._update_contacts(t, states, present, by_id)
         step = int(round(t / self.step_length_s))
         tick = Tick(time_s=t, states=states, frame=step // self.frame_every if step % self.frame_every == 0 else None)
         if tick.frame is None or not present or self.record is None:
@@ -278,7 +290,8 @@ class FrameLoop:
             tick.vehicles[vid] = self._sense(vid, by_id[vid], t, observe=vid in watch, radar=radar)
         return tick
 
-    def _update_contacts(self, t: float, states: list[VehicleState], present: list[str]) -> None:
+    def _update_contacts(self, t: float, states: list[VehicleState], present: list[str],
+                         by_id: dict[str, VehicleState]) -> None:
         if not present:
             return
         nearest = NearestSearch(states).nearest_many(present)
@@ -288,9 +301,28 @@ class FrameLoop:
             c.distance_m, c.nearest_with = d, who
             if d < c.closest_m:
                 c.closest_m, c.closest_t, c.closest_with = d, t, who
-            if d == 0.0 and c.overlap_t is None:
-                c.overlap_t = t
-                c.hit_with = c.hit_with or who
+            if d == 0.0:
+                if c.overlap_t is None:
+                    c.overlap_t = t
+                    c.hit_with = c.hit_with or who
+                if who is not None:
+                    self._note_event(vid, who, t, by_id, source="boxes")
+
+    def _note_event(self, vid: str, other: str, t: float, by_id: dict[str, VehicleState], *, source: str,
+                    sumo_type: str = "") -> None:
+        """Describe the contact of ``vid`` with ``other`` the first time ``source`` sees it (contacts are
+        rare: the few TraCI calls for classes and lanes are made only then)."""
+        c = self._tracked[vid].contact
+        if len(c.events) >= MAX_CONTACT_EVENTS or any(e.other_id == other and e.source == source for e in c.events):
+            return
+        me, them = by_id.get(vid), by_id.get(other)
+        if me is None or them is None:  # one of them left the net in this step (SUMO removed it)
+            return
+        v = self.sim.vehicle
+        c.events.append(describe_contact(
+            me, them, time_s=t, source=source, vclass=str(v.getVehicleClass(vid)),
+            other_vclass=str(v.getVehicleClass(other)), lane=str(v.getLaneID(vid)), other_lane=str(v.getLaneID(other)),
+            sumo_type=sumo_type))
 
     def _sense(self, vid: str, s: VehicleState, t: float, *, observe: bool, radar: tuple | None) -> VehicleFrame:
         tr = self._tracked[vid]

@@ -209,3 +209,15 @@ class NearestSearch:
         return [(self.states[i].vehicle_id, self.states[j].vehicle_id, float(dd))
                 for i, j, dd in zip(ii.tolist(), jj.tolist(), d.tolist(), strict=True) if dd < within_m]
 
+
+
+def overlap_depth(a: Box, b: Box) -> float:
+    """How deep two boxes overlap: the smallest overlap of their projections over the four edge
+    normals (the translation that would separate them, separating-axis theorem); 0 when apart."""
+    ca, cb = box_corners(a), box_corners(b)
+    depth = math.inf
+    for yaw in (a[2], b[2]):
+        for axis in ((math.cos(yaw), math.sin(yaw)), (-math.sin(yaw), math.cos(yaw))):
+            pa, pb = ca @ axis, cb @ axis
+            depth = min(depth, min(pa.max(), pb.max()) - max(pa.min(), pb.min()))
+    return max(float(depth), 0.0)
