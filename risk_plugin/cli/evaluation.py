@@ -95,6 +95,11 @@ def add_traffic_eval(sub: argparse._SubParsersAction) -> None:
            default_text="the model's (model.json serving.flag_time_constant_s), else 0",
            help="s: flag on an exponential average of each vehicle's p_mean (0: on each prediction)")
     option(p, "--seed", type=int, field="TrafficEvalConfig.seed", help="SUMO, equipment and MC seed")
+    option(p, "--baselines", default=plugin_default("baselines"), convert=",".join,
+           help="comma list of the baselines run beside the DPM: ttc, drac, pet (SUMO's SSM device), ttc2d")
+    p.add_argument("--truth", default="rule", metavar="TRUTH",
+                   help="the collisions the warning trade-off's headline counts: rule, sumo or any (every truth "
+                        "is scored in the JSON) (default: rule)")
     p.add_argument("--card", action="store_true",
                    help="also write the by-net table into --model's MODEL_CARD.md (replacing an earlier one)")
     p.add_argument("--json", action="store_true", help="print the report as one JSON object")
@@ -114,12 +119,16 @@ def _cmd_traffic_eval(args: argparse.Namespace) -> int:
                                                 insert_until_s=args.insert_until),
         trained_junction_types=csv_list(args.trained_junction_types), equip_probability=args.equip_probability,
         end_s=args.end, seed=args.seed, plugin=PluginConfig(samples=args.samples, every=args.every,
-                                                            flag_time_constant_s=args.flag_time_constant))
+                                                            flag_time_constant_s=args.flag_time_constant,
+                                                            baselines=csv_list(args.baselines)))
+    from risk_plugin.sim.contacts import check_truth
+
+    check_truth(args.truth)
     if args.card and args.model is None:
         from risk_plugin.errors import UserError
 
         raise UserError("--card needs --model DIR (the shipped model's card is package data)")
-    report = run_traffic_eval(cfg, out=args.out, log=lambda m: print(m, file=sys.stderr, flush=True))
+    report = run_traffic_eval(cfg, out=args.out, log=lambda m: print(m, file=sys.stderr, flush=True), truth=args.truth)
     if args.card:
         from risk_plugin.cli.model import command_line
         from risk_plugin.plugin.traffic_eval import write_card_section

@@ -131,11 +131,17 @@ def _add_plugin_args(p: argparse.ArgumentParser, *, model_field: str) -> None:
     option(p, "--react-quantile", type=float, field="PluginConfig.react_quantile_threshold",
            default_text="the model's (model.json serving.react_quantile_threshold), else 0.5",
            help="brake when p_q05 >= this")
+    option(p, "--react-on", field="PluginConfig.react_on", choices=("p_q05", "p_mean", "flag"),
+           default_text="the model's (model.json serving.react_on), else p_q05",
+           help="what triggers a DPM brake: p_q05 or p_mean >= --react-quantile, or the flag itself")
     option(p, "--brake-decel", type=float, field="PluginConfig.brake_decel_mps2", help="braking deceleration m/s^2")
     option(p, "--brake-release", type=float, field="PluginConfig.brake_release_s",
            help="s a braked vehicle waits after its warning clears before it drives on")
     option(p, "--ttc-threshold", type=float, field="PluginConfig.ttc_threshold_s", help="SSM TTC warning threshold, s")
     option(p, "--no-ttc", action="store_true", field="PluginConfig.ttc_baseline", help="no SSM device baseline")
+    option(p, "--baselines", field="PluginConfig.baselines", convert=",".join,
+           help="comma list of the baselines logged beside the DPM: ttc, drac, pet (SUMO's SSM device), "
+                "ttc2d (2-D TTC of the footprints)")
     option(p, "--no-color", action="store_true", field="PluginConfig.color_by_risk",
            help="do not colour vehicles by risk")
     option(p, "--bf16", action="store_true", field="PluginConfig.bf16", help="bfloat16 autocast for the model")
@@ -153,10 +159,10 @@ def _plugin_config(args: argparse.Namespace) -> Any:
 
     return PluginConfig(samples=args.samples, every=args.every, flag_threshold=args.flag_threshold,
                         flag_time_constant_s=args.flag_time_constant, react=args.react, react_source=args.react_source,
-                        react_quantile_threshold=args.react_quantile, brake_decel_mps2=args.brake_decel,
+                        react_quantile_threshold=args.react_quantile, react_on=args.react_on, brake_decel_mps2=args.brake_decel,
                         brake_release_s=args.brake_release,
                         ttc_threshold_s=args.ttc_threshold, ttc_baseline=not args.no_ttc,
-                        color_by_risk=not args.no_color, seed=args.seed, bf16=args.bf16,
+                        baselines=csv_list(args.baselines), color_by_risk=not args.no_color, seed=args.seed, bf16=args.bf16,
                         fresh_masks=args.fresh_masks)
 
 
@@ -355,6 +361,10 @@ def _add_report(sub: argparse._SubParsersAction) -> None:
     option(p, "--ttc-threshold", type=float, field="PluginConfig.ttc_threshold_s",
            help="the SSM TTC threshold, s, a risk log was written with: its TTC score then gives the trade-off "
                 "over TTC thresholds (a sweep folder's own is read from its sweep.json)")
+    p.add_argument("--truth", default=None, metavar="TRUTH",
+                   help="which contacts count as collisions: rule (the truth rule: no walking-pace touches, no "
+                        "cyclists merging), sumo (SUMO's own collision list) or any (every contact) (default: rule, "
+                        "or any for a log written before the truth rule)")
     p.add_argument("--json", action="store_true", help="print the report as one JSON object")
     p.set_defaults(func=_cmd_report)
 
@@ -370,7 +380,11 @@ def _cmd_report(args: argparse.Namespace) -> int:
         check_output_dir(args.out, what="--out")
     else:
         check_output_dir(Path(args.path) if kind == "sweep" else Path(args.path).parent, what="the figures' folder")
-    res = report(args.path, out=args.out, ttc_threshold_s=args.ttc_threshold)
+    if args.truth is not None:
+        from risk_plugin.sim.contacts import check_truth
+
+        check_truth(args.truth)
+    res = report(args.path, out=args.out, ttc_threshold_s=args.ttc_threshold, truth=args.truth)
     if args.json:
         print_json({k: v for k, v in res.items() if k != "markdown"})
         return 0

@@ -20,6 +20,10 @@ from risk_plugin.sim.road import ROAD_COLUMNS
 from risk_plugin.sim.sensors import SensorConfig
 
 REACTIONS = ("none", "brake")
+# what a DPM brake is triggered on: the 5 % quantile of the MC passes >= react_quantile_threshold
+# ("flagged with confidence", the paper model's rule), p_mean >= it, or the served flag itself
+# (p_mean, or its exponential average, >= flag_threshold): the flag comes seconds earlier
+REACT_STATISTICS = ("p_q05", "p_mean", "flag")
 DEFAULT_FLAG_THRESHOLD = 0.5  # a model that names no operating point of its own
 MAX_SAMPLES = 10_000  # see the module docstring: memory per vehicle grows with it, accuracy does not need more
 SOURCES = ("dpm", "ttc")
@@ -45,6 +49,9 @@ class PluginConfig:
     # up. None: the model's own (model.json serving.react_quantile_threshold; a calibrated model's is
     # its flag threshold), DEFAULT_FLAG_THRESHOLD where it names none
     react_quantile_threshold: float | None = None
+    # which statistic triggers a DPM brake (REACT_STATISTICS). None: the model's own
+    # (model.json serving.react_on), p_q05 where it names none
+    react_on: str | None = None
     brake_decel_mps2: float = 6.0
     brake_release_s: float = 2.0  # a braked vehicle moves again once its warning has been clear this long
     color_by_risk: bool = True
@@ -77,6 +84,8 @@ class PluginConfig:
             raise bad("every", f"must be >= 1, got {self.every}")
         if self.react not in REACTIONS:
             raise bad("react", f"must be one of {', '.join(REACTIONS)}, got {self.react!r}")
+        if self.react_on is not None and self.react_on not in REACT_STATISTICS:
+            raise bad("react_on", f"must be one of {', '.join(REACT_STATISTICS)}, got {self.react_on!r}")
         if self.react_source not in SOURCES:
             raise bad("react_source", f"must be one of {', '.join(SOURCES)}, got {self.react_source!r}")
         from risk_plugin.plugin.baselines import BASELINES
@@ -84,7 +93,7 @@ class PluginConfig:
         object.__setattr__(self, "baselines", tuple(dict.fromkeys(self.baselines)))
         unknown = [b for b in self.baselines if b not in BASELINES]
         if unknown:
-            raise bad("baselines", f"unknown baseline {unknown[0]!r}: one of {', '.join(BASELINES)}")
+            raise bad("baselines", f"names an unknown baseline {unknown[0]!r}: one of {', '.join(BASELINES)}")
         if self.react_source == "ttc" and not (self.ttc_baseline and "ttc" in self.baselines):
             raise bad("react_source", "ttc needs the TTC baseline (SSM device)")
         tau = self.flag_time_constant_s
@@ -188,6 +197,11 @@ def resolve_for_model(config: PluginConfig, meta: dict) -> PluginConfig:
     for key in ("flag_threshold", "react_quantile_threshold"):
         if getattr(config, key) is None:
             config = replace(config, **{key: model_flag_threshold(meta, key)})
+    if config.react_on is None:
+        react_on = _serving(meta).get("react_on", "p_q05")
+        if react_on not in REACT_STATISTICS:
+            raise UserError(f"model.json: serving.react_on must be one of {', '.join(REACT_STATISTICS)}, got {react_on!r}")
+        config = replace(config, react_on=react_on)
     return config
 
 

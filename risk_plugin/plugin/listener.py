@@ -215,7 +215,10 @@ class RiskPlugin(StepListener):
                 # Hysteresis: brake on a confident flag, hold while the vehicle is still flagged.
                 # Releasing as soon as p_q05 dips (it flickers while a crossing car is in front)
                 # would drive the vehicle into the very car it stopped for.
-                trigger, hold = est.p_q05 >= self.cfg.react_quantile_threshold, flagged
+                on = self.cfg.react_on
+                trigger = flagged if on == "flag" else \
+                    (est.p_mean if on == "p_mean" else est.p_q05) >= self.cfg.react_quantile_threshold
+                hold = flagged
             else:
                 trigger = hold = ttc_flag
             if self.cfg.react == "brake":

@@ -268,17 +268,51 @@ def tradeoff(logs: Sequence[tuple[Any, float]], *, dpm_marked: Sequence[float] =
     return curves
 
 
+def resolve_truth(tables: Sequence[Any], truth: str | None) -> str:
+    """``truth``, checked; None: ``rule`` when every table carries it, else ``any`` (older logs)."""
+    from risk_plugin.plugin.risklog import TRUTH_TIME_COLUMNS
+    from risk_plugin.sim.contacts import check_truth
+
+    if truth is not None:
+        return check_truth(truth)
+    return "rule" if all(TRUTH_TIME_COLUMNS["rule"] in t.column_names for t in tables) else "any"
+
+
+def decision_of(logs: Sequence[tuple[Any, float]], truth: str | None) -> dict[str, Any] | None:
+    """The warning trade-off (plugin/decision.py) pooled over ``logs`` ((table, evaluation interval)
+    pairs of one interval), thresholds drawn on the logged p_mean and measures."""
+    import pyarrow as pa
+
+    from risk_plugin.plugin.decision import decision_table, strip_curves
+
+    if not logs:
+        return None
+    tables = []
+    for i, (t, _) in enumerate(logs):  # vehicle ids are per run: qualify them when pooling several
+        ids = t.column("vehicle_id").to_pylist() if len(logs) == 1 else [f"{i}/{v}" for v in t.column("vehicle_id").to_pylist()]
+        tables.append(t.set_column(t.column_names.index("vehicle_id"), "vehicle_id", pa.array(ids, pa.string())))
+    truth = resolve_truth(tables, truth)
+    table = pa.concat_tables(tables, promote_options="default")
+    return strip_curves(decision_table(table, eval_interval_s=logs[0][1], truth=truth))
+
+
 def log_report(path: str | Path, *, out: str | Path | None = None, ttc_threshold_s: float | None = None,
-               figures: bool = True) -> dict[str, Any]:
-    """One risk log: its per-method scores and its trade-off figure (``out``, default its folder)."""
+               figures: bool = True, truth: str | None = None) -> dict[str, Any]:
+    """One risk log: its per-method scores, its warning trade-off against ``truth`` (plugin/decision.py)
+    and its trade-off figure (``out``, default its folder)."""
+    from risk_plugin.plugin.decision import decision_markdown
+
     path = Path(path)
     table = load_log(path)
     eval_s = eval_interval_s(table)
+    resolve_truth([table], truth)  # a truth the log does not carry is refused before any work
     scores = [s for m in sorted(set(table.column("method").to_pylist()))
               if (s := method_scores(table, m, eval_interval_s=eval_s)) is not None]
     equipped = len(set(table.column("vehicle_id").to_pylist()))
+    decision = decision_of([(table, eval_s)], truth)
     result: dict[str, Any] = {"kind": "log", "log": str(path), "eval_interval_s": eval_s,
-                              "equipped_vehicles": equipped, "scores": scores, "markdown": scores_markdown(scores),
+                              "equipped_vehicles": equipped, "scores": scores, "decision": decision,
+                              "markdown": scores_markdown(scores) + "\n" + decision_markdown(decision),
                               "figures": []}
     if figures:
         from risk_plugin.plugin.report_figures import tradeoff_figure
@@ -343,9 +377,11 @@ def _log_path(folder: Path, row: dict[str, Any]) -> Path | None:
     return None
 
 
-def sweep_report(folder: str | Path, *, out: str | Path | None = None, figures: bool = True) -> dict[str, Any]:
-    """A sweep folder: its results table (the traffic table, or the scenario sweep's summary) and
-    its figures (into ``out``, default the folder)."""
+def sweep_report(folder: str | Path, *, out: str | Path | None = None, figures: bool = True,
+                 truth: str | None = None) -> dict[str, Any]:
+    """A sweep folder: its results table (the traffic table, or the scenario sweep's summary), the
+    warning trade-off of its runs without reaction against ``truth`` and its figures (into ``out``,
+    default the folder)."""
     folder = Path(folder)
     config, rows = read_sweep(folder)
     traffic = isinstance(config, TrafficSweepConfig)
@@ -359,6 +395,13 @@ def sweep_report(folder: str | Path, *, out: str | Path | None = None, figures: 
     result: dict[str, Any] = {"kind": "sumocfg sweep" if traffic else "scenario sweep", "folder": str(folder),
                               "runs": len(rows), "missing_runs": grid_size - len(rows), "table": table,
                               "markdown": md, "figures": [], "notes": []}
+    base = [p for r in rows if r["variant"] == "none" and (p := _log_path(folder, r)) is not None]
+    decision = decision_of([(load_log(p), FRAME_PERIOD_S * config.plugin.every) for p in base], truth)
+    if decision is not None:
+        from risk_plugin.plugin.decision import decision_markdown
+
+        result["decision"] = decision
+        result["markdown"] += "\nRuns without reaction, pooled. " + decision_markdown(decision)
     if figures and rows:
         result["figures"], result["notes"] = _sweep_figures(config, rows, table, folder,
                                                             Path(out) if out is not None else folder)
@@ -409,13 +452,13 @@ def _collision_groups(config: SweepConfig | TrafficSweepConfig,
     return [(k[0], sorted(v, key=lambda b: order[b[1]])) for k, v in groups.items()]
 
 
-def report(path: str | Path, *, out: str | Path | None = None, ttc_threshold_s: float | None = None
-           ) -> dict[str, Any]:
+def report(path: str | Path, *, out: str | Path | None = None, ttc_threshold_s: float | None = None,
+           truth: str | None = None) -> dict[str, Any]:
     """``risk-plugin report PATH``: a risk log (.parquet/.csv) or a sweep folder; else one line."""
     path = Path(path)
     if classify(path) == "sweep":
-        return sweep_report(path, out=out)
-    return log_report(path, out=out, ttc_threshold_s=ttc_threshold_s)
+        return sweep_report(path, out=out, truth=truth)
+    return log_report(path, out=out, ttc_threshold_s=ttc_threshold_s, truth=truth)
 
 
 def classify(path: str | Path) -> str:

@@ -262,8 +262,32 @@ def _refuse_calibration_nets(meta: dict[str, Any], factory: Any) -> None:
                             f"judge it on another --factory-seed")
 
 
-def run_traffic_eval(config: TrafficEvalConfig, *, out: str | Path, log: Any = None) -> dict[str, Any]:
-    """See the module docstring; returns the pooled report (also written to ``out``)."""
+def judged_decisions(table: Any, nets: dict[str, dict[str, Any]], *, every: int, time_constant_s: float,
+                     truth: str = "rule") -> dict[str, Any]:
+    """The warning trade-off of every method against every truth the logs carry
+    (:func:`~risk_plugin.plugin.decision.decision_table`, without its curves), ``truth`` first (the
+    headline's), and the nets' contacts by kind (:mod:`risk_plugin.sim.contacts`)."""
+    from risk_plugin.plugin.decision import decision_table, strip_curves
+    from risk_plugin.sim.contacts import TRUTHS, check_truth, contact_kinds_table, first_contacts
+
+    decisions: dict[str, Any] = {}
+    for t in [check_truth(truth), *(t for t in TRUTHS if t != truth)]:
+        try:
+            decisions[t] = strip_curves(decision_table(table, eval_interval_s=every * FRAME_S, truth=t,
+                                                       time_constant_s=time_constant_s))
+        except UserError:  # logs written before the truth columns: that truth is not there to score
+            continue
+    contacts = None
+    if all(n.get("contacts") is not None for n in nets.values()):
+        contacts = contact_kinds_table([{**c, "vehicle_id": f"{net}/{c['vehicle_id']}"}
+                                        for net, n in nets.items() for c in first_contacts(n["contacts"])])
+    return {"decision": decisions, "contact_kinds": contacts}
+
+
+def run_traffic_eval(config: TrafficEvalConfig, *, out: str | Path, log: Any = None,
+                     truth: str = "rule") -> dict[str, Any]:
+    """See the module docstring; returns the pooled report (also written to ``out``). ``truth``: the
+    collisions the headline of the warning trade-off counts (every truth the logs carry is scored)."""
     import pyarrow as pa
     import pyarrow.compute as pc
 
@@ -328,6 +352,8 @@ def run_traffic_eval(config: TrafficEvalConfig, *, out: str | Path, log: Any = N
               "in_distribution": pooled["in"], "out_of_distribution": pooled["out"],
               "dpm_by_threshold": by_threshold,
               "by_collision_source": score_by_source(everything, collision_sources(per_net), every=config.plugin.every),
+              **judged_decisions(everything, per_net, every=config.plugin.every,
+                                 time_constant_s=config.plugin.flag_time_constant_s or 0.0, truth=truth),
               "rejected_nets": built.rejected}
     atomic_write_text(out / "traffic_eval.json", json.dumps(report, indent=2, default=str) + "\n")
     atomic_write_text(out / "traffic_eval.md", format_report(report))
@@ -374,6 +400,7 @@ def format_table(named: list[tuple[str, str, str, dict[str, Any]]], report: dict
         lines += [f"- {m}: false flags / h {i['false_flags_per_hour'][0]:.1f} – {i['false_flags_per_hour'][1]:.1f}; "
                   f"calm flagged {i['calm_flagged_share'][0]:.4f} – {i['calm_flagged_share'][1]:.4f}" for m, i in spans]
     lines += source_lines(report.get("by_collision_source"))
+    lines += decision_lines(report)
     cal = [(name, (report.get(key) or {}).get("dpm") or {}) for name, key in (
         ("all held-out nets", "pooled"), ("seen junction types", "in_distribution"),
         ("unseen junction types", "out_of_distribution"))]
@@ -397,6 +424,21 @@ def format_table(named: list[tuple[str, str, str, dict[str, Any]]], report: dict
                          f"{fmt_value(r['mean_lead_time_s'], '.2f')} | {fmt_value(r['false_flags_per_hour'], '.1f')} | "
                          f"{fmt_value(r['calm_flagged_share'], '.4f')} |")
     return "\n".join(lines) + "\n"
+
+
+def decision_lines(report: dict[str, Any]) -> list[str]:
+    """The markdown of the contacts by kind and of the warning trade-off per truth."""
+    from risk_plugin.plugin.decision import decision_markdown
+    from risk_plugin.sim.contacts import contact_kinds_markdown
+
+    lines: list[str] = []
+    if report.get("contact_kinds"):
+        lines += ["", "Contacts by kind (each vehicle's first contact; the truth rule counts every kind but "
+                      "`touch` and `cyclists_merging`: docs/architecture.md §3):", "",
+                  contact_kinds_markdown(report["contact_kinds"]).rstrip()]
+    for decision in (report.get("decision") or {}).values():
+        lines += ["", decision_markdown(decision).rstrip()]
+    return lines
 
 
 def source_lines(by_source: dict[str, Any] | None) -> list[str]:

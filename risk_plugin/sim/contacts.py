@@ -162,3 +162,53 @@ def check_truth(truth: str) -> str:
 
         raise UserError(f"unknown --truth {truth!r}: one of {', '.join(TRUTHS)}")
     return truth
+
+
+def first_contacts(events: list[ContactEvent | dict], *, match_s: float = 1.0,
+                   rule: TruthRule | None = None) -> list[dict[str, object]]:
+    """Each vehicle's first contact (the earliest event by either account), with whether SUMO
+    reported a collision of that vehicle within ``match_s`` of it and whether the rule counts it."""
+    rule = rule or TruthRule()
+    by_vehicle: dict[str, list[dict]] = {}
+    for e in events:
+        d = e if isinstance(e, dict) else e.as_dict()
+        by_vehicle.setdefault(str(d["vehicle_id"]), []).append(d)
+    out = []
+    for vid, evs in sorted(by_vehicle.items()):
+        first = min(evs, key=lambda d: (float(d["time_s"]), d["source"] != "boxes"))
+        sumo = [float(d["time_s"]) for d in evs if d["source"] == "sumo"]
+        out.append({**first, "sumo_reported": bool(sumo) and min(sumo) - float(first["time_s"]) <= match_s + 1e-9,
+                    "counts": rule.counts(first)})
+    return out
+
+
+def contact_kinds_table(contacts: list[dict[str, object]]) -> list[dict[str, object]]:
+    """Per kind (:data:`KINDS` order): how many first contacts, how many SUMO reported, how many the
+    rule counts, their median relative speed and overlap depth, and the vehicle-class pairs seen."""
+    import statistics
+
+    rows = []
+    for kind in KINDS:
+        of = [c for c in contacts if c["kind"] == kind]
+        if not of:
+            continue
+        pairs: dict[str, int] = {}
+        for c in of:
+            key = "–".join(sorted((str(c["vclass"]), str(c["other_vclass"]))))
+            pairs[key] = pairs.get(key, 0) + 1
+        rows.append({"kind": kind, "contacts": len(of), "sumo_reported": sum(bool(c["sumo_reported"]) for c in of),
+                     "counted": sum(bool(c["counts"]) for c in of),
+                     "median_relative_speed_mps": statistics.median(float(c["relative_speed_mps"]) for c in of),
+                     "median_overlap_depth_m": statistics.median(float(c["overlap_depth_m"]) for c in of),
+                     "class_pairs": dict(sorted(pairs.items(), key=lambda kv: -kv[1]))})
+    return rows
+
+
+def contact_kinds_markdown(rows: list[dict[str, object]]) -> str:
+    lines = ["| kind | contacts | SUMO reported | counted by the rule | median relative speed m/s | "
+             "median overlap m | vehicle classes |", "|---|---|---|---|---|---|---|"]
+    for r in rows:
+        classes = ", ".join(f"{k} {v}" for k, v in r["class_pairs"].items())  # type: ignore[union-attr]
+        lines.append(f"| {r['kind']} | {r['contacts']} | {r['sumo_reported']} | {r['counted']} | "
+                     f"{r['median_relative_speed_mps']:.2f} | {r['median_overlap_depth_m']:.2f} | {classes} |")
+    return "\n".join(lines) + "\n"

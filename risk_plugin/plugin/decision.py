@@ -1,0 +1,216 @@
+"""The decision a user acts on: warnings, scored event by event, for the DPM and every baseline.
+
+A user does not act on a ranking but on a warning at one operating point. For each method of a
+risk log (the DPM and the baselines of :mod:`risk_plugin.plugin.baselines`) the warning is drawn
+from one score per row (the DPM's ``p_mean``, exponentially averaged as served when the model has
+a flag time constant; a baseline's raw ``measure``, oriented so that larger is more critical) at
+every threshold, and scored as events (:class:`~risk_plugin.plugin.risklog.FlagTimeline`):
+
+* a *warning onset* is a rising edge of the flag of one vehicle; it is *false* when no collision
+  of that vehicle follows within the horizon (5 s); false onsets are counted per hour of equipped
+  driving;
+* a collision is *warned* when its vehicle is flagged within the horizon before it; its *lead* is
+  the collision time less the first such flag; warned at least 1 s and at least 2 s ahead are
+  counted apart, since a brake needs time.
+
+:func:`decision_table` gives, per method, the curve over thresholds and one *operating point* per
+false-onset budget (1 to 100 per equipped hour: the threshold that warns the most collisions at
+least 1 s ahead within the budget), the point as logged (the served flags), and the headline:
+at the false-onset rate of SUMO's TTC as served, how many collisions the DPM warns and how much
+earlier. The collisions are those of one truth (:mod:`risk_plugin.sim.contacts`); vehicles whose
+only contacts that truth does not count are left out (neither collisions nor calm).
+"""
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+from risk_plugin.errors import UserError
+from risk_plugin.plugin.risklog import HORIZON_S, FlagTimeline, with_truth
+
+BUDGETS_PER_HOUR = (1, 2, 3, 5, 7, 10, 15, 20, 30, 50, 70, 100)
+LEADS_S = (1.0, 2.0)
+CURVE_POINTS = 400  # thresholds tried per method (quantiles of its score)
+
+
+def check_baselines(names: Sequence[str]) -> tuple[str, ...]:
+    """The names if each is a known baseline, else a one-line error naming the known ones."""
+    from risk_plugin.plugin.baselines import BASELINES
+
+    for n in names:
+        if n not in BASELINES:
+            raise UserError(f"unknown baseline {n!r}: one of {', '.join(BASELINES)}")
+    return tuple(names)
+
+
+def truth_rows(table: Any, truth: str) -> Any:
+    """``table`` scored against ``truth``, without the vehicles that touched another only in ways the
+    truth does not count (their warnings are neither false alarms nor warned collisions)."""
+    import pyarrow.compute as pc
+
+    scored = with_truth(table, truth)
+    if truth == "any":
+        return scored
+    any_ahead = np.isfinite(table.column("time_to_collision_s").to_numpy(zero_copy_only=False).astype(np.float64))
+    truth_ahead = np.isfinite(scored.column("time_to_collision_s").to_numpy(zero_copy_only=False).astype(np.float64))
+    vids = np.asarray(table.column("vehicle_id").to_pylist(), dtype=object)
+    other = set(vids[any_ahead].tolist()) - set(vids[truth_ahead].tolist())
+    if not other:
+        return scored
+    import pyarrow as pa
+
+    return scored.filter(pc.invert(pc.is_in(scored.column("vehicle_id"), value_set=pa.array(sorted(other)))))
+
+
+def method_score(rows: Any, method: str, *, time_constant_s: float = 0.0) -> np.ndarray:
+    """What a method's warning is drawn on, larger = more critical, one value per row of ``rows``
+    (one method's rows): the DPM's flag score as served; a baseline's measure, oriented."""
+    if method == "dpm":
+        from risk_plugin.plugin.traffic_eval import flag_scores
+
+        return flag_scores(rows, time_constant_s)
+    from risk_plugin.plugin.baselines import BASELINES
+
+    if method in BASELINES and "measure" in rows.column_names:
+        measure = rows.column("measure").to_numpy(zero_copy_only=False).astype(np.float64)
+        if np.isfinite(measure).any() or np.isinf(measure).any():
+            return BASELINES[method].critical_score(measure)
+    return rows.column("p_mean").to_numpy(zero_copy_only=False).astype(np.float64)  # a log older than measure
+
+
+def _outcome(timeline: FlagTimeline, flagged: np.ndarray, hours: float) -> dict[str, Any]:
+    leads = timeline.leads_s(flagged)
+    n = timeline.collisions
+    out: dict[str, Any] = {"false_onsets_per_hour": float(timeline.false_flags(flagged).sum()) / hours,
+                           "collisions": n, "warned": int(len(leads))}
+    for lead in LEADS_S:
+        k = int((leads >= lead - 1e-9).sum())
+        out[f"warned_{lead:g}s"] = k
+        out[f"share_warned_{lead:g}s"] = k / n if n else None
+    out["mean_lead_s"] = float(np.mean(leads)) if len(leads) else None
+    out["median_lead_s"] = float(np.median(leads)) if len(leads) else None
+    return out
+
+
+def _thresholds(score: np.ndarray) -> np.ndarray:
+    finite = np.unique(score[np.isfinite(score)])
+    if len(finite) <= CURVE_POINTS:
+        return finite
+    # the budgets flag a small share of rows: quantiles dense in the upper tail
+    levels = 1.0 - np.geomspace(1e-5, 0.5, CURVE_POINTS)
+    return np.unique(np.quantile(score[np.isfinite(score)], levels, method="lower"))
+
+
+def method_tradeoff(rows: Any, method: str, *, eval_interval_s: float, time_constant_s: float = 0.0,
+                    horizon_s: float = HORIZON_S, budgets: Sequence[float] = BUDGETS_PER_HOUR) -> dict[str, Any]:
+    """One method's curve, its operating point per false-onset budget, and its point as logged."""
+    timeline = FlagTimeline.of(rows, horizon_s=horizon_s)
+    hours = max(rows.num_rows * eval_interval_s / 3600.0, 1e-12)
+    score = method_score(rows, method, time_constant_s=time_constant_s)
+    curve = [{"threshold": float(t), **_outcome(timeline, score >= t, hours)} for t in _thresholds(score)]
+    points = []
+    for budget in budgets:
+        within = [c for c in curve if c["false_onsets_per_hour"] <= budget + 1e-9]
+        best = max(within, key=lambda c: (c["warned_1s"], c["warned"], c["mean_lead_s"] or 0.0), default=None)
+        points.append({"budget_per_hour": float(budget), **(best or {"threshold": None,
+                                                                     **_outcome(timeline, score > np.inf, hours)})})
+    logged = _outcome(timeline, rows.column("flagged").to_numpy(zero_copy_only=False).astype(bool), hours)
+    return {"method": method, "rows": rows.num_rows, "hours": hours, "curve": curve, "operating_points": points,
+            "as_logged": logged}
+
+
+def decision_table(table: Any, *, eval_interval_s: float, truth: str = "rule", time_constant_s: float = 0.0,
+                   horizon_s: float = HORIZON_S, methods: Sequence[str] | None = None) -> dict[str, Any]:
+    """Every method's :func:`method_tradeoff` against ``truth``, and the headline (module docstring)."""
+    import pyarrow.compute as pc
+
+    scored = truth_rows(table, truth)
+    present = sorted(set(scored.column("method").to_pylist()), key=lambda m: (m != "dpm", m))
+    out: dict[str, Any] = {"truth": truth, "horizon_s": horizon_s, "methods": {}}
+    for method in present if methods is None else [m for m in present if m in methods]:
+        rows = scored.filter(pc.equal(scored.column("method"), method))
+        out["methods"][method] = method_tradeoff(rows, method, eval_interval_s=eval_interval_s,
+                                                 time_constant_s=time_constant_s if method == "dpm" else 0.0,
+                                                 horizon_s=horizon_s)
+    out["headline"] = headline(out["methods"])
+    return out
+
+
+def headline(methods: dict[str, Any], *, reference: str = "ttc") -> dict[str, Any] | None:
+    """At the false-onset rate of ``reference`` as served: the DPM's best point within that rate
+    beside the reference's own (warned, at least 1 s ahead, mean lead)."""
+    if "dpm" not in methods or reference not in methods:
+        return None
+    ref = methods[reference]["as_logged"]
+    rate = ref["false_onsets_per_hour"]
+    dpm = methods["dpm"]
+    within = [c for c in dpm["curve"] if c["false_onsets_per_hour"] <= rate + 1e-9]
+    best = max(within, key=lambda c: (c["warned"], c["warned_1s"], c["mean_lead_s"] or 0.0), default=None)
+    out = {"reference": reference, "false_onsets_per_hour": rate, "collisions": ref["collisions"],
+           "reference_warned": ref["warned"], "reference_warned_1s": ref["warned_1s"],
+           "reference_mean_lead_s": ref["mean_lead_s"], "dpm": best}
+    if best is not None:
+        out["warned_ratio"] = best["warned"] / ref["warned"] if ref["warned"] else None
+        out["lead_gain_s"] = (best["mean_lead_s"] - ref["mean_lead_s"]) \
+            if best["mean_lead_s"] is not None and ref["mean_lead_s"] is not None else None
+    return out
+
+
+def threshold_text(method: str, threshold: float | None) -> str:
+    """A method's threshold in its own terms: ``p ≥ 0.087`` for the DPM, ``≤ 2.9 s`` for a time."""
+    if threshold is None or not math.isfinite(threshold):
+        return "–"
+    if method == "dpm":
+        return f"p ≥ {threshold:.4g}"
+    from risk_plugin.plugin.baselines import BASELINES
+
+    b = BASELINES.get(method)
+    if b is None:
+        return f"score ≥ {threshold:.4g}"
+    return f"≤ {-threshold:.3g} {b.unit}" if b.critical == "low" else f"≥ {threshold:.3g} {b.unit}"
+
+
+def _f(v: Any, fmt: str) -> str:
+    return "–" if v is None or (isinstance(v, float) and math.isnan(v)) else format(v, fmt)
+
+
+def headline_sentence(decision: dict[str, Any]) -> str:
+    h = decision.get("headline")
+    if not h:
+        return "no headline: the DPM or SUMO's TTC is not in the log"
+    d = h["dpm"]
+    if d is None:
+        return (f"at TTC's {h['false_onsets_per_hour']:.1f} false onsets per equipped hour the DPM has no "
+                f"threshold that stays within it ({decision['truth']} collisions)")
+    gain = h.get("lead_gain_s")
+    return (f"{decision['truth']} collisions: at TTC's false-alarm rate ({h['false_onsets_per_hour']:.1f} false "
+            f"onsets per equipped hour) the DPM warns {d['warned']} of {h['collisions']} "
+            f"({d['warned_1s']} at least 1 s ahead), TTC {h['reference_warned']} ({h['reference_warned_1s']}); "
+            f"mean lead {_f(d['mean_lead_s'], '.2f')} s vs {_f(h['reference_mean_lead_s'], '.2f')} s"
+            + (f" ({gain:+.2f} s)" if gain is not None else ""))
+
+
+def decision_markdown(decision: dict[str, Any], *, budgets: Sequence[float] = (1, 2, 5, 10, 20, 50, 100)) -> str:
+    """The operating points as a table: one row per method and false-onset budget, then as logged."""
+    lines = [f"Warnings against {decision['truth']} collisions (horizon {decision['horizon_s']:g} s): "
+             + headline_sentence(decision) + ".", "",
+             "| method | false onsets / h (budget) | threshold | warned | ≥ 1 s | ≥ 2 s | mean lead s | median lead s |",
+             "|---|---|---|---|---|---|---|---|"]
+    for method, m in decision["methods"].items():
+        rows = [("as logged", {**m["as_logged"], "threshold": None})]
+        rows += [(f"≤ {p['budget_per_hour']:g}", p) for p in m["operating_points"] if p["budget_per_hour"] in budgets]
+        for label, p in rows:
+            n = p["collisions"]
+            lines.append(f"| {method} | {_f(p['false_onsets_per_hour'], '.1f')} ({label}) | "
+                         f"{threshold_text(method, p['threshold'])} | {p['warned']} / {n} | {p['warned_1s']} | {p['warned_2s']} | "
+                         f"{_f(p['mean_lead_s'], '.2f')} | {_f(p['median_lead_s'], '.2f')} |")
+    return "\n".join(lines) + "\n"
+
+
+def strip_curves(decision: dict[str, Any]) -> dict[str, Any]:
+    """The decision without the full curves (for summaries printed as one JSON line)."""
+    return {**decision, "methods": {m: {k: v for k, v in d.items() if k != "curve"}
+                                    for m, d in decision["methods"].items()}}
