@@ -174,7 +174,7 @@ def first_contacts(events: list[ContactEvent | dict], *, match_s: float = 1.0,
         d = e if isinstance(e, dict) else e.as_dict()
         by_vehicle.setdefault(str(d["vehicle_id"]), []).append(d)
     out = []
-    for vid, evs in sorted(by_vehicle.items()):
+    for _, evs in sorted(by_vehicle.items()):
         first = min(evs, key=lambda d: (float(d["time_s"]), d["source"] != "boxes"))
         sumo = [float(d["time_s"]) for d in evs if d["source"] == "sumo"]
         out.append({**first, "sumo_reported": bool(sumo) and min(sumo) - float(first["time_s"]) <= match_s + 1e-9,
