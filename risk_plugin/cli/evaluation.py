@@ -249,3 +249,34 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
                                          f"{choice['false_flags_per_hour_bound']:.1f} / h, "
                                          f"{choice['calm_flagged_share_bound']:.4f})" if choice["confidence"] else ""))
     return 0
+
+
+# -- contacts ---------------------------------------------------------------------------------
+def add_contacts(sub: argparse._SubParsersAction) -> None:
+    p = add_command(sub, "contacts", help="the contacts of traffic-eval runs by kind, with bird's-eye contact sheets",
+                    description="Reads the contacts traffic-eval recorded (each vehicle's first contact: kind, "
+                                "vehicle classes, relative speed, overlap, who saw it), writes OUT/contacts.md with "
+                                "the kinds table, and replays each net's SUMO run to draw --per-kind of each kind "
+                                "from above (OUT/contacts_<kind>.png).")
+    p.add_argument("evals", help="comma list of traffic-eval directories")
+    p.add_argument("--out", required=True, help="folder for contacts.md and the sheets")
+    p.add_argument("--per-kind", type=int, default=4, help="contacts drawn per kind (default: 4)")
+    p.add_argument("--seed", type=int, default=0, help="which contacts are drawn (default: 0)")
+    p.add_argument("--json", action="store_true", help="print the kinds table as one JSON object")
+    p.set_defaults(func=_cmd_contacts)
+
+
+def _cmd_contacts(args: argparse.Namespace) -> int:
+    import sys
+
+    from risk_plugin.plugin.contact_sheets import contact_sheets
+    from risk_plugin.sim.contacts import contact_kinds_markdown
+
+    res = contact_sheets(list(csv_list(args.evals)), out=args.out, per_kind=args.per_kind, seed=args.seed,
+                         log=lambda m: print(m, file=sys.stderr, flush=True))
+    if args.json:
+        print_json(res)
+    else:
+        print(contact_kinds_markdown(res["kinds"]), end="")
+        print(f"sheets: {', '.join(res['sheets'])}")
+    return 0

@@ -437,6 +437,7 @@ from risk_plugin.cli.bench import add_bench  # noqa: E402
 from risk_plugin.cli.data import add_dataset, add_factory, add_generate  # noqa: E402
 from risk_plugin.cli.evaluation import (  # noqa: E402
     add_calibrate,
+    add_contacts,
     add_delay_sweep,
     add_plugin_eval,
     add_traffic_eval,
@@ -447,7 +448,7 @@ from risk_plugin.cli.model import add_cv, add_experiment, add_predict, add_train
 COMMANDS: tuple[Callable[[argparse._SubParsersAction], None], ...] = (
     _add_simulate, _add_run, _add_sweep, _add_report, add_bench, _add_demo, add_factory, add_generate, add_dataset, add_train,
     add_cv, add_experiment, add_predict, add_delay_sweep, add_plugin_eval, add_traffic_eval,
-    add_traffic_pool, add_calibrate)
+    add_traffic_pool, add_calibrate, add_contacts)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -114,7 +114,9 @@ def method_tradeoff(rows: Any, method: str, *, eval_interval_s: float, time_cons
     points = []
     for budget in budgets:
         within = [c for c in curve if c["false_onsets_per_hour"] <= budget + 1e-9]
-        best = max(within, key=lambda c: (c["warned_1s"], c["warned"], c["mean_lead_s"] or 0.0), default=None)
+        # ties: the fewest false onsets
+        best = max(within, key=lambda c: (c["warned_1s"], c["warned"], c["mean_lead_s"] or 0.0,
+                                          -c["false_onsets_per_hour"]), default=None)
         points.append({"budget_per_hour": float(budget), **(best or {"threshold": None,
                                                                      **_outcome(timeline, score > np.inf, hours)})})
     logged = _outcome(timeline, rows.column("flagged").to_numpy(zero_copy_only=False).astype(bool), hours)
@@ -148,7 +150,8 @@ def headline(methods: dict[str, Any], *, reference: str = "ttc") -> dict[str, An
     rate = ref["false_onsets_per_hour"]
     dpm = methods["dpm"]
     within = [c for c in dpm["curve"] if c["false_onsets_per_hour"] <= rate + 1e-9]
-    best = max(within, key=lambda c: (c["warned"], c["warned_1s"], c["mean_lead_s"] or 0.0), default=None)
+    best = max(within, key=lambda c: (c["warned"], c["warned_1s"], c["mean_lead_s"] or 0.0,
+                                      -c["false_onsets_per_hour"]), default=None)
     out = {"reference": reference, "false_onsets_per_hour": rate, "collisions": ref["collisions"],
            "reference_warned": ref["warned"], "reference_warned_1s": ref["warned_1s"],
            "reference_mean_lead_s": ref["mean_lead_s"], "dpm": best}

@@ -219,5 +219,6 @@ def overlap_depth(a: Box, b: Box) -> float:
     for yaw in (a[2], b[2]):
         for axis in ((math.cos(yaw), math.sin(yaw)), (-math.sin(yaw), math.cos(yaw))):
             pa, pb = ca @ axis, cb @ axis
-            depth = min(depth, min(pa.max(), pb.max()) - max(pa.min(), pb.min()))
+            # the shorter way out along this axis (also when one projection lies inside the other)
+            depth = min(depth, pa.max() - pb.min(), pb.max() - pa.min())
     return max(float(depth), 0.0)

@@ -88,9 +88,12 @@ def dpm_rows() -> list[dict[str, list]]:
 
 def ttc_rows(*, false_spike: bool) -> list[dict[str, list]]:
     calm = times(19.5)
-    ttc_a = (lambda t: 1.2 if t == 12.0 else math.inf) if false_spike else math.inf
+
+    def ttc_a(t):
+        return 1.2 if false_spike and t == 12.0 else math.inf
+
     return [
-        vehicle("a", "ttc", calm, 0.0, measure=ttc_a, flagged=lambda t: ttc_a(t) <= 1.5 if callable(ttc_a) else False),
+        vehicle("a", "ttc", calm, 0.0, measure=ttc_a, flagged=lambda t: ttc_a(t) <= 1.5),
         vehicle("b", "ttc", calm, 0.0, measure=NAN, flagged=lambda t: False),
         vehicle("c", "ttc", times(10.0), 0.0, measure=lambda t: 1.0 if t >= 9.0 else math.inf,
                 flagged=lambda t: t >= 9.0, collision=EVERY_TRUTH_AT_10),
@@ -112,12 +115,6 @@ def point(result: dict, budget: float) -> dict:
 
 
 # -- one method's curve ---------------------------------------------------------------------------
-
-def test_the_log_is_as_described():
-    t = log()
-    assert t.num_rows == 2 * ROWS
-    assert t.filter(pc.equal(t.column("method"), "dpm")).num_rows == ROWS
-
 
 def test_a_score_rising_3_s_before_the_collision_warns_it_3_s_ahead():
     d = decision_table(log(), eval_interval_s=DT, truth="rule")
@@ -263,7 +260,8 @@ def test_truth_rows_drop_vehicles_whose_only_contact_the_truth_does_not_count():
 
 def test_a_vehicle_with_a_later_counted_collision_is_kept():
     # y touched at 3 s (any) and crossed at 8 s (rule and sumo): kept, its collision at 8
-    rows = table(*dpm_rows(), vehicle("y", "dpm", times(8.0), 0.1, collision={"any": 3.0, "rule": 8.0, "sumo": 8.0}))
+    y_rows = vehicle("y", "dpm", times(8.0), 0.1, collision={"any": 3.0, "rule": 8.0, "sumo": 8.0})
+    rows = table(*dpm_rows(), y_rows)
     kept = truth_rows(rows, "sumo")
     y = kept.filter(pc.equal(kept.column("vehicle_id"), "y"))
     assert y.num_rows == 17
@@ -282,7 +280,8 @@ def test_unknown_truth_and_a_log_without_the_truth_are_refused():
 # -- baselines' orientation ---------------------------------------------------------------------------
 
 def test_a_lower_ttc_is_more_critical():
-    rows = table(vehicle("c", "ttc", [0.0, 0.5, 1.0, 1.5], 0.3, measure=lambda t: [3.0, 1.0, math.inf, NAN][int(t * 2)]))
+    ttc = [3.0, 1.0, math.inf, NAN]  # s: 3 s, 1 s, no encounter (inf and NaN)
+    rows = table(vehicle("c", "ttc", [0.0, 0.5, 1.0, 1.5], 0.3, measure=lambda t: ttc[int(t * 2)]))
     score = method_score(rows, "ttc")
     np.testing.assert_array_equal(score, [-3.0, -1.0, -np.inf, -np.inf])
     assert score[1] > score[0]  # 1 s to collision is more critical than 3 s

@@ -18,6 +18,7 @@ from risk_plugin.sim.contacts import (
     collision_times,
     contact_kind,
     describe_contact,
+    first_contacts,
     heading_difference_deg,
     lateral_offset_m,
     relative_speed_mps,
@@ -188,9 +189,20 @@ def test_overlap_depth_of_a_rotated_box():
     assert depth == pytest.approx(math.sqrt(2) - 0.9)
 
 
-def test_overlap_depth_of_a_cross():
-    # a 4 x 2 box and the same box turned 90° about the same centre: 2 m on both axes
-    assert overlap_depth((0.0, 0.0, 0.0, 4.0, 2.0), (0.0, 0.0, math.pi / 2, 4.0, 2.0)) == pytest.approx(2.0)
+def test_overlap_depth_when_one_projection_contains_the_other():
+    # a 4 x 2 box and the same box turned 90° about the same centre: on x the projections are
+    # [-2, 2] and [-1, 1]; to separate them the second must move 2 + 1 = 3 m (on y the same): depth 3
+    assert overlap_depth((0.0, 0.0, 0.0, 4.0, 2.0), (0.0, 0.0, math.pi / 2, 4.0, 2.0)) == pytest.approx(3.0)
+    # a bicycle (1.6 x 0.65) wholly inside a car's footprint (4.5 x 1.8), 0.3 m left of its axis:
+    # across, [-0.025, 0.625] in [-0.9, 0.9]: it leaves by 0.625 + 0.9 or by 0.9 + 0.025 = 0.925 m
+    assert overlap_depth((0.0, 0.0, 0.0, 4.5, 1.8), (0.0, 0.3, 0.0, 1.6, 0.65)) == pytest.approx(0.925)
+
+
+def test_overlap_depth_of_shallow_contacts_is_the_separating_translation():
+    # a car 0.4 m into the side of another turned 90°: on x, [-2.25, 2.25] and [1.85, 3.65] overlap
+    # 0.4 m, and 0.4 m is also the move that parts them (on y one contains the other, but 1.8 m
+    # or 3.15 m, both larger) -> 0.4 by either reading
+    assert overlap_depth((0.0, 0.0, 0.0, 4.5, 1.8), (2.75, 0.0, math.pi / 2, 4.5, 1.8)) == pytest.approx(0.4)
 
 
 # -- the truth rule ----------------------------------------------------------------------------------
@@ -254,3 +266,18 @@ def test_collision_times_with_another_rule_and_contact_events():
     assert no_crossings.excluded_kinds == ("crossing", "touch")
     assert collision_times([crossing, touch], rule=no_crossings)["rule"] == {}
     assert collision_times([crossing, touch])["rule"] == {"a": 5.0}
+
+
+def test_first_contacts_match_sumo_reports_within_a_second():
+    events = [
+        _event("a", 5.0, "crossing"),                 # the boxes saw it first ...
+        _event("a", 5.8, "crossing", source="sumo"),  # ... and SUMO 0.8 s later: reported
+        _event("b", 2.0, "touch"),
+        _event("b", 3.5, "rear_end", source="sumo"),  # 1.5 s later: not the same contact
+        _event("c", 4.0, "head_on", source="sumo"),
+        _event("c", 4.0, "head_on"),                  # a tie: the boxes' event is the one kept
+    ]
+    out = {c["vehicle_id"]: c for c in first_contacts(events)}
+    assert [(out[v]["time_s"], out[v]["source"], out[v]["sumo_reported"], out[v]["counts"]) for v in "abc"] == [
+        (5.0, "boxes", True, True), (2.0, "boxes", False, False), (4.0, "boxes", True, True)]
+    assert first_contacts(events, match_s=2.0)[1]["sumo_reported"]

@@ -130,6 +130,7 @@ def test_ttc_2d_with_no_foe():
     ego = car("ego", 0.0, 0.0, EAST, 15.0)
     assert ttc_2d(ego, []) == (math.inf, None)
     assert ttc_2d(ego, [ego]) == (math.inf, None)
-    assert ttc_2d(ego, [car("beside", 5.0, 3.5, EAST, 15.0), car("gone", 30.0, 0.0, EAST, 25.0)]) == (math.inf, None)
+    others = [car("beside", 5.0, 3.5, EAST, 15.0), car("gone", 30.0, 0.0, EAST, 25.0)]
+    assert ttc_2d(ego, others) == (math.inf, None)
     # a foe on a collision course but beyond the horizon is none
     assert ttc_2d(ego, [car("slow", 55.0, 0.0, EAST, 10.0)]) == (math.inf, None)  # 50.5 / 5 = 10.1 s
