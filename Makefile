@@ -59,8 +59,9 @@ endif
 traffic-data: $(STAMP)
 	$(VENV)/bin/risk-plugin generate --out $(TRAFFIC)/data --seed 0 $(DATA_FLAGS) --factory-seed 0 \
 	  --junction-types priority,traffic_light,right_before_left --insert-until 240 --before 6 \
-	  --calm-probability 0.25 --image-size 32 --radar --road --episodes 160 --workers 2 --resume
+	  --calm-probability 0.25 --image-size 32 --radar --road --episodes 160 --workers 2 --resume --label-truth any
 
+# (--label-truth any: the shipped models' corpora were labelled by every contact, before the truth rule)
 # a file target: once the model is written, a rerun of a later step (calibrate, eval) does not
 # train again (train refuses an --out that holds a model); a killed training resumes (--resume)
 traffic-model: $(TRAFFIC)/model/model.json

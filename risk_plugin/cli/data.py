@@ -15,7 +15,7 @@ from risk_plugin.cli.args import Lazy, add_command, csv_list, default_of, field_
 from risk_plugin.errors import UserError
 
 TRAFFIC_ONLY = ("equip_probability", "equip_ids", "equip_vtype", "careless_share", "end", "runs", "resample",
-                "select", "calm_probability", "before", "near_miss")
+                "select", "calm_probability", "before", "near_miss", "label_truth")
 FACTORY_FLAGS = ("factory_seed", "kinds", "junction_types", "insert_until", "factory_careless_share")
 
 
@@ -82,6 +82,9 @@ def add_generate(sub: argparse._SubParsersAction) -> None:
            default_text=_traffic_default("before_s"), help="events: seconds kept before each event, s")
     option(g, "--near-miss", type=float, default=None, field="TrafficConfig.near_miss_m",
            default_text=_traffic_default("near_miss_m"), help="events: closest approach under this is a near miss, m")
+    option(g, "--label-truth", default=None, field="TrafficConfig.label_truth", choices=("rule", "sumo", "any"),
+           default_text=_traffic_default("label_truth"),
+           help="which contacts label an episode collided: rule (the truth rule), sumo (SUMO's list), any contact")
     f = p.add_argument_group("the net-and-demand factory (--factory-nets: traffic over many generated nets, "
                              "plus --episodes scenario episodes)")
     option(f, "--factory-nets", type=int, default=None, field="FactoryConfig.nets", default_text="none",
@@ -209,7 +212,8 @@ def _with_select(traffic: Any, args: argparse.Namespace) -> Any:
     from dataclasses import replace
 
     given = {name: getattr(args, flag) for flag, name in (("select", "select"), ("calm_probability", "calm_probability"),
-                                                          ("before", "before_s"), ("near_miss", "near_miss_m"))
+                                                          ("before", "before_s"), ("near_miss", "near_miss_m"),
+                                                          ("label_truth", "label_truth"))
              if getattr(args, flag) is not None}
     return replace(traffic, **given) if given else traffic
 

@@ -360,6 +360,7 @@ def dataset_stats(data_dir: str | os.PathLike[str]) -> dict[str, Any]:
     # what each episode is: a scenario episode, or (traffic, --select events) collision / near_miss / calm
     kinds: dict[str, dict[str, int]] = {}
     replay_mismatches = 0  # events: the recording run must repeat the pre-pass's traffic exactly
+    contact_kinds: dict[str, dict[str, int]] = {}
     for r in rows:
         kind = "scenario" if r["source"] == "scenario" else \
             str(json.loads(r["parameters"] or "{}").get("kind", "traffic"))
@@ -367,8 +368,16 @@ def dataset_stats(data_dir: str | os.PathLike[str]) -> dict[str, Any]:
         k["episodes"] += 1
         k["collided"] += int(bool(r["collided"]))
         k["frames"] += int(r["n_frames"])
-        if kind in ("collision", "near_miss", "calm") and bool(r["collided"]) != (kind == "collision"):
+        params = json.loads(r["parameters"] or "{}") if r["source"] != "scenario" else {}
+        # the pre-pass picks every contact; the label is the label truth's (a touch is no collision)
+        touched = bool(r["collided"]) if "label_truth" not in params else \
+            params.get("sumo_collision_time_s") is not None or params.get("geometric_collision_time_s") is not None
+        if kind in ("collision", "near_miss", "calm") and touched != (kind == "collision"):
             replay_mismatches += 1
+        if params.get("contact_kind"):  # traffic episodes: their first contact's kind (sim/contacts.py)
+            c = contact_kinds.setdefault(params["contact_kind"], {"episodes": 0, "collided": 0})
+            c["episodes"] += 1
+            c["collided"] += int(bool(r["collided"]))
     n = len(rows)
     frames = sum(int(r["n_frames"]) for r in rows)
     size = sum(int(r["bytes"]) for r in rows)
@@ -390,6 +399,7 @@ def dataset_stats(data_dir: str | os.PathLike[str]) -> dict[str, Any]:
         "step_length_s": expect.step_length_s,
         "per_scenario": dict(sorted(per.items())),
         "per_kind": dict(sorted(kinds.items())),
+        "per_contact_kind": dict(sorted(contact_kinds.items())),
         "replay_mismatches": replay_mismatches,
         "file_problems": (problems := file_problems(data_dir, rows)),
         "hint": file_problems_hint(data_dir, problems),
@@ -407,6 +417,9 @@ def format_stats(stats: dict[str, Any]) -> str:
     if len(stats.get("per_kind", {})) > 1:
         lines.append("by kind: " + ", ".join(f"{k} {v['episodes']} episodes ({v['collided']} collided, {v['frames']} "
                                              f"frames)" for k, v in stats["per_kind"].items()))
+    if stats.get("per_contact_kind"):
+        lines.append("first contacts by kind (collided: by the label truth): " + ", ".join(
+            f"{k} {v['episodes']} ({v['collided']} collided)" for k, v in stats["per_contact_kind"].items()))
     if stats.get("replay_mismatches"):
         lines.append(f"replay: {stats['replay_mismatches']} event episode(s) did not repeat the pre-pass's outcome "
                      "(a collision that did not happen again, or one that did where none was): the recording run's "

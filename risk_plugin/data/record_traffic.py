@@ -80,6 +80,10 @@ class TrafficConfig:
     near_miss_m: float = 1.0  # closest approach under this (no contact): a near miss
     before_s: float = 8.0  # events: seconds kept before the collision / closest approach
     calm_probability: float = 0.1  # events: share of the other vehicles recorded as a calm segment
+    # which contacts label an episode collided (sim/contacts.py TRUTHS): "rule" the truth rule's
+    # collisions (no walking-pace touches, no cyclists merging), "sumo" SUMO's list, "any" every
+    # contact by either account (the labels of corpora recorded before the rule)
+    label_truth: str = "rule"
 
     def __post_init__(self) -> None:
         def bad(name: str, problem: str, also: tuple[str, ...] = ()) -> FieldError:
@@ -89,6 +93,10 @@ class TrafficConfig:
             v = getattr(self, name)
             if not (isinstance(v, int | float) and 0.0 <= v <= 1.0):
                 raise bad(name, f"must be within [0, 1], got {v}")
+        from risk_plugin.sim.contacts import TRUTHS
+
+        if self.label_truth not in TRUTHS:
+            raise bad("label_truth", f"must be one of {', '.join(TRUTHS)}, got {self.label_truth!r}")
         if self.select not in SELECT_MODES:
             raise bad("select", f"must be one of {', '.join(SELECT_MODES)}, got {self.select!r}")
         if not (isinstance(self.calm_probability, int | float) and 0.0 <= self.calm_probability <= 1.0):
@@ -377,9 +385,10 @@ class TrafficRun:
         frames = ego.frames
         if not frames:
             return None
-        collided = contact.hit_t is not None
+        labelled_at, first = label_time(contact, self.traffic.label_truth)
+        collided = labelled_at is not None
         if collided:
-            event = contact.hit_t
+            event = labelled_at
         elif ego.kind == "calm":  # a segment of ordinary driving: its end is its "event" (nothing happens)
             assert ego.window is not None
             event = ego.window[1] - self.traffic.margin_s
@@ -396,6 +405,9 @@ class TrafficRun:
             "depart_s": round(ego.depart_s, 6), "collided_with": contact.hit_with if collided else None,
             "closest_vehicle": contact.closest_with, "sumo_collision_time_s": contact.sumo_hit_t,
             "geometric_collision_time_s": contact.overlap_t, "step_mode": self.plan.mode,
+            "label_truth": self.traffic.label_truth,
+            # the first contact by either account, whether or not the label truth counts it
+            "contact_kind": first["kind"] if first else None, "contact_counts": first["counts"] if first else None,
             "sumo_step_length_s": self.plan.session_step_s,
         }
         if ego.kind is not None:
@@ -415,6 +427,25 @@ class TrafficRun:
             meta={"source": "sumocfg", "scenario": self.spec.id_prefix, "seed": self.spec.seed, "parameters": params,
                   "min_distance_m": contact.closest_m, "sumo_collision_time_s": contact.sumo_hit_t},
         )
+
+
+def label_time(contact: Any, truth: str) -> tuple[float | None, dict[str, Any] | None]:
+    """When ``truth`` says the tracked vehicle of ``contact`` (a frame loop's
+    :class:`~risk_plugin.sim.frames.Contact`) collided, None when it did not; and its first contact
+    (:func:`~risk_plugin.sim.contacts.first_contacts`), None when it touched nobody. A collision
+    SUMO reported with a vehicle already gone (no description) counts for every truth."""
+    from risk_plugin.sim.contacts import collision_times, first_contacts
+
+    firsts = first_contacts(contact.events)
+    first = firsts[0] if firsts else None
+    if truth == "any":
+        return contact.hit_t, first
+    if truth == "sumo":
+        return contact.sumo_hit_t, first
+    times = [t for t in collision_times(contact.events)["rule"].values()]
+    if contact.sumo_hit_t is not None and not any(e.source == "sumo" for e in contact.events):
+        times.append(contact.sumo_hit_t)
+    return (min(times) if times else None), first
 
 
 def describe(config: TrafficConfig) -> dict[str, Any]:
