@@ -95,7 +95,7 @@ def add_traffic_eval(sub: argparse._SubParsersAction) -> None:
            default_text="the model's (model.json serving.flag_time_constant_s), else 0",
            help="s: flag on an exponential average of each vehicle's p_mean (0: on each prediction)")
     option(p, "--seed", type=int, field="TrafficEvalConfig.seed", help="SUMO, equipment and MC seed")
-    option(p, "--baselines", default=plugin_default("baselines"), convert=",".join,
+    option(p, "--baselines", default=default_of("TrafficEvalConfig.plugin", convert=lambda c: ",".join(c.baselines)),
            help="comma list of the baselines run beside the DPM: ttc, drac, pet (SUMO's SSM device), ttc2d")
     p.add_argument("--truth", default="rule", metavar="TRUTH",
                    help="the collisions the warning trade-off's headline counts: rule, sumo or any (every truth "

@@ -342,7 +342,9 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
     else:
         table = summary_table(rows)
         md = markdown(table)
-    Path(args.out, "summary.md").write_text(md + "\n")
+    from risk_plugin.files import atomic_write_text
+
+    atomic_write_text(Path(args.out, "summary.md"), md + "\n")
     if args.json:
         print_json({"summary": table, "runs": len(rows), "out": args.out, **({"figures": figures} if traffic else {})})
     else:

@@ -87,7 +87,8 @@ def _replay(eval_dir: Path, net: str, seed: int, times: list[float]) -> dict[flo
     return out
 
 
-def _tile(ax: Any, lanes: list[Any], states: list[Any], c: dict[str, Any]) -> None:
+def _tile(ax: Any, lanes: list[Any], states: list[Any], c: dict[str, Any]) -> bool:
+    """Draw one contact; False when the replay does not have both vehicles (the tile says so)."""
     from matplotlib.patches import Polygon
 
     by_id = {s.vehicle_id: s for s in states}
@@ -95,7 +96,7 @@ def _tile(ax: Any, lanes: list[Any], states: list[Any], c: dict[str, Any]) -> No
     if me is None or them is None:
         ax.set_title(f"{c['kind']}: replay mismatch (vehicle not in the net at {c['time_s']:.2f} s)", fontsize=7)
         ax.axis("off")
-        return
+        return False
     cx = 0.5 * (me.centre_xy[0] + them.centre_xy[0])
     cy = 0.5 * (me.centre_xy[1] + them.centre_xy[1])
     for shape, width in lanes:
@@ -123,6 +124,7 @@ def _tile(ax: Any, lanes: list[Any], states: list[Any], c: dict[str, Any]) -> No
     ax.set_title(f"{c['kind']} ({counted}, {seen})\n{c['vclass']} {c['speed_mps']:.1f} m/s (red) – "
                  f"{c['other_vclass']} {c['other_speed_mps']:.1f} m/s (blue)\nrelative {c['relative_speed_mps']:.1f} m/s, "
                  f"{c['angle_deg']:.0f}°, overlap {c['overlap_depth_m']:.2f} m", fontsize=6.5)
+    return True
 
 
 def contact_sheets(eval_dirs: list[str | Path], *, out: str | Path, per_kind: int = 4, seed: int = 0,
@@ -140,7 +142,8 @@ def contact_sheets(eval_dirs: list[str | Path], *, out: str | Path, per_kind: in
     dirs = [Path(d) for d in eval_dirs]
     out = check_output_dir(out, what="--out")
     contacts, seeds = read_eval_contacts(dirs)
-    table = contact_kinds_table([{**c.contact, "vehicle_id": f"{c.eval_dir}/{c.net}/{c.contact['vehicle_id']}"}
+    out.mkdir(parents=True, exist_ok=True)
+    table = contact_kinds_table([{**c.contact, "vehicle_id": f"{c.eval_dir.name}/{c.net}/{c.contact['vehicle_id']}"}
                                  for c in contacts])
     picked = pick(contacts, per_kind=per_kind, seed=seed)
     wanted: dict[tuple[Path, str], list[float]] = {}
@@ -154,20 +157,21 @@ def contact_sheets(eval_dirs: list[str | Path], *, out: str | Path, per_kind: in
         scenes[(d, net)] = _replay(d, net, seeds[d], times)
         n = sumolib.net.readNet(str(d / "nets" / net / "net.net.xml"), withInternal=True)
         lanes[(d, net)] = [(lane.getShape(), lane.getWidth()) for e in n.getEdges(withInternal=True) for lane in e.getLanes()]
-    sheets = []
+    sheets, mismatches = [], 0
     for kind, cs in picked.items():
         fig, axes = plt.subplots(1, len(cs), figsize=(2.6 * len(cs), 3.0), squeeze=False)
         for ax, c in zip(axes[0], cs, strict=True):
             key = (c.eval_dir, c.net)
-            _tile(ax, lanes[key], scenes[key][float(c.contact["time_s"])], c.contact)
+            mismatches += not _tile(ax, lanes[key], scenes[key][float(c.contact["time_s"])], c.contact)
         fig.tight_layout()
         path = out / f"contacts_{kind}.png"
         fig.savefig(path, dpi=110)
         plt.close(fig)
         sheets.append(str(path))
-    md = (f"# Contacts of {', '.join(str(d) for d in dirs)}\n\nEach vehicle's first contact, by kind "
+    md = (f"# Contacts of {', '.join(d.name for d in dirs)}\n\nEach vehicle's first contact, by kind "
           f"(sim/contacts.py; the truth rule counts every kind but touch and cyclists_merging):\n\n"
           + contact_kinds_markdown(table) + "\n"
           + "\n".join(f"![{Path(p).stem}]({Path(p).name})" for p in sheets) + "\n")
     atomic_write_text(out / "contacts.md", md)
-    return {"kinds": table, "sheets": sheets, "contacts": len(contacts)}
+    return {"kinds": table, "sheets": sheets, "contacts": len(contacts),
+            "drawn": sum(len(cs) for cs in picked.values()), "replay_mismatches": mismatches}

@@ -29,7 +29,7 @@ from typing import Any
 import numpy as np
 
 from risk_plugin.errors import UserError
-from risk_plugin.plugin.risklog import HORIZON_S, FlagTimeline, with_truth
+from risk_plugin.plugin.risklog import HORIZON_S, FlagTimeline, flag_scores, with_truth
 
 BUDGETS_PER_HOUR = (1, 2, 3, 5, 7, 10, 15, 20, 30, 50, 70, 100)
 LEADS_S = (1.0, 2.0)
@@ -69,8 +69,6 @@ def method_score(rows: Any, method: str, *, time_constant_s: float = 0.0) -> np.
     """What a method's warning is drawn on, larger = more critical, one value per row of ``rows``
     (one method's rows): the DPM's flag score as served; a baseline's measure, oriented."""
     if method == "dpm":
-        from risk_plugin.plugin.traffic_eval import flag_scores
-
         return flag_scores(rows, time_constant_s)
     from risk_plugin.plugin.baselines import BASELINES
 

@@ -377,6 +377,96 @@ def _log_path(folder: Path, row: dict[str, Any]) -> Path | None:
     return None
 
 
+def truth_collisions(table: Any) -> dict[str, dict[str, float]]:
+    """Each truth's colliders in a finished risk log: vehicle id -> collision time (the log's truth
+    columns; a log from before the truth rule has only ``any``)."""
+    import numpy as np
+
+    from risk_plugin.plugin.risklog import TRUTH_TIME_COLUMNS
+
+    out: dict[str, dict[str, float]] = {}
+    ids = np.asarray(table.column("vehicle_id").to_pylist(), dtype=object)
+    times = table.column("time_s").to_numpy(zero_copy_only=False).astype(float)
+    for truth, col in TRUTH_TIME_COLUMNS.items():
+        if col not in table.column_names:
+            continue
+        left = table.column(col).to_numpy(zero_copy_only=False).astype(float)
+        hit = np.isfinite(left)
+        got: dict[str, float] = {}
+        for vid, t in zip(ids[hit], (times + left)[hit], strict=True):
+            got.setdefault(str(vid), round(float(t), 3))
+        out[truth] = got
+    return out
+
+
+CLOSED_LOOP_COLUMNS = ("variant", "flag_threshold", "truth", "runs", "equipped_hours", "collisions",
+                       "none_collisions", "collisions_avoided", "avoided_share", "brakes", "false_brakes",
+                       "false_brakes_per_hour", "braked_colliders", "median_brake_lead_s")
+
+
+def closed_loop_table(folder: Path, rows: list[dict[str, Any]], eval_interval_s: float) -> list[dict[str, Any]]:
+    """The closed loop by truth, pooled over a traffic sweep's points and seeds: per reaction
+    variant (and DPM threshold) and truth, the collisions, those avoided against the ``none`` run of
+    the same point, brakes, false brakes (braked vehicles that did not collide, by that truth, without
+    reaction) per equipped hour, and the median *brake lead*: for the braked vehicles that collided
+    without reaction, how long before that collision the first brake came (a brake needs time)."""
+    import statistics
+
+    from risk_plugin.sim.contacts import TRUTHS
+
+    by_key = {traffic_key(r): r for r in rows}
+    found: dict[str, tuple[dict[str, dict[str, float]], int]] = {}
+    for r in rows:
+        p = _log_path(folder, r)
+        if p is None:
+            continue
+        tb = load_log(p)
+        dpm_rows = sum(1 for m in tb.column("method").to_pylist() if m == "dpm")
+        found[traffic_key(r)] = (truth_collisions(tb), dpm_rows)
+    groups: dict[tuple[str, Any], list[dict[str, Any]]] = {}
+    for r in rows:
+        if traffic_key(r) in found:
+            groups.setdefault((r["variant"], r["flag_threshold"]), []).append(r)
+    order = {v: i for i, v in enumerate(VARIANTS)}
+    table = []
+    for (variant, threshold), group in sorted(groups.items(), key=lambda kv: (order[kv[0][0]], kv[0][1] or 0.0)):
+        hours = sum(found[traffic_key(r)][1] for r in group) * eval_interval_s / 3600.0
+        for truth in TRUTHS:
+            if not all(truth in found[traffic_key(r)][0] for r in group):
+                continue
+            line: dict[str, Any] = {"variant": variant, "flag_threshold": threshold, "truth": truth, "runs": len(group),
+                                    "equipped_hours": round(hours, 4),
+                                    "collisions": sum(len(found[traffic_key(r)][0][truth]) for r in group)}
+            pairs = []
+            for r in group:
+                b = by_key.get(traffic_key({**r, "variant": "none", "flag_threshold": None}))
+                if variant != "none" and b is not None and traffic_key(b) in found:
+                    pairs.append((r, found[traffic_key(b)][0][truth]))
+            line.update({k: None for k in CLOSED_LOOP_COLUMNS if k not in line})
+            if pairs:
+                none_n = sum(len(base) for _, base in pairs)
+                this_n = sum(len(found[traffic_key(r)][0][truth]) for r, _ in pairs)
+                brakes = [(vid, float(t), base) for r, base in pairs for vid, t in (r.get("brakes") or {}).items()]
+                leads = [base[vid] - t for vid, t, base in brakes if vid in base]
+                false = sum(1 for vid, _, base in brakes if vid not in base)
+                line.update({"none_collisions": none_n, "collisions_avoided": none_n - this_n,
+                             "avoided_share": round((none_n - this_n) / none_n, 4) if none_n else None,
+                             "brakes": len(brakes), "false_brakes": false,
+                             "false_brakes_per_hour": round(false / hours, 2) if hours > 0 else None,
+                             "braked_colliders": len(leads),
+                             "median_brake_lead_s": round(statistics.median(leads), 3) if leads else None})
+            table.append({c: line[c] for c in CLOSED_LOOP_COLUMNS})
+    return table
+
+
+def closed_loop_markdown(table: Sequence[dict[str, Any]]) -> str:
+    heads = ("variant", "threshold", "truth", "runs", "equipped h", "collisions", "without reaction", "avoided",
+             "avoided share", "brakes", "false brakes", "false brakes/h", "braked colliders", "median brake lead s")
+    lines = ["| " + " | ".join(heads) + " |", "|" + "---|" * len(heads)]
+    lines += ["| " + " | ".join(_cell(t[c]) for c in CLOSED_LOOP_COLUMNS) + " |" for t in table]
+    return "\n".join(lines) + "\n"
+
+
 def sweep_report(folder: str | Path, *, out: str | Path | None = None, figures: bool = True,
                  truth: str | None = None) -> dict[str, Any]:
     """A sweep folder: its results table (the traffic table, or the scenario sweep's summary), the
@@ -395,6 +485,12 @@ def sweep_report(folder: str | Path, *, out: str | Path | None = None, figures: 
     result: dict[str, Any] = {"kind": "sumocfg sweep" if traffic else "scenario sweep", "folder": str(folder),
                               "runs": len(rows), "missing_runs": grid_size - len(rows), "table": table,
                               "markdown": md, "figures": [], "notes": []}
+    if traffic and rows:
+        loop = closed_loop_table(folder, rows, FRAME_PERIOD_S * config.plugin.every)
+        if loop:
+            result["closed_loop"] = loop
+            result["markdown"] += ("\n\nThe closed loop by truth, pooled (brake lead: how long before the collision it "
+                                   "had without reaction a collider was first braked).\n\n" + closed_loop_markdown(loop))
     base = [p for r in rows if r["variant"] == "none" and (p := _log_path(folder, r)) is not None]
     decision = decision_of([(load_log(p), FRAME_PERIOD_S * config.plugin.every) for p in base], truth)
     if decision is not None:

@@ -453,3 +453,21 @@ def score_log(table: Any, *, eval_interval_s: float, horizon_s: float = HORIZON_
                          mean_lead_time_s=float(np.mean(leads)) if len(leads) else math.nan,
                          false_flags_per_hour=int(timeline.false_flags(flag).sum()) / hours))
     return out
+
+
+def flag_scores(table: Any, time_constant_s: float) -> np.ndarray:
+    """What the plugin drew each logged row's flag on: ``p_mean``, or with a time constant its
+    exponential average over that vehicle's earlier rows (:func:`smoothed_risk`, as the plugin does)."""
+    from risk_plugin.plugin.config import smoothed_risk
+
+    p = table.column("p_mean").to_numpy(zero_copy_only=False).astype(np.float64)
+    if not time_constant_s:
+        return p
+    vids = table.column("vehicle_id").to_pylist()
+    times = table.column("time_s").to_numpy(zero_copy_only=False).astype(np.float64)
+    score = np.empty_like(p)
+    last: dict[str, tuple[float, float]] = {}
+    for i in sorted(range(len(p)), key=lambda i: (vids[i], times[i])):
+        score[i] = smoothed_risk(last.get(vids[i]), float(p[i]), float(times[i]), time_constant_s)
+        last[vids[i]] = (float(score[i]), float(times[i]))
+    return score

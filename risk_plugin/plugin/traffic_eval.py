@@ -31,8 +31,8 @@ from risk_plugin.config import to_dict
 from risk_plugin.data.factory import FactoryConfig, build_factory, plan_nets
 from risk_plugin.errors import FieldError, UserError
 from risk_plugin.files import atomic_write_text, check_output_dir
-from risk_plugin.plugin.config import PluginConfig, resolve_for_model, smoothed_risk
-from risk_plugin.plugin.risklog import HORIZON_S
+from risk_plugin.plugin.config import PluginConfig, resolve_for_model
+from risk_plugin.plugin.risklog import HORIZON_S, flag_scores
 
 FRAME_S = 0.05
 
@@ -88,22 +88,6 @@ def score_rows(table: Any, *, every: int) -> dict[str, Any]:
 
 
 THRESHOLDS = (0.05, 0.1, 0.2, 0.3, 0.5, 0.7)
-
-
-def flag_scores(table: Any, time_constant_s: float) -> np.ndarray:
-    """What the plugin drew each logged row's flag on: ``p_mean``, or with a time constant its
-    exponential average over that vehicle's earlier rows (:func:`smoothed_risk`, as the plugin does)."""
-    p = table.column("p_mean").to_numpy(zero_copy_only=False).astype(np.float64)
-    if not time_constant_s:
-        return p
-    vids = table.column("vehicle_id").to_pylist()
-    times = table.column("time_s").to_numpy(zero_copy_only=False).astype(np.float64)
-    score = np.empty_like(p)
-    last: dict[str, tuple[float, float]] = {}
-    for i in sorted(range(len(p)), key=lambda i: (vids[i], times[i])):
-        score[i] = smoothed_risk(last.get(vids[i]), float(p[i]), float(times[i]), time_constant_s)
-        last[vids[i]] = (float(score[i]), float(times[i]))
-    return score
 
 
 def _by_threshold(table: Any, *, every: int, time_constant_s: float = 0.0,

@@ -216,3 +216,42 @@ def test_run_records_which_collisions_sumo_itself_reported(tmp_path, tiny_model_
     assert all(recorded[v] >= res.collisions[v] - 1e-9 for v in recorded)
     assert res.summary()["sumo_collisions"] == recorded
     assert collision_sources({"net": res.summary()}) == {f"net/{v}": "sumo" for v in res.collisions}
+
+
+def test_closed_loop_by_truth_worked_out_by_hand(tmp_path):
+    from risk_plugin.plugin.report import closed_loop_markdown, closed_loop_table
+    from risk_plugin.plugin.risklog import RiskLog
+
+    def log(name, any_, rule):
+        lg = RiskLog(tmp_path / "logs" / name)
+        for t in (0.0, 0.5, 1.0, 1.5):
+            for vid in "abc":
+                lg.append(time_s=t, vehicle_id=vid, method="dpm", p_mean=0.1, p_std=0.0, p_q05=0.1, p_q95=0.1,
+                          mode="certain", flagged=False, n_samples=2, latency_ms=1.0)
+        lg.close(any_, truths={"rule": rule, "sumo": {}})
+        return f"logs/{name}"
+
+    point = {"sumocfg": "x.sumocfg", "scale": 1.0, "equip_probability": 1.0, "seed": 0}
+    # without reaction a and b collide (a by the rule too: b's contact is one the rule does not count);
+    # braking on the DPM stops a (braked at 1.0 s, 2 s before its collision) and c (never collided)
+    none = {**point, "variant": "none", "flag_threshold": None, "brakes": {},
+            "log": log("none.parquet", {"a": 3.0, "b": 4.0}, {"a": 3.0})}
+    dpm = {**point, "variant": "dpm", "flag_threshold": 0.1, "brakes": {"a": 1.0, "c": 2.0},
+           "log": log("dpm.parquet", {"b": 4.0}, {})}
+    table = closed_loop_table(tmp_path, [none, dpm], eval_interval_s=0.5)
+    got = {(t["variant"], t["truth"]): t for t in table}
+    assert [(t["variant"], t["truth"]) for t in table] == [("none", "rule"), ("none", "sumo"), ("none", "any"),
+                                                           ("dpm", "rule"), ("dpm", "sumo"), ("dpm", "any")]
+    hours = 12 * 0.5 / 3600  # 3 vehicles x 4 predictions, 0.5 s apart
+    assert got["none", "any"]["collisions"] == 2 and got["none", "any"]["collisions_avoided"] is None
+    assert {k: got["dpm", "any"][k] for k in ("collisions", "none_collisions", "collisions_avoided", "avoided_share",
+                                               "brakes", "false_brakes", "braked_colliders", "median_brake_lead_s")} == {
+        "collisions": 1, "none_collisions": 2, "collisions_avoided": 1, "avoided_share": 0.5, "brakes": 2,
+        "false_brakes": 1, "braked_colliders": 1, "median_brake_lead_s": 2.0}
+    assert got["dpm", "any"]["false_brakes_per_hour"] == pytest.approx(round(1 / hours, 2))
+    assert (got["dpm", "rule"]["none_collisions"], got["dpm", "rule"]["avoided_share"], got["dpm", "rule"]["false_brakes"]) == (1, 1.0, 1)
+    # SUMO reported nothing: nothing to avoid, and both brakes are false by its account
+    assert (got["dpm", "sumo"]["none_collisions"], got["dpm", "sumo"]["avoided_share"], got["dpm", "sumo"]["false_brakes"],
+            got["dpm", "sumo"]["median_brake_lead_s"]) == (0, None, 2, None)
+    md = closed_loop_markdown(table)
+    assert len(md.splitlines()) == 2 + 6 and "| dpm | 0.1 | any | 1 |" in md

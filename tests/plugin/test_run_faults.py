@@ -17,7 +17,14 @@ import xml.etree.ElementTree as ET
 import numpy as np
 import pytest
 
-from risk_plugin.plugin.risklog import COLUMNS, TRUTH_COLUMNS, lock_path, parts_dir, read_log
+from risk_plugin.plugin.risklog import (
+    COLUMNS,
+    TRUTH_COLUMNS,
+    TRUTH_TIME_COLUMNS,
+    lock_path,
+    parts_dir,
+    read_log,
+)
 from tests.helpers import build_tiny_net, one_line_error, run_cli
 
 FAST = ("--samples", "2", "--seed", "1")
@@ -147,7 +154,8 @@ def test_sigterm_ends_a_run_like_ctrl_c(tmp_path, tiny_model_dir, cli_env):
     assert lines == ["risk-plugin: terminated (SIGTERM)"], err
     assert log.exists() and not parts_dir(log).exists() and not lock_path(log).exists()
     table = read_log(log)  # the final log, with the ground truth known when it stopped
-    assert table.column_names == [*COLUMNS, *TRUTH_COLUMNS] and table.num_rows >= on_disk
+    truths = [TRUTH_TIME_COLUMNS["rule"], TRUTH_TIME_COLUMNS["sumo"]]
+    assert table.column_names == [*COLUMNS, *TRUTH_COLUMNS, *truths] and table.num_rows >= on_disk
     assert _no_gaps(table.to_pylist())
 
 

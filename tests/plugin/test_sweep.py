@@ -284,4 +284,10 @@ def test_traffic_sweep_cli_prints_the_table_and_writes_figures(tmp_path, tiny_mo
     assert summary["runs"] == 2 and summary["summary"] == results_table(rows)
     assert sorted(Path(f).name for f in summary["figures"]) == ["collisions_by_variant.png", "tradeoff.png"]
     assert all(Path(f).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" for f in summary["figures"])
-    assert (out / "summary.md").read_text() == results_markdown(results_table(rows)) + "\n"
+    from risk_plugin.plugin.report import sweep_report
+
+    md = (out / "summary.md").read_text()
+    assert md == sweep_report(out, figures=False)["markdown"] + "\n"
+    # the results table, then the closed loop by truth and the decision of the runs without reaction
+    assert md.startswith(results_markdown(results_table(rows)) + "\n\nThe closed loop by truth")
+    assert "| dpm | 0 | any | 1 |" in md and "Runs without reaction, pooled. Warnings against" in md

@@ -164,7 +164,7 @@ def test_run_traffic_eval_pools_resumes_and_refuses_another_config(tmp_path, tin
     # seed 1 plans junction-0000 with priority (a trained type) and junction-0001 with allway_stop (not)
     cfg = TrafficEvalConfig(model=str(tiny_model_dir), end_s=12.0, equip_probability=1.0,
                             factory=FactoryConfig(nets=2, seed=1, kinds=("junction",), insert_until_s=10.0),
-                            plugin=PluginConfig(samples=2, every=2))
+                            plugin=PluginConfig(samples=2, every=2, baselines=("ttc",)))
     out = tmp_path / "eval"
     said: list[str] = []
     report = run_traffic_eval(cfg, out=out, log=said.append)
@@ -212,8 +212,15 @@ def test_run_traffic_eval_pools_resumes_and_refuses_another_config(tmp_path, tin
     # method); the collisions by source (blank, caption, blank, header, 2 sources x 2 methods); then the
     # calibration table (blank, caption, blank, header and pooled / seen / unseen) and the threshold
     # table (blank, caption, blank, header)
+    from risk_plugin.plugin.traffic_eval import decision_lines
+
     assert md == format_report(report) and len(md.splitlines()) == (2 + 4 + 2 + 2 + 2 + 5 + 5 + 4 + 3 + 2 + 3 + 5
-                                                                     + len(THRESHOLDS))
+                                                                     + len(THRESHOLDS)
+                                                                     + len("\n".join(decision_lines(report)).splitlines()))
+    # the decision by each truth, the rule's first, for the DPM and the one baseline logged
+    assert list(report["decision"]) == ["rule", "sumo", "any"]
+    for truth, d in report["decision"].items():
+        assert d["truth"] == truth and set(d["methods"]) == {"dpm", "ttc"}
     # every run recorded SUMO's own collisions: the two sources split the pooled collisions
     assert all("sumo_collisions" in report["nets"][n] for n in nets)
     by_source = report["by_collision_source"]
