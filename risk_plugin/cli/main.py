@@ -371,6 +371,42 @@ def _add_report(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=_cmd_report)
 
 
+def add_brake_rule(sub: argparse._SubParsersAction) -> None:
+    p = add_command(sub, "brake-rule", help="which DPM brake rule a traffic sweep's runs without reaction support",
+                    description="Reads the risk logs of a --sumocfg sweep's runs without reaction (variant none) and "
+                                "scores each DPM brake rule (p_q05 or p_mean >= threshold): the colliding vehicles it "
+                                "would brake at least --lead s ahead, and its false brakes (braked vehicles that do not "
+                                "collide) per equipped hour, beside SUMO's TTC. The chosen rule brakes the most in time "
+                                "within TTC's false brakes plus --false-brake-margin. Run it on calibration nets; judge the "
+                                "rule in the closed loop (sweep --react brake --react-on ... --react-quantile ...) on others.")
+    p.add_argument("folder", help="a sweep folder (sweep --sumocfg ... --variants none[,...])")
+    p.add_argument("--truth", default=None, help="which collisions count: rule, sumo or any (default: rule)")
+    p.add_argument("--lead", type=float, default=1.0, help="a brake in time comes at least this long ahead, s")
+    p.add_argument("--false-brake-margin", type=float, default=0.10,
+                   help="false brakes allowed above TTC's, as a share")
+    p.add_argument("--json", action="store_true", help="print the result as one JSON object")
+    p.set_defaults(func=_cmd_brake_rule)
+
+
+def _cmd_brake_rule(args: argparse.Namespace) -> int:
+    from risk_plugin.plugin.report import brake_rule_report
+
+    if args.truth is not None:
+        from risk_plugin.sim.contacts import check_truth
+
+        check_truth(args.truth)
+    res = brake_rule_report(args.folder, truth=args.truth, lead_s=args.lead, false_brake_margin=args.false_brake_margin)
+    if args.json:
+        print_json({k: v for k, v in res.items() if k != "markdown"})
+        return 0
+    print(f"{res['folder']}: {res['runs']} run(s) without reaction")
+    print(res["markdown"], end="")
+    c = res["chosen"]
+    print("chosen: " + (f"--react-on {c['statistic']} --react-quantile {c['threshold']:g}" if c else
+                        "none: no rule stays within the false-brake budget"))
+    return 0
+
+
 def _cmd_report(args: argparse.Namespace) -> int:
     from pathlib import Path
 
@@ -448,7 +484,7 @@ from risk_plugin.cli.evaluation import (  # noqa: E402
 from risk_plugin.cli.model import add_cv, add_experiment, add_predict, add_train  # noqa: E402
 
 COMMANDS: tuple[Callable[[argparse._SubParsersAction], None], ...] = (
-    _add_simulate, _add_run, _add_sweep, _add_report, add_bench, _add_demo, add_factory, add_generate, add_dataset, add_train,
+    _add_simulate, _add_run, _add_sweep, _add_report, add_brake_rule, add_bench, _add_demo, add_factory, add_generate, add_dataset, add_train,
     add_cv, add_experiment, add_predict, add_delay_sweep, add_plugin_eval, add_traffic_eval,
     add_traffic_pool, add_calibrate, add_contacts)
 

@@ -215,3 +215,70 @@ def strip_curves(decision: dict[str, Any]) -> dict[str, Any]:
     """The decision without the full curves (for summaries printed as one JSON line)."""
     return {**decision, "methods": {m: {k: v for k, v in d.items() if k != "curve"}
                                     for m, d in decision["methods"].items()}}
+
+
+# -- the brake rule ---------------------------------------------------------------------------------
+BRAKE_STATISTICS = ("p_q05", "p_mean")
+BRAKE_THRESHOLDS = (0.01, 0.02, 0.03, 0.04, 0.05, 0.06, 0.07, 0.08, 0.087276, 0.1, 0.12, 0.15, 0.2, 0.3, 0.5)
+
+
+def brake_candidates(table: Any, *, eval_interval_s: float, truth: str = "rule", lead_s: float = 1.0,
+                     statistics: Sequence[str] = BRAKE_STATISTICS, thresholds: Sequence[float] = BRAKE_THRESHOLDS,
+                     false_brake_margin: float = 0.10, horizon_s: float = HORIZON_S) -> dict[str, Any]:
+    """Which DPM brake rule (``statistic >= threshold``) would brake in time, read from runs *without*
+    reaction (an open-loop estimate for picking a rule; the closed loop then judges it).
+
+    A rule brakes a vehicle at its first prediction that meets it; a colliding vehicle (by ``truth``)
+    is braked in time when that happens at least ``lead_s`` before the collision, within the horizon;
+    a *false brake* is a vehicle the rule brakes that does not collide. The reference is SUMO's TTC
+    as served (its logged flag), the brake of ``--react-source ttc``. The chosen rule brakes the most
+    colliding vehicles in time with at most ``1 + false_brake_margin`` times TTC's false brakes
+    (ties: the fewest false brakes); None when no rule within that budget brakes any in time."""
+    import pyarrow.compute as pc
+
+    scored = truth_rows(table, truth)
+
+    def of(method: str) -> Any:
+        return scored.filter(pc.equal(scored.column("method"), method))
+
+    def outcome(rows: Any, trigger: np.ndarray) -> dict[str, Any]:
+        timeline = FlagTimeline.of(rows, horizon_s=horizon_s)
+        leads = timeline.leads_s(trigger)
+        fired = timeline.sorted_flags(trigger)
+        braked = np.unique(timeline.vehicle[fired])
+        false = int(np.isnan(timeline.collision_time[braked]).sum())
+        hours = rows.num_rows * eval_interval_s / 3600.0
+        return {"collisions": timeline.collisions, "braked_in_time": int((leads >= lead_s - 1e-9).sum()),
+                "braked_before": len(leads), "median_lead_s": round(float(np.median(leads)), 3) if len(leads) else None,
+                "false_brakes": false, "false_brakes_per_hour": round(false / hours, 2) if hours > 0 else None}
+
+    dpm = of("dpm")
+    if dpm.num_rows == 0:
+        raise UserError("no DPM rows in these runs: nothing to pick a brake rule from")
+    ttc = of("ttc")
+    reference = ({"rule": "ttc flag", **outcome(ttc, ttc.column("flagged").to_numpy(zero_copy_only=False).astype(bool))}
+                 if ttc.num_rows else None)
+    rows = []
+    for stat in statistics:
+        values = dpm.column(stat).to_numpy(zero_copy_only=False).astype(np.float64)
+        for t in thresholds:
+            rows.append({"rule": f"{stat} >= {t:g}", "statistic": stat, "threshold": float(t),
+                         **outcome(dpm, values >= t)})
+    budget = None if reference is None else reference["false_brakes"] * (1 + false_brake_margin)
+    allowed = [r for r in rows if (budget is None or r["false_brakes"] <= budget + 1e-9) and r["braked_in_time"]]
+    chosen = max(allowed, key=lambda r: (r["braked_in_time"], -r["false_brakes"]), default=None)
+    return {"truth": truth, "lead_s": lead_s, "false_brake_margin": false_brake_margin, "reference": reference,
+            "candidates": rows, "chosen": chosen}
+
+
+def brake_candidates_markdown(result: dict[str, Any]) -> str:
+    heads = ("rule", "collisions", f"braked ≥ {result['lead_s']:g} s ahead", "braked before", "median lead s",
+             "false brakes", "false brakes/h")
+    lines = [f"Brake rules on runs without reaction ({result['truth']} collisions; a false brake: a braked vehicle "
+             f"that does not collide):", "", "| " + " | ".join(heads) + " |", "|" + "---|" * len(heads)]
+    for r in ([result["reference"]] if result["reference"] else []) + result["candidates"]:
+        mark = " (chosen)" if r is result["chosen"] else ""
+        lines.append(f"| {r['rule']}{mark} | {r['collisions']} | {r['braked_in_time']} | {r['braked_before']} | "
+                     f"{'–' if r['median_lead_s'] is None else r['median_lead_s']} | {r['false_brakes']} | "
+                     f"{'–' if r['false_brakes_per_hour'] is None else r['false_brakes_per_hour']} |")
+    return "\n".join(lines) + "\n"

@@ -278,22 +278,53 @@ def resolve_truth(tables: Sequence[Any], truth: str | None) -> str:
     return "rule" if all(TRUTH_TIME_COLUMNS["rule"] in t.column_names for t in tables) else "any"
 
 
+def pooled_logs(logs: Sequence[tuple[Any, float]]) -> tuple[Any, list[Any]]:
+    """Several runs' risk logs as one table (vehicle ids are per run: qualified by the run when
+    there are several), and the tables so qualified."""
+    import pyarrow as pa
+
+    tables = []
+    for i, (t, _) in enumerate(logs):
+        ids = t.column("vehicle_id").to_pylist() if len(logs) == 1 else [f"{i}/{v}" for v in t.column("vehicle_id").to_pylist()]
+        tables.append(t.set_column(t.column_names.index("vehicle_id"), "vehicle_id", pa.array(ids, pa.string())))
+    return pa.concat_tables(tables, promote_options="default"), tables
+
+
 def decision_of(logs: Sequence[tuple[Any, float]], truth: str | None) -> dict[str, Any] | None:
     """The warning trade-off (plugin/decision.py) pooled over ``logs`` ((table, evaluation interval)
     pairs of one interval), thresholds drawn on the logged p_mean and measures."""
-    import pyarrow as pa
-
     from risk_plugin.plugin.decision import decision_table, strip_curves
 
     if not logs:
         return None
-    tables = []
-    for i, (t, _) in enumerate(logs):  # vehicle ids are per run: qualify them when pooling several
-        ids = t.column("vehicle_id").to_pylist() if len(logs) == 1 else [f"{i}/{v}" for v in t.column("vehicle_id").to_pylist()]
-        tables.append(t.set_column(t.column_names.index("vehicle_id"), "vehicle_id", pa.array(ids, pa.string())))
+    table, tables = pooled_logs(logs)
     truth = resolve_truth(tables, truth)
-    table = pa.concat_tables(tables, promote_options="default")
     return strip_curves(decision_table(table, eval_interval_s=logs[0][1], truth=truth))
+
+
+def brake_rule_report(folder: str | Path, *, truth: str | None = None, lead_s: float = 1.0,
+                      false_brake_margin: float = 0.10) -> dict[str, Any]:
+    """``risk-plugin brake-rule SWEEP``: the DPM brake rules a traffic sweep's runs without reaction
+    support (:func:`risk_plugin.plugin.decision.brake_candidates`), pooled over those runs."""
+    from risk_plugin.plugin.decision import brake_candidates, brake_candidates_markdown
+
+    folder = Path(folder)
+    if not lead_s >= 0:
+        raise UserError(f"--lead must be >= 0 s, got {lead_s}")
+    if not false_brake_margin >= 0:
+        raise UserError(f"--false-brake-margin must be >= 0, got {false_brake_margin}")
+    config, rows = read_sweep(folder)
+    if not isinstance(config, TrafficSweepConfig):
+        raise UserError(f"{folder} is a sweep of the built-in scenarios: brake-rule reads a --sumocfg sweep")
+    paths = [p for r in rows if r["variant"] == "none" and (p := _log_path(folder, r)) is not None]
+    if not paths:
+        raise UserError(f"{folder} has no finished run without reaction (variant none) with its risk log")
+    logs = [(load_log(p), FRAME_PERIOD_S * config.plugin.every) for p in paths]
+    table, tables = pooled_logs(logs)
+    truth = resolve_truth(tables, truth)
+    result = brake_candidates(table, eval_interval_s=logs[0][1], truth=truth, lead_s=lead_s,
+                              false_brake_margin=false_brake_margin)
+    return {"folder": str(folder), "runs": len(paths), **result, "markdown": brake_candidates_markdown(result)}
 
 
 def log_report(path: str | Path, *, out: str | Path | None = None, ttc_threshold_s: float | None = None,

@@ -304,3 +304,36 @@ def test_check_baselines():
     assert check_baselines(["ttc", "drac"]) == ("ttc", "drac")
     with pytest.raises(UserError, match="nope"):
         check_baselines(["ttc", "nope"])
+
+
+# -- the brake rule -------------------------------------------------------------------------------
+
+def test_brake_candidates_by_hand():
+    from risk_plugin.plugin.decision import brake_candidates, brake_candidates_markdown
+
+    tb = log()
+    tb = tb.append_column("p_q05", pa.array(np.asarray(tb.column("p_mean"), dtype=np.float64) / 2))
+    got = brake_candidates(tb, eval_interval_s=DT, truth="rule", lead_s=1.0, statistics=("p_mean", "p_q05"),
+                           thresholds=(0.3, 0.5, 0.9))
+    # TTC brakes c 1 s ahead (flagged from 9 s) and a, which never collides, at its 12 s spike
+    assert got["reference"] == {"rule": "ttc flag", "collisions": 1, "braked_in_time": 1, "braked_before": 1,
+                                "median_lead_s": 1.0, "false_brakes": 1, "false_brakes_per_hour": round(ONE_PER_HOUR, 2)}
+    rows = {r["rule"]: r for r in got["candidates"]}
+    # p_mean >= 0.3 first meets c at 5 s (5 s ahead), >= 0.5 at 7 s (3 s); both brake a at its 3 s spike
+    # of 0.6; p_q05 (half of p_mean here) >= 0.3 meets c at 7 s and a's spike (0.3)
+    expect = {"p_mean >= 0.3": (1, 5.0, 1), "p_mean >= 0.5": (1, 3.0, 1), "p_mean >= 0.9": (0, None, 0),
+              "p_q05 >= 0.3": (1, 3.0, 1), "p_q05 >= 0.5": (0, None, 0), "p_q05 >= 0.9": (0, None, 0)}
+    assert {k: (r["braked_in_time"], r["median_lead_s"], r["false_brakes"]) for k, r in rows.items()} == expect
+    # within TTC's one false brake (+10 %), every rule that brakes c in time ties: the first is taken
+    assert got["chosen"]["rule"] == "p_mean >= 0.3"
+    # a brake must come 4 s ahead: only p_mean >= 0.3 does; TTC does not
+    late = brake_candidates(tb, eval_interval_s=DT, lead_s=4.0, statistics=("p_mean",), thresholds=(0.3, 0.5))
+    assert [r["braked_in_time"] for r in late["candidates"]] == [1, 0] and late["reference"]["braked_in_time"] == 0
+    assert late["chosen"]["rule"] == "p_mean >= 0.3"
+    # no false brake allowed (TTC's one removed): nothing that brakes c in time stays within the budget
+    quiet = tb.filter(pc.invert(pc.and_(pc.equal(tb.column("method"), "ttc"), pc.equal(tb.column("vehicle_id"), "a"))))
+    assert brake_candidates(quiet, eval_interval_s=DT, statistics=("p_mean",), thresholds=(0.3,))["chosen"] is None
+    md = brake_candidates_markdown(got)
+    assert "| p_mean >= 0.3 (chosen) | 1 | 1 | 1 | 5.0 | 1 |" in md and len(md.splitlines()) == 4 + 1 + 6
+    with pytest.raises(UserError, match="no DPM rows"):
+        brake_candidates(tb.filter(pc.equal(tb.column("method"), "ttc")), eval_interval_s=DT)

@@ -291,3 +291,13 @@ def test_traffic_sweep_cli_prints_the_table_and_writes_figures(tmp_path, tiny_mo
     # the results table, then the closed loop by truth and the decision of the runs without reaction
     assert md.startswith(results_markdown(results_table(rows)) + "\n\nThe closed loop by truth")
     assert "| dpm | 0 | any | 1 |" in md and "Runs without reaction, pooled. Warnings against" in md
+    # the brake rules its run without reaction supports, and bad input to it
+    rc, stdout, err = run_cli(["brake-rule", str(out), "--json"])
+    assert rc == 0, err
+    rule = json.loads(stdout)
+    assert rule["runs"] == 1 and rule["truth"] == "rule" and len(rule["candidates"]) == 2 * 15
+    assert rule["reference"]["rule"] == "ttc flag"
+    rc, _, err = run_cli(["brake-rule", str(out), "--truth", "nope"])
+    assert rc == 2 and "unknown --truth 'nope'" in one_line_error(rc, err)
+    rc, _, err = run_cli(["brake-rule", str(tmp_path / "nowhere")])
+    assert rc == 2 and one_line_error(rc, err)
