@@ -7,7 +7,8 @@ PIP := $(PY) -m pip
 STAMP := $(VENV)/.installed
 
 .PHONY: venv demo test test-all lint clean traffic-data traffic-model traffic-calibrate traffic-eval traffic-eval4 traffic-eval5 traffic-eval6 traffic-pool traffic-table \
-	traffic-recalibrate traffic-eval7 traffic-eval8 traffic-eval9 traffic-pool-fresh traffic-table-fresh
+	traffic-recalibrate traffic-eval7 traffic-eval8 traffic-eval9 traffic-pool-fresh traffic-table-fresh \
+	traffic-brake-rule traffic-closed-loop
 
 $(STAMP): pyproject.toml Makefile
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -142,6 +143,25 @@ traffic-table-fresh:
 	$(MAKE) traffic-recalibrate
 	$(MAKE) -j3 traffic-eval7 traffic-eval8 traffic-eval9
 	$(MAKE) traffic-pool-fresh
+
+# The decision in the loop (issue 31, docs/traffic.md "Warnings and brakes"): every run equips 40 %
+# of the vehicles for 240 s with the served model's MC passes and cadence.
+LOOP_FLAGS = --seeds 0 --equip-probability 0.4 --end 240 --samples 30 --every 10 --model $(or $(MODEL),traffic) --no-progress
+# the brake rule, from runs without reaction on 4 calibration nets (factory seed 2: no model was judged on them)
+traffic-brake-rule: $(STAMP)
+	$(VENV)/bin/risk-plugin factory $(TRAFFIC)/brake_nets --nets 4 --seed 2 --insert-until 240
+	$(VENV)/bin/risk-plugin sweep --out $(TRAFFIC)/brake_cal --sumocfg $(TRAFFIC)/brake_nets/*/scenario.sumocfg \
+	  --variants none $(LOOP_FLAGS)
+	$(VENV)/bin/risk-plugin brake-rule $(TRAFFIC)/brake_cal
+# ... judged in the closed loop on held-out nets of three junction types (factory seeds 13 and 11)
+BRAKE_RULE ?= --react-on p_q05 --react-quantile 0.05
+traffic-closed-loop: $(STAMP)
+	$(VENV)/bin/risk-plugin factory $(TRAFFIC)/loop_nets13 --nets 1 --seed 13 --insert-until 240
+	$(VENV)/bin/risk-plugin factory $(TRAFFIC)/loop_nets11 --nets 4 --seed 11 --insert-until 240
+	$(VENV)/bin/risk-plugin sweep --out $(TRAFFIC)/closed_loop --sumocfg $(TRAFFIC)/loop_nets13/grid-0000/scenario.sumocfg \
+	  $(TRAFFIC)/loop_nets11/random-0002/scenario.sumocfg $(TRAFFIC)/loop_nets11/grid-0000/scenario.sumocfg \
+	  --variants none,dpm,ttc --react brake $(BRAKE_RULE) $(LOOP_FLAGS)
+	$(VENV)/bin/risk-plugin report $(TRAFFIC)/closed_loop --truth sumo > $(TRAFFIC)/closed_loop/summary_sumo.md
 
 clean:
 	rm -rf $(VENV) demo_out .pytest_cache

@@ -52,10 +52,20 @@ def read_eval_contacts(eval_dirs: list[Path]) -> tuple[list[PickedContact], dict
 
 
 def pick(contacts: list[PickedContact], *, per_kind: int, seed: int) -> dict[str, list[PickedContact]]:
+    """Up to ``per_kind`` contacts of each kind, seeded; a contact both vehicles saw first is drawn once
+    (from the side listed first)."""
     rng = random.Random(seed)
     picked: dict[str, list[PickedContact]] = {}
+    seen: set[tuple[Any, ...]] = set()
+    distinct = []
+    for c in contacts:
+        key = (str(c.eval_dir), c.net, frozenset((str(c.contact["vehicle_id"]), str(c.contact["other_id"]))),
+               round(float(c.contact["time_s"]), 1))
+        if key not in seen:
+            seen.add(key)
+            distinct.append(c)
     for kind in KINDS:
-        of = [c for c in contacts if c.contact["kind"] == kind]
+        of = [c for c in distinct if c.contact["kind"] == kind]
         if of:
             picked[kind] = sorted(rng.sample(of, min(per_kind, len(of))),
                                   key=lambda c: (str(c.eval_dir), c.net, c.contact["time_s"]))
@@ -165,7 +175,7 @@ def contact_sheets(eval_dirs: list[str | Path], *, out: str | Path, per_kind: in
             mismatches += not _tile(ax, lanes[key], scenes[key][float(c.contact["time_s"])], c.contact)
         fig.tight_layout()
         path = out / f"contacts_{kind}.png"
-        fig.savefig(path, dpi=110)
+        fig.savefig(path, dpi=110, bbox_inches="tight")
         plt.close(fig)
         sheets.append(str(path))
     md = (f"# Contacts of {', '.join(d.name for d in dirs)}\n\nEach vehicle's first contact, by kind "

@@ -50,8 +50,9 @@ def test_a_real_contact_is_replayed_drawn_and_tabled(tmp_path, eval_dir):
         assert c.net == "tee" and c.contact["kind"] == "crossing" and c.contact["counts"]
         assert c.contact["time_s"] == pytest.approx(4.3, abs=0.2)
     res = contact_sheets([eval_dir], out=tmp_path / "sheets", per_kind=4, seed=0)
-    # the replay found both vehicles at the step of the contact: SUMO is deterministic
-    assert (res["contacts"], res["drawn"], res["replay_mismatches"]) == (2, 2, 0)
+    # one contact seen first by both: drawn once; the replay found both vehicles at the step of the
+    # contact (SUMO is deterministic)
+    assert (res["contacts"], res["drawn"], res["replay_mismatches"]) == (2, 1, 0)
     assert res["sheets"] == [str(tmp_path / "sheets" / "contacts_crossing.png")]
     assert (tmp_path / "sheets" / "contacts_crossing.png").read_bytes()[:8] == PNG
     (row,) = res["kinds"]
@@ -68,7 +69,10 @@ def test_pick_is_seeded_and_capped(eval_dir):
     one = pick(contacts, per_kind=1, seed=5)
     assert list(one) == ["crossing"] and len(one["crossing"]) == 1
     assert pick(contacts, per_kind=1, seed=5) == one
-    assert {c.contact["vehicle_id"] for s in range(12) for c in pick(contacts, per_kind=1, seed=s)["crossing"]} == {"m", "p"}
+    # m's and p's first contacts are one contact: whatever the seed, it is drawn once, from the side listed first
+    first = contacts[0].contact["vehicle_id"]
+    assert all([c.contact["vehicle_id"] for c in pick(contacts, per_kind=4, seed=s)["crossing"]] == [first]
+               for s in range(6))
 
 
 def test_bad_input_is_one_line(tmp_path, eval_dir):
