@@ -187,7 +187,7 @@ def headline_sentence(decision: dict[str, Any]) -> str:
         return (f"at TTC's {h['false_onsets_per_hour']:.1f} false onsets per equipped hour the DPM has no "
                 f"threshold that stays within it ({decision['truth']} collisions)")
     gain = h.get("lead_gain_s")
-    return (f"{decision['truth']} collisions: at TTC's false-alarm rate ({h['false_onsets_per_hour']:.1f} false "
+    return (f"at TTC's false-alarm rate ({h['false_onsets_per_hour']:.1f} false "
             f"onsets per equipped hour) the DPM warns {d['warned']} of {h['collisions']} "
             f"({d['warned_1s']} at least 1 s ahead), TTC {h['reference_warned']} ({h['reference_warned_1s']}); "
             f"mean lead {_f(d['mean_lead_s'], '.2f')} s vs {_f(h['reference_mean_lead_s'], '.2f')} s"
