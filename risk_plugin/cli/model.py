@@ -259,8 +259,16 @@ def add_train(sub: argparse._SubParsersAction) -> None:
 
 @_guarded
 def cmd_train(args: argparse.Namespace) -> int:
-    from risk_plugin.learn.train_pipeline import TrainRequest, train_model
+    from risk_plugin.learn.train_pipeline import TrainRequest, finished_model, train_model
 
+    if args.resume and not args.force and finished_model(args.out):
+        # as generate --resume on a finished dataset: nothing is left to do, and that is no error
+        said = f"{args.out} already holds a finished model: nothing to resume (--force trains it again)"
+        if args.json:
+            print_json({"out": str(args.out), "resumed": False, "finished": True, "note": said})
+        else:
+            print(said)
+        return 0
     res = _resolve(args, default_inputs="images+state+action")
     _apply_threads(res.train)
     req = TrainRequest(data_dir=args.data, out=args.out, model=res.model, train=res.train, seed=args.seed,

@@ -235,7 +235,11 @@ def verify_checksums(data_dir: str | os.PathLike[str], rows: Iterable[dict[str, 
     with tqdm(rows, desc="verifying episode checksums", unit="ep", file=sys.stderr, disable=not progress,
               dynamic_ncols=True) as bar:
         for row in bar:
-            _verify_one(data, row)
+            try:
+                _verify_one(data, row)
+            except EpisodeFileError:
+                bar.leave = False  # the bar is wiped: the error is the one line the user reads
+                raise
     return time.perf_counter() - t0
 
 

@@ -185,6 +185,16 @@ def _widen(state: dict[str, Any], meta: dict[str, Any], mcfg: Any, new_cols: lis
     return out
 
 
+def finished_model(path: str | Path) -> bool:
+    """``path`` holds a model a training finished (its weights and model.json, nothing left to resume)."""
+    from risk_plugin.learn.train import RESUME_FILE
+    from risk_plugin.model import checkpoint
+
+    out = Path(path)
+    return all((out / name).is_file() for name in (checkpoint.META, checkpoint.WEIGHTS)) and \
+        not (out / RESUME_FILE).exists()
+
+
 def check_model_out(path: str | Path, *, force: bool) -> Path:
     """``--out`` of a training, checked before any work: a directory that can be made and written,
     and no model already in it unless ``force`` (a finished model is hours of work)."""

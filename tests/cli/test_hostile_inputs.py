@@ -204,6 +204,12 @@ def test_train_cv_experiment_refuse_an_episode_whose_checksum_differs(copy, tiny
                  ["experiment", "inputs", *common, "--k", "2", "--out", str(tmp_path / "study"), "--no-figures"]):
         msg = one_line_error(*run_cli(argv)[::2])
         assert row["episode_id"] in msg and "manifest checksum" in msg and "dataset check" in msg, msg
+    # with its progress bar on (the default), the bar is wiped before the error: on a terminal, where a
+    # carriage return goes back over the line, the error is the one line the user sees
+    rc, _, err = run_cli(["train", *[a for a in common if a != "--no-progress"], "--out", str(tmp_path / "m")])
+    seen = [seg.split("\r")[-1] for seg in err.split("\n")]
+    seen = [line for line in seen if line.strip()]
+    assert rc == 2 and len(seen) == 1 and seen[0].startswith("risk-plugin: error: ") and "manifest checksum" in seen[0], err
     assert not (tmp_path / "m").exists() and not (tmp_path / "cv" / "fold_00.json").exists()
     assert not (tmp_path / "study" / "study.json").exists()
 

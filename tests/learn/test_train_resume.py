@@ -215,7 +215,8 @@ def test_cli_leftover_state_needs_resume_and_goes_after_training(data, tmp_path,
 
 
 def test_resume_never_replaces_a_finished_model(data, tmp_path, one_torch_thread):
-    """--resume continues an interrupted training; with nothing to resume it is refused like a plain rerun."""
+    """--resume continues an interrupted training; on a finished model it says so and exits 0 (as
+    generate --resume does), leaving the model as it was."""
     from risk_plugin.model import checkpoint
 
     cfg = tmp_path / "tiny.toml"
@@ -224,9 +225,15 @@ def test_resume_never_replaces_a_finished_model(data, tmp_path, one_torch_thread
     rc, _, err = run_cli(_train_argv(data, out, cfg))
     assert rc == 0, err
     before = (out / checkpoint.META).read_bytes()
-    msg = one_line_error(*run_cli(_train_argv(data, out, cfg, "--resume", "--seed", "7"))[::2])
-    assert "already holds a model" in msg
+    rc, stdout, err = run_cli(_train_argv(data, out, cfg, "--resume", "--seed", "7"))
+    assert rc == 0, err
+    assert "already holds a finished model: nothing to resume" in stdout
     assert (out / checkpoint.META).read_bytes() == before
+    # the library itself still refuses to train over it
+    from risk_plugin.learn.train_pipeline import check_model_out
+
+    with pytest.raises(UserError, match="already holds a model"):
+        check_model_out(out, force=False)
 
 
 def test_serve_mc_scope_saves_the_same_weights_for_head_serving(data, tmp_path, one_torch_thread):
