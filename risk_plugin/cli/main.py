@@ -185,6 +185,10 @@ def _add_run(sub: argparse._SubParsersAction) -> None:
     option(p, "--gui", action="store_true", field="RunConfig.gui", help="sumo-gui through traci, to watch the colours")
     option(p, "--scale", type=float, field="RunConfig.scale",
            help="SUMO's --scale: the sumocfg's traffic demand times this (2 doubles every flow)")
+    option(p, "--threads", type=int, field="RunConfig.torch_threads",
+           help="torch threads for the model (one is fastest beside anything else that runs)")
+    p.add_argument("--no-progress", action="store_true",
+                   help="no progress bar (there is none either when stderr is not a terminal)")
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     _add_equip_args(p)
     _add_plugin_args(p, model_field="RunConfig.model")
@@ -205,8 +209,9 @@ def _cmd_run(args: argparse.Namespace) -> int:
     cfg = RunConfig(sumocfg=args.sumocfg, scenario=args.scenario, delay_s=args.delay, seed=args.seed,
                     model=args.model, cameras=cameras, end_s=args.end,
                     step_length_s=None if args.keep_step_length else 0.05, log=args.log, gui=args.gui,
-                    plugin=_plugin_config(args), equip=equip, ssm_file=args.ssm_file, scale=args.scale)
-    result = run(cfg)
+                    plugin=_plugin_config(args), equip=equip, ssm_file=args.ssm_file, scale=args.scale,
+                    torch_threads=args.threads)
+    result = run(cfg, progress=not args.no_progress and sys.stderr.isatty())
     summary = result.summary()
     for warning in summary.get("warnings", ()):  # an equip rule that matched no vehicle
         print(f"risk-plugin: warning: {warning}", file=sys.stderr)

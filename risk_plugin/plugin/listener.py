@@ -98,6 +98,7 @@ class RiskPlugin(StepListener):
         self.evaluations = 0
         self.predict_s = 0.0
         self.brakes: dict[str, float] = {}  # vehicle id -> first time a reaction braked it
+        self.flagged_ids: set[str] = set()  # vehicles the DPM has flagged at least once (run's progress bar)
         self.on_frame = on_frame
         if summarize is None:  # the log keeps the modes, not the mixture: fit it only where it decides one
             import functools
@@ -199,6 +200,8 @@ class RiskPlugin(StepListener):
             track.smoothed = (risk, now)
             flagged = bool(risk >= self.cfg.flag_threshold)
             track.flagged = flagged
+            if flagged:
+                self.flagged_ids.add(vid)
             sim.vehicle.setParameter(vid, "risk.p", f"{est.p_mean:.4f}")
             sim.vehicle.setParameter(vid, "risk.std", f"{est.p_std:.4f}")
             sim.vehicle.setParameter(vid, "risk.mode", est.mode)

@@ -45,6 +45,9 @@ class RunConfig:
     equip: EquipPolicy = field(default_factory=EquipPolicy)
     ssm_file: str | None = None
     scale: float = 1.0  # SUMO's --scale: the demand of the sumocfg's routes times this
+    # torch threads while the run lasts. One: the model's batches are small, a second thread buys
+    # nothing alone and halves the speed as soon as anything else runs (a second run, a sweep worker)
+    torch_threads: int = 1
 
     def __post_init__(self) -> None:
         if (self.sumocfg is None) == (self.scenario is None):
@@ -57,6 +60,8 @@ class RunConfig:
         if self.scenario is not None and self.scale != 1.0:  # SUMO scales loaded demand, not TraCI's vehicles
             raise FieldError("RunConfig", "scale", "scales a .sumocfg's demand; {scenario} adds its vehicles itself",
                              also=("scenario",))
+        if not (isinstance(self.torch_threads, int) and self.torch_threads >= 1):
+            raise FieldError("RunConfig", "torch_threads", f"must be an integer >= 1, got {self.torch_threads!r}")
         if self.log is not None and Path(self.log).suffix not in (".parquet", ".csv"):
             raise FieldError("RunConfig", "log", f"must end in .parquet or .csv, got {self.log}")
 
@@ -96,8 +101,50 @@ class RunResult:
 
 
 def run(config: RunConfig, *, model: Any = None, model_meta: dict[str, Any] | None = None,
-        bridge: Any = None, on_frame: Any = None) -> RunResult:
-    """Run the plugin to the end (``end_s``, the scenario's end, or no vehicles left)."""
+        bridge: Any = None, on_frame: Any = None, progress: bool = False) -> RunResult:
+    """Run the plugin to the end (``end_s``, the scenario's end, or no vehicles left); ``progress``:
+    a bar on stderr (:class:`RunProgress`)."""
+    import torch
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(config.torch_threads)
+    try:
+        return _run(config, model=model, model_meta=model_meta, bridge=bridge, on_frame=on_frame, progress=progress)
+    finally:
+        torch.set_num_threads(threads)
+
+
+class RunProgress:
+    """A tqdm bar on stderr: simulated seconds against the end (with the ETA tqdm draws from them), the
+    realtime factor, equipped vehicles and vehicles flagged so far; redrawn once per simulated second."""
+
+    def __init__(self, end_s: float | None, watch: Any) -> None:
+        import sys
+
+        from tqdm import tqdm
+
+        self.bar = tqdm(total=end_s, unit="sim s", file=sys.stderr, dynamic_ncols=True, desc="run",
+                        bar_format="{desc}: {n:.0f}/{total:.0f} sim s |{bar}| {elapsed}<{remaining}{postfix}"
+                        if end_s else "{desc}: {n:.0f} sim s, {elapsed}{postfix}")
+        self.watch = watch
+        self.shown_s = 0.0
+        self.t0 = time.perf_counter()
+
+    def update(self, sim_s: float, plugin: Any) -> None:
+        if sim_s - self.shown_s < 1.0 - 1e-9:
+            return
+        self.bar.update(sim_s - self.shown_s)
+        self.shown_s = sim_s
+        wall = time.perf_counter() - self.t0
+        self.bar.set_postfix_str(f"RTF {sim_s / wall:.2f}, {self.watch.equipped} equipped, "
+                                 f"{len(plugin.flagged_ids)} flagged" if wall > 0 else "", refresh=True)
+
+    def close(self) -> None:
+        self.bar.close()
+
+
+def _run(config: RunConfig, *, model: Any, model_meta: dict[str, Any] | None, bridge: Any, on_frame: Any,
+         progress: bool) -> RunResult:
     import tempfile
 
     from risk_plugin.sim.contacts import collision_times
@@ -174,10 +221,13 @@ def run(config: RunConfig, *, model: Any = None, model_meta: dict[str, Any] | No
                                 log=log, step_length_s=dt, **kwargs)
             # libsumo keeps listeners across simulations in one process: always remove ours.
             listener_id = sim.addStepListener(plugin)
+            bar = RunProgress(end_s, watch) if progress else None
             try:
-                _loop(session, driver, end_s, clock, plugin, log)
+                _loop(session, driver, end_s, clock, plugin, log, bar)
             finally:
                 sim.removeStepListener(listener_id)
+                if bar is not None:
+                    bar.close()
     except BaseException as exc:  # keep the log of what ran, then report
         error = exc
     finally:
@@ -355,7 +405,7 @@ class EquipWatch:
 
 
 def _loop(session: Any, driver: Any, end_s: float | None, clock: list[float], plugin: RiskPlugin,
-          log: RiskLog) -> None:
+          log: RiskLog, bar: RunProgress | None = None) -> None:
     """Step SUMO to the end, keeping ``clock[0]`` at the simulated seconds and the log's rows on
     disk within its flush time.
 
@@ -371,6 +421,8 @@ def _loop(session: Any, driver: Any, end_s: float | None, clock: list[float], pl
     while True:
         t = session.time_s
         clock[0] = t - t0
+        if bar is not None:
+            bar.update(clock[0], plugin)
         if end_s is not None and t - t0 >= end_s - 1e-9:
             break
         if driver is not None:
