@@ -111,6 +111,9 @@ def _add_equip_args(p: argparse.ArgumentParser) -> None:
     option(p, "--equip-vtype", field="EquipPolicy.vtype", help="equip every vehicle of this vType")
     option(p, "--equip-probability", type=float, field="EquipPolicy.probability",
            help="equip each departing vehicle with P")
+    option(p, "--equip-vclass", field="EquipPolicy.vclasses", convert=lambda v: "all" if v is None else ",".join(v),
+           help="comma list of the SUMO vClasses --equip-probability draws from, or all (--equip-ids and "
+                "--equip-vtype equip whatever the class)")
 
 
 def _add_plugin_args(p: argparse.ArgumentParser, *, model_field: str) -> None:
@@ -204,7 +207,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
         validate_scenario(args.scenario)
     equip = EquipPolicy(ids=csv_list(args.equip_ids), vtype=args.equip_vtype,
-                        probability=args.equip_probability, seed=args.seed)
+                        probability=args.equip_probability, seed=args.seed,
+                        vclasses=None if args.equip_vclass.strip() == "all" else csv_list(args.equip_vclass))
     cameras = csv_list(args.cameras) if args.cameras else None
     cfg = RunConfig(sumocfg=args.sumocfg, scenario=args.scenario, delay_s=args.delay, seed=args.seed,
                     model=args.model, cameras=cameras, end_s=args.end,

@@ -121,7 +121,9 @@ class RiskPlugin(StepListener):
             for vid in departed:
                 if cap is not None and len(self.tracks) >= cap:
                     break
-                if self.equip.equips(vid, sim.vehicle.getTypeID(vid)):
+                # the class is asked only when the policy filters by it (every TraCI call costs)
+                vclass = sim.vehicle.getVehicleClass(vid) if getattr(self.equip, "vclasses", None) is not None else None
+                if self.equip.equips(vid, sim.vehicle.getTypeID(vid), vclass):
                     self.tracks[vid] = _Track()
                     self.frames.spawn(vid, sensor_seed=sensor_seed(self.cfg.seed, vid))
         if not self.tracks:

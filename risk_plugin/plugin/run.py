@@ -368,19 +368,23 @@ class EquipWatch:
         self.ids_seen: set[str] = set()
         self.by_vtype = 0
         self.by_probability = 0
+        self.vclasses = policy.vclasses
+        self.other_class: dict[str, int] = {}  # vClass -> departures the class filter left unequipped
         # the probability rule alone (ids and vtype always equip): which vehicles it would equip
-        self._by_chance = EquipPolicy(probability=policy.probability, seed=policy.seed)
+        self._by_chance = EquipPolicy(probability=policy.probability, seed=policy.seed, vclasses=policy.vclasses)
 
-    def equips(self, vehicle_id: str, type_id: str) -> bool:
+    def equips(self, vehicle_id: str, type_id: str, vclass: str | None = None) -> bool:
         p = self.policy
         self.considered += 1
         if vehicle_id in p.ids:
             self.ids_seen.add(vehicle_id)
         if p.vtype is not None and type_id == p.vtype:
             self.by_vtype += 1
-        if p.probability > 0 and self._by_chance.equips(vehicle_id, type_id):
+        if p.probability > 0 and self._by_chance.equips(vehicle_id, type_id, vclass):
             self.by_probability += 1
-        hit = p.equips(vehicle_id, type_id)
+        if vclass is not None and p.vclasses is not None and vclass not in p.vclasses:
+            self.other_class[vclass] = self.other_class.get(vclass, 0) + 1
+        hit = p.equips(vehicle_id, type_id, vclass)
         self.equipped += hit
         return hit
 
@@ -398,6 +402,10 @@ class EquipWatch:
         if p.probability > 0 and self.by_probability == 0:
             out.append(f"--equip-probability {p.probability:g} equipped none of the {self.considered} vehicles "
                        f"that departed{capped}")
+        if p.probability > 0 and self.other_class:
+            left = ", ".join(f"{n} {c}" for c, n in sorted(self.other_class.items(), key=lambda kv: -kv[1]))
+            out.append(f"--equip-probability left {left} unequipped: the model was trained on "
+                       f"{', '.join(p.vclasses or ())} only (--equip-vclass all equips every class)")
         if not out and evaluated == 0:
             out.append(f"no vehicle got a risk: the {self.equipped} equipped vehicles all left before the "
                        "model had 5 frames of them" if self.equipped else "no vehicle was equipped")

@@ -29,26 +29,48 @@ def sensor_seed(seed: int, vehicle_id: str) -> int:
     return vehicle_hash64(seed, vehicle_id, salt="sensors")
 
 
+# SUMO's vehicle classes (sumo.dlr.de/docs/Definition_of_Vehicles,_Vehicle_Types,_and_Routes.html#abstract_vehicle_class)
+SUMO_VCLASSES = ("ignoring", "private", "emergency", "authority", "army", "vip", "pedestrian", "passenger", "hov",
+                 "taxi", "bus", "coach", "delivery", "truck", "trailer", "motorcycle", "moped", "bicycle",
+                 "scooter", "evehicle", "tram", "rail_urban", "rail", "rail_electric", "rail_fast", "ship",
+                 "container", "cable_car", "subway", "aircraft", "wheelchair", "drone", "custom1", "custom2")
+# the classes the shipped models were trained on (docs/traffic.md: the factory makes passenger cars
+# only): a bicycle or a bus would get a car's camera rig and a model that never saw one
+TRAINED_VCLASSES = ("passenger",)
+
+
 @dataclass(frozen=True, kw_only=True)
 class EquipPolicy:
-    """Which vehicles carry the plugin: listed ids, a vType, or each with ``probability`` (seeded)."""
+    """Which vehicles carry the plugin: listed ids, a vType, or each with ``probability`` (seeded)
+    among the vehicles of ``vclasses`` (None: every class; listed ids and the vType are equipped
+    whatever their class)."""
 
     ids: tuple[str, ...] = ()
     vtype: str | None = None
     probability: float = 0.0
     seed: int = 0
     max_equipped: int | None = None  # at most this many equipped vehicles at once
+    vclasses: tuple[str, ...] | None = TRAINED_VCLASSES
 
     def __post_init__(self) -> None:
+        if self.vclasses is not None:
+            unknown = [c for c in self.vclasses if c not in SUMO_VCLASSES]
+            if unknown or not self.vclasses:
+                raise FieldError("EquipPolicy", "vclasses",
+                                 f"has unknown vClass(es) {', '.join(map(repr, unknown))}: SUMO's are "
+                                 f"{', '.join(SUMO_VCLASSES)}" if unknown else "names no vClass (all: every class)")
         if not (0.0 <= self.probability <= 1.0):
             raise FieldError("EquipPolicy", "probability", f"must be in [0, 1], got {self.probability}")
         if self.max_equipped is not None and self.max_equipped < 0:
             raise FieldError("EquipPolicy", "max_equipped", f"must be >= 0, got {self.max_equipped}")
 
-    def equips(self, vehicle_id: str, type_id: str) -> bool:
+    def equips(self, vehicle_id: str, type_id: str, vclass: str | None = None) -> bool:
+        """Whether the vehicle carries the plugin; ``vclass`` None: its class is not known (not filtered)."""
         if vehicle_id in self.ids or (self.vtype is not None and type_id == self.vtype):
             return True
         if self.probability <= 0.0:
+            return False
+        if vclass is not None and self.vclasses is not None and vclass not in self.vclasses:
             return False
         return vehicle_unit(self.seed, vehicle_id) < self.probability
 
