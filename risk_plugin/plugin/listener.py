@@ -122,7 +122,7 @@ class RiskPlugin(StepListener):
                 if cap is not None and len(self.tracks) >= cap:
                     break
                 # the class is asked only when the policy filters by it (every TraCI call costs)
-                vclass = sim.vehicle.getVehicleClass(vid) if getattr(self.equip, "vclasses", None) is not None else None
+                vclass = sim.vehicle.getVehicleClass(vid) if self.equip.needs_vclass else None
                 if self.equip.equips(vid, sim.vehicle.getTypeID(vid), vclass):
                     self.tracks[vid] = _Track()
                     self.frames.spawn(vid, sensor_seed=sensor_seed(self.cfg.seed, vid))

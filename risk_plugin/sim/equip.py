@@ -75,5 +75,10 @@ class EquipPolicy:
         return vehicle_unit(self.seed, vehicle_id) < self.probability
 
     @property
+    def needs_vclass(self) -> bool:
+        """Whether :meth:`equips` can use a vehicle's class (else it is not worth asking SUMO for it)."""
+        return self.probability > 0.0 and self.vclasses is not None
+
+    @property
     def empty(self) -> bool:
         return not self.ids and self.vtype is None and self.probability <= 0.0
