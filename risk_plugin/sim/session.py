@@ -7,6 +7,7 @@ live in a process, so parallelism is processes (Ray workers), never threads.
 from __future__ import annotations
 
 import contextlib
+import functools
 import io
 import os
 import shutil
@@ -163,18 +164,82 @@ def snapshot(sim: Any) -> list[VehicleState]:
     return states
 
 
+@functools.lru_cache(maxsize=2)
+def sumo_options(binary: str) -> dict[str, tuple[str, str]]:
+    """Every option ``binary`` knows (long names and synonyms) -> (its section, its type: ``FILE``,
+    ``STR``, ...), from its own ``--save-template``."""
+    import subprocess
+    import tempfile
+
+    with tempfile.TemporaryDirectory(prefix="risk-plugin-sumo-") as tmp:
+        template = Path(tmp) / "template.xml"
+        subprocess.run([binary, "--save-template", str(template)], check=True, capture_output=True, timeout=60)
+        root = ET.parse(template).getroot()
+    out: dict[str, str] = {}
+    for section in root:
+        for opt in section:
+            for name in [opt.tag, *(opt.get("synonymes") or "").split()]:
+                out[name] = (section.tag, opt.get("type") or "STR")
+    return out
+
+
+def headless_sumocfg(path: str | os.PathLike[str], directory: str | os.PathLike[str]) -> tuple[Path, list[str]]:
+    """``path`` as plain ``sumo`` can run it: the options it does not know (sumo-gui's own, such as
+    ``osg-view``, which published scenarios carry) and those of its ``gui_only`` section (a
+    ``gui-settings-file`` it would still open) dropped. Returns ``path`` itself and no names when
+    there is nothing to drop; else a copy in ``directory``, its file options made absolute (SUMO reads
+    them relative to the sumocfg's folder), and the names dropped."""
+    src = check_xml_file(path, kind="sumocfg", root_tag=SUMOCFG_ROOTS).resolve()
+    known = sumo_options(sumo_binary(gui=False))
+    tree = ET.parse(src)
+    root = tree.getroot()
+    dropped: list[str] = []
+    for parent in [root, *root]:
+        for opt in list(parent):
+            if opt.get("value") is None or (opt.tag in known and known[opt.tag][0] != "gui_only"):
+                continue
+            if parent is root and len(opt):  # a section, not an option
+                continue
+            dropped.append(opt.tag)
+            parent.remove(opt)
+    if not dropped:
+        return src, []
+    for opt in root.iter():
+        if opt.get("value") and known.get(opt.tag, ("", ""))[1] == "FILE":
+            parts = [v.strip() for v in opt.get("value", "").split(",")]
+            opt.set("value", ",".join(str((src.parent / v).resolve()) if v else v for v in parts))
+    out = Path(directory) / src.name
+    tree.write(out, encoding="utf-8", xml_declaration=True)
+    return out, sorted(dict.fromkeys(dropped))
+
+
 class SumoSession:
-    """A running SUMO simulation; use as a context manager so SUMO is closed on every path."""
+    """A running SUMO simulation; use as a context manager so SUMO is closed on every path.
+
+    Headless, a sumocfg whose options plain ``sumo`` does not know (sumo-gui's own) runs from a copy
+    without them (:func:`headless_sumocfg`), with one warning line naming them on stderr."""
 
     def __init__(self, config: SessionConfig) -> None:
         self.config = config
         self.sim: Any = None
+        self._headless_dir: Any = None
 
     # -- lifecycle ---------------------------------------------------------------------------
     def command_line(self) -> list[str]:
         c = self.config
         cmd = [sumo_binary(gui=c.gui)]
-        if c.sumocfg is not None:
+        if c.sumocfg is not None and not c.gui:
+            import tempfile
+
+            if self._headless_dir is None:
+                self._headless_dir = tempfile.TemporaryDirectory(prefix="risk-plugin-sumocfg-")
+            cfg, dropped = headless_sumocfg(c.sumocfg, self._headless_dir.name)
+            if dropped and not getattr(self, "_warned", False):
+                self._warned = True
+                print(f"risk-plugin: warning: {c.sumocfg}: dropped sumo-gui's own option(s), which a "
+                      f"headless run does not use or know: {', '.join(dropped)}", file=sys.stderr)
+            cmd += ["-c", str(cfg)]
+        elif c.sumocfg is not None:
             cmd += ["-c", str(check_xml_file(c.sumocfg, kind="sumocfg", root_tag=SUMOCFG_ROOTS))]
         else:
             cmd += ["-n", str(check_net_file(c.net_file))]
@@ -249,6 +314,14 @@ class SumoSession:
             raise RuntimeError(errors[0] if errors else str(exc)) from None
 
     def close(self) -> None:
+        try:
+            self._close_sim()
+        finally:
+            if self._headless_dir is not None:  # the copy of the sumocfg, once SUMO is done with it
+                self._headless_dir.cleanup()
+                self._headless_dir = None
+
+    def _close_sim(self) -> None:
         if self.sim is None:
             return
         sim, self.sim = self.sim, None
@@ -265,7 +338,13 @@ class SumoSession:
             self._stderr.close()
 
     def __enter__(self) -> SumoSession:
-        return self.start() if self.sim is None else self
+        if self.sim is not None:
+            return self
+        try:
+            return self.start()
+        except BaseException:
+            self.close()  # nothing started: the headless copy goes too
+            raise
 
     def __exit__(self, *exc: object) -> None:
         self.close()

@@ -73,3 +73,47 @@ def test_config_rejects_impossible_settings():
         SessionConfig()
     with pytest.raises(UserError):
         SessionConfig(net_file="x.net.xml", step_length_s=0.0)
+
+
+def test_a_sumocfg_with_sumo_gui_options_runs_headless_with_one_warning(tmp_path, capfd):
+    """Published scenarios carry options only sumo-gui knows (osg-view): headless, they are dropped
+    with one warning naming them, from a copy whose files still resolve against the scenario's
+    folder (an output named relatively lands there); the user's file is untouched."""
+    import shutil
+    import xml.etree.ElementTree as ET
+
+    from risk_plugin.sim.session import headless_sumocfg
+    from tests.helpers import build_tiny_net
+
+    cfg = build_tiny_net(tmp_path / "scenario")
+    shutil.move(cfg.parent / "t.rou.xml", cfg.parent / "routes.rou.xml")
+    cfg.write_text('<configuration><input><net-file value="t.net.xml"/><route-files value="routes.rou.xml"/></input>'
+                   '<output><summary-output value="out/summary.xml"/></output>'
+                   '<gui_only><osg-view value="true"/><gui-settings-file value="view.xml"/></gui_only></configuration>')
+    (cfg.parent / "out").mkdir()
+    before = cfg.read_bytes()
+    (tmp_path / "tmp").mkdir()
+    copy, dropped = headless_sumocfg(cfg, tmp_path / "tmp")
+    assert dropped == ["gui-settings-file", "osg-view"] and copy != cfg.resolve()
+    root = ET.parse(copy).getroot()
+    assert root.find("input/net-file").get("value") == str((cfg.parent / "t.net.xml").resolve())
+    assert root.find("output/summary-output").get("value") == str((cfg.parent / "out" / "summary.xml").resolve())
+    assert root.find("gui_only/osg-view") is None
+    # a sumocfg plain sumo runs as it is stays itself
+    plain = build_tiny_net(tmp_path / "plain")
+    assert headless_sumocfg(plain, tmp_path / "tmp") == (plain.resolve(), [])
+
+    capfd.readouterr()
+    with SumoSession(SessionConfig(sumocfg=str(cfg), step_length_s=0.05, seed=0)) as s:
+        for _ in range(40):
+            s.step()
+        assert s.sim.vehicle.getIDCount() > 0  # the routes were found through the copy
+        tmp_copy = s._headless_dir.name
+    err = [line for line in capfd.readouterr().err.splitlines() if line.strip()]
+    assert err == [f"risk-plugin: warning: {cfg}: dropped sumo-gui's own option(s), which a headless run does not "
+                   f"use or know: gui-settings-file, osg-view"]
+    assert (cfg.parent / "out" / "summary.xml").is_file()  # the output where the scenario's folder says
+    assert cfg.read_bytes() == before
+    from pathlib import Path
+
+    assert not Path(tmp_copy).exists()  # the copy goes with the session
