@@ -8,7 +8,7 @@ STAMP := $(VENV)/.installed
 
 .PHONY: venv demo test test-all lint clean traffic-data traffic-model traffic-calibrate traffic-eval traffic-eval4 traffic-eval5 traffic-eval6 traffic-pool traffic-table \
 	traffic-recalibrate traffic-eval7 traffic-eval8 traffic-eval9 traffic-pool-fresh traffic-table-fresh \
-	traffic-brake-rule traffic-closed-loop
+	traffic-brake-rule traffic-closed-loop traffic-decision
 
 $(STAMP): pyproject.toml Makefile
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -153,15 +153,25 @@ traffic-brake-rule: $(STAMP)
 	$(VENV)/bin/risk-plugin sweep --out $(TRAFFIC)/brake_cal --sumocfg $(TRAFFIC)/brake_nets/*/scenario.sumocfg \
 	  --variants none $(LOOP_FLAGS)
 	$(VENV)/bin/risk-plugin brake-rule $(TRAFFIC)/brake_cal
-# ... judged in the closed loop on held-out nets of three junction types (factory seeds 13 and 11)
-BRAKE_RULE ?= --react-on p_q05 --react-quantile 0.05
+# ... judged in the closed loop on 4 held-out nets of three junction types (factory seeds 13, 11, 12).
+# BRAKE_RULE empty: the model's own (the shipped traffic model brakes on its flag, serving.react_on);
+# BRAKE_RULE="--react-on p_q05 --react-quantile 0.05" is the rule traffic-brake-rule chose
+BRAKE_RULE ?=
+LOOP_NETS = $(TRAFFIC)/loop_nets13/grid-0000/scenario.sumocfg $(TRAFFIC)/loop_nets11/random-0002/scenario.sumocfg \
+	$(TRAFFIC)/loop_nets11/grid-0000/scenario.sumocfg $(TRAFFIC)/loop_nets12/grid-0000/scenario.sumocfg
 traffic-closed-loop: $(STAMP)
 	$(VENV)/bin/risk-plugin factory $(TRAFFIC)/loop_nets13 --nets 1 --seed 13 --insert-until 240
 	$(VENV)/bin/risk-plugin factory $(TRAFFIC)/loop_nets11 --nets 4 --seed 11 --insert-until 240
-	$(VENV)/bin/risk-plugin sweep --out $(TRAFFIC)/closed_loop --sumocfg $(TRAFFIC)/loop_nets13/grid-0000/scenario.sumocfg \
-	  $(TRAFFIC)/loop_nets11/random-0002/scenario.sumocfg $(TRAFFIC)/loop_nets11/grid-0000/scenario.sumocfg \
+	$(VENV)/bin/risk-plugin factory $(TRAFFIC)/loop_nets12 --nets 1 --seed 12 --insert-until 240
+	$(VENV)/bin/risk-plugin sweep --out $(or $(LOOP_OUT),$(TRAFFIC)/closed_loop) --sumocfg $(LOOP_NETS) \
 	  --variants none,dpm,ttc --react brake $(BRAKE_RULE) $(LOOP_FLAGS)
-	$(VENV)/bin/risk-plugin report $(TRAFFIC)/closed_loop --truth sumo > $(TRAFFIC)/closed_loop/summary_sumo.md
+	$(VENV)/bin/risk-plugin report $(or $(LOOP_OUT),$(TRAFFIC)/closed_loop) --truth sumo > $(or $(LOOP_OUT),$(TRAFFIC)/closed_loop)/summary_sumo.md
+
+# the warning on 4 more held-out nets (factory seed 12), every baseline beside the DPM
+traffic-decision: $(STAMP)
+	$(VENV)/bin/risk-plugin traffic-eval --model $(or $(MODEL),traffic) --out $(TRAFFIC)/eval12 --factory-seed 12 \
+	  --nets 4 --insert-until 240 --end 300 --equip-probability 0.4 --samples 30 --every 10
+	$(VENV)/bin/risk-plugin contacts $(TRAFFIC)/eval12 --out $(TRAFFIC)/contacts --per-kind 6
 
 clean:
 	rm -rf $(VENV) demo_out .pytest_cache
