@@ -380,6 +380,14 @@ def _add_report(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=_cmd_report)
 
 
+def _check_truth(truth: str | None) -> None:
+    """``--truth``, when given, is a known truth (one line otherwise), before any work."""
+    if truth is not None:
+        from risk_plugin.sim.contacts import check_truth
+
+        check_truth(truth)
+
+
 def add_brake_rule(sub: argparse._SubParsersAction) -> None:
     p = add_command(sub, "brake-rule", help="which DPM brake rule a traffic sweep's runs without reaction support",
                     description="Reads the risk logs of a --sumocfg sweep's runs without reaction (variant none) and "
@@ -400,10 +408,7 @@ def add_brake_rule(sub: argparse._SubParsersAction) -> None:
 def _cmd_brake_rule(args: argparse.Namespace) -> int:
     from risk_plugin.plugin.report import brake_rule_report
 
-    if args.truth is not None:
-        from risk_plugin.sim.contacts import check_truth
-
-        check_truth(args.truth)
+    _check_truth(args.truth)
     res = brake_rule_report(args.folder, truth=args.truth, lead_s=args.lead, false_brake_margin=args.false_brake_margin)
     if args.json:
         print_json({k: v for k, v in res.items() if k != "markdown"})
@@ -427,10 +432,7 @@ def _cmd_report(args: argparse.Namespace) -> int:
         check_output_dir(args.out, what="--out")
     else:
         check_output_dir(Path(args.path) if kind == "sweep" else Path(args.path).parent, what="the figures' folder")
-    if args.truth is not None:
-        from risk_plugin.sim.contacts import check_truth
-
-        check_truth(args.truth)
+    _check_truth(args.truth)
     res = report(args.path, out=args.out, ttc_threshold_s=args.ttc_threshold, truth=args.truth)
     if args.json:
         print_json({k: v for k, v in res.items() if k != "markdown"})

@@ -410,23 +410,20 @@ def _log_path(folder: Path, row: dict[str, Any]) -> Path | None:
 
 def truth_collisions(table: Any) -> dict[str, dict[str, float]]:
     """Each truth's colliders in a finished risk log: vehicle id -> collision time (the log's truth
-    columns; a log from before the truth rule has only ``any``)."""
+    columns, read through :class:`~risk_plugin.plugin.risklog.FlagTimeline`; a log from before the
+    truth rule has only ``any``)."""
     import numpy as np
 
-    from risk_plugin.plugin.risklog import TRUTH_TIME_COLUMNS
+    from risk_plugin.plugin.risklog import TRUTH_TIME_COLUMNS, FlagTimeline
 
+    ids = table.column("vehicle_id").to_pylist()
+    times = table.column("time_s").to_numpy(zero_copy_only=False)
     out: dict[str, dict[str, float]] = {}
-    ids = np.asarray(table.column("vehicle_id").to_pylist(), dtype=object)
-    times = table.column("time_s").to_numpy(zero_copy_only=False).astype(float)
     for truth, col in TRUTH_TIME_COLUMNS.items():
-        if col not in table.column_names:
-            continue
-        left = table.column(col).to_numpy(zero_copy_only=False).astype(float)
-        hit = np.isfinite(left)
-        got: dict[str, float] = {}
-        for vid, t in zip(ids[hit], (times + left)[hit], strict=True):
-            got.setdefault(str(vid), round(float(t), 3))
-        out[truth] = got
+        if col in table.column_names:
+            timeline = FlagTimeline(ids, times, table.column(col).to_numpy(zero_copy_only=False))
+            out[truth] = {str(v): round(float(t), 3) for v, t in zip(timeline.vehicle_names, timeline.collision_time,
+                                                                   strict=True) if np.isfinite(t)}
     return out
 
 

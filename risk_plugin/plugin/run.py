@@ -368,7 +368,6 @@ class EquipWatch:
         self.ids_seen: set[str] = set()
         self.by_vtype = 0
         self.by_probability = 0
-        self.vclasses = policy.vclasses
         self.needs_vclass = policy.needs_vclass
         self.other_class: dict[str, int] = {}  # vClass -> departures the class filter left unequipped
         # the probability rule alone (ids and vtype always equip): which vehicles it would equip

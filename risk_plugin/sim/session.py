@@ -196,9 +196,8 @@ def headless_sumocfg(path: str | os.PathLike[str], directory: str | os.PathLike[
     dropped: list[str] = []
     for parent in [root, *root]:
         for opt in list(parent):
+            # a section has no value: its options are seen when it is the parent
             if opt.get("value") is None or (opt.tag in known and known[opt.tag][0] != "gui_only"):
-                continue
-            if parent is root and len(opt):  # a section, not an option
                 continue
             dropped.append(opt.tag)
             parent.remove(opt)
@@ -210,7 +209,7 @@ def headless_sumocfg(path: str | os.PathLike[str], directory: str | os.PathLike[
             opt.set("value", ",".join(str((src.parent / v).resolve()) if v else v for v in parts))
     out = Path(directory) / src.name
     tree.write(out, encoding="utf-8", xml_declaration=True)
-    return out, sorted(dict.fromkeys(dropped))
+    return out, sorted(set(dropped))
 
 
 class SumoSession:
