@@ -35,8 +35,27 @@ def from_mapping(cls: type[T], data: dict[str, Any], *, where: str = "config") -
 
 
 def to_dict(obj: Any) -> dict[str, Any]:
-    """JSON-ready dict of a (nested) dataclass; tuples become lists."""
-    return json.loads(json.dumps(dataclasses.asdict(obj), default=str))
+    """JSON-ready dict of a (nested) dataclass; tuples become lists. A dataclass may name fields added
+    after its configs were first saved in a class attribute ``ADDED_AT_DEFAULT``: such a field is left
+    out while it holds its default, so a saved config and the files it names keep their bytes."""
+    return json.loads(json.dumps(_plain(obj), default=str))
+
+
+def _plain(obj: Any) -> Any:
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        added = getattr(type(obj), "ADDED_AT_DEFAULT", ())
+        out = {}
+        for f in dataclasses.fields(obj):
+            value = getattr(obj, f.name)
+            if f.name in added and value == (f.default if f.default is not dataclasses.MISSING else f.default_factory()):  # type: ignore[misc]
+                continue
+            out[f.name] = _plain(value)
+        return out
+    if isinstance(obj, list | tuple):
+        return [_plain(v) for v in obj]
+    if isinstance(obj, dict):
+        return {k: _plain(v) for k, v in obj.items()}
+    return obj
 
 
 def differing_keys(a: dict[str, Any], b: dict[str, Any]) -> list[str]:

@@ -2,7 +2,11 @@
 
 * ``realtime_factor`` — simulated seconds per wall second with 1, 4 and 16 equipped vehicles,
   3 cameras, 100 MC passes, a prediction every 20 Hz frame, on the built-in intersection with
-  traffic (``intersection_traffic.sumocfg``, demand scaled so 16 vehicles are on the road);
+  traffic (``intersection_traffic.sumocfg``, demand scaled so 16 vehicles are on the road), with
+  one torch thread (``--threads``, as ``run`` has by default);
+* ``realtime_factor_beside_busy`` — the same, with one busy process (a Python loop, one core)
+  running beside it, as a user's editor, a second run or a sweep worker would; timed alternately
+  with the alone runs, and ``ratio_to_alone`` the median of the side-by-side ratios;
 * ``realtime_factor_traffic`` — a whole ``risk-plugin run`` (the same path a user runs: SUMO,
   bridge, Kalman sensors, MC batch, TTC baseline, risk log) on a traffic sumocfg, by default SUMO's
   own signalised crossing example (``tools/game/cross.sumocfg`` of the eclipse-sumo wheel), with
@@ -18,8 +22,12 @@ equips vehicles already driving (up to the count asked for), so every timed step
 """
 from __future__ import annotations
 
+import contextlib
 import statistics
+import subprocess
+import sys
 import time
+from collections.abc import Iterator
 from importlib import resources
 from pathlib import Path
 from typing import Any
@@ -68,6 +76,18 @@ def _timed(model: Any, bridge: Any, *, equipped: int | None, samples: int, sim_s
     return {"wall_s": wall, "sim_s": n * 0.05, "mean_equipped": statistics.mean(counts) if counts else 0.0}
 
 
+@contextlib.contextmanager
+def busy_process() -> Iterator[None]:
+    """One process keeping one core busy (a Python loop) while the block runs."""
+    proc = subprocess.Popen([sys.executable, "-c", "while True: pass"])
+    try:
+        time.sleep(0.2)  # let it start spinning before anything is timed
+        yield
+    finally:
+        proc.kill()
+        proc.wait()
+
+
 def sumo_crossing_example() -> Path:
     """SUMO's own signalised crossing example, shipped in the eclipse-sumo wheel."""
     from risk_plugin.data.factory import sumo_tool
@@ -94,10 +114,26 @@ def traffic_rtf(*, model_dir: str | None, sumocfg: str | None, sim_s: float, equ
 
 
 def bench_step(*, repeats: int = 3, model_dir: str | None = None, sim_s: float = 10.0,
-               traffic_sumocfg: str | None = None, traffic_sim_s: float = 90.0) -> list[dict]:
+               traffic_sumocfg: str | None = None, traffic_sim_s: float = 90.0, threads: int = 1) -> list[dict]:
+    import torch
+
+    old_threads = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        return _bench_step(repeats=repeats, model_dir=model_dir, sim_s=sim_s, traffic_sumocfg=traffic_sumocfg,
+                           traffic_sim_s=traffic_sim_s, threads=threads)
+    finally:
+        torch.set_num_threads(old_threads)
+
+
+def _bench_step(*, repeats: int, model_dir: str | None, sim_s: float, traffic_sumocfg: str | None,
+                traffic_sim_s: float, threads: int) -> list[dict]:
+    from risk_plugin.learn.provenance import hardware_info
     from risk_plugin.model.checkpoint import load
     from risk_plugin.model.shipped import resolve_model_dir
     from risk_plugin.sim.frames import RecordConfig, open_bridge
+
+    machine = {"cpu": hardware_info()["cpu"], "torch_threads": threads}
 
     model, meta = load(resolve_model_dir(model_dir))  # the meta says what it reads (a radar) and how it flags
     cams = tuple(model.config.cameras)
@@ -106,15 +142,23 @@ def bench_step(*, repeats: int = 3, model_dir: str | None = None, sim_s: float =
     with open_bridge(net, RecordConfig(cameras=cams, image_size=int(model.config.image_size))) as bridge:
         _timed(model, bridge, equipped=1, samples=100, sim_s=1.0, seed=0, model_meta=meta)  # warm-up
         for n in (1, 4, 16):
-            runs = [_timed(model, bridge, equipped=n, samples=100, sim_s=sim_s, seed=r, model_meta=meta)
-                    for r in range(repeats)]
-            rtf = statistics.median(r["sim_s"] / r["wall_s"] for r in runs)
-            rows.append({"bench": "step", "figure": "realtime_factor", "value": round(rtf, 3), "unit": "sim_s/wall_s",
-                         "equipped": n, "mean_equipped_measured": round(statistics.mean(r["mean_equipped"] for r in runs), 2),
-                         "n_samples": 100, "cameras": len(cams), "image_size": model.config.image_size,
-                         "mc_scope": model.config.mc_scope,
-                         "every": 1, "sim_s": sim_s, "repeats": repeats})
-        rows.append(traffic_rtf(model_dir=model_dir, sumocfg=traffic_sumocfg, sim_s=traffic_sim_s))
+            alone, busy = [], []
+            for r in range(repeats):  # alternately, so a slow spell of the machine hits both alike
+                alone.append(_timed(model, bridge, equipped=n, samples=100, sim_s=sim_s, seed=r, model_meta=meta))
+                with busy_process():
+                    busy.append(_timed(model, bridge, equipped=n, samples=100, sim_s=sim_s, seed=r, model_meta=meta))
+            common = {"unit": "sim_s/wall_s", "equipped": n, "n_samples": 100, "cameras": len(cams),
+                      "image_size": model.config.image_size, "mc_scope": model.config.mc_scope, "every": 1,
+                      "sim_s": sim_s, "repeats": repeats, **machine}
+            for figure, runs in (("realtime_factor", alone), ("realtime_factor_beside_busy", busy)):
+                rtf = statistics.median(r["sim_s"] / r["wall_s"] for r in runs)
+                row = {"bench": "step", "figure": figure, "value": round(rtf, 3), **common,
+                       "mean_equipped_measured": round(statistics.mean(r["mean_equipped"] for r in runs), 2)}
+                if runs is busy:
+                    row["ratio_to_alone"] = round(statistics.median(a["wall_s"] / b["wall_s"]
+                                                                    for a, b in zip(alone, busy, strict=True)), 3)
+                rows.append(row)
+        rows.append({**traffic_rtf(model_dir=model_dir, sumocfg=traffic_sumocfg, sim_s=traffic_sim_s), **machine})
         idle_sim_s = 600.0  # long enough that the plugin's listener call, not timer noise, is measured
         absent = EquipPolicy(vtype="no-such-vtype")
         kinds = {"idle": {"equipped": 0}, "waiting": {"equipped": 0, "equip": absent}, "bare": {"equipped": None}}

@@ -29,6 +29,7 @@ OWNERS: dict[str, str] = {
     "PluginConfig": "risk_plugin.plugin.config",
     "RunConfig": "risk_plugin.plugin.run",
     "SweepConfig": "risk_plugin.plugin.sweep",
+    "TrafficSweepConfig": "risk_plugin.plugin.sweep",
     "EquipPolicy": "risk_plugin.sim.equip",
     "RecordConfig": "risk_plugin.sim.frames",
     "TrafficConfig": "risk_plugin.data.record_traffic",
@@ -265,3 +266,13 @@ def print_json(obj: Any) -> None:
 
         text = json.dumps(jsonable(obj), default=str)
     print(text, flush=True)
+
+
+def vclasses_text(vclasses: tuple[str, ...] | None) -> str:
+    """An ``--equip-vclass`` value: the classes, or ``all`` for None."""
+    return "all" if vclasses is None else ",".join(vclasses)
+
+
+def vclasses_of(text: str) -> tuple[str, ...] | None:
+    """``--equip-vclass``'s value as EquipPolicy.vclasses: ``all`` is None (every class)."""
+    return None if text.strip() == "all" else tuple(csv_list(text))

@@ -34,6 +34,8 @@ def add_bench(sub: argparse._SubParsersAction) -> None:
                    default_text="SUMO's own signalised crossing example (tools/game/cross.sumocfg of its wheel)",
                    help="the traffic of the realtime_factor_traffic figure")
             option(b, "--traffic-sim-s", type=float, default=90.0, help="simulated seconds of that figure")
+            option(b, "--threads", type=int, field="RunConfig.torch_threads",
+                   help="torch threads while timing (run's default)")
         b.set_defaults(func=_cmd_bench)
     _add_soak(bsub)
     _add_render_soak(bsub)
@@ -49,7 +51,10 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     if args.bench == "step":
         if not args.traffic_sim_s > 0:
             raise UserError(f"--traffic-sim-s must be > 0, got {args.traffic_sim_s}")
-        extra = {"model_dir": args.model, "traffic_sumocfg": args.traffic_sumocfg, "traffic_sim_s": args.traffic_sim_s}
+        if args.threads < 1:
+            raise UserError(f"--threads must be >= 1, got {args.threads}")
+        extra = {"model_dir": args.model, "traffic_sumocfg": args.traffic_sumocfg, "traffic_sim_s": args.traffic_sim_s,
+                 "threads": args.threads}
     for row in getattr(importlib.import_module(module), func)(repeats=args.repeats, **extra):
         print_json(row)
     return 0

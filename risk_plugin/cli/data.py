@@ -16,7 +16,8 @@ from risk_plugin.errors import UserError
 
 TRAFFIC_ONLY = ("equip_probability", "equip_ids", "equip_vtype", "careless_share", "end", "runs", "resample",
                 "select", "calm_probability", "before", "near_miss", "label_truth")
-FACTORY_FLAGS = ("factory_seed", "kinds", "junction_types", "insert_until", "factory_careless_share")
+FACTORY_FLAGS = ("factory_seed", "kinds", "junction_types", "insert_until", "factory_careless_share", "factory_net",
+                 "factory_osm", "vehicle_mix", "pedestrian_period")
 
 
 def _traffic_default(name: str) -> Any:
@@ -109,6 +110,39 @@ def _factory_options(g: Any, *, prefix: str = "") -> None:
            field="FactoryConfig.careless_share", dest="factory_careless_share",
            default_text=default_of("FactoryConfig.careless_share"),
            help="share of drivers of the careless vType (ignore foes, run reds, close following)")
+    user_net_options(g, prefix=prefix)
+
+
+def user_net_options(g: Any, *, prefix: str = "") -> None:
+    """The factory's own-net and demand-mix flags (``factory``, ``generate --factory-nets``, ``traffic-eval``)."""
+    option(g, f"--{prefix}net", default=None, metavar="FILE.net.xml", field="FactoryConfig.net_file",
+           dest="factory_net", default_text="none: generated nets",
+           help="your own SUMO net (.net.xml or .net.xml.gz): every net is demand drawn over it")
+    option(g, f"--{prefix}osm", default=None, metavar="FILE.osm", field="FactoryConfig.osm_file", dest="factory_osm",
+           default_text="none: generated nets",
+           help="your own OpenStreetMap extract, imported with netconvert (signals, sidewalks, bicycle lanes)")
+    option(g, "--vehicle-mix", default=None, metavar="CLASS:SHARE,...", field="FactoryConfig.vehicle_mix",
+           default_text="passenger cars only",
+           help="shares of departures by vClass beside passenger cars, e.g. bus:0.05,truck:0.1,bicycle:0.1 "
+                "(bus, coach, truck, trailer, delivery, taxi, emergency, motorcycle, moped, bicycle)")
+    option(g, "--pedestrian-period", type=float, default=None, field="FactoryConfig.pedestrian_period_s",
+           default_text="no pedestrians", help="a person trip (walking) departs every this many seconds")
+
+
+USER_NET_FLAGS = (("factory_net", "net_file", None), ("factory_osm", "osm_file", None),
+                  ("vehicle_mix", "vehicle_mix", "mix"), ("pedestrian_period", "pedestrian_period_s", None))
+
+
+def user_net_fields(args: argparse.Namespace) -> dict[str, Any]:
+    """The FactoryConfig fields the own-net flags of ``args`` set."""
+    from risk_plugin.data.factory import parse_vehicle_mix
+
+    out: dict[str, Any] = {}
+    for flag, name, conv in USER_NET_FLAGS:
+        v = getattr(args, flag, None)
+        if v is not None:
+            out[name] = parse_vehicle_mix(v) if conv == "mix" else v
+    return out
 
 
 def factory_config_from_args(args: argparse.Namespace, nets: int) -> Any:
@@ -121,13 +155,14 @@ def factory_config_from_args(args: argparse.Namespace, nets: int) -> Any:
         v = getattr(args, flag)
         if v is not None:
             given[name] = conv(v) if conv else v
-    return FactoryConfig(**given)
+    return FactoryConfig(**given, **user_net_fields(args))
 
 
 def add_factory(sub: argparse._SubParsersAction) -> None:
     p = add_command(sub, "factory", help="build varied SUMO scenarios (nets + careless demand) from a seed",
                     description="Build --nets SUMO scenarios into OUT/<net_id>/ (net, vTypes, trips, "
-                                "scenario.sumocfg, spec.json) with netgenerate/netconvert and randomTrips.py. "
+                                "scenario.sumocfg, spec.json) with netgenerate/netconvert and randomTrips.py; "
+                                "with --net or --osm, demand over your own net (one scenario per --nets). "
                                 "Resumable: nets already built are kept; nets SUMO rejects are named in "
                                 "OUT/factory.json.")
     p.add_argument("out", help="output directory")

@@ -5,7 +5,17 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
-from risk_plugin.cli.args import add_command, csv_list, default_of, float_list, int_range, option, print_json
+from risk_plugin.cli.args import (
+    add_command,
+    csv_list,
+    default_of,
+    float_list,
+    int_range,
+    option,
+    print_json,
+    vclasses_of,
+    vclasses_text,
+)
 
 
 # -- delay-sweep ------------------------------------------------------------------------------
@@ -86,9 +96,14 @@ def add_traffic_eval(sub: argparse._SubParsersAction) -> None:
     option(p, "--trained-junction-types", field="TrafficEvalConfig.trained_junction_types", convert=",".join,
            help="junction types the model was trained on (the rest count as out of distribution)")
     option(p, "--insert-until", type=float, default=factory_default("insert_until_s"), field="FactoryConfig.insert_until_s", help="departures stop here, s")
+    from risk_plugin.cli.data import user_net_options
+
+    user_net_options(p)
     option(p, "--end", type=float, field="TrafficEvalConfig.end_s", help="each run ends here, s")
     option(p, "--equip-probability", type=float, field="TrafficEvalConfig.equip_probability",
            help="share of vehicles equipped (seeded per vehicle)")
+    option(p, "--equip-vclass", field="TrafficEvalConfig.equip_vclasses", convert=vclasses_text,
+           help="the vClasses --equip-probability draws from, or all")
     option(p, "--samples", type=int, default=plugin_default("samples"), help="MC passes per prediction")
     option(p, "--every", type=int, default=plugin_default("every"), help="predict every k-th 20 Hz frame")
     option(p, "--flag-time-constant", type=float, default=plugin_default("flag_time_constant_s"),
@@ -109,6 +124,7 @@ def add_traffic_eval(sub: argparse._SubParsersAction) -> None:
 def _cmd_traffic_eval(args: argparse.Namespace) -> int:
     import sys
 
+    from risk_plugin.cli.data import user_net_fields
     from risk_plugin.data.factory import FactoryConfig
     from risk_plugin.plugin.config import PluginConfig
     from risk_plugin.plugin.traffic_eval import TrafficEvalConfig, run_traffic_eval
@@ -116,8 +132,9 @@ def _cmd_traffic_eval(args: argparse.Namespace) -> int:
     cfg = TrafficEvalConfig(
         model=args.model, factory=FactoryConfig(nets=args.nets, seed=args.factory_seed,
                                                 junction_types=csv_list(args.junction_types),
-                                                insert_until_s=args.insert_until),
+                                                insert_until_s=args.insert_until, **user_net_fields(args)),
         trained_junction_types=csv_list(args.trained_junction_types), equip_probability=args.equip_probability,
+        equip_vclasses=vclasses_of(args.equip_vclass),
         end_s=args.end, seed=args.seed, plugin=PluginConfig(samples=args.samples, every=args.every,
                                                             flag_time_constant_s=args.flag_time_constant,
                                                             baselines=csv_list(args.baselines)))

@@ -18,6 +18,8 @@ from risk_plugin.cli.args import (
     nonneg_float,
     option,
     print_json,
+    vclasses_of,
+    vclasses_text,
 )
 from risk_plugin.errors import FieldError, UserError
 
@@ -111,7 +113,7 @@ def _add_equip_args(p: argparse.ArgumentParser) -> None:
     option(p, "--equip-vtype", field="EquipPolicy.vtype", help="equip every vehicle of this vType")
     option(p, "--equip-probability", type=float, field="EquipPolicy.probability",
            help="equip each departing vehicle with P")
-    option(p, "--equip-vclass", field="EquipPolicy.vclasses", convert=lambda v: "all" if v is None else ",".join(v),
+    option(p, "--equip-vclass", field="EquipPolicy.vclasses", convert=vclasses_text,
            help="comma list of the SUMO vClasses --equip-probability draws from, or all (--equip-ids and "
                 "--equip-vtype equip whatever the class)")
 
@@ -208,7 +210,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
         validate_scenario(args.scenario)
     equip = EquipPolicy(ids=csv_list(args.equip_ids), vtype=args.equip_vtype,
                         probability=args.equip_probability, seed=args.seed,
-                        vclasses=None if args.equip_vclass.strip() == "all" else csv_list(args.equip_vclass))
+                        vclasses=vclasses_of(args.equip_vclass))
     cameras = csv_list(args.cameras) if args.cameras else None
     cfg = RunConfig(sumocfg=args.sumocfg, scenario=args.scenario, delay_s=args.delay, seed=args.seed,
                     model=args.model, cameras=cameras, end_s=args.end,
@@ -274,6 +276,8 @@ def _add_sweep(sub: argparse._SubParsersAction) -> None:
     option(p, "--equip-probability", action=_Given, type=float_list, field="TrafficSweepConfig.equip_probabilities",
            default=default_of(f"{TRAFFIC_SWEEP}.equip_probabilities"),
            help="with --sumocfg: shares of departing vehicles that carry the plugin, e.g. 0.25,1")
+    option(p, "--equip-vclass", action=_Given, field="TrafficSweepConfig.equip_vclasses", convert=vclasses_text,
+           help="with --sumocfg: the vClasses --equip-probability draws from, or all")
     option(p, "--end", action=_Given, type=float, field="TrafficSweepConfig.end_s",
            default=default_of(f"{TRAFFIC_SWEEP}.end_s"), default_text="when the sumocfg's traffic is over",
            help="with --sumocfg: simulated seconds per run")
@@ -308,9 +312,10 @@ def _sweep_config(args: argparse.Namespace) -> Any:
                             "give one or the other")
         return TrafficSweepConfig(sumocfgs=tuple(args.sumocfg), seeds=args.seeds, scales=args.scale,
                                   equip_probabilities=args.equip_probability,
+                                  equip_vclasses=vclasses_of(args.equip_vclass),
                                   flag_thresholds=None if args.flag_thresholds is None else tuple(args.flag_thresholds),
                                   variants=csv_list(args.variants), end_s=args.end, model=args.model, plugin=plugin)
-    only = [f for f in ("--scale", "--equip-probability", "--end") if f in given]
+    only = [f for f in ("--scale", "--equip-probability", "--equip-vclass", "--end") if f in given]
     if only:
         raise UserError(f"{only[0]} needs --sumocfg (the built-in scenarios bring their own traffic)")
     if args.flag_thresholds is not None and len(args.flag_thresholds) != 1:

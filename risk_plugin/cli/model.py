@@ -419,10 +419,17 @@ def add_predict(sub: argparse._SubParsersAction) -> None:
 
 @_guarded
 def cmd_predict(args: argparse.Namespace) -> int:
+    from risk_plugin.errors import UserError
     from risk_plugin.learn.episode_predict import predict_episode_window
 
-    pred = predict_episode_window(args.episode, args.time, model=args.model, samples=args.samples, seed=args.seed,
-                                  bf16=args.bf16, out=args.out)
+    try:
+        pred = predict_episode_window(args.episode, args.time, model=args.model, samples=args.samples, seed=args.seed,
+                                      bf16=args.bf16, out=args.out)
+    except UserError as exc:
+        if args.model is None and ("the model" in str(exc)):  # the shipped traffic model refused the episode
+            raise UserError(f"{exc} (the shipped traffic model reads 32-px factory traffic with radar, road and "
+                            "conflicts; give --model MODEL trained on this data, or --model paper)") from None
+        raise
     if args.json:
         print_json(pred.to_dict())
     else:

@@ -21,9 +21,19 @@ and foes already in the junction (``jmIgnoreJunctionFoeProb``), drive through re
 (``jmDriveAfterRedTime``), are impatient, imperfect (``sigma``) and follow closely (``tau``), so
 crossings, turns, merges and rear-ends happen among normal traffic. The carelessness lives in the
 scenario's own files, so ``generate``, ``run`` and a sweep on the same sumocfg see the same traffic.
+
+**Your own net** (``net_file``, or ``osm_file`` imported with ``netconvert`` as SUMO's
+``osmBuild.py`` does): every planned net is then the user's net with its own drawn demand (period,
+seed) and ids ``net-0000``/``osm-0000``...; the net's own junctions, lanes and speeds stay, and the
+input's SHA-256 is in each spec.json (a changed file is rebuilt). **A vehicle-class mix**
+(``vehicle_mix``: shares of departures by vClass, e.g. bus 5 %, bicycle 10 %) adds one
+``randomTrips.py`` trip file per class (routed for that class, SUMO's default sizes for it), and
+``pedestrian_period_s`` a file of person trips; the careless share is among the passenger cars.
 """
 from __future__ import annotations
 
+import gzip
+import hashlib
 import json
 import math
 import os
@@ -33,13 +43,14 @@ import subprocess
 import sys
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 
 from risk_plugin.config import differing_keys, to_dict
 from risk_plugin.errors import FieldError, UserError
 from risk_plugin.files import atomic_write_text
+from risk_plugin.sim.equip import SUMO_VCLASSES
 
 NET_KINDS = ("grid", "spider", "random", "junction")
 JUNCTION_TYPES = ("priority", "traffic_light", "right_before_left", "allway_stop")
@@ -47,6 +58,32 @@ FACTORY_JSON = "factory.json"
 SUMOCFG = "scenario.sumocfg"
 SPEC_JSON = "spec.json"
 TOOL_TIMEOUT_S = 300
+# the road vClasses a demand mix may add beside passenger cars (each routed for its own class)
+MIX_VCLASSES = ("bus", "coach", "truck", "trailer", "delivery", "taxi", "emergency", "motorcycle", "moped", "bicycle")
+# how a user's OSM file becomes a net: SUMO's osmBuild.py defaults, with sidewalks and crossings guessed
+OSM_TYPEMAPS = ("osmNetconvert.typ.xml", "osmNetconvertUrbanDe.typ.xml", "osmNetconvertPedestrians.typ.xml",
+                "osmNetconvertBicycle.typ.xml")
+OSM_NETCONVERT_OPTIONS = ("--geometry.remove", "--ramps.guess", "--junctions.join", "--tls.guess-signals",
+                          "--tls.discard-simple", "--tls.join", "--sidewalks.guess", "--crossings.guess",
+                          "--roundabouts.guess", "--no-turnarounds", "true")
+
+
+def parse_vehicle_mix(text: str) -> tuple[tuple[str, float], ...]:
+    """``"bus:0.05,bicycle:0.1"`` as ``(("bus", 0.05), ("bicycle", 0.1))``; one line naming a bad item."""
+    out = []
+    for item in (t.strip() for t in text.split(",") if t.strip()):
+        vclass, sep, share = item.partition(":")
+        try:
+            out.append((vclass.strip(), float(share)))
+        except ValueError:
+            raise UserError(f"--vehicle-mix item {item!r} is not CLASS:SHARE (e.g. bus:0.05)") from None
+        if not sep:
+            raise UserError(f"--vehicle-mix item {item!r} is not CLASS:SHARE (e.g. bus:0.05)")
+    return tuple(out)
+
+
+def file_sha256(path: str | Path) -> str:
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
 
 def sumo_tool(name: str) -> Path:
@@ -82,10 +119,21 @@ class FactoryConfig:
     speed_kmh: tuple[float, float] = (30.0, 70.0)
     lanes: tuple[int, int] = (1, 3)
     careless_share: float = 0.25  # share of drivers of the careless vType
+    net_file: str | None = None  # the user's .net.xml(.gz): demand over it instead of generated nets
+    osm_file: str | None = None  # the user's OpenStreetMap extract, imported with netconvert
+    vehicle_mix: tuple[tuple[str, float], ...] = ()  # (vClass, share of departures) beside passenger cars
+    pedestrian_period_s: float | None = None  # a person trip every this many seconds (None: no persons)
+    # added after factories, datasets and models were saved: left out of to_dict at their defaults
+    ADDED_AT_DEFAULT: ClassVar[tuple[str, ...]] = ("net_file", "osm_file", "vehicle_mix", "pedestrian_period_s")
+
+    @property
+    def user_net(self) -> str | None:
+        """The user's net or OSM file (None: generated nets)."""
+        return self.net_file or self.osm_file
 
     def __post_init__(self) -> None:
-        def bad(name: str, problem: str) -> FieldError:
-            return FieldError("FactoryConfig", name, problem)
+        def bad(name: str, problem: str, also: tuple[str, ...] = ()) -> FieldError:
+            return FieldError("FactoryConfig", name, problem, also)
 
         if not (isinstance(self.nets, int) and 1 <= self.nets <= 10_000):
             raise bad("nets", f"must be an integer in [1, 10000], got {self.nets}")
@@ -112,6 +160,34 @@ class FactoryConfig:
             raise bad("insert_until_s", f"must be within [10, 86400] s, got {self.insert_until_s}")
         if not (isinstance(self.careless_share, int | float) and 0.0 <= self.careless_share <= 1.0):
             raise bad("careless_share", f"must be within [0, 1], got {self.careless_share}")
+        if self.net_file and self.osm_file:
+            raise bad("net_file", "and {osm_file} exclude each other: give one net", also=("osm_file",))
+        for name in ("net_file", "osm_file"):
+            value = getattr(self, name)
+            if value is not None:
+                path = Path(value)
+                if not path.is_file():
+                    raise bad(name, f"{value} not found")
+                object.__setattr__(self, name, str(path.resolve()))
+        try:
+            mix = tuple((str(c), float(v)) for c, v in self.vehicle_mix)
+        except (TypeError, ValueError):
+            raise bad("vehicle_mix", f"must be (vClass, share) pairs, got {self.vehicle_mix!r}") from None
+        object.__setattr__(self, "vehicle_mix", mix)
+        unknown = [c for c, _ in mix if c not in MIX_VCLASSES]
+        if unknown:
+            known = [c for c in unknown if c in SUMO_VCLASSES]
+            raise bad("vehicle_mix", f"has {'unknown ' if len(known) < len(unknown) else ''}vClass(es) "
+                                     f"{', '.join(map(repr, unknown))}; a mix takes {', '.join(MIX_VCLASSES)} "
+                                     "(passenger cars are the rest)")
+        if len({c for c, _ in mix}) != len(mix):
+            raise bad("vehicle_mix", f"names a vClass twice: {mix}")
+        if any(not (math.isfinite(v) and 0.0 < v < 1.0) for _, v in mix) or sum(v for _, v in mix) >= 1.0:
+            raise bad("vehicle_mix", f"shares must be in (0, 1) and leave passenger cars a share, got {mix}")
+        if self.pedestrian_period_s is not None and not (isinstance(self.pedestrian_period_s, int | float)
+                                                         and math.isfinite(self.pedestrian_period_s)
+                                                         and 0.05 <= self.pedestrian_period_s <= 3600):
+            raise bad("pedestrian_period_s", f"must be within [0.05, 3600] s, got {self.pedestrian_period_s}")
 
 
 @dataclass(frozen=True)
@@ -152,7 +228,10 @@ def grows_only_nets(old: dict[str, Any], new: dict[str, Any]) -> bool:
 
 
 def plan_nets(config: FactoryConfig) -> list[NetSpec]:
-    """The deterministic plan: kinds round-robin, everything else from ``(seed, index)``."""
+    """The deterministic plan: kinds round-robin, everything else from ``(seed, index)``; over a
+    user's net, its demand only (period, seed)."""
+    if config.user_net:
+        return _plan_user_nets(config)
     out = []
     for i in range(config.nets):
         kind = config.kinds[i % len(config.kinds)]
@@ -176,6 +255,43 @@ def plan_nets(config: FactoryConfig) -> list[NetSpec]:
                            speed_mps=round(speed, 3), period_s=round(period, 3),
                            seed=int(rng.integers(0, 2**31 - 1)), shape=shape))
     return out
+
+
+def _plan_user_nets(config: FactoryConfig) -> list[NetSpec]:
+    kind = "osm" if config.osm_file else "net"
+    source = str(config.user_net)
+    digest = file_sha256(source)
+    out = []
+    for i in range(config.nets):
+        rng = np.random.default_rng(np.random.SeedSequence(config.seed, spawn_key=(i,)))
+        period = float(rng.uniform(*config.period_s))
+        out.append(NetSpec(net_id=f"{kind}-{i:04d}", index=i, kind=kind, junction_type="the net's own", lanes=0,
+                           speed_mps=0.0, period_s=round(period, 3), seed=int(rng.integers(0, 2**31 - 1)),
+                           shape={"source": source, "sha256": digest}))
+    return out
+
+
+def _user_net(spec: NetSpec, where: Path) -> None:
+    """The user's net as ``net.net.xml``: an OSM file through netconvert, a net copied (unzipped)."""
+    source = Path(spec.shape["source"])
+    if spec.kind == "osm":
+        typemaps = ",".join(str(sumo_tool(f"data/typemap/{t}")) for t in OSM_TYPEMAPS)
+        call_tool([str(sumo_tool("bin/netconvert")), "--osm-files", str(source), "--type-files", typemaps,
+                   *OSM_NETCONVERT_OPTIONS, "-o", "net.net.xml"], where, f"netconvert ({source.name})")
+        return
+    data = source.read_bytes()
+    if data[:2] == b"\x1f\x8b":
+        try:
+            data = gzip.decompress(data)
+        except (OSError, EOFError) as exc:
+            raise UserError(f"{source} is not a readable gzip file: {exc}") from None
+    (where / "net.net.xml").write_bytes(data)
+    from risk_plugin.sim.session import check_net_file
+
+    try:
+        check_net_file(where / "net.net.xml")
+    except UserError as exc:  # name the user's file, not our copy of it
+        raise UserError(str(exc).replace(str(where / "net.net.xml"), str(source))) from None
 
 
 def _netgenerate(spec: NetSpec, where: Path) -> None:
@@ -213,8 +329,9 @@ def _single_junction(spec: NetSpec, where: Path) -> None:
               f"netconvert ({spec.net_id})")
 
 
-def vtypes_xml(careless_share: float) -> str:
-    """The drivers: ordinary Krauss drivers and a share of careless ones (see the module doc)."""
+def vtypes_xml(careless_share: float, mix: tuple[tuple[str, float], ...] = ()) -> str:
+    """The drivers: ordinary Krauss drivers and a share of careless ones (see the module doc); one
+    vType per class of the mix (SUMO's default size and dynamics for that vClass)."""
     normal = '<vType id="normal" vClass="passenger" sigma="0.5" tau="1.0" impatience="0.0"/>'
     careless = ('<vType id="careless" vClass="passenger" sigma="0.9" tau="0.4" impatience="1.0"'
                 ' speedFactor="1.15" speedDev="0.1" jmIgnoreFoeProb="0.8" jmIgnoreFoeSpeed="100"'
@@ -223,18 +340,51 @@ def vtypes_xml(careless_share: float) -> str:
     share = round(float(careless_share), 6)
     normal = normal.replace("/>", f' probability="{1 - share:g}"/>')
     careless = careless.replace("/>", f' probability="{share:g}"/>')
+    classes = "".join(f'  <vType id="{c}" vClass="{c}" sigma="0.5"/>\n' for c, _ in mix)
     return ('<additional>\n  <vTypeDistribution id="traffic">\n'
-            f'    {normal}\n    {careless}\n  </vTypeDistribution>\n</additional>\n')
+            f'    {normal}\n    {careless}\n  </vTypeDistribution>\n{classes}</additional>\n')
 
 
-def sumocfg_xml(end_s: float) -> str:
+def sumocfg_xml(end_s: float, route_files: tuple[str, ...] = ("trips.rou.xml",)) -> str:
     # collisions are warned and left to the recording (not teleported away); junctions checked too
     return ('<configuration>\n  <input><net-file value="net.net.xml"/>'
-            '<additional-files value="vtypes.add.xml"/><route-files value="trips.rou.xml"/></input>\n'
+            f'<additional-files value="vtypes.add.xml"/><route-files value="{",".join(route_files)}"/></input>\n'
             f'  <time><end value="{end_s:g}"/></time>\n'
             '  <processing><ignore-route-errors value="true"/><collision.action value="warn"/>'
             '<collision.check-junctions value="true"/><time-to-teleport value="60"/></processing>\n'
             '  <report><no-warnings value="true"/><no-step-log value="true"/></report>\n</configuration>\n')
+
+
+def demand_files(config: FactoryConfig) -> tuple[str, ...]:
+    """The route files of every net of ``config``: passenger trips, one per mixed class, persons."""
+    return ("trips.rou.xml", *(f"trips_{c}.rou.xml" for c, _ in config.vehicle_mix),
+            *(("persons.rou.xml",) if config.pedestrian_period_s else ()))
+
+
+def _random_trips(spec: NetSpec, config: FactoryConfig, work: Path) -> None:
+    """randomTrips.py once per demand file: passenger cars (normal and careless), each mixed vClass
+    at its share of the departures, persons walking."""
+    tool = [sys.executable, str(sumo_tool("tools/randomTrips.py")), "-n", "net.net.xml",
+            "--end", repr(float(config.insert_until_s)), "--fringe-factor", "10", "--min-distance", "60",
+            "--additional-files", "vtypes.add.xml", "--validate"]
+    passenger_share = 1.0 - sum(v for _, v in config.vehicle_mix)
+    runs = [("trips.rou.xml", "traffic", spec.period_s if not config.vehicle_mix else spec.period_s / passenger_share,
+             spec.seed, [])]
+    runs += [(f"trips_{c}.rou.xml", c, spec.period_s / share, (spec.seed + 1 + k) % (2**31 - 1),
+              ["--vclass", c, "--prefix", f"{c}_"]) for k, (c, share) in enumerate(config.vehicle_mix)]
+    for name, vtype, period, seed, extra in runs:
+        call_tool([*tool, "-o", name, "--period", repr(round(period, 6) if extra else period), "--seed", str(seed),
+                   "--trip-attributes", f'type="{vtype}" departLane="best" departSpeed="max"', *extra],
+                  work, f"randomTrips.py ({spec.net_id}{', ' + vtype if extra else ''})")
+        if "<trip" not in (work / name).read_text():
+            raise UserError(f"randomTrips.py ({spec.net_id}) found no routable trip"
+                            + (f" for vClass {vtype}" if extra else ""))
+    if config.pedestrian_period_s:
+        call_tool([*tool, "-o", "persons.rou.xml", "--period", repr(float(config.pedestrian_period_s)),
+                   "--seed", str((spec.seed + 101) % (2**31 - 1)), "--pedestrians", "--prefix", "ped_",
+                   "--max-distance", "1500"], work, f"randomTrips.py ({spec.net_id}, persons)")
+        if "<person" not in (work / "persons.rou.xml").read_text():
+            raise UserError(f"randomTrips.py ({spec.net_id}) found no walkable person trip")
 
 
 def build_net(spec: NetSpec, config: FactoryConfig, out_dir: str | Path) -> Path:
@@ -244,26 +394,24 @@ def build_net(spec: NetSpec, config: FactoryConfig, out_dir: str | Path) -> Path
     work = Path(out_dir) / f".{spec.net_id}.building"
     shutil.rmtree(work, ignore_errors=True)
     work.mkdir(parents=True)
+    routes = demand_files(config)
     try:
-        if spec.kind == "junction":
+        if spec.kind in ("net", "osm"):
+            _user_net(spec, work)
+        elif spec.kind == "junction":
             _single_junction(spec, work)
         else:
             _netgenerate(spec, work)
-        (work / "vtypes.add.xml").write_text(vtypes_xml(config.careless_share))
-        call_tool([sys.executable, str(sumo_tool("tools/randomTrips.py")), "-n", "net.net.xml", "-o", "trips.rou.xml",
-                   "--period", repr(spec.period_s), "--end", repr(float(config.insert_until_s)),
-                   "--seed", str(spec.seed), "--fringe-factor", "10", "--min-distance", "60",
-                   "--trip-attributes", 'type="traffic" departLane="best" departSpeed="max"',
-                   "--additional-files", "vtypes.add.xml", "--validate"], work, f"randomTrips.py ({spec.net_id})")
-        if "<trip" not in (work / "trips.rou.xml").read_text():
-            raise UserError(f"randomTrips.py ({spec.net_id}) found no routable trip")
-        (work / SUMOCFG).write_text(sumocfg_xml(config.insert_until_s + 120.0))
+        (work / "vtypes.add.xml").write_text(vtypes_xml(config.careless_share, config.vehicle_mix))
+        _random_trips(spec, config, work)
+        (work / SUMOCFG).write_text(sumocfg_xml(config.insert_until_s + 120.0, routes))
         (work / SPEC_JSON).write_text(json.dumps(spec.to_json(), indent=2, sort_keys=True) + "\n")
-        for name in ("net.net.xml", "trips.rou.xml"):  # the tools' "generated on <date>" header: same seed, same bytes
+        # the tools' "generated on <date>" header: same seed, same bytes (a user's net is kept as given)
+        for name in (*(("net.net.xml",) if spec.kind != "net" else ()), *routes):
             text = (work / name).read_text()
             (work / name).write_text(re.sub(r"<!-- generated on .*?-->\n", "", text, count=1, flags=re.S))
         for p in work.iterdir():  # randomTrips' leftovers (.alt routes, plain sources) are not part of it
-            if p.name not in ("net.net.xml", "vtypes.add.xml", "trips.rou.xml", SUMOCFG, SPEC_JSON):
+            if p.name not in ("net.net.xml", "vtypes.add.xml", *routes, SUMOCFG, SPEC_JSON):
                 p.unlink()
         shutil.rmtree(final, ignore_errors=True)
         work.rename(final)
@@ -300,7 +448,7 @@ def build_factory(out_dir: str | Path, config: FactoryConfig, *, log: Any = None
     if saved.is_file():
         try:
             old = json.loads(saved.read_text())["config"]
-        except (OSError, ValueError, KeyError):
+        except (OSError, ValueError, KeyError, TypeError):
             raise UserError(f"{saved} is not a factory.json this tool wrote") from None
         new = to_dict(config)
         if old != new:
@@ -316,6 +464,8 @@ def build_factory(out_dir: str | Path, config: FactoryConfig, *, log: Any = None
             try:
                 build_net(spec, config, out)
             except UserError as exc:
+                if config.user_net and not built:  # the user's own net: its first failure is theirs to see
+                    raise
                 rejected[spec.net_id] = str(exc)
                 if log:
                     log(f"factory: skipped {spec.net_id}: {exc}")

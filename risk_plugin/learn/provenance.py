@@ -83,6 +83,13 @@ def data_command(data_dir: str | Path, info: Mapping[str, Any] | None = None) ->
             argv += ["--insert-until", f"{factory['insert_until_s']:g}"]
         if factory.get("careless_share") != d.careless_share:
             argv += ["--factory-careless-share", f"{factory['careless_share']:g}"]
+        for key, flag in (("net_file", "--factory-net"), ("osm_file", "--factory-osm")):
+            if factory.get(key):
+                argv += [flag, str(factory[key])]
+        if factory.get("vehicle_mix"):
+            argv += ["--vehicle-mix", ",".join(f"{c}:{v:g}" for c, v in factory["vehicle_mix"])]
+        if factory.get("pedestrian_period_s"):
+            argv += ["--pedestrian-period", f"{factory['pedestrian_period_s']:g}"]
         argv += ["--end", f"{traffic.get('end_s'):g}", "--runs", str(traffic.get("runs"))]
     elif traffic:
         argv += ["--sumocfg", str(traffic.get("sumocfg"))]

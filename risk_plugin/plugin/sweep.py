@@ -25,13 +25,15 @@ import json
 import math
 import os
 from collections.abc import Callable, Iterator, Sequence
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
+from risk_plugin.config import to_dict
 from risk_plugin.errors import FieldError, UserError
 from risk_plugin.files import atomic_write_text
 from risk_plugin.plugin.config import PluginConfig
+from risk_plugin.sim.equip import TRAINED_VCLASSES, EquipPolicy
 from risk_plugin.sim.scenarios import SCENARIOS
 
 VARIANTS = ("none", "dpm", "ttc")
@@ -140,10 +142,19 @@ class TrafficSweepConfig:
     end_s: float | None = None
     model: str | None = None
     plugin: PluginConfig = field(default_factory=PluginConfig)
+    equip_vclasses: tuple[str, ...] | None = TRAINED_VCLASSES  # the classes equipped by chance (None: all)
+    ADDED_AT_DEFAULT: ClassVar[tuple[str, ...]] = ("equip_vclasses",)  # saved sweeps predate it
 
     def __post_init__(self) -> None:
         def bad(name: str, problem: str) -> FieldError:
             return FieldError("TrafficSweepConfig", name, problem)
+
+        if self.equip_vclasses is not None:
+            object.__setattr__(self, "equip_vclasses", tuple(self.equip_vclasses))
+            try:
+                EquipPolicy(vclasses=self.equip_vclasses)
+            except FieldError as exc:  # an unknown class: named by this config's field (the command's flag)
+                raise FieldError("TrafficSweepConfig", "equip_vclasses", exc.problem) from None
 
         def number(x: Any) -> bool:
             return isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(x)
@@ -257,7 +268,6 @@ def run_traffic_point(point: dict[str, Any], config: TrafficSweepConfig, sumocfg
 
     from risk_plugin.plugin.risklog import read_log
     from risk_plugin.plugin.run import RunConfig, run
-    from risk_plugin.sim.equip import EquipPolicy
 
     v, seed, own = point["variant"], int(point["seed"]), point["flag_threshold"]
     plugin = variant_plugin(config.plugin, v, seed=seed,
@@ -267,7 +277,8 @@ def run_traffic_point(point: dict[str, Any], config: TrafficSweepConfig, sumocfg
         path = log if log is not None else str(Path(tmp) / "risk.parquet")
         result = run(RunConfig(sumocfg=sumocfg_path, seed=seed, end_s=config.end_s, model=config.model,
                                plugin=plugin, log=path, scale=point["scale"],
-                               equip=EquipPolicy(probability=point["equip_probability"], seed=seed)))
+                               equip=EquipPolicy(probability=point["equip_probability"], seed=seed,
+                                                 vclasses=config.equip_vclasses)))
         scores = {s["method"]: s for s in result.scores}
         table = read_log(path)
         by_threshold: dict[str, Any] = {}
@@ -351,7 +362,7 @@ def sweep(config: SweepConfig | TrafficSweepConfig, *, out: str | Path, workers:
     out.mkdir(parents=True, exist_ok=True)
     with _folder_lock(out):
         cfg_path = out / "sweep.json"
-        resolved = json.dumps(asdict(config), sort_keys=True, default=str)
+        resolved = json.dumps(to_dict(config), sort_keys=True)
         if cfg_path.exists() and cfg_path.read_text() != resolved:
             raise UserError(f"{out} holds a sweep with another configuration; use a new --out folder")
         cfg_path.write_text(resolved)

@@ -23,7 +23,7 @@ import json
 import math
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 
@@ -33,6 +33,7 @@ from risk_plugin.errors import FieldError, UserError
 from risk_plugin.files import atomic_write_text, check_output_dir
 from risk_plugin.plugin.config import PluginConfig, resolve_for_model
 from risk_plugin.plugin.risklog import HORIZON_S, flag_scores
+from risk_plugin.sim.equip import TRAINED_VCLASSES, EquipPolicy
 
 FRAME_S = 0.05
 
@@ -46,8 +47,16 @@ class TrafficEvalConfig:
     end_s: float = 200.0
     seed: int = 0
     plugin: PluginConfig = field(default_factory=lambda: PluginConfig(samples=30, every=1))
+    equip_vclasses: tuple[str, ...] | None = TRAINED_VCLASSES  # the classes equipped by chance (None: all)
+    ADDED_AT_DEFAULT: ClassVar[tuple[str, ...]] = ("equip_vclasses",)  # saved evaluations predate it
 
     def __post_init__(self) -> None:
+        if self.equip_vclasses is not None:
+            object.__setattr__(self, "equip_vclasses", tuple(self.equip_vclasses))
+            try:
+                EquipPolicy(vclasses=self.equip_vclasses)
+            except FieldError as exc:  # an unknown class: named by this config's field (the command's flag)
+                raise FieldError("TrafficEvalConfig", "equip_vclasses", exc.problem) from None
         if not (isinstance(self.equip_probability, int | float) and 0 < self.equip_probability <= 1):
             raise FieldError("TrafficEvalConfig", "equip_probability", f"must be within (0, 1], got {self.equip_probability}")
         if not (math.isfinite(self.end_s) and self.end_s > 0):
@@ -182,11 +191,11 @@ def net_bootstrap_interval(table: Any, *, every: int, level: float = 0.9, resamp
 
 def _run_net(config: TrafficEvalConfig, sumocfg: Path, log: Path, model: Any, meta: Any) -> dict[str, Any]:
     from risk_plugin.plugin.run import RunConfig, run
-    from risk_plugin.sim.equip import EquipPolicy
 
     rc = RunConfig(sumocfg=str(sumocfg), model=config.model, seed=config.seed, end_s=config.end_s, log=str(log),
                    plugin=replace(config.plugin, react="none", seed=config.seed),
-                   equip=EquipPolicy(probability=config.equip_probability, seed=config.seed))
+                   equip=EquipPolicy(probability=config.equip_probability, seed=config.seed,
+                                     vclasses=config.equip_vclasses))
     result = run(rc, model=model, model_meta=meta)
     s = result.summary()
     return {k: s[k] for k in ("simulated_s", "wall_s", "realtime_factor", "evaluations", "equipped_vehicles",
@@ -239,7 +248,10 @@ def calibration_nets(meta: dict[str, Any]) -> list[dict[str, Any]]:
 
 
 def _refuse_calibration_nets(meta: dict[str, Any], factory: Any) -> None:
-    """A model calibrated on nets of this factory seed would be judged on what it was fitted to."""
+    """A model calibrated on nets of this factory seed would be judged on what it was fitted to (a
+    user's own net is not a factory net, whatever seed draws its demand)."""
+    if factory.user_net:
+        return
     for fitted in calibration_nets(meta):
         if fitted.get("seed") == factory.seed:
             raise UserError(f"the model was calibrated on nets of factory seed {factory.seed} ({fitted.get('dir')}): "
@@ -457,9 +469,14 @@ def write_card_section(model_dir: str | Path, report: dict[str, Any], command: s
     f = c["factory"]
     tau = c["plugin"].get("flag_time_constant_s") or 0.0
     flag_on = f"p_mean's exponential average (time constant {tau:g} s)" if tau else "p_mean"
+    user_net = f.get("osm_file") or f.get("net_file")
+    nets = (f"{f['nets']} demand draws (seed {f['seed']}) over the user's net {Path(user_net).name} "
+            f"(its own junctions; never trained on)" if user_net else
+            f"{f['nets']} nets of factory seed {f['seed']} (never trained on), kinds "
+            f"{', '.join(f['kinds'])}, junction types {', '.join(f['junction_types'])}")
+    mix = (f", vehicle mix {', '.join(f'{v:.0%} {k}' for k, v in f['vehicle_mix'])}" if f.get("vehicle_mix") else "")
     section = (f"## By net: held-out factory nets, DPM vs SUMO's TTC on the same runs\n\n"
-               f"`{command}`\n\n{f['nets']} nets of factory seed {f['seed']} (never trained on), kinds "
-               f"{', '.join(f['kinds'])}, junction types {', '.join(f['junction_types'])} (trained on: "
+               f"`{command}`\n\n{nets}{mix} (trained on: "
                f"{', '.join(c['trained_junction_types'])}); {c['equip_probability']:.0%} of vehicles equipped, "
                f"{c['plugin']['samples']} MC passes, horizon {report['horizon_s']:g} s, flag at {flag_on} >= "
                f"{c['plugin']['flag_threshold']}; TTC flags at TTC <= {c['plugin']['ttc_threshold_s']} s.\n\n"

@@ -38,7 +38,7 @@ from risk_plugin.sim.geometry import NearestSearch
 from risk_plugin.sim.radar import RADAR_COLUMNS, Radar, RadarConfig, kinematics
 from risk_plugin.sim.road import ROAD_COLUMNS, Road
 from risk_plugin.sim.sensors import STATE_COLUMNS, SensorConfig, Sensors
-from risk_plugin.sim.session import snapshot
+from risk_plugin.sim.session import snapshot, snapshot_persons
 
 FRAME_PERIOD_S = 0.05  # the model's 20 Hz
 ACTION_COLUMNS = ("commanded_speed_mps", "accelerator")
@@ -280,8 +280,8 @@ class FrameLoop:
         if tick.frame is None or not present or self.record is None:
             return tick
         watch = set(present) if observe is True else (set() if observe is False else set(observe) & set(present))
-        if watch and self.bridge is not None:
-            self.bridge.sync(states, [v for v in present if v in watch])
+        if watch and self.bridge is not None:  # persons are drawn too: the cameras could see them
+            self.bridge.sync([*states, *snapshot_persons(self.sim)], [v for v in present if v in watch])
         radar = None
         if self.record.radar is not None:  # every vehicle's kinematics once a frame, for every radar
             index = {s.vehicle_id: i for i, s in enumerate(states)}

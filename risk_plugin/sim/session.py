@@ -164,6 +164,30 @@ def snapshot(sim: Any) -> list[VehicleState]:
     return states
 
 
+PERSON_PREFIX = "person:"  # a drawn person's id in the scene, apart from the vehicles'
+
+
+def snapshot_persons(sim: Any) -> list[VehicleState]:
+    """Every person of a running simulation (walking or waiting) as pose records, ids prefixed
+    :data:`PERSON_PREFIX`: the cameras draw them; the radar, the contacts and the conflicts see
+    vehicles only (the models were trained without persons). Persons riding in a vehicle are not
+    drawn apart from it."""
+    p = sim.person
+    if p.getIDCount() == 0:  # the common case costs one call
+        return []
+    states = []
+    for pid in p.getIDList():
+        if p.getVehicle(pid):
+            continue
+        x, y = p.getPosition(pid)
+        states.append(VehicleState(
+            vehicle_id=PERSON_PREFIX + pid, x_front_m=float(x), y_front_m=float(y), angle_deg=float(p.getAngle(pid)),
+            length_m=float(p.getLength(pid)), width_m=float(p.getWidth(pid)), height_m=float(p.getHeight(pid)),
+            speed_mps=float(p.getSpeed(pid)), accel_mps2=0.0, color=tuple(int(c) for c in p.getColor(pid)),  # type: ignore[arg-type]
+            type_id=str(p.getTypeID(pid))))
+    return states
+
+
 @functools.lru_cache(maxsize=2)
 def sumo_options(binary: str) -> dict[str, tuple[str, str]]:
     """Every option ``binary`` knows (long names and synonyms) -> (its section, its type: ``FILE``,

@@ -1,8 +1,12 @@
 """The net-and-demand factory: a deterministic plan from (seed, index), real SUMO files, resume, refusals."""
 from __future__ import annotations
 
+import dataclasses
+import gzip
+import hashlib
 import json
 import math
+import os
 import xml.etree.ElementTree as ET
 from dataclasses import replace
 from pathlib import Path
@@ -10,18 +14,26 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from risk_plugin.config import from_mapping, to_dict
 from risk_plugin.data import factory as factory_mod
 from risk_plugin.data.factory import (
     FACTORY_JSON,
     JUNCTION_TYPES,
+    MIX_VCLASSES,
     NET_KINDS,
     FactoryConfig,
     build_factory,
+    parse_vehicle_mix,
     plan_nets,
     read_factory,
 )
 from risk_plugin.errors import FieldError, UserError
+from risk_plugin.sim.equip import SUMO_VCLASSES
+from sumo_nets.town_osm import TOWN_OSM
 from tests.helpers import one_line_error, run_cli
+
+REPO = Path(__file__).resolve().parents[2]
+NETS_DIR = REPO / "sumo_nets"
 
 NET_FILES = ("net.net.xml", "vtypes.add.xml", "trips.rou.xml", "scenario.sumocfg", "spec.json")
 # one net of every kind (kinds round-robin: grid-0000, spider-0001, random-0002, junction-0003)
@@ -293,3 +305,405 @@ def test_cli_factory_refusals_are_one_line(tmp_path):
     line = one_line_error(*run_cli(["factory", str(tmp_path / "ok"), "--nets", "2", "--kinds", "junction",
                                     "--insert-until", "20", "--seed", "4"])[::2])
     assert "another config" in line and "insert_until_s" in line
+
+
+# -- your own net: an OSM extract or a .net.xml, a vehicle-class mix, pedestrians --------------
+TOWN_MIX = (("bus", 0.1), ("truck", 0.1), ("bicycle", 0.15), ("motorcycle", 0.1))
+TOWN = FactoryConfig(nets=1, seed=0, osm_file=str(TOWN_OSM), vehicle_mix=TOWN_MIX, pedestrian_period_s=3.0,
+                     insert_until_s=60.0)
+TOWN_ROUTES = ("trips.rou.xml", "trips_bus.rou.xml", "trips_truck.rou.xml", "trips_bicycle.rou.xml",
+               "trips_motorcycle.rou.xml", "persons.rou.xml")
+TOWN_FILES = ("net.net.xml", "vtypes.add.xml", "scenario.sumocfg", "spec.json", *TOWN_ROUTES)
+# SUMO's own sizes of these vClasses (sumo.dlr.de/docs/Vehicle_Type_Parameter_Defaults.html): length, width
+SUMO_SIZES = {"passenger": (5.0, 1.8), "bus": (12.0, 2.5), "truck": (7.1, 2.4), "bicycle": (1.6, 0.65),
+              "motorcycle": (2.2, 0.9)}
+
+
+@pytest.fixture(scope="module")
+def town_factory(tmp_path_factory) -> Path:
+    """The shipped town through the CLI: ``factory OUT --osm town.osm --vehicle-mix ... --pedestrian-period 3``."""
+    out = tmp_path_factory.mktemp("town") / "nets"
+    rc, stdout, err = run_cli(["factory", str(out), "--osm", str(TOWN_OSM), "--vehicle-mix",
+                               "bus:0.1,truck:0.1, bicycle:0.15,motorcycle:0.1", "--pedestrian-period", "3",
+                               "--nets", "1", "--seed", "0", "--insert-until", "60", "--json"])
+    assert rc == 0, err
+    assert json.loads(stdout)["sumocfgs"] == [str(out / "osm-0000" / "scenario.sumocfg")]
+    return out
+
+
+def _departs(path: Path, tag: str) -> tuple[list[ET.Element], np.ndarray]:
+    items = ET.parse(path).getroot().findall(tag)
+    return items, np.array([float(t.get("depart")) for t in items])
+
+
+def test_osm_factory_builds_every_class_its_own_trips_and_persons(town_factory):
+    import sumolib
+
+    doc = json.loads((town_factory / FACTORY_JSON).read_text())
+    assert doc["built"] == ["osm-0000"] and doc["rejected"] == {} and doc["kinds"] == {"osm-0000": "osm"}
+    assert doc["config"] == to_dict(TOWN)  # the CLI's flags are this config
+    d = town_factory / "osm-0000"
+    assert sorted(p.name for p in d.iterdir()) == sorted(TOWN_FILES)
+    assert sorted(p.name for p in town_factory.iterdir()) == [FACTORY_JSON, "osm-0000"]  # no .building left
+    spec = json.loads((d / "spec.json").read_text())
+    assert spec == plan_nets(TOWN)[0].to_json()
+    assert spec["kind"] == "osm" and spec["net_id"] == "osm-0000"
+    assert spec["shape"] == {"source": str(TOWN_OSM.resolve()),
+                             "sha256": hashlib.sha256(TOWN_OSM.read_bytes()).hexdigest()}
+    period = spec["period_s"]
+    assert 0.8 <= period <= 2.5
+    # the sumocfg loads every route file
+    cfg_root = ET.parse(d / "scenario.sumocfg").getroot()
+    assert cfg_root.find("input/route-files").get("value") == ",".join(TOWN_ROUTES)
+    assert float(cfg_root.find("time/end").get("value")) == 60 + 120
+    # one vType per mixed class, named after it; the careless share is among the passenger cars
+    add = ET.parse(d / "vtypes.add.xml").getroot()
+    assert {v.get("id"): v.get("vClass") for v in add.findall("vType")} == {c: c for c, _ in TOWN_MIX}
+    probs = {v.get("id"): float(v.get("probability")) for v in add.find("vTypeDistribution").findall("vType")}
+    assert probs == {"normal": pytest.approx(0.75), "careless": pytest.approx(0.25)}
+
+    net = sumolib.net.readNet(str(d / "net.net.xml"))
+    passenger = 1.0 - sum(s for _, s in TOWN_MIX)  # 0.55 of the departures are left to passenger cars
+    assert passenger == pytest.approx(0.55)
+    for name, vtype, share, prefix in [("trips.rou.xml", "traffic", passenger, ""),
+                                       *((f"trips_{c}.rou.xml", c, s, f"{c}_") for c, s in TOWN_MIX)]:
+        trips, departs = _departs(d / name, "trip")
+        # class c departs every period / share: all classes together, one every period_s
+        every = period / share
+        assert 1 <= len(trips) <= len(np.arange(0.0, 60.0, every)), (name, len(trips))
+        assert departs.min() >= 0 and departs.max() < 60
+        steps = departs / every  # on that class's grid (randomTrips rounds departures to 0.01 s)
+        np.testing.assert_allclose(steps, np.round(steps), atol=0.006 / every + 1e-9)
+        vclass = "passenger" if vtype == "traffic" else vtype
+        for t in trips:
+            assert t.get("type") == vtype
+            assert t.get("id").startswith(prefix) and t.get("id")[len(prefix):].isdigit()
+            for end in (t.get("from"), t.get("to")):  # routed for its own class
+                assert net.getEdge(end).allows(vclass), (name, end)
+    ids = [t.get("id") for name in TOWN_ROUTES[:-1] for t in ET.parse(d / name).getroot().findall("trip")]
+    assert len(ids) == len(set(ids))  # no two vehicles share an id across the files
+    # the bus: every 2.4 / 0.1 = 24 s, so 3 departures (0, 24, 48 s) before 60 s
+    _, bus_departs = _departs(d / "trips_bus.rou.xml", "trip")
+    assert list(bus_departs) == pytest.approx([0.0, round(period / 0.1, 2), round(2 * period / 0.1, 2)], abs=0.011)
+    # persons: one every 3 s (0, 3, ..., 57: 20 of them, fewer if a walk could not be routed)
+    persons, departs = _departs(d / "persons.rou.xml", "person")
+    assert 10 <= len(persons) <= 20
+    np.testing.assert_allclose(departs / 3.0, np.round(departs / 3.0), atol=1e-9)
+    for p in persons:
+        assert p.get("id").startswith("ped_")
+        walks = p.findall("walk")
+        assert len(walks) == 1 and len(list(p)) == 1
+        for end in (walks[0].get("from"), walks[0].get("to")):
+            assert net.getEdge(end).allows("pedestrian")
+
+
+def test_osm_factory_is_byte_identical_again_and_rebuilt_when_the_file_changes(town_factory, tmp_path):
+    again = build_factory(tmp_path / "again", TOWN)  # the API, not the CLI: the same files
+    assert again.built == ["osm-0000"] and again.rejected == {}
+    for name in TOWN_FILES:
+        data = (tmp_path / "again" / "osm-0000" / name).read_bytes()
+        assert data == (town_factory / "osm-0000" / name).read_bytes(), name
+        assert b"generated on" not in data and str(tmp_path).encode() not in data, name
+    assert (tmp_path / "again" / FACTORY_JSON).read_bytes() == (town_factory / FACTORY_JSON).read_bytes()
+
+    # a changed input file: same config (same path), but the net is rebuilt from the new bytes
+    mine = tmp_path / "mine.osm"
+    mine.write_text(TOWN_OSM.read_text())
+    cfg = FactoryConfig(nets=1, osm_file=str(mine), insert_until_s=10)
+    out = tmp_path / "mine"
+    build_factory(out, cfg)
+    spec = json.loads((out / "osm-0000" / "spec.json").read_text())
+    assert spec["shape"]["sha256"] == hashlib.sha256(TOWN_OSM.read_bytes()).hexdigest()
+    before = (out / "osm-0000" / "spec.json").stat().st_mtime_ns
+    build_factory(out, cfg)  # unchanged: kept
+    assert (out / "osm-0000" / "spec.json").stat().st_mtime_ns == before
+    mine.write_text(TOWN_OSM.read_text().replace("Hauptstrasse", "Hauptstraße"))
+    build_factory(out, cfg)
+    spec = json.loads((out / "osm-0000" / "spec.json").read_text())
+    assert spec["shape"]["sha256"] == hashlib.sha256(mine.read_bytes()).hexdigest() != \
+        hashlib.sha256(TOWN_OSM.read_bytes()).hexdigest()
+
+
+def test_osm_scenario_runs_in_libsumo_with_each_class_at_its_sumo_size_and_persons(town_factory):
+    from risk_plugin.sim.session import PERSON_PREFIX, SessionConfig, SumoSession, snapshot_persons
+
+    cfg_path = town_factory / "osm-0000" / "scenario.sumocfg"
+    seen: dict[str, tuple[str, str, float, float]] = {}
+    persons: dict[str, object] = {}
+    with SumoSession(SessionConfig(sumocfg=str(cfg_path), seed=0)) as session:
+        sim = session.sim
+        while session.time_s < 30.0:
+            session.step()
+            for vid in sim.simulation.getDepartedIDList():
+                seen[vid] = (str(sim.vehicle.getVehicleClass(vid)), str(sim.vehicle.getTypeID(vid)),
+                             float(sim.vehicle.getLength(vid)), float(sim.vehicle.getWidth(vid)))
+            walking = snapshot_persons(sim)
+            assert len(walking) == len(sim.person.getIDList())  # nobody rides: every walking person is drawn
+            for p in walking:
+                pid = p.vehicle_id[len(PERSON_PREFIX):]
+                assert p.vehicle_id.startswith(PERSON_PREFIX) and pid in sim.person.getIDList()
+                assert (p.x_front_m, p.y_front_m) == pytest.approx(sim.person.getPosition(pid))
+                assert 0.0 <= p.speed_mps < 2.5 and p.type_id == "DEFAULT_PEDTYPE"
+                persons.setdefault(pid, p)
+            assert not any(v.startswith(PERSON_PREFIX) for v in sim.vehicle.getIDList())
+    classes = {c for c, *_ in seen.values()}
+    assert classes == {"passenger", "bus", "truck", "bicycle", "motorcycle"}  # each departs at t = 0
+    for vid, (vclass, vtype, length, width) in seen.items():
+        if vclass == "passenger":
+            assert vtype in ("normal", "careless") and vid.isdigit()
+        else:
+            assert vtype == vclass and vid.startswith(f"{vclass}_")
+        assert (length, width) == pytest.approx(SUMO_SIZES[vclass]), vid
+    size = {c: SUMO_SIZES[c] for c in classes}
+    assert size["bus"][0] > size["truck"][0] > size["passenger"][0] > size["motorcycle"][0] > size["bicycle"][0]
+    assert size["bicycle"][1] < size["motorcycle"][1] < size["passenger"][1]
+    # persons departed every 3 s from t = 0: SUMO's pedestrian size (0.215 m long, 0.478 m wide, 1.719 m tall)
+    assert len(persons) >= 5 and all(p.startswith("ped_") for p in persons)
+    for p in persons.values():
+        assert (p.length_m, p.width_m, p.height_m) == pytest.approx((0.215, 0.478, 1.719))
+
+
+def test_user_net_file_gz_or_plain_is_kept_as_given(tmp_path):
+    raw = (NETS_DIR / "intersection.net.xml").read_bytes()
+    gz = tmp_path / "mine.net.xml.gz"
+    gz.write_bytes(gzip.compress(raw, mtime=0))
+    cfg = FactoryConfig(nets=2, seed=5, net_file=str(gz), vehicle_mix=(("bicycle", 0.2),), pedestrian_period_s=5.0,
+                        insert_until_s=20)
+    result = build_factory(tmp_path / "nets", cfg)
+    assert result.built == ["net-0000", "net-0001"] and result.rejected == {}
+    specs = plan_nets(cfg)
+    assert [s.kind for s in specs] == ["net", "net"]
+    assert specs[0].seed != specs[1].seed  # each scenario its own demand over the same net
+    for spec in specs:
+        d = tmp_path / "nets" / spec.net_id
+        assert sorted(p.name for p in d.iterdir()) == sorted(
+            ["net.net.xml", "vtypes.add.xml", "scenario.sumocfg", "spec.json", "trips.rou.xml",
+             "trips_bicycle.rou.xml", "persons.rou.xml"])
+        assert (d / "net.net.xml").read_bytes() == raw  # unzipped, not rewritten
+        assert spec.shape == {"source": str(gz.resolve()), "sha256": hashlib.sha256(gz.read_bytes()).hexdigest()}
+        assert json.loads((d / "spec.json").read_text()) == spec.to_json()
+    first = [ET.parse(tmp_path / "nets" / s.net_id / "trips.rou.xml").getroot().findall("trip") for s in specs]
+    assert [(t.get("from"), t.get("to")) for t in first[0]] != [(t.get("from"), t.get("to")) for t in first[1]]
+    # a plain .net.xml gives the same net and demand (its digest differs, it is another file)
+    plain = tmp_path / "mine.net.xml"
+    plain.write_bytes(raw)
+    other = build_factory(tmp_path / "plain", replace(cfg, net_file=str(plain), nets=1))
+    for name in ("net.net.xml", "trips.rou.xml", "trips_bicycle.rou.xml", "persons.rou.xml", "vtypes.add.xml"):
+        assert (tmp_path / "plain" / "net-0000" / name).read_bytes() == (tmp_path / "nets" / "net-0000" / name).read_bytes()
+    assert other.built == ["net-0000"]
+    # SUMO loads it: the bicycles and persons of the mix are on the road within seconds
+    from risk_plugin.sim.session import SessionConfig, SumoSession
+
+    with SumoSession(SessionConfig(sumocfg=str(result.sumocfgs()[0]), seed=0)) as session:
+        vclasses, walkers = set(), 0
+        while session.time_s < 8.0:
+            session.step()
+            vclasses |= {session.sim.vehicle.getVehicleClass(v) for v in session.sim.vehicle.getIDList()}
+            walkers = max(walkers, session.sim.person.getIDCount())
+    assert vclasses == {"passenger", "bicycle"} and walkers >= 1
+
+
+# -- refusals of your own net and of the mix ----------------------------------------------------
+def test_net_and_osm_exclude_each_other():
+    with pytest.raises(FieldError) as info:
+        FactoryConfig(net_file=str(NETS_DIR / "intersection.net.xml"), osm_file=str(TOWN_OSM))
+    assert info.value.field == "net_file" and info.value.fields == ("net_file", "osm_file")
+    assert str(info.value) == "FactoryConfig.net_file and FactoryConfig.osm_file exclude each other: give one net"
+
+
+def test_user_net_missing_file_is_refused_and_a_relative_path_resolved(tmp_path):
+    for name in ("net_file", "osm_file"):
+        with pytest.raises(FieldError, match="not found") as info:
+            FactoryConfig(**{name: str(tmp_path / "nowhere.xml")})
+        assert info.value.field == name
+    rel = FactoryConfig(osm_file=str(Path(os.path.relpath(TOWN_OSM))))
+    assert rel.osm_file == str(TOWN_OSM.resolve()) and rel.user_net == rel.osm_file  # resolved once
+
+
+@pytest.mark.parametrize(("mix", "words"), [
+    ((("plane", 0.1),), ["unknown", "'plane'"]),
+    ((("tram", 0.1),), ["'tram'", "bus, coach"]),  # a SUMO vClass, but not a road one a mix takes
+    ((("passenger", 0.1),), ["'passenger'", "passenger cars are the rest"]),
+    ((("bus", 0.5), ("truck", 0.5)), ["leave passenger cars a share"]),
+    ((("bus", 0.6), ("truck", 0.3), ("bicycle", 0.2)), ["leave passenger cars a share"]),
+    ((("bus", 0.0),), ["(0, 1)"]),
+    ((("bus", -0.1),), ["(0, 1)"]),
+    ((("bus", math.nan),), ["(0, 1)"]),
+    ((("bus", 0.1), ("bus", 0.2)), ["twice"]),
+])
+def test_bad_vehicle_mix_is_refused(mix, words):
+    with pytest.raises(FieldError) as info:
+        FactoryConfig(vehicle_mix=mix)
+    assert info.value.field == "vehicle_mix"
+    for w in words:
+        assert w in str(info.value)
+
+
+def test_parse_vehicle_mix_by_hand():
+    assert parse_vehicle_mix("bus:0.05,bicycle:0.1") == (("bus", 0.05), ("bicycle", 0.1))
+    assert parse_vehicle_mix(" bus : 0.05 , ,truck:1e-1,") == (("bus", 0.05), ("truck", 0.1))
+    assert parse_vehicle_mix("") == ()
+    for bad in ("bus", "bus0.05", "bus:", "bus:x", "bus:0.1,truck"):
+        with pytest.raises(UserError, match="is not CLASS:SHARE"):
+            parse_vehicle_mix(bad)
+    assert FactoryConfig(vehicle_mix=parse_vehicle_mix("bus:0.05,bicycle:0.1")).vehicle_mix == \
+        (("bus", 0.05), ("bicycle", 0.1))
+    assert set(MIX_VCLASSES) <= set(SUMO_VCLASSES) and "passenger" not in MIX_VCLASSES
+    for bad in (0.0, -1.0, math.inf, 5000.0):
+        with pytest.raises(FieldError) as info:
+            FactoryConfig(pedestrian_period_s=bad)
+        assert info.value.field == "pedestrian_period_s"
+
+
+def _bad_inputs(tmp_path: Path) -> dict[str, Path]:
+    files = {"garbage.osm": "hello\n", "open.osm": '<osm version="0.6"><node id="1" lat="52" lon="13">',
+             "empty.osm": '<osm version="0.6"></osm>\n', "broken.net.xml": "<net><edge id=",
+             "routes.net.xml": "<routes/>\n"}
+    out = {}
+    for name, text in files.items():
+        (tmp_path / name).write_text(text)
+        out[name] = tmp_path / name
+    (tmp_path / "cut.net.xml.gz").write_bytes(gzip.compress((NETS_DIR / "intersection.net.xml").read_bytes())[:40])
+    out["cut.net.xml.gz"] = tmp_path / "cut.net.xml.gz"
+    return out
+
+
+@pytest.mark.parametrize(("argv", "words"), [
+    (["--osm", "{garbage.osm}"], ["netconvert", "garbage.osm"]),
+    (["--osm", "{open.osm}"], ["netconvert", "open.osm"]),
+    (["--osm", "{empty.osm}", "--nets", "3"], ["netconvert", "empty.osm"]),  # the first net's failure, not 3 skips
+    (["--net", "{broken.net.xml}"], ["malformed", "{broken.net.xml}"]),
+    (["--net", "{routes.net.xml}"], ["not a SUMO net", "{routes.net.xml}"]),
+    (["--net", "{cut.net.xml.gz}"], ["not a readable gzip", "{cut.net.xml.gz}"]),
+    (["--osm", "{missing.osm}"], ["--osm", "not found"]),
+    (["--net", "{missing.osm}"], ["--net", "not found"]),
+    (["--osm", "{town}", "--net", "{intersection}"], ["--net", "--osm", "exclude each other"]),
+    (["--osm", "{town}", "--vehicle-mix", "plane:0.1"], ["--vehicle-mix", "plane"]),
+    (["--osm", "{town}", "--vehicle-mix", "tram:0.1"], ["--vehicle-mix", "tram"]),
+    (["--osm", "{town}", "--vehicle-mix", "bus:0.6,truck:0.4"], ["--vehicle-mix", "passenger cars a share"]),
+    (["--osm", "{town}", "--vehicle-mix", "bus0.1"], ["--vehicle-mix", "'bus0.1'", "CLASS:SHARE"]),
+    (["--osm", "{town}", "--vehicle-mix", "bus:lots"], ["--vehicle-mix", "'bus:lots'"]),
+    (["--osm", "{town}", "--pedestrian-period", "0"], ["--pedestrian-period", "0.05"]),
+])
+def test_cli_user_net_refusals_are_one_line_and_leave_nothing_half_written(tmp_path, argv, words):
+    files = {**_bad_inputs(tmp_path), "missing.osm": tmp_path / "missing.osm", "town": TOWN_OSM,
+             "intersection": NETS_DIR / "intersection.net.xml"}
+
+    def fill(text: str) -> str:
+        for key, path in files.items():
+            text = text.replace("{" + key + "}", str(path))
+        return text
+
+    out = tmp_path / "out"
+    line = one_line_error(*run_cli(["factory", str(out), "--insert-until", "10", *map(fill, argv)])[::2])
+    for w in words:
+        assert fill(w) in line, line
+    assert ".building" not in line  # the user's file is named, not our copy of it
+    assert not out.exists() or list(out.iterdir()) == []  # no factory.json, no .<id>.building folder
+
+
+def test_generate_and_traffic_eval_take_the_user_net_flags(tmp_path):
+    missing = str(tmp_path / "missing.osm")
+    line = one_line_error(*run_cli(["generate", "--out", str(tmp_path / "g"), "--vehicle-mix", "bus:0.1"])[::2])
+    assert "--vehicle-mix" in line and "--factory-nets" in line
+    line = one_line_error(*run_cli(["generate", "--out", str(tmp_path / "g"), "--factory-osm", str(TOWN_OSM)])[::2])
+    assert "--factory-osm" in line and "--factory-nets" in line
+    line = one_line_error(*run_cli(["generate", "--out", str(tmp_path / "g"), "--factory-nets", "1",
+                                    "--factory-osm", missing])[::2])
+    assert "--factory-osm" in line and "not found" in line
+    line = one_line_error(*run_cli(["generate", "--out", str(tmp_path / "g"), "--factory-nets", "1",
+                                    "--factory-net", str(TOWN_OSM), "--vehicle-mix", "tram:0.1"])[::2])
+    assert "--vehicle-mix" in line and "tram" in line
+    line = one_line_error(*run_cli(["traffic-eval", "--out", str(tmp_path / "te"), "--osm", missing])[::2])
+    assert "--osm" in line and "not found" in line
+    line = one_line_error(*run_cli(["traffic-eval", "--out", str(tmp_path / "te"), "--osm", str(TOWN_OSM),
+                                    "--vehicle-mix", "bus:2"])[::2])
+    assert "--vehicle-mix" in line
+    assert not (tmp_path / "g").exists() and not (tmp_path / "te").exists()
+
+
+# -- old configs and generated factories are unchanged ------------------------------------------
+OLD_FACTORY_KEYS = {"nets", "seed", "kinds", "junction_types", "insert_until_s", "period_s", "speed_kmh", "lanes",
+                    "careless_share"}
+
+
+def test_to_dict_leaves_the_new_fields_out_at_their_defaults():
+    assert set(to_dict(FactoryConfig())) == OLD_FACTORY_KEYS
+    assert set(to_dict(SMALL)) == OLD_FACTORY_KEYS
+    assert set(FactoryConfig.ADDED_AT_DEFAULT) == {"net_file", "osm_file", "vehicle_mix", "pedestrian_period_s"}
+    # each one appears once it is set, and only it
+    d = to_dict(FactoryConfig(vehicle_mix=(("bus", 0.05),)))
+    assert set(d) == OLD_FACTORY_KEYS | {"vehicle_mix"} and d["vehicle_mix"] == [["bus", 0.05]]
+    d = to_dict(FactoryConfig(pedestrian_period_s=4.0))
+    assert set(d) == OLD_FACTORY_KEYS | {"pedestrian_period_s"} and d["pedestrian_period_s"] == 4.0
+    d = to_dict(FactoryConfig(net_file=str(NETS_DIR / "intersection.net.xml")))
+    assert set(d) == OLD_FACTORY_KEYS | {"net_file"} and d["net_file"] == str((NETS_DIR / "intersection.net.xml").resolve())
+    d = to_dict(TOWN)
+    assert set(d) == OLD_FACTORY_KEYS | {"osm_file", "vehicle_mix", "pedestrian_period_s"}
+    # and a saved config reads back to the same config (lists become tuples again)
+    assert from_mapping(FactoryConfig, d) == TOWN and to_dict(from_mapping(FactoryConfig, d)) == d
+    # other dataclasses are as before: every field, nested ones too
+    from risk_plugin.plugin.traffic_eval import TrafficEvalConfig
+
+    ev = to_dict(TrafficEvalConfig(factory=FactoryConfig()))
+    assert set(ev["factory"]) == OLD_FACTORY_KEYS
+    assert set(ev) == {f.name for f in dataclasses.fields(TrafficEvalConfig)} - set(TrafficEvalConfig.ADDED_AT_DEFAULT)
+    assert set(ev["plugin"]) == {f.name for f in dataclasses.fields(type(TrafficEvalConfig().plugin))}
+
+
+def test_saved_factory_configs_of_the_shipped_models_keep_their_bytes():
+    """The calibrations of the shipped models name the factories they were fitted on: each reads
+    back to a config whose to_dict is that saved dict (so their comparisons still match)."""
+    saved = []
+
+    def find(o):
+        if isinstance(o, dict):
+            if "careless_share" in o and "insert_until_s" in o:
+                saved.append({k: v for k, v in o.items() if k != "dir"})
+            for v in o.values():
+                find(v)
+        elif isinstance(o, list):
+            for v in o:
+                find(v)
+
+    for name in ("shipped_model", "traffic48_model"):
+        find(json.loads((REPO / "risk_plugin" / "model" / name / "model.json").read_text()))
+    assert len(saved) >= 4
+    for d in saved:
+        assert json.dumps(to_dict(from_mapping(FactoryConfig, d))) == json.dumps(d)
+
+
+# the plan of FactoryConfig(nets=12, seed=0) as factory.py drew it before own nets existed (sha256 of
+# its sorted-keys JSON): a default factory keeps its nets
+PLAN_12_SEED_0_SHA256 = "d5b46381d5d0b26f0a16352c023adf931e960239c8721fe04e252530211d9015"
+OLD_SUMOCFG_360 = (
+    '<configuration>\n  <input><net-file value="net.net.xml"/><additional-files value="vtypes.add.xml"/>'
+    '<route-files value="trips.rou.xml"/></input>\n  <time><end value="360"/></time>\n  <processing>'
+    '<ignore-route-errors value="true"/><collision.action value="warn"/><collision.check-junctions value="true"/>'
+    '<time-to-teleport value="60"/></processing>\n  <report><no-warnings value="true"/><no-step-log value="true"/>'
+    '</report>\n</configuration>\n')
+
+
+def test_generated_factories_are_unchanged():
+    specs = plan_nets(FactoryConfig(nets=12, seed=0))
+    plan = json.dumps([s.to_json() for s in specs], sort_keys=True)
+    assert hashlib.sha256(plan.encode()).hexdigest() == PLAN_12_SEED_0_SHA256
+    shape_keys = {"grid": {"number", "length_m"}, "spider": {"arms", "circles", "radius_m"},
+                  "random": {"iterations", "min_distance_m", "max_distance_m"}, "junction": {"angles_deg", "arm_m"}}
+    for s in specs:
+        assert set(s.shape) == shape_keys[s.kind] and s.net_id.startswith(f"{s.kind}-")
+    assert factory_mod.sumocfg_xml(360.0) == OLD_SUMOCFG_360
+    assert factory_mod.demand_files(FactoryConfig()) == ("trips.rou.xml",)
+    vtypes = ET.fromstring(factory_mod.vtypes_xml(0.25))
+    assert [v.get("id") for v in vtypes.iter("vType")] == ["normal", "careless"]
+    assert factory_mod.vtypes_xml(0.25) == factory_mod.vtypes_xml(0.25, ())
+
+
+def test_small_factory_json_and_sumocfgs_have_no_new_keys_or_files(small_factory):
+    doc = json.loads((small_factory / FACTORY_JSON).read_text())
+    assert set(doc["config"]) == OLD_FACTORY_KEYS
+    for net_id in doc["built"]:
+        text = (small_factory / net_id / "scenario.sumocfg").read_text()
+        assert text == factory_mod.sumocfg_xml(SMALL.insert_until_s + 120.0)
+        assert ET.fromstring(text).find("input/route-files").get("value") == "trips.rou.xml"
+        assert len(ET.fromstring((small_factory / net_id / "vtypes.add.xml").read_text()).findall("vType")) == 0

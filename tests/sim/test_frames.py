@@ -177,3 +177,101 @@ def test_sumo_action_is_desired_speed_and_accelerator_share(tmp_path):
     assert any(0 < pedal < 1 for (_, pedal), _ in seen)  # it really accelerated part-throttle
     for (_, pedal), accel in seen:
         assert pedal == pytest.approx(min(max(accel / 2.6, 0.0), 1.0))
+
+
+# -- persons are drawn, not sensed --------------------------------------------------------------
+WALKER_FLOWS = ('<vType id="c" speedDev="0"/>'
+                '<vehicle id="v" type="c" depart="0" departPos="5" departLane="0" departSpeed="0"><route edges="aj jb"/></vehicle>')
+WALKER = '<person id="w" depart="0" departPos="14"><walk edges="aj" arrivalPos="20"/></person>'
+
+
+def _walker_run(directory, *, person: bool) -> list[dict]:
+    """v pulls away at aj 5 m (lane 0) while w walks on the same lane from aj 14 m to 20 m; the loop
+    (with persons) and a reference bridge synced with the vehicles alone render v's dash camera."""
+    from risk_plugin.sim.radar import RADAR_COLUMNS, RadarConfig
+    from risk_plugin.sim.session import snapshot_persons
+    from tests.helpers import build_tiny_net
+
+    cfg = build_tiny_net(directory, flows=WALKER_FLOWS + (WALKER if person else ""))
+    record = RecordConfig(cameras=("dash",), image_size=32, radar=RadarConfig())
+    frames = []
+    with SumoSession(SessionConfig(sumocfg=str(cfg), seed=0)) as s, \
+            open_bridge(cfg.with_name("t.net.xml"), record) as bridge, \
+            open_bridge(cfg.with_name("t.net.xml"), record) as reference:
+        loop = FrameLoop(s.sim, record=record, step_length_s=0.05, bridge=bridge)
+        for _ in range(110):  # 5.5 s: w arrives after about 4.6 s
+            s.step()
+            if "v" not in loop and "v" in s.sim.vehicle.getIDList():
+                loop.spawn("v", sensor_seed=1)
+            tick = loop.tick()
+            if tick is None or "v" not in tick.vehicles:
+                continue
+            f = tick.vehicles["v"]
+            reference.sync(tick.states, ["v"])  # what the cameras drew before persons were drawn
+            walking = "w" in s.sim.person.getIDList()
+            frames.append({"t": tick.time_s, "state": f.state, "image": f.images["dash"],
+                           "without": reference.render("v")["dash"], "mirrored": bridge.mirrored_ids,
+                           "w": s.sim.person.getPosition("w") if walking else None,
+                           "persons": snapshot_persons(s.sim), "ids": [x.vehicle_id for x in tick.states],
+                           "radar_count": f.radar_true[RADAR_COLUMNS.index("radar_count")],
+                           "contact": loop.contact("v").distance_m})
+    return frames
+
+
+def _in_dash_camera(state: VehicleState, xy: tuple[float, float], height_m: float) -> tuple[float, float, float, float]:
+    """(forward m, column, top row, bottom row) of an upright box of ``height_m`` at ``xy`` in v's dash camera,
+    by hand: the camera sits 0.35 L behind v's front at 0.8 H (1.2 m for SUMO's 1.5 m car) pitched 2 deg down,
+    60 deg field of view over 32 px (f = 16 / tan 30 = 27.7 px); pixel centres at index + 0.5."""
+    heading = math.radians(90.0 - state.angle_deg)  # SUMO's angle: clockwise from north
+    ex = state.x_front_m - 0.35 * state.length_m * math.cos(heading)
+    ey = state.y_front_m - 0.35 * state.length_m * math.sin(heading)
+    dx, dy = xy[0] - ex, xy[1] - ey
+    forward = dx * math.cos(heading) + dy * math.sin(heading)
+    right = dx * math.sin(heading) - dy * math.cos(heading)
+    f, eye_z, pitch = 16 / math.tan(math.radians(30)), 0.8 * state.height_m, math.radians(-2.0)
+
+    def row(z: float) -> float:
+        return 16 - f * math.tan(math.atan2(z - eye_z, forward) - pitch) - 0.5
+
+    return forward, 16 + f * right / forward - 0.5, row(height_m), row(0.0)
+
+
+def test_a_walking_person_is_drawn_where_it_stands_and_only_drawn(tmp_path):
+    frames = _walker_run(tmp_path, person=True)
+    assert len(frames) >= 100 and frames[0]["t"] == pytest.approx(0.05)
+    ahead = behind = gone = 0
+    for fr in frames:
+        # the radar, the contacts and the frame's states see vehicles only: v is alone on the road
+        assert fr["ids"] == ["v"] and fr["radar_count"] == 0 and fr["contact"] == math.inf
+        changed = np.any(fr["image"] != fr["without"], axis=2)
+        if fr["w"] is None:  # arrived: no longer mirrored, nothing drawn
+            assert fr["mirrored"] == {"v"} and fr["persons"] == [] and not changed.any()
+            gone += 1
+            continue
+        assert fr["mirrored"] == {"v", "person:w"}  # within range_m, seen by a camera or not
+        (p,) = fr["persons"]
+        assert (p.x_front_m, p.y_front_m) == pytest.approx(fr["w"])
+        forward, column, top, bottom = _in_dash_camera(fr["state"], fr["w"], p.height_m)
+        if forward < 0.0:  # v has passed w: behind the camera, mirrored but not in the picture
+            assert not changed.any()
+            behind += 1
+        elif forward > 3.0:  # fully in view: a yellow (255, 255, 0) figure where the pinhole puts it
+            rows, cols = np.nonzero(changed)
+            assert len(cols) >= 4
+            assert abs(cols.mean() - column) <= 1.5, (fr["t"], cols.mean(), column)
+            assert abs(rows.min() - top) <= 1.5 and abs(rows.max() - bottom) <= 1.5, (fr["t"], rows, top, bottom)
+            r, g, b = (fr["image"][changed][:, k].astype(int) for k in range(3))
+            assert (r == g).all() and (b == 0).all() and (r > 60).all()
+            ahead += 1
+    assert ahead >= 40 and behind >= 5 and gone >= 15  # every phase seen
+
+
+def test_without_persons_the_pictures_are_the_vehicles_alone(tmp_path):
+    frames = _walker_run(tmp_path, person=False)
+    assert len(frames) >= 100
+    for fr in frames:
+        assert fr["persons"] == [] and fr["mirrored"] == {"v"}
+        assert np.array_equal(fr["image"], fr["without"])
+    # and with a person, v itself moves exactly as it does without one (SUMO lets it pass on the lane)
+    with_person = _walker_run(tmp_path / "with", person=True)
+    assert [fr["state"] for fr in with_person[:len(frames)]] == [fr["state"] for fr in frames]
