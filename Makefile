@@ -6,9 +6,9 @@ PY := $(VENV)/bin/python
 PIP := $(PY) -m pip
 STAMP := $(VENV)/.installed
 
-.PHONY: venv demo test test-all lint clean traffic-data traffic-model traffic-calibrate traffic-eval traffic-eval4 traffic-eval5 traffic-eval6 traffic-pool traffic-table \
-	traffic-recalibrate traffic-eval7 traffic-eval8 traffic-eval9 traffic-pool-fresh traffic-table-fresh \
-	traffic-brake-rule traffic-closed-loop traffic-decision
+# (traffic-eval-N and traffic-calibration-eval-N are pattern targets: make skips pattern rules for .PHONY)
+.PHONY: venv demo test test-all lint clean traffic-data traffic-train traffic-calibrate traffic-eval traffic-pool \
+	traffic-recalibrate traffic-model traffic-brake-rule traffic-closed-loop traffic-decision
 
 $(STAMP): pyproject.toml Makefile
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -32,11 +32,26 @@ test-all: $(STAMP)
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .
 
-# The traffic model and its by-net table (docs/traffic.md): hours on 2 cores; every step resumes.
+# The traffic model and its held-out table (docs/traffic.md): hours on 2 cores; every step resumes.
+# `make traffic-model` rebuilds the shipped model from the repository (docs/traffic.md, "How to
+# rebuild it"); each step below also runs alone. The factory seeds it spends, named once:
+# - the corpus's nets, the only nets trained on;
+# - the first calibration's (p fitted, the flag rule chosen on their runs);
+# - the calibrated model's evaluations, which the second calibration fits on;
+# - the shipped model's held-out table (no model had run them);
+# - the evaluations whose by-net table goes into the judged model's card (1: the calibrated
+#   model's, 7: the shipped model's).
+# (The decision's nets, factory seeds 2, 11, 12 and 13, are named with its targets below.)
+CORPUS_SEED = 0
+CALIBRATION_SEEDS = 2,3
+RECALIBRATION_SEEDS = 1,4,5,6
+HELD_OUT_SEEDS = 7,8,9
+CARD_SEEDS = 1,7
+#
 # RECIPE picks how the model is made: `conflict` (the default: the shipped traffic model, the
 # weights of `traffic48` widened to the conflict sensor's columns and trained on 72 nets recorded
 # with it) or `traffic48` (those weights: the default model before it, 48 nets from scratch;
-# docs/traffic.md §3). Give each its own TRAFFIC.
+# docs/traffic.md "The training recipe"). Give each its own TRAFFIC.
 RECIPE ?= conflict
 TRAFFIC ?= traffic_out
 RADAR_COLUMNS = radar_range_m,radar_closing_mps,cpa_time_s,cpa_miss_m,cpa_rel_speed_mps,cpa_x_m,cpa_y_m,radar_count
@@ -57,92 +72,98 @@ else
 $(error RECIPE must be conflict or traffic48, got '$(RECIPE)')
 endif
 
+comma := ,
+empty :=
+space := $(empty) $(empty)
+seeds = $(subst $(comma),$(space),$(1))
+# $(call eval_dirs,PREFIX,SEEDS): $(TRAFFIC)/PREFIX<seed> for each seed, comma-joined
+eval_dirs = $(subst $(space),$(comma),$(strip $(foreach s,$(call seeds,$(2)),$(TRAFFIC)/$(1)$(s))))
+# the model a seed's evaluation judges unless MODEL says: the calibrated model on the seeds the
+# recalibration fits on, the recalibrated (shipped) model on every other
+judged_by = $(if $(filter $(1),$(call seeds,$(RECALIBRATION_SEEDS))),$(TRAFFIC)/calibrated,$(TRAFFIC)/recalibrated)
+# a missing SEED or SEEDS: one line naming the usage
+EVAL_USAGE = usage: make traffic-eval SEED=N [MODEL=DIR] [CARD=1|0] (one factory seed; out: $(TRAFFIC)/evalN)
+POOL_USAGE = usage: make traffic-pool SEEDS=N,M,... [MODEL=DIR] [CARD=0|DIR] (out: $(TRAFFIC)/pooledNM...)
+ifneq ($(filter traffic-eval,$(MAKECMDGOALS)),)
+ifneq ($(words $(call seeds,$(SEED))),1)
+$(error $(EVAL_USAGE))
+endif
+endif
+ifneq ($(filter traffic-pool,$(MAKECMDGOALS)),)
+ifeq ($(strip $(SEEDS)),)
+$(error $(POOL_USAGE))
+endif
+endif
+
+# the corpus: 72 factory nets of CORPUS_SEED (48 for traffic48) + 160 scenario episodes
 traffic-data: $(STAMP)
-	$(VENV)/bin/risk-plugin generate --out $(TRAFFIC)/data --seed 0 $(DATA_FLAGS) --factory-seed 0 \
+	$(VENV)/bin/risk-plugin generate --out $(TRAFFIC)/data --seed 0 $(DATA_FLAGS) --factory-seed $(CORPUS_SEED) \
 	  --junction-types priority,traffic_light,right_before_left --insert-until 240 --before 6 \
 	  --calm-probability 0.25 --image-size 32 --radar --road --episodes 160 --workers 2 --resume --label-truth any
 
 # (--label-truth any: the shipped models' corpora were labelled by every contact, before the truth rule)
 # a file target: once the model is written, a rerun of a later step (calibrate, eval) does not
 # train again (train refuses an --out that holds a model); a killed training resumes (--resume)
-traffic-model: $(TRAFFIC)/model/model.json
+traffic-train: $(TRAFFIC)/model/model.json
 $(TRAFFIC)/model/model.json: | $(STAMP)
 	$(MAKE) traffic-data
 	$(VENV)/bin/risk-plugin train --data $(TRAFFIC)/data --out $(TRAFFIC)/model --labels online --stride 2 \
 	  --config configs/traffic_model.toml --state-columns $(TRAIN_COLUMNS) --mc-samples 30 --threads 2 \
 	  --seed 0 --resume --serve-mc-scope head --serve-flag-time-constant 0.7213475 $(TRAIN_FLAGS)
 
-# p fitted to whole runs on 16 more nets (factory seeds 2 and 3: neither trained nor judged on), and
+# p fitted to whole runs on 16 more nets (CALIBRATION_SEEDS: neither trained nor judged on), and
 # the flag rule within 20 false flags per equipped hour and 0.5 % of calm frames flagged there
-# (traffic48's calibration nets drew three junction types; the shipped model's draw all four)
+# (traffic48's calibration nets drew three junction types; the shipped model's draw all four);
+# the calibration's evaluations run side by side under -j
 CALIBRATION_EVAL = $(VENV)/bin/risk-plugin traffic-eval --model $(TRAFFIC)/model --nets 8 \
 	  $(CALIBRATION_TYPES) --insert-until 240 --end 300 \
 	  --equip-probability 0.4 --samples 30 --every 10
-traffic-calibrate: traffic-model
-	$(CALIBRATION_EVAL) --out $(TRAFFIC)/calibration_eval --factory-seed 2
-	$(CALIBRATION_EVAL) --out $(TRAFFIC)/calibration_eval3 --factory-seed 3
+CALIBRATION_BOUNDS = --max-false-flags-per-hour 20 --max-calm-flagged-share 0.005 --confidence 0.9
+traffic-calibration-eval-%: traffic-train
+	$(CALIBRATION_EVAL) --out $(TRAFFIC)/calibration_eval$* --factory-seed $*
+traffic-calibrate: $(foreach s,$(call seeds,$(CALIBRATION_SEEDS)),traffic-calibration-eval-$(s))
 	$(VENV)/bin/risk-plugin calibrate --model $(TRAFFIC)/model \
-	  --evals $(TRAFFIC)/calibration_eval,$(TRAFFIC)/calibration_eval3 --out $(TRAFFIC)/calibrated \
-	  --max-false-flags-per-hour 20 --max-calm-flagged-share 0.005 --confidence 0.9
+	  --evals $(call eval_dirs,calibration_eval,$(CALIBRATION_SEEDS)) --out $(TRAFFIC)/calibrated \
+	  $(CALIBRATION_BOUNDS)
 
-# every held-out judgement runs the same nets' kind of traffic: only the model and the seed change
+# every held-out judgement runs the same nets' kind of traffic: only the model and the seed change.
+# `make traffic-eval SEED=N` -> $(TRAFFIC)/evalN; several at once: `make -j3 traffic-eval-7 traffic-eval-8`.
+# MODEL: the judged model (default: judged_by above); CARD=1 writes the by-net table into its card
+# (the default for CARD_SEEDS), CARD=0 leaves the card alone.
 HELD_OUT_FLAGS = --nets 8 --insert-until 240 --end 300 --equip-probability 0.4 --samples 30 --every 10
-HELD_OUT_EVAL = $(VENV)/bin/risk-plugin traffic-eval --model $(or $(MODEL),$(TRAFFIC)/calibrated) $(HELD_OUT_FLAGS)
-# judged on 8 nets of factory seed 1 (its by-net table goes into the model card) ...
-traffic-eval: $(STAMP)
-	$(HELD_OUT_EVAL) --out $(TRAFFIC)/eval --factory-seed 1 --card
+card_flag = $(if $(filter 1,$(or $(CARD),$(if $(filter $(1),$(call seeds,$(CARD_SEEDS))),1,0))), --card)
+traffic-eval: traffic-eval-$(SEED)
+traffic-eval-%: $(STAMP)
+	$(VENV)/bin/risk-plugin traffic-eval --model $(or $(MODEL),$(call judged_by,$*)) $(HELD_OUT_FLAGS) --out $(TRAFFIC)/eval$* --factory-seed $*$(call card_flag,$*)
 
-# ... and of factory seeds 4 and 5 (docs/traffic.md §4)
-traffic-eval4: $(STAMP)
-	$(HELD_OUT_EVAL) --out $(TRAFFIC)/eval4 --factory-seed 4
-
-traffic-eval5: $(STAMP)
-	$(HELD_OUT_EVAL) --out $(TRAFFIC)/eval5 --factory-seed 5
-
-# ... and a fourth set no model was judged on before the shipped model's rule was written (factory seed 6)
-traffic-eval6: $(STAMP)
-	$(HELD_OUT_EVAL) --out $(TRAFFIC)/eval6 --factory-seed 6
-
-# the three as one set of 24 nets, into the model card (runs nothing)
+# several seeds' evaluations of one model as one set (runs nothing): `make traffic-pool SEEDS=7,8,9`
+# -> $(TRAFFIC)/pooled789, into the card of the model they judged (MODEL, default: judged_by of the
+# first seed; CARD=DIR another card, CARD=0 none)
+POOL_CARD = $(if $(filter-out 0 1,$(CARD)),$(CARD),$(or $(MODEL),$(call judged_by,$(firstword $(call seeds,$(SEEDS))))))
 traffic-pool: $(STAMP)
-	$(VENV)/bin/risk-plugin traffic-pool --evals $(TRAFFIC)/eval,$(TRAFFIC)/eval4,$(TRAFFIC)/eval5 \
-	  --out $(TRAFFIC)/pooled --card $(or $(MODEL),$(TRAFFIC)/calibrated)
+	$(VENV)/bin/risk-plugin traffic-pool --evals $(call eval_dirs,eval,$(SEEDS)) \
+	  --out $(TRAFFIC)/pooled$(subst $(comma),,$(SEEDS))$(if $(filter 0,$(CARD)),, --card $(POOL_CARD))
 
-# the held-out evaluations after the calibration, side by side (each runs on about one core), then pooled
-traffic-table: traffic-calibrate
-	$(MAKE) -j3 traffic-eval traffic-eval4 traffic-eval5
-	$(MAKE) traffic-pool
-
-# The operating point chosen again on 32 nets (docs/traffic.md §3, "Candidate 5 on 32 calibration nets"):
-# the calibration command once more, on the calibrated model's runs of factory seeds 1, 4, 5 and 6,
-# with the same bounds; then judged on three factory seeds no model has run (7, 8, 9) and pooled.
+# the operating point chosen again on 32 nets (docs/traffic.md, "The training recipe"): the
+# calibration command once more, on the calibrated model's runs of RECALIBRATION_SEEDS, with the
+# same bounds (runs nothing; those evaluations first)
 traffic-recalibrate: $(STAMP)
 	$(VENV)/bin/risk-plugin calibrate --model $(TRAFFIC)/calibrated \
-	  --evals $(TRAFFIC)/eval,$(TRAFFIC)/eval4,$(TRAFFIC)/eval5,$(TRAFFIC)/eval6 --out $(TRAFFIC)/recalibrated \
-	  --max-false-flags-per-hour 20 --max-calm-flagged-share 0.005 --confidence 0.9
+	  --evals $(call eval_dirs,eval,$(RECALIBRATION_SEEDS)) --out $(TRAFFIC)/recalibrated \
+	  $(CALIBRATION_BOUNDS)
 
-FRESH_EVAL = $(VENV)/bin/risk-plugin traffic-eval --model $(or $(MODEL),$(TRAFFIC)/recalibrated) $(HELD_OUT_FLAGS)
-traffic-eval7: $(STAMP)
-	$(FRESH_EVAL) --out $(TRAFFIC)/eval7 --factory-seed 7 --card
-
-traffic-eval8: $(STAMP)
-	$(FRESH_EVAL) --out $(TRAFFIC)/eval8 --factory-seed 8
-
-traffic-eval9: $(STAMP)
-	$(FRESH_EVAL) --out $(TRAFFIC)/eval9 --factory-seed 9
-
-traffic-pool-fresh: $(STAMP)
-	$(VENV)/bin/risk-plugin traffic-pool --evals $(TRAFFIC)/eval7,$(TRAFFIC)/eval8,$(TRAFFIC)/eval9 \
-	  --out $(TRAFFIC)/pooled789 --card $(or $(MODEL),$(TRAFFIC)/recalibrated)
-
-# the whole chain: the table on seeds 1, 4, 5 and seed 6 (the first calibration's judgement), the
-# second calibration on those 32 nets, and the fresh table on seeds 7, 8, 9
-traffic-table-fresh:
-	$(MAKE) traffic-table
-	$(MAKE) traffic-eval6
+# The whole chain, from the repository: the corpus, the training, the first calibration (its
+# evaluations of CALIBRATION_SEEDS), the calibrated model's evaluations of RECALIBRATION_SEEDS, the
+# second calibration on them -> $(TRAFFIC)/recalibrated (the shipped model), then its held-out
+# evaluations of HELD_OUT_SEEDS, pooled into its card. Reruns skip a written model and every
+# finished net. RECIPE=traffic48 stops after the first calibration: $(TRAFFIC)/calibrated is that model.
+traffic-model: traffic-calibrate
+ifeq ($(RECIPE),conflict)
+	$(MAKE) -j3 $(foreach s,$(call seeds,$(RECALIBRATION_SEEDS)),traffic-eval-$(s))
 	$(MAKE) traffic-recalibrate
-	$(MAKE) -j3 traffic-eval7 traffic-eval8 traffic-eval9
-	$(MAKE) traffic-pool-fresh
+	$(MAKE) -j3 $(foreach s,$(call seeds,$(HELD_OUT_SEEDS)),traffic-eval-$(s))
+	$(MAKE) traffic-pool SEEDS=$(HELD_OUT_SEEDS)
+endif
 
 # The decision in the loop (issue 31, docs/traffic.md "Warnings and brakes"): every run equips 40 %
 # of the vehicles for 240 s with the served model's MC passes and cadence.

@@ -1,5 +1,5 @@
 """Figures without pyplot: an Agg-backed ``Figure`` and a save that makes its folder, shared by
-the study reports (``learn/figures.py``) and the sweep reports (``plugin/report_figures.py``).
+the study reports (``learn/figures.py``) and the sweep reports (``judge/figures.py``).
 
 No pyplot state: every figure is its own object, so nothing leaks between figures or into a
 user's own matplotlib session. matplotlib is imported only when a figure is made.

@@ -23,10 +23,12 @@ MAY_IMPORT = {
     "risk_plugin.model": set(),
     "risk_plugin.learn": {"risk_plugin.data", "risk_plugin.model", "risk_plugin.sim"},
     "risk_plugin.plugin": {"render", "sumo_nets", "risk_plugin.sim", "risk_plugin.data", "risk_plugin.model"},
+    "risk_plugin.judge": {"render", "sumo_nets", "risk_plugin.sim", "risk_plugin.data", "risk_plugin.model",
+                          "risk_plugin.plugin"},
     "risk_plugin.bench": {"render", "sumo_nets", "risk_plugin.sim", "risk_plugin.data", "risk_plugin.model",
                           "risk_plugin.learn", "risk_plugin.plugin"},
     "risk_plugin.cli": {"render", "sumo_nets", "risk_plugin.sim", "risk_plugin.data", "risk_plugin.model",
-                        "risk_plugin.learn", "risk_plugin.plugin", "risk_plugin.bench"},
+                        "risk_plugin.learn", "risk_plugin.plugin", "risk_plugin.judge", "risk_plugin.bench"},
 }
 SIMULATORS = ("libsumo", "traci", "sumolib", "sumo", "pybullet", "render")
 

@@ -36,6 +36,7 @@ def readme_block(heading: str) -> list[str]:
 def as_test_command(line: str, *, episodes: int, episode_id: str | None) -> list[str]:
     for big, small in TINY:
         line = line.replace(big, small.format(episodes=episodes))
+    line = line.replace(" [MODEL ...]", "")  # usage notation: one or more models
     if episode_id is not None:
         line = line.replace("<id>", episode_id)
     for sub, sizes in TINY_DEFAULTS.items():

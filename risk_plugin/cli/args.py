@@ -35,13 +35,13 @@ OWNERS: dict[str, str] = {
     "TrafficConfig": "risk_plugin.data.record_traffic",
     "GenerateConfig": "risk_plugin.data.generate",
     "FactoryConfig": "risk_plugin.data.factory",
-    "TrafficEvalConfig": "risk_plugin.plugin.traffic_eval",
+    "TrafficEvalConfig": "risk_plugin.judge.traffic_eval",
     "SoakConfig": "risk_plugin.bench.soak",
     "GridTrafficConfig": "risk_plugin.bench.grid_traffic",
     "DelaySweepConfig": "risk_plugin.sim.delay_sweep",
-    "PluginEvalConfig": "risk_plugin.plugin.evaluation",
-    "CalibrateConfig": "risk_plugin.plugin.calibrate",
-    "TrafficPoolConfig": "risk_plugin.plugin.traffic_pool",
+    "PluginEvalConfig": "risk_plugin.judge.plugin_eval",
+    "CalibrateConfig": "risk_plugin.judge.calibrate",
+    "TrafficPoolConfig": "risk_plugin.judge.traffic_pool",
 }
 
 
@@ -65,7 +65,7 @@ def _resolve_owner(owner: str) -> Any:
 
 def field_default(ref: str) -> Any:
     """The default of ``ref``: ``"PluginConfig.samples"`` (a dataclass field, default_factory
-    called) or ``"risk_plugin.plugin.demo:run_demo.workers"`` (a function's keyword default)."""
+    called) or ``"risk_plugin.judge.demo:run_demo.workers"`` (a function's keyword default)."""
     owner_name, name = _split_ref(ref)
     owner = _resolve_owner(owner_name)
     if dataclasses.is_dataclass(owner):

@@ -61,7 +61,7 @@ def add_plugin_eval(sub: argparse._SubParsersAction) -> None:
 
 
 def _cmd_plugin_eval(args: argparse.Namespace) -> int:
-    from risk_plugin.plugin.evaluation import PluginEvalConfig, run_evaluation
+    from risk_plugin.judge.plugin_eval import PluginEvalConfig, run_evaluation
 
     cfg = PluginEvalConfig(models=tuple(args.models), seeds=tuple(args.seeds), samples=args.samples,
                            scenarios=tuple(args.scenarios))
@@ -126,8 +126,8 @@ def _cmd_traffic_eval(args: argparse.Namespace) -> int:
 
     from risk_plugin.cli.data import user_net_fields
     from risk_plugin.data.factory import FactoryConfig
+    from risk_plugin.judge.traffic_eval import TrafficEvalConfig, run_traffic_eval
     from risk_plugin.plugin.config import PluginConfig
-    from risk_plugin.plugin.traffic_eval import TrafficEvalConfig, run_traffic_eval
 
     cfg = TrafficEvalConfig(
         model=args.model, factory=FactoryConfig(nets=args.nets, seed=args.factory_seed,
@@ -148,13 +148,13 @@ def _cmd_traffic_eval(args: argparse.Namespace) -> int:
     report = run_traffic_eval(cfg, out=args.out, log=lambda m: print(m, file=sys.stderr, flush=True), truth=args.truth)
     if args.card:
         from risk_plugin.cli.model import command_line
-        from risk_plugin.plugin.traffic_eval import write_card_section
+        from risk_plugin.judge.traffic_eval import write_card_section
 
         write_card_section(args.model, report, command_line(args, ["risk-plugin", "traffic-eval"]))
     if args.json:
         print_json(report)
     else:
-        from risk_plugin.plugin.traffic_eval import format_report
+        from risk_plugin.judge.traffic_eval import format_report
 
         print(format_report(report), end="")
     return 0
@@ -180,7 +180,7 @@ def add_traffic_pool(sub: argparse._SubParsersAction) -> None:
 
 
 def _cmd_traffic_pool(args: argparse.Namespace) -> int:
-    from risk_plugin.plugin.traffic_pool import (
+    from risk_plugin.judge.traffic_pool import (
         TrafficPoolConfig,
         format_pool,
         pool_traffic_evals,
@@ -240,7 +240,7 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
     import sys
 
     from risk_plugin.cli.model import command_line
-    from risk_plugin.plugin.calibrate import CalibrateConfig, calibrate
+    from risk_plugin.judge.calibrate import CalibrateConfig, calibrate
 
     cfg = CalibrateConfig(model=args.model, evals=tuple(args.evals),
                           max_false_flags_per_hour=args.max_false_flags_per_hour,
@@ -251,7 +251,7 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
     if args.json:
         print_json(written)
     else:
-        from risk_plugin.plugin.traffic_eval import fmt_value as fmt
+        from risk_plugin.judge.traffic_eval import fmt_value as fmt
 
         c, choice = written["calibration"], written["calibration"]["flag_threshold_choice"]
         print(f"calibration scale {c['scale']:.4f} bias {c['bias']:.4f}: mean p {c['mean_p_before']:.4f} -> "
@@ -286,7 +286,7 @@ def add_contacts(sub: argparse._SubParsersAction) -> None:
 def _cmd_contacts(args: argparse.Namespace) -> int:
     import sys
 
-    from risk_plugin.plugin.contact_sheets import contact_sheets
+    from risk_plugin.judge.contact_sheets import contact_sheets
     from risk_plugin.sim.contacts import contact_kinds_markdown
 
     res = contact_sheets(list(csv_list(args.evals)), out=args.out, per_kind=args.per_kind, seed=args.seed,

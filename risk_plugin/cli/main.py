@@ -331,7 +331,8 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from risk_plugin.files import check_output_dir
-    from risk_plugin.plugin.sweep import TrafficSweepConfig, markdown, summary_table, sweep
+    from risk_plugin.judge.sweep_tables import markdown, summary_table
+    from risk_plugin.plugin.sweep import TrafficSweepConfig, sweep
 
     cfg = _sweep_config(args)
     traffic = isinstance(cfg, TrafficSweepConfig)
@@ -349,7 +350,7 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
     rows = sweep(cfg, out=args.out, workers=args.workers, address=args.address, progress=not args.no_progress)
     figures: list[str] = []
     if traffic:
-        from risk_plugin.plugin.report import sweep_report
+        from risk_plugin.judge.report import sweep_report
 
         rep = sweep_report(args.out)
         table, md, figures = rep["table"], rep["markdown"], rep["figures"]
@@ -411,7 +412,7 @@ def add_brake_rule(sub: argparse._SubParsersAction) -> None:
 
 
 def _cmd_brake_rule(args: argparse.Namespace) -> int:
-    from risk_plugin.plugin.report import brake_rule_report
+    from risk_plugin.judge.report import brake_rule_report
 
     _check_truth(args.truth)
     res = brake_rule_report(args.folder, truth=args.truth, lead_s=args.lead, false_brake_margin=args.false_brake_margin)
@@ -430,7 +431,7 @@ def _cmd_report(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from risk_plugin.files import check_output_dir
-    from risk_plugin.plugin.report import classify, report
+    from risk_plugin.judge.report import classify, report
 
     kind = classify(args.path)
     if args.out is not None:
@@ -456,7 +457,7 @@ def _cmd_report(args: argparse.Namespace) -> int:
 
 
 # -- demo -------------------------------------------------------------------------------------
-DEMO = "risk_plugin.plugin.demo:run_demo"
+DEMO = "risk_plugin.judge.demo:run_demo"
 
 
 def _add_demo(sub: argparse._SubParsersAction) -> None:
@@ -474,8 +475,8 @@ def _add_demo(sub: argparse._SubParsersAction) -> None:
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
+    from risk_plugin.judge.demo import run_demo
     from risk_plugin.model.shipped import resolve_model_dir
-    from risk_plugin.plugin.demo import run_demo
 
     resolve_model_dir(args.model)  # fail in one line before anything runs
     res = run_demo(out=args.out, seed=args.seed, workers=args.workers, samples=args.samples, model=args.model,

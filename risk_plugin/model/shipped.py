@@ -6,7 +6,7 @@
   scenarios, reading the conflict sensor (``shipped_model/``; its card says how its data was made
   and how it scores by net);
 * ``traffic48``: the traffic model it was trained from, and the default before it (48 nets, no
-  conflicts; ``traffic48_model/``): ``make traffic-model RECIPE=conflict`` starts from its weights;
+  conflicts; ``traffic48_model/``): ``make traffic-train RECIPE=conflict`` starts from its weights;
 * ``paper``: the paper-faithful model, trained on the four two-car scenarios only
   (``paper_model/``; ``docs/results.md`` reproduces the paper with it).
 """

@@ -3,7 +3,7 @@
 One interface for all (:class:`Baseline`): a measure read for a vehicle at a prediction, which way
 is critical, the warning threshold it is served with, and a risk score in [0, 1] that grows as
 the measure becomes more critical (the log's ``p_mean`` for that method; the raw measure is its
-``measure`` column, from which any other threshold can be drawn later: :mod:`risk_plugin.plugin.decision`).
+``measure`` column, from which any other threshold can be drawn later: :mod:`risk_plugin.judge.decision`).
 
 * ``ttc`` — SUMO's SSM device, ``device.ssm.minTTC``: time to collision of the encounters SUMO's
   own models know (leader/follower, crossing and merging at the lanes' conflict points). Critical

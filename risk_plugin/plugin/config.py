@@ -39,7 +39,7 @@ class PluginConfig:
     flag_threshold: float | None = None
     # > 0: the flag is drawn on an exponential average of each vehicle's p_mean over its predictions
     # with this time constant, not on one prediction alone (most false flags in traffic are p_mean
-    # crossing the threshold for a single prediction: docs/traffic.md §4). 0: off. None: the model's
+    # crossing the threshold for a single prediction: docs/traffic.md §3). 0: off. None: the model's
     # own serving default (model.json "serving": {"flag_time_constant_s": ...}), 0 where it names none
     # (see resolve_for_model). risk.p and the log's p_mean stay the prediction's own mean.
     flag_time_constant_s: float | None = None

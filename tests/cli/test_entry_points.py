@@ -103,7 +103,7 @@ def test_cli_defaults_are_the_config_classes_defaults():
                                                   "--equip-ids", "a"])).traffic
     assert traffic == TrafficConfig(sumocfg=traffic.sumocfg, equip_ids=("a",))
     demo = parser.parse_args(["demo"])
-    assert (demo.workers, demo.samples) == (field_default("risk_plugin.plugin.demo:run_demo.workers"), 100)
+    assert (demo.workers, demo.samples) == (field_default("risk_plugin.judge.demo:run_demo.workers"), 100)
     soak = parser.parse_args(["bench", "soak"])
     assert (soak.sim_s, soak.every_s, soak.samples, soak.every) == (3600.0, 300.0, 20, 10)
 
@@ -197,7 +197,7 @@ def test_print_json_is_valid_json_for_every_caller(capsys):
 
 # -- the old scripts are library modules now --------------------------------------------------
 @pytest.mark.parametrize("module", ["risk_plugin/bench/soak.py", "risk_plugin/sim/delay_sweep.py",
-                                    "risk_plugin/plugin/evaluation.py"])
+                                    "risk_plugin/judge/plugin_eval.py"])
 def test_former_scripts_have_no_parser_and_no_main(module):
     tree = ast.parse((ROOT / module).read_text())
     imports = {a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names}

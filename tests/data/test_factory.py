@@ -643,7 +643,7 @@ def test_to_dict_leaves_the_new_fields_out_at_their_defaults():
     # and a saved config reads back to the same config (lists become tuples again)
     assert from_mapping(FactoryConfig, d) == TOWN and to_dict(from_mapping(FactoryConfig, d)) == d
     # other dataclasses are as before: every field, nested ones too
-    from risk_plugin.plugin.traffic_eval import TrafficEvalConfig
+    from risk_plugin.judge.traffic_eval import TrafficEvalConfig
 
     ev = to_dict(TrafficEvalConfig(factory=FactoryConfig()))
     assert set(ev["factory"]) == OLD_FACTORY_KEYS

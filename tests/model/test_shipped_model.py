@@ -128,9 +128,9 @@ def test_the_default_model_is_the_traffic_model_and_the_paper_model_is_reachable
     # calibrated to whole traffic runs on nets of factory seeds 2 and 3, then again on its own runs of
     # seeds 1, 4, 5 and 6 (never the training's 0 nor the by-net table's 7, 8, 9), and served with the
     # flag rule chosen there (docs/traffic.md §3); traffic48 on seeds 2 and 3 alone
+    from risk_plugin.judge.traffic_eval import calibration_nets
     from risk_plugin.model.calibration import IDENTITY, from_meta
     from risk_plugin.plugin.config import model_flag_threshold, model_flag_time_constant
-    from risk_plugin.plugin.traffic_eval import calibration_nets
 
     cal = traffic["calibration"]
     assert [f["seed"] for f in cal["fitted_on"]] == [1, 4, 5, 6]

@@ -14,13 +14,13 @@ from pathlib import Path
 import pytest
 
 from risk_plugin.errors import UserError
+from risk_plugin.judge.report import read_sweep, results_markdown, results_table
+from risk_plugin.judge.sweep_tables import summary_table
 from risk_plugin.plugin.config import PluginConfig
-from risk_plugin.plugin.report import read_sweep, results_markdown, results_table
 from risk_plugin.plugin.sweep import (
     SweepConfig,
     TrafficSweepConfig,
     _folder_lock,
-    summary_table,
     sweep,
     traffic_key,
 )
@@ -284,7 +284,7 @@ def test_traffic_sweep_cli_prints_the_table_and_writes_figures(tmp_path, tiny_mo
     assert summary["runs"] == 2 and summary["summary"] == results_table(rows)
     assert sorted(Path(f).name for f in summary["figures"]) == ["collisions_by_variant.png", "tradeoff.png"]
     assert all(Path(f).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" for f in summary["figures"])
-    from risk_plugin.plugin.report import sweep_report
+    from risk_plugin.judge.report import sweep_report
 
     md = (out / "summary.md").read_text()
     assert md == sweep_report(out, figures=False)["markdown"] + "\n"

@@ -1,6 +1,6 @@
 """How much of a coming collision do the traffic model's state columns tell, without the cameras?
 
-A probe, not part of the package (docs/traffic.md §4, "Where the ranking stops"). SUMO only, no
+A probe, not part of the package (docs/experiments/2026-12-traffic-history.md, 2026-12-20, "Where the ranking stops"). SUMO only, no
 rendering: every vehicle of each net's run, every 0.5 s, gets the DPM's state columns with exact
 values (speed, acceleration, the radar's eight, the road's nine) and twelve candidate columns about
 the *foe* (the radar's closest-approach target and the earliest conflict closer than 3 m: its speed,

@@ -8,7 +8,7 @@ notebook or GUI session is left alone), and matplotlib is imported only when a f
   collisions warned in time against false flags per equipped-vehicle hour, one point per threshold;
 * :func:`collisions_figure`: collisions by reaction variant, grouped bars.
 
-Both take plain data (dicts and lists, computed in :mod:`risk_plugin.plugin.report`).
+Both take plain data (dicts and lists, computed in :mod:`risk_plugin.judge.report`).
 """
 from __future__ import annotations
 

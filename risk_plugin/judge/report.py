@@ -16,7 +16,7 @@ scale, equipped share, flag threshold, variant), summed over the seeds:
   line are at the line's threshold (recomputed from the log: those runs do not depend on it);
 * ``rtf``: simulated over wall-clock seconds, pooled.
 
-Figures (:mod:`risk_plugin.plugin.report_figures`): ``tradeoff.png``, the share of collisions
+Figures (:mod:`risk_plugin.judge.figures`): ``tradeoff.png``, the share of collisions
 warned against false flags per equipped-vehicle hour as the threshold moves, recomputed from the
 risk logs of the ``none`` runs (for the DPM over thresholds on ``p_mean``; for the TTC over TTC
 thresholds in seconds, read back from the logged score ``1 - ttc / (2 * threshold)``, or over the
@@ -31,16 +31,15 @@ from pathlib import Path
 from typing import Any
 
 from risk_plugin.errors import UserError
+from risk_plugin.judge.sweep_tables import markdown, summary_table
 from risk_plugin.plugin.sweep import (
     FRAME_PERIOD_S,
     VARIANTS,
     SweepConfig,
     TrafficSweepConfig,
     key_of,
-    markdown,
     method_scores,
     read_rows,
-    summary_table,
     traffic_key,
 )
 
@@ -291,9 +290,9 @@ def pooled_logs(logs: Sequence[tuple[Any, float]]) -> tuple[Any, list[Any]]:
 
 
 def decision_of(logs: Sequence[tuple[Any, float]], truth: str | None) -> dict[str, Any] | None:
-    """The warning trade-off (plugin/decision.py) pooled over ``logs`` ((table, evaluation interval)
+    """The warning trade-off (judge/decision.py) pooled over ``logs`` ((table, evaluation interval)
     pairs of one interval), thresholds drawn on the logged p_mean and measures."""
-    from risk_plugin.plugin.decision import decision_table, strip_curves
+    from risk_plugin.judge.decision import decision_table, strip_curves
 
     if not logs:
         return None
@@ -305,8 +304,8 @@ def decision_of(logs: Sequence[tuple[Any, float]], truth: str | None) -> dict[st
 def brake_rule_report(folder: str | Path, *, truth: str | None = None, lead_s: float = 1.0,
                       false_brake_margin: float = 0.10) -> dict[str, Any]:
     """``risk-plugin brake-rule SWEEP``: the DPM brake rules a traffic sweep's runs without reaction
-    support (:func:`risk_plugin.plugin.decision.brake_candidates`), pooled over those runs."""
-    from risk_plugin.plugin.decision import brake_candidates, brake_candidates_markdown
+    support (:func:`risk_plugin.judge.decision.brake_candidates`), pooled over those runs."""
+    from risk_plugin.judge.decision import brake_candidates, brake_candidates_markdown
 
     folder = Path(folder)
     if not lead_s >= 0:
@@ -329,9 +328,9 @@ def brake_rule_report(folder: str | Path, *, truth: str | None = None, lead_s: f
 
 def log_report(path: str | Path, *, out: str | Path | None = None, ttc_threshold_s: float | None = None,
                figures: bool = True, truth: str | None = None) -> dict[str, Any]:
-    """One risk log: its per-method scores, its warning trade-off against ``truth`` (plugin/decision.py)
+    """One risk log: its per-method scores, its warning trade-off against ``truth`` (judge/decision.py)
     and its trade-off figure (``out``, default its folder)."""
-    from risk_plugin.plugin.decision import decision_markdown
+    from risk_plugin.judge.decision import decision_markdown
 
     path = Path(path)
     table = load_log(path)
@@ -346,7 +345,7 @@ def log_report(path: str | Path, *, out: str | Path | None = None, ttc_threshold
                               "markdown": scores_markdown(scores) + "\n" + decision_markdown(decision),
                               "figures": []}
     if figures:
-        from risk_plugin.plugin.report_figures import tradeoff_figure
+        from risk_plugin.judge.figures import tradeoff_figure
 
         curves = tradeoff([(table, eval_s)], ttc_threshold_s=ttc_threshold_s)
         result["tradeoff"] = curves
@@ -522,7 +521,7 @@ def sweep_report(folder: str | Path, *, out: str | Path | None = None, figures: 
     base = [p for r in rows if r["variant"] == "none" and (p := _log_path(folder, r)) is not None]
     decision = decision_of([(load_log(p), FRAME_PERIOD_S * config.plugin.every) for p in base], truth)
     if decision is not None:
-        from risk_plugin.plugin.decision import decision_markdown
+        from risk_plugin.judge.decision import decision_markdown
 
         result["decision"] = decision
         result["markdown"] += "\nRuns without reaction, pooled. " + decision_markdown(decision)
@@ -534,7 +533,7 @@ def sweep_report(folder: str | Path, *, out: str | Path | None = None, figures: 
 
 def _sweep_figures(config: SweepConfig | TrafficSweepConfig, rows: list[dict[str, Any]],
                    table: list[dict[str, Any]], folder: Path, out: Path) -> tuple[list[str], list[str]]:
-    from risk_plugin.plugin.report_figures import collisions_figure, tradeoff_figure
+    from risk_plugin.judge.figures import collisions_figure, tradeoff_figure
 
     figures, notes = [], []
     base = [r for r in rows if r["variant"] == "none"]

@@ -8,8 +8,8 @@ import shutil
 import pytest
 
 from risk_plugin.errors import UserError
+from risk_plugin.judge.contact_sheets import contact_sheets, pick, read_eval_contacts
 from risk_plugin.plugin.config import PluginConfig
-from risk_plugin.plugin.contact_sheets import contact_sheets, pick, read_eval_contacts
 from risk_plugin.plugin.run import RunConfig, run
 from risk_plugin.sim.equip import EquipPolicy
 from tests.helpers import COLLIDING_FLOWS, build_tiny_net, one_line_error, run_cli

@@ -19,8 +19,7 @@ import pyarrow.compute as pc
 import pytest
 
 from risk_plugin.errors import UserError
-from risk_plugin.plugin.baselines import BASELINES
-from risk_plugin.plugin.decision import (
+from risk_plugin.judge.decision import (
     check_baselines,
     decision_table,
     headline,
@@ -28,6 +27,7 @@ from risk_plugin.plugin.decision import (
     method_tradeoff,
     truth_rows,
 )
+from risk_plugin.plugin.baselines import BASELINES
 
 DT = 0.5
 NAN = math.nan
@@ -309,7 +309,7 @@ def test_check_baselines():
 # -- the brake rule -------------------------------------------------------------------------------
 
 def test_brake_candidates_by_hand():
-    from risk_plugin.plugin.decision import brake_candidates, brake_candidates_markdown
+    from risk_plugin.judge.decision import brake_candidates, brake_candidates_markdown
 
     tb = log()
     tb = tb.append_column("p_q05", pa.array(np.asarray(tb.column("p_mean"), dtype=np.float64) / 2))

@@ -18,9 +18,10 @@ from typing import Any
 
 import numpy as np
 
+from risk_plugin.judge.sweep_tables import markdown, summary_table
 from risk_plugin.plugin.config import PluginConfig
 from risk_plugin.plugin.risklog import read_log
-from risk_plugin.plugin.sweep import SweepConfig, markdown, summary_table, sweep
+from risk_plugin.plugin.sweep import SweepConfig, sweep
 
 DEMO_DELAYS = (0.5, 1.5)
 

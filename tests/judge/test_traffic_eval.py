@@ -9,8 +9,8 @@ import math
 import pytest
 
 from risk_plugin.errors import UserError
+from risk_plugin.judge.traffic_eval import THRESHOLDS, format_report, score_rows
 from risk_plugin.plugin.risklog import COLUMNS, TRUTH_COLUMNS, RiskLog, read_log
-from risk_plugin.plugin.traffic_eval import THRESHOLDS, format_report, score_rows
 
 # (vehicle, time) -> (p_mean, flagged, p_std) per method. Vehicle a collides at t = 4 s (a row after
 # it, at t = 5, is no calm row: a is a colliding vehicle); b and c never collide.
@@ -93,7 +93,7 @@ def test_scores_without_calm_rows_or_positives(table):
 
 
 def test_collision_sources_by_hand():
-    from risk_plugin.plugin.traffic_eval import collision_sources
+    from risk_plugin.judge.traffic_eval import collision_sources
 
     # a: SUMO reported it 0.5 s after the boxes touched (the same collision); b: 1.5 s after (later
     # than SUMO_MATCH_S: another event); c: SUMO never did
@@ -108,7 +108,7 @@ def test_collision_sources_by_hand():
 def test_score_by_source_leaves_the_other_colliders_out(table):
     import pyarrow.compute as pc
 
-    from risk_plugin.plugin.traffic_eval import score_by_source
+    from risk_plugin.judge.traffic_eval import score_by_source
 
     calm = score_rows(table.filter(pc.not_equal(table.column("vehicle_id"), "a")), every=2)
     got = score_by_source(table, {"a": "sumo"}, every=2)
@@ -158,8 +158,8 @@ def test_run_traffic_eval_pools_resumes_and_refuses_another_config(tmp_path, tin
     from dataclasses import replace
 
     from risk_plugin.data.factory import FactoryConfig
+    from risk_plugin.judge.traffic_eval import TrafficEvalConfig, run_traffic_eval
     from risk_plugin.plugin.config import PluginConfig
-    from risk_plugin.plugin.traffic_eval import TrafficEvalConfig, run_traffic_eval
 
     # seed 1 plans junction-0000 with priority (a trained type) and junction-0001 with allway_stop (not)
     cfg = TrafficEvalConfig(model=str(tiny_model_dir), end_s=12.0, equip_probability=1.0,
@@ -212,7 +212,7 @@ def test_run_traffic_eval_pools_resumes_and_refuses_another_config(tmp_path, tin
     # method); the collisions by source (blank, caption, blank, header, 2 sources x 2 methods); then the
     # calibration table (blank, caption, blank, header and pooled / seen / unseen) and the threshold
     # table (blank, caption, blank, header)
-    from risk_plugin.plugin.traffic_eval import decision_lines
+    from risk_plugin.judge.traffic_eval import decision_lines
 
     assert md == format_report(report) and len(md.splitlines()) == (2 + 4 + 2 + 2 + 2 + 5 + 5 + 4 + 3 + 2 + 3 + 5
                                                                      + len(THRESHOLDS)
@@ -262,7 +262,7 @@ def test_flag_scores_are_the_plugins_average_per_vehicle_by_hand():
     average in time order (0.5 s apart and a 0.5/ln 2 s constant: half the new prediction)."""
     import pyarrow as pa
 
-    from risk_plugin.plugin.traffic_eval import flag_scores
+    from risk_plugin.judge.traffic_eval import flag_scores
 
     table = pa.table({"vehicle_id": ["a", "b", "a", "b", "a"], "time_s": [1.0, 0.0, 0.0, 0.5, 0.5],
                       "p_mean": pa.array([0.8, 0.6, 0.2, 0.0, 0.8], pa.float32())})

@@ -261,9 +261,9 @@ def _refuse_calibration_nets(meta: dict[str, Any], factory: Any) -> None:
 def judged_decisions(table: Any, nets: dict[str, dict[str, Any]], *, every: int, time_constant_s: float,
                      truth: str = "rule") -> dict[str, Any]:
     """The warning trade-off of every method against every truth the logs carry
-    (:func:`~risk_plugin.plugin.decision.decision_table`, without its curves), ``truth`` first (the
+    (:func:`~risk_plugin.judge.decision.decision_table`, without its curves), ``truth`` first (the
     headline's), and the nets' contacts by kind (:mod:`risk_plugin.sim.contacts`)."""
-    from risk_plugin.plugin.decision import decision_table, strip_curves
+    from risk_plugin.judge.decision import decision_table, strip_curves
     from risk_plugin.sim.contacts import TRUTHS, check_truth, contact_kinds_table, first_contacts
 
     decisions: dict[str, Any] = {}
@@ -424,7 +424,7 @@ def format_table(named: list[tuple[str, str, str, dict[str, Any]]], report: dict
 
 def decision_lines(report: dict[str, Any]) -> list[str]:
     """The markdown of the contacts by kind and of the warning trade-off per truth."""
-    from risk_plugin.plugin.decision import decision_markdown
+    from risk_plugin.judge.decision import decision_markdown
     from risk_plugin.sim.contacts import contact_kinds_markdown
 
     lines: list[str] = []

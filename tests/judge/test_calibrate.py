@@ -10,11 +10,11 @@ import pyarrow as pa
 import pytest
 
 from risk_plugin.errors import UserError
+from risk_plugin.judge.calibrate import THRESHOLD_GRID, CalibrateConfig, calibrate, read_eval_logs
+from risk_plugin.judge.traffic_eval import score_rows
 from risk_plugin.model.calibration import Calibration
 from risk_plugin.model.checkpoint import load, read_meta, weights_sha256
-from risk_plugin.plugin.calibrate import THRESHOLD_GRID, CalibrateConfig, calibrate, read_eval_logs
 from risk_plugin.plugin.risklog import RiskLog
-from risk_plugin.plugin.traffic_eval import score_rows
 from tests.helpers import one_line_error, run_cli
 
 EVERY = 10  # a logged prediction stands for 0.5 s of driving
@@ -105,7 +105,7 @@ def test_calibrate_fits_the_runs_and_picks_the_lowest_threshold_within_the_bound
     # ... and keeps where the first map was fitted: judging the twice-calibrated model on either
     # calibration's nets is refused, and its card names both fits
     from risk_plugin.data.factory import FactoryConfig
-    from risk_plugin.plugin.traffic_eval import _refuse_calibration_nets, calibration_nets
+    from risk_plugin.judge.traffic_eval import _refuse_calibration_nets, calibration_nets
 
     twice = read_meta(tmp_path / "twice")
     assert again["composed_onto"]["scale"] == cal["scale"] and again["composed_onto"]["fitted_on"] == cal["fitted_on"]
@@ -139,7 +139,7 @@ def test_the_served_rule_is_the_one_that_warns_most(tmp_path, tiny_model_dir):
 def test_net_counts_agree_with_score_rows(tmp_path, tiny_model_dir):
     """The threshold search's per-net counts, pooled or for one net, are what score_rows reports for
     the same flags (false flags per hour, calm share flagged)."""
-    from risk_plugin.plugin.traffic_eval import NetFlagCounts, pooled_rates
+    from risk_plugin.judge.traffic_eval import NetFlagCounts, pooled_rates
 
     ev = _eval_dir(tmp_path / "eval", tiny_model_dir, spikes=(0.02, 0.2))
     rows, _ = read_eval_logs(ev, weights_sha256(tiny_model_dir))
@@ -234,7 +234,7 @@ def test_calibrate_refuses_in_one_line(tmp_path, tiny_model_dir):
 
 def test_traffic_eval_refuses_the_nets_the_model_was_calibrated_on():
     from risk_plugin.data.factory import FactoryConfig
-    from risk_plugin.plugin.traffic_eval import _refuse_calibration_nets
+    from risk_plugin.judge.traffic_eval import _refuse_calibration_nets
 
     meta = {"calibration": {"scale": 1.0, "bias": -2.0, "fitted_on": [{"dir": "cal", "seed": 2}]}}
     _refuse_calibration_nets(meta, FactoryConfig(nets=2, seed=1))  # other nets: fine

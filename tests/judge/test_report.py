@@ -8,8 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from risk_plugin.plugin.config import PluginConfig
-from risk_plugin.plugin.report import (
+from risk_plugin.judge.report import (
     eval_interval_s,
     read_sweep,
     results_markdown,
@@ -18,9 +17,11 @@ from risk_plugin.plugin.report import (
     tradeoff,
     ttc_encoded,
 )
+from risk_plugin.judge.sweep_tables import markdown, summary_table
+from risk_plugin.plugin.config import PluginConfig
 from risk_plugin.plugin.risklog import read_log, score_log
 from risk_plugin.plugin.run import RunConfig, run
-from risk_plugin.plugin.sweep import SweepConfig, markdown, summary_table, sweep
+from risk_plugin.plugin.sweep import SweepConfig, sweep
 from risk_plugin.sim.equip import EquipPolicy
 from tests.helpers import COLLIDING_FLOWS, build_tiny_net, one_line_error, run_cli
 
@@ -164,7 +165,7 @@ def test_report_on_a_scenario_sweep_folder(tmp_path, tiny_model_dir):
 
 
 def test_report_draws_without_pyplot(risk_log):
-    code = ("import sys; from risk_plugin.plugin.report import report; "
+    code = ("import sys; from risk_plugin.judge.report import report; "
             f"report({str(risk_log)!r}); assert 'matplotlib.pyplot' not in sys.modules")
     subprocess.run([sys.executable, "-c", code], check=True, cwd=ROOT, timeout=120)
 
@@ -199,7 +200,7 @@ def test_run_records_which_collisions_sumo_itself_reported(tmp_path, tiny_model_
     """`sumo_collisions` holds exactly the equipped vehicles SUMO's own collision list named, at the
     step it named them (a SUMO-only run of the same scenario and seed), never before their first
     contact; traffic-eval's split reads them as SUMO-reported collisions."""
-    from risk_plugin.plugin.traffic_eval import collision_sources
+    from risk_plugin.judge.traffic_eval import collision_sources
     from risk_plugin.sim.session import SessionConfig, SumoSession
 
     res = run(RunConfig(sumocfg=str(tiny_traffic), model=str(tiny_model_dir), end_s=5.0, log=str(tmp_path / "r.parquet"),
@@ -219,7 +220,7 @@ def test_run_records_which_collisions_sumo_itself_reported(tmp_path, tiny_model_
 
 
 def test_closed_loop_by_truth_worked_out_by_hand(tmp_path):
-    from risk_plugin.plugin.report import closed_loop_markdown, closed_loop_table
+    from risk_plugin.judge.report import closed_loop_markdown, closed_loop_table
     from risk_plugin.plugin.risklog import RiskLog
 
     def log(name, any_, rule):

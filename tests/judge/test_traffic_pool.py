@@ -7,9 +7,9 @@ import json
 import pytest
 
 from risk_plugin.errors import FieldError, UserError
+from risk_plugin.judge.traffic_pool import TrafficPoolConfig, pool_traffic_evals
 from risk_plugin.model.checkpoint import weights_sha256
 from risk_plugin.plugin.risklog import RiskLog
-from risk_plugin.plugin.traffic_pool import TrafficPoolConfig, pool_traffic_evals
 from tests.helpers import one_line_error, run_cli
 
 EVERY = 10  # one logged row stands for 0.5 s of driving

@@ -138,7 +138,7 @@ def choose_operating_point(table: Any, p: np.ndarray, *, every: int, time_consta
     about half the draws of new nets exceed them; nets differ far more than the counts within one."""
     import pyarrow as pa
 
-    from risk_plugin.plugin.traffic_eval import (
+    from risk_plugin.judge.traffic_eval import (
         NetFlagCounts,
         flag_outcome,
         flag_scores,
@@ -185,11 +185,11 @@ def calibrate(config: CalibrateConfig, *, out: str | Path, command: str | None =
               log: Any = None) -> dict[str, Any]:
     """See the module docstring. Returns what was written into ``out``'s ``model.json``."""
     from risk_plugin.files import atomic_write_text, check_output_dir
+    from risk_plugin.judge.traffic_eval import FRAME_S, put_card_section
     from risk_plugin.model import checkpoint
     from risk_plugin.model.calibration import Calibration, fit_platt, from_meta
     from risk_plugin.model.shipped import resolve_model_dir
     from risk_plugin.plugin.config import model_flag_time_constant
-    from risk_plugin.plugin.traffic_eval import FRAME_S, put_card_section
 
     say = log or (lambda m: None)
     src = resolve_model_dir(config.model)
@@ -275,7 +275,7 @@ def _rule_name(time_constant_s: float) -> str:
 def card_section(cal: dict[str, Any], serving: dict[str, Any]) -> str:
     """The model card's account of its calibration: where it was fitted, what it changed, what the
     chosen threshold warns of on those runs."""
-    from risk_plugin.plugin.traffic_eval import fmt_value
+    from risk_plugin.judge.traffic_eval import fmt_value
 
     c = cal["flag_threshold_choice"]
     tau = c["time_constant_s"]

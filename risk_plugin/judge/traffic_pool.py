@@ -4,7 +4,7 @@ their held-out nets.
 One factory seed's 8 nets hold a few dozen collisions; a model's figures move by a third from one
 seed to another (docs/traffic.md §4). ``pool_traffic_evals`` reads the risk logs of evaluations of
 the same served model (weights, calibration and flag rule) on nets of other factory seeds and scores
-them as one set, exactly as ``traffic-eval`` scores one (:func:`~risk_plugin.plugin.traffic_eval.score_rows`
+them as one set, exactly as ``traffic-eval`` scores one (:func:`~risk_plugin.judge.traffic_eval.score_rows`
 on the concatenated rows, vehicles qualified by evaluation and net): per evaluation, pooled over all
 nets, on nets of junction types seen and unseen in training, the net-bootstrap interval of the
 false flags and calm share, the collisions SUMO reported apart from those only the boxes' contact saw
@@ -55,8 +55,8 @@ def pool_traffic_evals(config: TrafficPoolConfig, *, out: str | Path) -> dict[st
     import pyarrow.compute as pc
 
     from risk_plugin.files import atomic_write_text, check_output_dir
-    from risk_plugin.plugin.calibrate import eval_log_rows, read_eval_report
-    from risk_plugin.plugin.traffic_eval import (
+    from risk_plugin.judge.calibrate import eval_log_rows, read_eval_report
+    from risk_plugin.judge.traffic_eval import (
         _by_threshold,
         collision_sources,
         net_bootstrap_interval,
@@ -125,7 +125,7 @@ def pool_traffic_evals(config: TrafficPoolConfig, *, out: str | Path) -> dict[st
 
 
 def format_pool(report: dict[str, Any]) -> str:
-    from risk_plugin.plugin.traffic_eval import format_table
+    from risk_plugin.judge.traffic_eval import format_table
 
     named = [(f"factory seed {e['factory_seed']}", f"{e['nets']} nets", "", e["scores"]) for e in report["evals"]]
     return format_table(named, report, first_column="evaluation", pooled_name=f"**all {report['nets']} nets**")
@@ -138,10 +138,10 @@ CARD_END = "<!-- traffic-pool: end -->"
 def write_pool_card_section(model_dir: str | Path, report: dict[str, Any], command: str) -> Path:
     """Put the pooled table into the model's MODEL_CARD.md (between markers: a rerun replaces it),
     after checking that the evaluations judged this very model (weights and calibration)."""
+    from risk_plugin.judge.traffic_eval import put_card_section
     from risk_plugin.model.calibration import from_meta
     from risk_plugin.model.checkpoint import read_meta, weights_sha256
     from risk_plugin.model.shipped import resolve_model_dir
-    from risk_plugin.plugin.traffic_eval import put_card_section
 
     model_dir = resolve_model_dir(str(model_dir))
     if weights_sha256(model_dir) != report["model_weights_sha256"]:

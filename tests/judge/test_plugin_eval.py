@@ -4,7 +4,7 @@ from __future__ import annotations
 import pytest
 
 from risk_plugin.cli.args import int_range
-from risk_plugin.plugin.evaluation import CROSSING_MISS_EXTRA_DELAY_S, cases, summarize
+from risk_plugin.judge.plugin_eval import CROSSING_MISS_EXTRA_DELAY_S, cases, summarize
 from risk_plugin.sim.scenarios import sample_params
 
 
