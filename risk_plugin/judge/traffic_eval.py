@@ -33,7 +33,7 @@ from risk_plugin.errors import FieldError, UserError
 from risk_plugin.files import atomic_write_text, check_output_dir
 from risk_plugin.plugin.config import PluginConfig, resolve_for_model
 from risk_plugin.plugin.risklog import HORIZON_S, flag_scores
-from risk_plugin.sim.equip import TRAINED_VCLASSES, EquipPolicy
+from risk_plugin.sim.equip import TRAINED_VCLASSES, EquipPolicy, checked_vclasses
 
 FRAME_S = 0.05
 
@@ -51,12 +51,7 @@ class TrafficEvalConfig:
     ADDED_AT_DEFAULT: ClassVar[tuple[str, ...]] = ("equip_vclasses",)  # saved evaluations predate it
 
     def __post_init__(self) -> None:
-        if self.equip_vclasses is not None:
-            object.__setattr__(self, "equip_vclasses", tuple(self.equip_vclasses))
-            try:
-                EquipPolicy(vclasses=self.equip_vclasses)
-            except FieldError as exc:  # an unknown class: named by this config's field (the command's flag)
-                raise FieldError("TrafficEvalConfig", "equip_vclasses", exc.problem) from None
+        object.__setattr__(self, "equip_vclasses", checked_vclasses(self.equip_vclasses, owner="TrafficEvalConfig"))
         if not (isinstance(self.equip_probability, int | float) and 0 < self.equip_probability <= 1):
             raise FieldError("TrafficEvalConfig", "equip_probability", f"must be within (0, 1], got {self.equip_probability}")
         if not (math.isfinite(self.end_s) and self.end_s > 0):

@@ -33,7 +33,7 @@ from risk_plugin.config import to_dict
 from risk_plugin.errors import FieldError, UserError
 from risk_plugin.files import atomic_write_text
 from risk_plugin.plugin.config import PluginConfig
-from risk_plugin.sim.equip import TRAINED_VCLASSES, EquipPolicy
+from risk_plugin.sim.equip import TRAINED_VCLASSES, EquipPolicy, checked_vclasses
 from risk_plugin.sim.scenarios import SCENARIOS
 
 VARIANTS = ("none", "dpm", "ttc")
@@ -149,12 +149,7 @@ class TrafficSweepConfig:
         def bad(name: str, problem: str) -> FieldError:
             return FieldError("TrafficSweepConfig", name, problem)
 
-        if self.equip_vclasses is not None:
-            object.__setattr__(self, "equip_vclasses", tuple(self.equip_vclasses))
-            try:
-                EquipPolicy(vclasses=self.equip_vclasses)
-            except FieldError as exc:  # an unknown class: named by this config's field (the command's flag)
-                raise FieldError("TrafficSweepConfig", "equip_vclasses", exc.problem) from None
+        object.__setattr__(self, "equip_vclasses", checked_vclasses(self.equip_vclasses, owner="TrafficSweepConfig"))
 
         def number(x: Any) -> bool:
             return isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(x)

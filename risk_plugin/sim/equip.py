@@ -39,6 +39,18 @@ SUMO_VCLASSES = ("ignoring", "private", "emergency", "authority", "army", "vip",
 TRAINED_VCLASSES = ("passenger",)
 
 
+def checked_vclasses(vclasses: tuple[str, ...] | None, *, owner: str,
+                     field: str = "equip_vclasses") -> tuple[str, ...] | None:
+    """``vclasses`` as a tuple (None: every class), or a FieldError of ``owner.field`` naming an unknown
+    class: the check of :class:`EquipPolicy`, for the configs that hold its classes."""
+    if vclasses is None:
+        return None
+    try:
+        return EquipPolicy(vclasses=tuple(vclasses)).vclasses
+    except FieldError as exc:
+        raise FieldError(owner, field, exc.problem) from None
+
+
 @dataclass(frozen=True, kw_only=True)
 class EquipPolicy:
     """Which vehicles carry the plugin: listed ids, a vType, or each with ``probability`` (seeded)
