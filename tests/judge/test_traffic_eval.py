@@ -269,3 +269,18 @@ def test_flag_scores_are_the_plugins_average_per_vehicle_by_hand():
     tau = 0.5 / math.log(2.0)
     assert flag_scores(table, tau) == pytest.approx([0.65, 0.6, 0.2, 0.3, 0.5])
     assert flag_scores(table, 0.0) == pytest.approx([0.8, 0.6, 0.2, 0.0, 0.8])  # off: p_mean itself
+
+
+def test_equip_vclass_of_an_evaluation_is_checked_and_absent_from_old_config_json(tmp_path):
+    from risk_plugin.config import to_dict
+    from risk_plugin.errors import FieldError
+    from risk_plugin.judge.traffic_eval import TrafficEvalConfig
+    from tests.helpers import one_line_error, run_cli
+
+    assert "equip_vclasses" not in to_dict(TrafficEvalConfig())  # saved evaluations still resume
+    assert TrafficEvalConfig(equip_vclasses=["bicycle"]).equip_vclasses == ("bicycle",)
+    with pytest.raises(FieldError, match="TrafficEvalConfig.equip_vclasses has unknown vClass"):
+        TrafficEvalConfig(equip_vclasses=("plane",))
+    rc, _, err = run_cli(["traffic-eval", "--out", str(tmp_path / "e"), "--equip-vclass", "plane"])
+    assert "--equip-vclass has unknown vClass(es) 'plane'" in one_line_error(rc, err)
+    assert not (tmp_path / "e").exists()

@@ -301,3 +301,33 @@ def test_traffic_sweep_cli_prints_the_table_and_writes_figures(tmp_path, tiny_mo
     assert rc == 2 and "unknown --truth 'nope'" in one_line_error(rc, err)
     rc, _, err = run_cli(["brake-rule", str(tmp_path / "nowhere")])
     assert rc == 2 and one_line_error(rc, err)
+
+
+def test_equip_vclass_is_a_sweep_field_named_by_its_flag_and_absent_from_old_sweep_json(tmp_path):
+    from risk_plugin.config import to_dict
+
+    cfg = build_tiny_net(tmp_path / "net")
+    # the default (passenger cars) leaves sweep.json as sweeps wrote it before the field existed
+    assert "equip_vclasses" not in to_dict(TrafficSweepConfig(sumocfgs=(str(cfg),)))
+    assert TrafficSweepConfig(sumocfgs=(str(cfg),), equip_vclasses=["bus", "passenger"]).equip_vclasses == ("bus", "passenger")
+    assert to_dict(TrafficSweepConfig(sumocfgs=(str(cfg),), equip_vclasses=None))["equip_vclasses"] is None
+    rc, _, err = run_cli(["sweep", "--out", str(tmp_path / "sw"), "--sumocfg", str(cfg), "--equip-vclass", "spaceship"])
+    line = one_line_error(rc, err)
+    assert "--equip-vclass" in line and "'spaceship'" in line
+    assert not (tmp_path / "sw").exists()  # refused before anything was written
+    rc, _, err = run_cli(["sweep", "--out", str(tmp_path / "sw2"), "--equip-vclass", "bus"])
+    assert "--equip-vclass needs --sumocfg" in one_line_error(rc, err)
+
+
+def test_a_sweep_equips_only_the_classes_asked_for(tmp_path):
+    """The tiny net's flows are passenger cars: equipping buses only equips nobody; all equips them."""
+    cfg = build_tiny_net(tmp_path / "net")
+    common = dict(sumocfgs=(str(cfg),), variants=("none",), end_s=12.0, equip_probabilities=(1.0,),
+                  plugin=PluginConfig(samples=2, every=10))
+    rows = {}
+    for name, classes in (("bus", ("bus",)), ("all", None)):
+        out = tmp_path / name
+        sweep(TrafficSweepConfig(**common, equip_vclasses=classes), out=out, workers=1)
+        rows[name] = [json.loads(line) for line in (out / "runs.jsonl").read_text().splitlines()]
+    assert rows["bus"][0]["equipped"] == 0
+    assert rows["all"][0]["equipped"] >= 3  # three flows depart within the first 12 s
