@@ -96,7 +96,7 @@ def sumo_crossing_example() -> Path:
 
 
 def traffic_rtf(*, model_dir: str | None, sumocfg: str | None, sim_s: float, equip_probability: float = 0.3,
-                samples: int = 100, seed: int = 0) -> dict:
+                samples: int = 100, seed: int = 0, threads: int = 1) -> dict:
     """One ``run`` on a traffic sumocfg: its real-time factor, equipped vehicles and evaluations."""
     import tempfile
 
@@ -106,7 +106,7 @@ def traffic_rtf(*, model_dir: str | None, sumocfg: str | None, sim_s: float, equ
     with tempfile.TemporaryDirectory(prefix="risk-plugin-bench-") as tmp:
         res = run(RunConfig(sumocfg=cfg_path, end_s=sim_s, model=model_dir, log=str(Path(tmp) / "risk.parquet"),
                             plugin=PluginConfig(samples=samples, every=1, seed=seed),
-                            equip=EquipPolicy(probability=equip_probability, seed=seed)))
+                            equip=EquipPolicy(probability=equip_probability, seed=seed), torch_threads=threads))
     return {"bench": "step", "figure": "realtime_factor_traffic", "unit": "sim_s/wall_s",
             "value": round(res.simulated_s / res.wall_s, 3), "sumocfg": cfg_path, "sim_s": res.simulated_s,
             "wall_s": round(res.wall_s, 1), "equip_probability": equip_probability, "equipped": res.equipped,
@@ -158,7 +158,8 @@ def _bench_step(*, repeats: int, model_dir: str | None, sim_s: float, traffic_su
                     row["ratio_to_alone"] = round(statistics.median(a["wall_s"] / b["wall_s"]
                                                                     for a, b in zip(alone, busy, strict=True)), 3)
                 rows.append(row)
-        rows.append({**traffic_rtf(model_dir=model_dir, sumocfg=traffic_sumocfg, sim_s=traffic_sim_s), **machine})
+        rows.append({**traffic_rtf(model_dir=model_dir, sumocfg=traffic_sumocfg, sim_s=traffic_sim_s, threads=threads),
+                     **machine})
         idle_sim_s = 600.0  # long enough that the plugin's listener call, not timer noise, is measured
         absent = EquipPolicy(vtype="no-such-vtype")
         kinds = {"idle": {"equipped": 0}, "waiting": {"equipped": 0, "equip": absent}, "bare": {"equipped": None}}

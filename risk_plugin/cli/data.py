@@ -16,8 +16,11 @@ from risk_plugin.errors import UserError
 
 TRAFFIC_ONLY = ("equip_probability", "equip_ids", "equip_vtype", "careless_share", "end", "runs", "resample",
                 "select", "calm_probability", "before", "near_miss", "label_truth")
-FACTORY_FLAGS = ("factory_seed", "kinds", "junction_types", "insert_until", "factory_careless_share", "factory_net",
-                 "factory_osm", "vehicle_mix", "pedestrian_period")
+# the own-net and demand-mix flags: (argparse dest, FactoryConfig field, conversion)
+USER_NET_FLAGS = (("factory_net", "net_file", None), ("factory_osm", "osm_file", None),
+                  ("vehicle_mix", "vehicle_mix", "mix"), ("pedestrian_period", "pedestrian_period_s", None))
+FACTORY_FLAGS = ("factory_seed", "kinds", "junction_types", "insert_until", "factory_careless_share",
+                 *(dest for dest, _, _ in USER_NET_FLAGS))
 
 
 def _traffic_default(name: str) -> Any:
@@ -127,10 +130,6 @@ def user_net_options(g: Any, *, prefix: str = "") -> None:
                 "(bus, coach, truck, trailer, delivery, taxi, emergency, motorcycle, moped, bicycle)")
     option(g, "--pedestrian-period", type=float, default=None, field="FactoryConfig.pedestrian_period_s",
            default_text="no pedestrians", help="a person trip (walking) departs every this many seconds")
-
-
-USER_NET_FLAGS = (("factory_net", "net_file", None), ("factory_osm", "osm_file", None),
-                  ("vehicle_mix", "vehicle_mix", "mix"), ("pedestrian_period", "pedestrian_period_s", None))
 
 
 def user_net_fields(args: argparse.Namespace) -> dict[str, Any]:

@@ -368,8 +368,7 @@ def _random_trips(spec: NetSpec, config: FactoryConfig, work: Path) -> None:
             "--end", repr(float(config.insert_until_s)), "--fringe-factor", "10", "--min-distance", "60",
             "--additional-files", "vtypes.add.xml", "--validate"]
     passenger_share = 1.0 - sum(v for _, v in config.vehicle_mix)
-    runs = [("trips.rou.xml", "traffic", spec.period_s if not config.vehicle_mix else spec.period_s / passenger_share,
-             spec.seed, [])]
+    runs = [("trips.rou.xml", "traffic", spec.period_s / passenger_share, spec.seed, [])]
     runs += [(f"trips_{c}.rou.xml", c, spec.period_s / share, (spec.seed + 1 + k) % (2**31 - 1),
               ["--vclass", c, "--prefix", f"{c}_"]) for k, (c, share) in enumerate(config.vehicle_mix)]
     for name, vtype, period, seed, extra in runs:

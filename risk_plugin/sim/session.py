@@ -199,7 +199,7 @@ def sumo_options(binary: str) -> dict[str, tuple[str, str]]:
         template = Path(tmp) / "template.xml"
         subprocess.run([binary, "--save-template", str(template)], check=True, capture_output=True, timeout=60)
         root = ET.parse(template).getroot()
-    out: dict[str, str] = {}
+    out: dict[str, tuple[str, str]] = {}
     for section in root:
         for opt in section:
             for name in [opt.tag, *(opt.get("synonymes") or "").split()]:
@@ -246,6 +246,7 @@ class SumoSession:
         self.config = config
         self.sim: Any = None
         self._headless_dir: Any = None
+        self._warned = False  # the dropped options are named once per session
 
     # -- lifecycle ---------------------------------------------------------------------------
     def command_line(self) -> list[str]:
@@ -257,7 +258,7 @@ class SumoSession:
             if self._headless_dir is None:
                 self._headless_dir = tempfile.TemporaryDirectory(prefix="risk-plugin-sumocfg-")
             cfg, dropped = headless_sumocfg(c.sumocfg, self._headless_dir.name)
-            if dropped and not getattr(self, "_warned", False):
+            if dropped and not self._warned:
                 self._warned = True
                 print(f"risk-plugin: warning: {c.sumocfg}: dropped sumo-gui's own option(s), which a "
                       f"headless run does not use or know: {', '.join(dropped)}", file=sys.stderr)
