@@ -69,6 +69,20 @@ def _cmd_plugin_eval(args: argparse.Namespace) -> int:
     return 0
 
 
+# -- the uncertainty options of run / sweep / traffic-eval ----------------------------------------
+def uncertainty_options(p: Any) -> None:
+    option(p, "--signals", field="PluginConfig.signals", convert=",".join, default_text="none",
+           help="extra uncertainty signals logged as columns of their own: gal_std (the spread of --gal-samples "
+                "passes with Gal-scope masks), ood_hidden (the familiarity of the head's hidden layer)")
+    option(p, "--gal-samples", type=int, field="PluginConfig.gal_samples", help="passes of the gal_std signal")
+    option(p, "--image-fault", field="PluginConfig.image_fault",
+           help="a camera fault put on the images before the model sees them: none, dark, blur, noise, drop:CAMERA")
+
+
+def uncertainty_fields(args: Any) -> dict[str, Any]:
+    return {"signals": csv_list(args.signals), "gal_samples": args.gal_samples, "image_fault": args.image_fault}
+
+
 # -- traffic-eval -----------------------------------------------------------------------------
 def add_traffic_eval(sub: argparse._SubParsersAction) -> None:
     p = add_command(sub, "traffic-eval", help="judge a model by net: the plugin on held-out factory nets, DPM vs TTC",
@@ -93,6 +107,8 @@ def add_traffic_eval(sub: argparse._SubParsersAction) -> None:
            help="the held-out nets' factory seed (training used another)")
     option(p, "--junction-types", default=factory_default("junction_types", ",".join), field="FactoryConfig.junction_types",
            help="junction types the held-out nets draw from")
+    option(p, "--kinds", default=factory_default("kinds", ",".join), field="FactoryConfig.kinds",
+           help="net kinds the held-out nets draw from, round-robin (grid, spider, random, junction)")
     option(p, "--trained-junction-types", field="TrafficEvalConfig.trained_junction_types", convert=",".join,
            help="junction types the model was trained on (the rest count as out of distribution)")
     option(p, "--insert-until", type=float, default=factory_default("insert_until_s"), field="FactoryConfig.insert_until_s", help="departures stop here, s")
@@ -112,6 +128,10 @@ def add_traffic_eval(sub: argparse._SubParsersAction) -> None:
     option(p, "--seed", type=int, field="TrafficEvalConfig.seed", help="SUMO, equipment and MC seed")
     option(p, "--baselines", default=default_of("TrafficEvalConfig.plugin", convert=lambda c: ",".join(c.baselines)),
            help="comma list of the baselines run beside the DPM: ttc, drac, pet (SUMO's SSM device), ttc2d")
+    uncertainty_options(p)
+    p.add_argument("--features", action="store_true",
+                   help="also keep every prediction's fused features (OUT/runs/<net>.features.npz), what "
+                        "`risk-plugin familiarity` fits a model's familiarity on")
     p.add_argument("--truth", default="rule", metavar="TRUTH",
                    help="the collisions the warning trade-off's headline counts: rule, sumo or any (every truth "
                         "is scored in the JSON) (default: rule)")
@@ -131,13 +151,14 @@ def _cmd_traffic_eval(args: argparse.Namespace) -> int:
 
     cfg = TrafficEvalConfig(
         model=args.model, factory=FactoryConfig(nets=args.nets, seed=args.factory_seed,
-                                                junction_types=csv_list(args.junction_types),
+                                                junction_types=csv_list(args.junction_types), kinds=csv_list(args.kinds),
                                                 insert_until_s=args.insert_until, **user_net_fields(args)),
         trained_junction_types=csv_list(args.trained_junction_types), equip_probability=args.equip_probability,
         equip_vclasses=vclasses_of(args.equip_vclass),
         end_s=args.end, seed=args.seed, plugin=PluginConfig(samples=args.samples, every=args.every,
                                                             flag_time_constant_s=args.flag_time_constant,
-                                                            baselines=csv_list(args.baselines)))
+                                                            baselines=csv_list(args.baselines),
+                                                            **uncertainty_fields(args)))
     from risk_plugin.sim.contacts import check_truth
 
     check_truth(args.truth)
@@ -145,7 +166,8 @@ def _cmd_traffic_eval(args: argparse.Namespace) -> int:
         from risk_plugin.errors import UserError
 
         raise UserError("--card needs --model DIR (the shipped model's card is package data)")
-    report = run_traffic_eval(cfg, out=args.out, log=lambda m: print(m, file=sys.stderr, flush=True), truth=args.truth)
+    report = run_traffic_eval(cfg, out=args.out, log=lambda m: print(m, file=sys.stderr, flush=True), truth=args.truth,
+                              features=args.features)
     if args.card:
         from risk_plugin.cli.model import command_line
         from risk_plugin.judge.traffic_eval import write_card_section
@@ -296,4 +318,117 @@ def _cmd_contacts(args: argparse.Namespace) -> int:
     else:
         print(contact_kinds_markdown(res["kinds"]), end="")
         print(f"sheets: {', '.join(res['sheets'])}")
+    return 0
+
+
+# -- familiarity / uncertainty -------------------------------------------------------------------
+def add_familiarity(sub: argparse._SubParsersAction) -> None:
+    from risk_plugin.model.familiarity import DEFAULT_COMPONENTS, DEFAULT_QUANTILE
+
+    p = add_command(sub, "familiarity", help="fit a model's familiarity (risk.ood) on the features of traffic-eval runs",
+                    description="Reads the fused features every prediction of --evals kept (traffic-eval --features, "
+                                "run with --model), fits a probabilistic-PCA Gaussian to them and writes a copy of the "
+                                "model with it (familiarity.safetensors, model.json familiarity). Served, each "
+                                "window gets risk.ood: its Mahalanobis distance over the --quantile of the fitted "
+                                "windows' own (>= 1: less familiar than that share of them). Fit on familiar "
+                                "traffic you will not judge it on.")
+    p.add_argument("--model", default=None, help="model directory or name (default: the shipped model)")
+    p.add_argument("--evals", required=True, type=csv_list, help="comma list of traffic-eval --features directories")
+    p.add_argument("--out", required=True, help="the fitted model's directory")
+    p.add_argument("--components", type=int, default=DEFAULT_COMPONENTS,
+                   help=f"leading components the Gaussian keeps (default: {DEFAULT_COMPONENTS})")
+    p.add_argument("--quantile", type=float, default=DEFAULT_QUANTILE,
+                   help=f"the fitted windows' quantile where ood is 1 (default: {DEFAULT_QUANTILE})")
+    p.set_defaults(func=_cmd_familiarity)
+
+
+def _cmd_familiarity(args: argparse.Namespace) -> int:
+    import sys
+
+    from risk_plugin.cli.model import command_line
+    from risk_plugin.errors import UserError
+    from risk_plugin.judge.uncertainty import write_fitted_model
+
+    if args.components < 1:
+        raise UserError(f"--components must be >= 1, got {args.components}")
+    block = write_fitted_model(args.model, args.evals, args.out, components=args.components, quantile=args.quantile,
+                               command=command_line(args, ["risk-plugin", "familiarity"]),
+                               log=lambda m: print(m, file=sys.stderr, flush=True))
+    print(f"familiarity of {block['rows']} windows ({block['nets']} nets) written to {args.out}")
+    return 0
+
+
+def _kind_dirs(text: str) -> dict[str, str]:
+    from risk_plugin.errors import UserError
+
+    out: dict[str, str] = {}
+    for item in csv_list(text):
+        kind, sep, d = item.partition("=")
+        if not sep or not kind or not d:
+            raise UserError(f"--unfamiliar takes KIND=DIR items, got {item!r}")
+        if kind in out:
+            raise UserError(f"--unfamiliar names kind {kind!r} twice")
+        out[kind] = d
+    return out
+
+
+def add_uncertainty(sub: argparse._SubParsersAction) -> None:
+    from risk_plugin.judge.uncertainty import SIGNALS
+
+    p = add_command(sub, "uncertainty", help="judge uncertainty signals: detector of the unfamiliar, guard on the risk",
+                    description="Scores each uncertainty signal (p_std, gal_std, ood, ood_hidden) on traffic-eval "
+                                "runs of --model: as a detector (AUROC, the --familiar windows against each "
+                                "--unfamiliar kind's) and as a guard (the DPM's warning trade-off on the windows "
+                                "the signal calls certain against all, and with SUMO's TTC deciding where it "
+                                "calls them uncertain). ood needs the runs' --features and a model with a "
+                                "familiarity fit. Writes OUT/uncertainty.md and .json.")
+    p.add_argument("--model", default=None, help="a model with a familiarity fit (risk-plugin familiarity)")
+    p.add_argument("--familiar", required=True, help="traffic-eval directory of familiar held-out traffic")
+    p.add_argument("--unfamiliar", required=True, type=_kind_dirs, metavar="KIND=DIR,...",
+                   help="the unfamiliar kinds, each a traffic-eval directory, e.g. allway=runs/a,osm=runs/o")
+    p.add_argument("--signals", type=csv_list, default=",".join(SIGNALS), help="signals to score (default: all)")
+    p.add_argument("--truth", default="rule", help="the collisions the trade-off counts: rule, sumo or any")
+    p.add_argument("--out", required=True, help="where uncertainty.md and .json go")
+    p.add_argument("--card", action="store_true", help="also put the tables into --model's MODEL_CARD.md")
+    p.add_argument("--json", action="store_true", help="print the result as one JSON object")
+    p.set_defaults(func=_cmd_uncertainty)
+
+
+def _cmd_uncertainty(args: argparse.Namespace) -> int:
+    import json
+    import sys
+    from pathlib import Path
+
+    from risk_plugin.errors import UserError
+    from risk_plugin.files import atomic_write_text, check_output_dir
+    from risk_plugin.judge.uncertainty import SIGNALS, judge_uncertainty, uncertainty_markdown
+    from risk_plugin.model.checkpoint import load
+    from risk_plugin.model.shipped import resolve_model_dir
+    from risk_plugin.sim.contacts import check_truth
+
+    unknown = [s for s in args.signals if s not in SIGNALS]
+    if unknown:
+        raise UserError(f"unknown signal(s) {', '.join(unknown)}: choose from {', '.join(SIGNALS)}")
+    check_truth(args.truth)
+    out = check_output_dir(args.out, what="--out")
+    model_dir = resolve_model_dir(args.model)
+    model, _ = load(model_dir)
+    if model.familiarity is None and {"ood", "ood_hidden"} & set(args.signals):
+        print(f"uncertainty: {model_dir} has no familiarity fit: ood and ood_hidden are not scored", file=sys.stderr)
+    res = judge_uncertainty(args.familiar, args.unfamiliar, familiarity=model.familiarity, truth=args.truth,
+                            signals=args.signals, log=lambda m: print(m, file=sys.stderr, flush=True))
+    from risk_plugin.cli.model import command_line
+
+    res["command"] = command_line(args, ["risk-plugin", "uncertainty"])
+    text = f"`{res['command']}`\n\n" + uncertainty_markdown(res)
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(Path(out) / "uncertainty.json", json.dumps(res, indent=2) + "\n")
+    atomic_write_text(Path(out) / "uncertainty.md", text)
+    if args.card:
+        if args.model is None:
+            raise UserError("--card needs --model DIR (the shipped model's card is package data)")
+        from risk_plugin.judge.traffic_eval import put_card_section
+
+        put_card_section(model_dir, "<!-- uncertainty: begin -->", "<!-- uncertainty: end -->", text)
+    print_json(res) if args.json else print(text, end="")
     return 0

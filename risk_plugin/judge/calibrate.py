@@ -120,7 +120,7 @@ def eval_log_rows(eval_dir: str | Path, report: dict[str, Any], *, methods: tupl
         tables.append(t.set_column(t.column_names.index("vehicle_id"), "vehicle_id", ids))
     if not tables:
         raise UserError(f"{eval_dir}: the evaluation holds no net")
-    return pa.concat_tables(tables)
+    return pa.concat_tables(tables, promote_options="default")
 
 
 def choose_operating_point(table: Any, p: np.ndarray, *, every: int, time_constants_s: tuple[float, ...],
@@ -216,7 +216,7 @@ def calibrate(config: CalibrateConfig, *, out: str | Path, command: str | None =
         say(f"calibrate: {e}: {table.num_rows} DPM rows")
     import pyarrow as pa
 
-    rows = pa.concat_tables(tables)
+    rows = pa.concat_tables(tables, promote_options="default")
     p = rows.column("p_mean").to_numpy(zero_copy_only=False).astype(np.float64)
     ttc = np.nan_to_num(rows.column("time_to_collision_s").to_numpy(zero_copy_only=False).astype(float), nan=np.inf)
     y = ttc <= HORIZON_S

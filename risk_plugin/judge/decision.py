@@ -23,7 +23,7 @@ only contacts that truth does not count are left out (neither collisions nor cal
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
@@ -79,7 +79,8 @@ def method_score(rows: Any, method: str, *, time_constant_s: float = 0.0) -> np.
     return rows.column("p_mean").to_numpy(zero_copy_only=False).astype(np.float64)  # a log older than measure
 
 
-def _outcome(timeline: FlagTimeline, flagged: np.ndarray, hours: float) -> dict[str, Any]:
+def warning_outcome(timeline: FlagTimeline, flagged: np.ndarray, hours: float) -> dict[str, Any]:
+    """What a flag per row (the rows' order) does: false onsets per equipped hour, collisions warned, leads."""
     leads = timeline.leads_s(flagged)
     n = timeline.collisions
     out: dict[str, Any] = {"false_onsets_per_hour": float(timeline.false_flags(flagged).sum()) / hours,
@@ -103,12 +104,17 @@ def _thresholds(score: np.ndarray) -> np.ndarray:
 
 
 def method_tradeoff(rows: Any, method: str, *, eval_interval_s: float, time_constant_s: float = 0.0,
-                    horizon_s: float = HORIZON_S, budgets: Sequence[float] = BUDGETS_PER_HOUR) -> dict[str, Any]:
-    """One method's curve, its operating point per false-onset budget, and its point as logged."""
+                    horizon_s: float = HORIZON_S, budgets: Sequence[float] = BUDGETS_PER_HOUR,
+                    flag_at: Callable[[np.ndarray, float], np.ndarray] | None = None) -> dict[str, Any]:
+    """One method's curve, its operating point per false-onset budget, and its point as logged.
+    ``flag_at(score, threshold)``: the flag per row at a threshold (default ``score >= threshold``),
+    e.g. a rule that hands some rows to another method; the curve then also has the threshold inf."""
     timeline = FlagTimeline.of(rows, horizon_s=horizon_s)
     hours = max(rows.num_rows * eval_interval_s / 3600.0, 1e-12)
     score = method_score(rows, method, time_constant_s=time_constant_s)
-    curve = [{"threshold": float(t), **_outcome(timeline, score >= t, hours)} for t in _thresholds(score)]
+    thresholds = _thresholds(score) if flag_at is None else [*_thresholds(score), math.inf]
+    flag = flag_at or (lambda s, t: s >= t)
+    curve = [{"threshold": float(t), **warning_outcome(timeline, flag(score, t), hours)} for t in thresholds]
     points = []
     for budget in budgets:
         within = [c for c in curve if c["false_onsets_per_hour"] <= budget + 1e-9]
@@ -116,8 +122,8 @@ def method_tradeoff(rows: Any, method: str, *, eval_interval_s: float, time_cons
         best = max(within, key=lambda c: (c["warned_1s"], c["warned"], c["mean_lead_s"] or 0.0,
                                           -c["false_onsets_per_hour"]), default=None)
         points.append({"budget_per_hour": float(budget), **(best or {"threshold": None,
-                                                                     **_outcome(timeline, score > np.inf, hours)})})
-    logged = _outcome(timeline, rows.column("flagged").to_numpy(zero_copy_only=False).astype(bool), hours)
+                                                                     **warning_outcome(timeline, score > np.inf, hours)})})
+    logged = warning_outcome(timeline, rows.column("flagged").to_numpy(zero_copy_only=False).astype(bool), hours)
     return {"method": method, "rows": rows.num_rows, "hours": hours, "curve": curve, "operating_points": points,
             "as_logged": logged}
 

@@ -184,14 +184,49 @@ def net_bootstrap_interval(table: Any, *, every: int, level: float = 0.9, resamp
             "calm_flagged_share": [float(x) for x in np.quantile(calm_b, q)]}
 
 
-def _run_net(config: TrafficEvalConfig, sumocfg: Path, log: Path, model: Any, meta: Any) -> dict[str, Any]:
+class FeatureKeeper:
+    """The fused features of every prediction of one run, kept for ``risk-plugin familiarity``."""
+
+    def __init__(self) -> None:
+        self.parts: dict[str, list[np.ndarray]] = {"fused": [], "hidden": []}
+        self.time_s: list[np.ndarray] = []
+        self.vehicle_id: list[str] = []
+
+    def __call__(self, now: float, ids: list[str], features: dict[str, np.ndarray]) -> None:
+        for k in self.parts:
+            self.parts[k].append(features[k].astype(np.float16))
+        self.time_s.append(np.full(len(ids), now))
+        self.vehicle_id.extend(ids)
+
+    def save(self, path: Path) -> None:
+        """``path`` (.npz): fused and hidden [N, D] float16, time_s, vehicle_id; written atomically."""
+        import io
+
+        from risk_plugin.files import atomic_write_bytes
+
+        buf = io.BytesIO()
+        arrays = {k: np.concatenate(v) if v else np.zeros((0, 0), np.float16) for k, v in self.parts.items()}
+        np.savez(buf, **arrays, time_s=np.concatenate(self.time_s) if self.time_s else np.zeros(0),
+                 vehicle_id=np.array(self.vehicle_id, dtype=str))
+        atomic_write_bytes(path, buf.getvalue())
+
+
+def features_path(runs_dir: Path, net_id: str) -> Path:
+    return runs_dir / f"{net_id}.features.npz"
+
+
+def _run_net(config: TrafficEvalConfig, sumocfg: Path, log: Path, model: Any, meta: Any,
+             features: Path | None = None) -> dict[str, Any]:
     from risk_plugin.plugin.run import RunConfig, run
 
     rc = RunConfig(sumocfg=str(sumocfg), model=config.model, seed=config.seed, end_s=config.end_s, log=str(log),
                    plugin=replace(config.plugin, react="none", seed=config.seed),
                    equip=EquipPolicy(probability=config.equip_probability, seed=config.seed,
                                      vclasses=config.equip_vclasses))
-    result = run(rc, model=model, model_meta=meta)
+    keeper = FeatureKeeper() if features is not None else None
+    result = run(rc, model=model, model_meta=meta, feature_sink=keeper)
+    if keeper is not None and features is not None:
+        keeper.save(features)
     s = result.summary()
     return {k: s[k] for k in ("simulated_s", "wall_s", "realtime_factor", "evaluations", "equipped_vehicles",
                               "collisions", "sumo_collisions", "rule_collisions", "contacts")}
@@ -276,9 +311,11 @@ def judged_decisions(table: Any, nets: dict[str, dict[str, Any]], *, every: int,
 
 
 def run_traffic_eval(config: TrafficEvalConfig, *, out: str | Path, log: Any = None,
-                     truth: str = "rule") -> dict[str, Any]:
+                     truth: str = "rule", features: bool = False) -> dict[str, Any]:
     """See the module docstring; returns the pooled report (also written to ``out``). ``truth``: the
-    collisions the headline of the warning trade-off counts (every truth the logs carry is scored)."""
+    collisions the headline of the warning trade-off counts (every truth the logs carry is scored).
+    ``features``: also keep every prediction's fused features as ``runs/<net>.features.npz`` (what
+    ``risk-plugin familiarity`` fits on); a net run without them is run again."""
     import pyarrow as pa
     import pyarrow.compute as pc
 
@@ -310,12 +347,13 @@ def run_traffic_eval(config: TrafficEvalConfig, *, out: str | Path, log: Any = N
     for net_id in built.built:
         spec = specs[net_id]
         summary_path, log_path = runs_dir / f"{net_id}.json", runs_dir / f"{net_id}.parquet"
-        if summary_path.is_file() and log_path.is_file():
+        feats = features_path(runs_dir, net_id) if features else None
+        if summary_path.is_file() and log_path.is_file() and (feats is None or feats.is_file()):
             summary = json.loads(summary_path.read_text())
             say(f"traffic-eval: {net_id} kept")
         else:
             say(f"traffic-eval: {net_id} ({spec.kind}, {spec.junction_type}, {spec.lanes} lane(s)) ...")
-            summary = _run_net(config, out / "nets" / net_id / "scenario.sumocfg", log_path, model, meta)
+            summary = _run_net(config, out / "nets" / net_id / "scenario.sumocfg", log_path, model, meta, feats)
             summary.update({"kind": spec.kind, "junction_type": spec.junction_type, "lanes": spec.lanes})
             atomic_write_text(summary_path, json.dumps(summary, indent=2) + "\n")
         table = read_log(log_path)
@@ -325,9 +363,9 @@ def run_traffic_eval(config: TrafficEvalConfig, *, out: str | Path, log: Any = N
         per_net[net_id] = summary
         tables["all"].append(table)
         tables["in" if spec.junction_type in config.trained_junction_types else "out"].append(table)
-    pooled = {name: score_rows(pa.concat_tables(ts), every=config.plugin.every) if ts else {}
+    pooled = {name: score_rows(pa.concat_tables(ts, promote_options="default"), every=config.plugin.every) if ts else {}
               for name, ts in tables.items()}
-    everything = pa.concat_tables(tables["all"])
+    everything = pa.concat_tables(tables["all"], promote_options="default")
     by_threshold = _by_threshold(everything, every=config.plugin.every,
                                  time_constant_s=config.plugin.flag_time_constant_s or 0.0,
                                  served=config.plugin.flag_threshold)

@@ -97,8 +97,8 @@ def pool_traffic_evals(config: TrafficPoolConfig, *, out: str | Path) -> dict[st
         seen = pa.array([(r["nets"].get(n) or {}).get("junction_type") in trained for n in prefixes], pa.bool_())
         tables["in"].append(table.filter(seen))
         tables["out"].append(table.filter(pc.invert(seen)))
-    pooled = {k: score_rows(pa.concat_tables(ts), every=every) for k, ts in tables.items()}
-    everything = pa.concat_tables(tables["all"])
+    pooled = {k: score_rows(pa.concat_tables(ts, promote_options="default"), every=every) for k, ts in tables.items()}
+    everything = pa.concat_tables(tables["all"], promote_options="default")
     served = _served(first)
     report = {
         "evals": evals, "model": first.get("model"), "model_weights_sha256": first["model_weights_sha256"],

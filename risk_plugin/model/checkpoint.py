@@ -26,7 +26,7 @@ SPLIT = "split.json"  # train's episode split (learn.splits); travels with the w
 FORMAT = "risk-plugin-dpm"
 FORMAT_VERSION = 1
 RESERVED = ("format", "format_version", "project_version", "torch_version", "model_config", "cameras",
-            "inputs", "image_size", "seq_len", "normalization", "tensors", "calibration")
+            "inputs", "image_size", "seq_len", "normalization", "tensors", "calibration", "familiarity")
 
 # which config fields decide the shape of which weights (for messages that name the culprit)
 _SHAPE_FIELDS: tuple[tuple[str, tuple[str, ...]], ...] = (
@@ -50,7 +50,7 @@ def _fields_for(name: str, cfg: ModelConfig) -> str:
 
 
 def save(directory: str | Path, model: DPM, meta: Mapping[str, Any] | None = None, *,
-         calibration_provenance: Mapping[str, Any] | None = None) -> Path:
+         calibration_provenance: Mapping[str, Any] | None = None, familiarity: Any = "model") -> Path:
     """Write ``model.safetensors`` + ``model.json`` into ``directory`` (created if needed); returns it.
 
     ``meta`` adds JSON-able entries, e.g. ``training_data_fingerprint``, ``metrics``, ``train_config``;
@@ -58,8 +58,14 @@ def save(directory: str | Path, model: DPM, meta: Mapping[str, Any] | None = Non
     (:mod:`risk_plugin.model.calibration`) is written as ``calibration``, with
     ``calibration_provenance`` (where it was fitted) beside it. Both files are written to
     temporary names and renamed, so a crash never leaves a half-written checkpoint under the real names.
+    ``familiarity`` (:mod:`risk_plugin.model.familiarity`): the fit written beside the weights as
+    ``familiarity.safetensors`` and named in ``model.json``; ``"model"`` (the default) keeps the
+    model's own (``model.familiarity``, so a recalibrated copy keeps it), None writes none.
     """
     from safetensors.torch import save as st_save
+
+    if isinstance(familiarity, str):
+        familiarity = getattr(model, "familiarity", None)
 
     meta = dict(meta or {})
     clash = sorted(set(meta) & set(RESERVED))
@@ -91,6 +97,11 @@ def save(directory: str | Path, model: DPM, meta: Mapping[str, Any] | None = Non
     except (TypeError, ValueError) as exc:
         raise ValueError(f"checkpoint meta is not JSON-able: {exc}") from None
     atomic_write_bytes(directory / WEIGHTS, st_save(tensors, metadata={"format": FORMAT}))
+    if familiarity is not None:  # the fit is written before the model.json that names it
+        from risk_plugin.model.familiarity import save_familiarity
+
+        doc["familiarity"] = save_familiarity(directory, familiarity)
+        text = json.dumps(doc, indent=2, sort_keys=False, allow_nan=False)
     atomic_write_bytes(directory / META, (text + "\n").encode())
     return directory
 
@@ -192,6 +203,10 @@ def load(directory: str | Path, *, device: str | torch.device = "cpu") -> tuple[
     from risk_plugin.model.calibration import from_meta
 
     model.calibration = from_meta(doc)  # a bad block is one UserError
+    if "familiarity" in doc:
+        from risk_plugin.model.familiarity import feature_dims, load_familiarity
+
+        model.familiarity = load_familiarity(directory, doc["familiarity"], feature_dims=feature_dims(model))
     return model.to(device).eval(), doc
 
 

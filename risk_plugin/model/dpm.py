@@ -33,6 +33,7 @@ import contextlib
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass
+from typing import Any
 
 import torch
 import torch.nn.functional as F
@@ -271,6 +272,9 @@ class DPM(nn.Module):
         # the map mc_predict puts each pass's logit through (model.json "calibration"; not a weight:
         # training never sees it, and the identity leaves the probabilities as trained)
         self.calibration: Calibration = IDENTITY
+        # the feature density of risk_plugin.model.familiarity (model.json "familiarity"), None when the
+        # checkpoint carries none: like the calibration, not a weight
+        self.familiarity: Any = None
         k, g = len(cfg.cameras), cfg.grid
         # patchify stem: one stride=kernel=stem_stride conv per camera (grouped), before any dropout
         ch = 3
@@ -406,7 +410,8 @@ class DPM(nn.Module):
             raise ValueError(f"action must be [B, {t}, {cfg.action_dim}], got {list(action.shape)}")
 
     def forward(self, images: Tensor, state: Tensor | None = None, action: Tensor | None = None, *,
-                n_samples: int, generator: torch.Generator | None = None, masks: Masks | None = None) -> Tensor:
+                n_samples: int, generator: torch.Generator | None = None, masks: Masks | None = None,
+                features_out: dict[str, Tensor] | None = None) -> Tensor:
         """Collision logits ``[max(n_samples, 1), B]``.
 
         ``n_samples=0``: the deterministic net (no dropout), returned as ``[1, B]`` so callers never
@@ -414,6 +419,12 @@ class DPM(nn.Module):
         ``generator`` (or given in ``masks``, ``[n_samples, B, ...]`` each — used by tests and
         ``mc_predict`` to reproduce passes exactly — or ``[n_samples, 1, ...]``: the same passes for
         every sequence). Training uses ``n_samples=1``.
+
+        ``features_out`` (a dict) receives the fused features of the deterministic branches:
+        ``"fused"`` [B, D], the branch outputs concatenated in ``head_fc``'s column order, and
+        ``"hidden"`` [B, head_hidden], ``head_fc`` of them before the ReLU (what the familiarity
+        density of :mod:`risk_plugin.model.familiarity` reads). Only where the branches are
+        deterministic: ``mc_scope="head"`` or ``n_samples=0``; otherwise it is left empty.
         """
         self._check_shapes(images, state, action)
         cfg = self.config
@@ -464,6 +475,10 @@ class DPM(nn.Module):
                 mh = masks["state_h"].expand(n, b, -1).reshape(rows, -1)
             branches.append((self.state_branch(s, mh), "state_out"))
 
+        if features_out is not None and all(z.shape[0] == b for z, _ in branches):
+            fused = torch.cat([z.flatten(1) for z, _ in branches], dim=1).float()
+            features_out["fused"] = fused
+            features_out["hidden"] = F.linear(fused, self.head_fc.weight.float(), self.head_fc.bias.float())
         if masks is not None and all(z.shape[0] == b for z, _ in branches) and rows > b:
             hidden = self._masked_head_fc(branches, masks, n, b)  # branches still deterministic ("head")
         else:
@@ -506,7 +521,8 @@ def _autocast(bf16: bool, device: torch.device) -> contextlib.AbstractContextMan
 
 
 def mc_predict(model: DPM, batch: Mapping[str, Tensor], n_samples: int, *, seed: int, bf16: bool = False,
-               max_rows: int | None = None, masks: Masks | None = None) -> Tensor:
+               max_rows: int | None = None, masks: Masks | None = None,
+               features_out: dict[str, Tensor] | None = None) -> Tensor:
     """Collision probabilities ``[n_samples, B]`` (``[1, B]`` for ``n_samples=0``), float32, each
     pass through ``model.calibration`` (:mod:`risk_plugin.model.calibration`; the identity unless
     the checkpoint carries one).
@@ -518,6 +534,8 @@ def mc_predict(model: DPM, batch: Mapping[str, Tensor], n_samples: int, *, seed:
     ``bf16`` runs under bfloat16 autocast (fast on CPUs with AMX). ``masks`` (e.g. from
     ``model.sample_masks(n_samples, 1, ...)``, shared by every sequence) replaces the draw: the
     plugin draws one such bank per run, so a frame costs no random numbers (``seed`` is then unused).
+    ``features_out`` receives the deterministic fused features (see :meth:`DPM.forward`): free for a
+    head-scope model (its branches run once anyway), one extra deterministic pass for a Gal-scope one.
     """
     if n_samples < 0:
         raise ValueError(f"n_samples must be >= 0, got {n_samples}")
@@ -535,8 +553,11 @@ def mc_predict(model: DPM, batch: Mapping[str, Tensor], n_samples: int, *, seed:
     b = images.shape[0]
     with torch.inference_mode(), _autocast(bf16, device):
         if n_samples == 0:
-            logits = model(images, state, action, n_samples=0)
+            logits = model(images, state, action, n_samples=0, features_out=features_out)
         else:
+            if features_out is not None and model.config.mc_scope != "head":
+                model(images, state, action, n_samples=0, features_out=features_out)
+                features_out = None
             if masks is None:
                 masks = model.sample_masks(n_samples, b, generator=gen, device=device)
             else:
@@ -545,7 +566,8 @@ def mc_predict(model: DPM, batch: Mapping[str, Tensor], n_samples: int, *, seed:
                     raise ValueError(f"masks hold {shape[0]} passes x {shape[1]} rows; need {n_samples} x 1 or {b}")
             per_chunk = n_samples if not max_rows else max(1, max_rows // max(b, 1))
             chunks = [model(images, state, action, n_samples=min(per_chunk, n_samples - i),
-                            masks={k: v[i:i + per_chunk] for k, v in masks.items()})
+                            masks={k: v[i:i + per_chunk] for k, v in masks.items()},
+                            features_out=features_out if i == 0 else None)
                       for i in range(0, n_samples, per_chunk)]
             logits = chunks[0] if len(chunks) == 1 else torch.cat(chunks, dim=0)
     logits = logits.float()

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field, replace
+from typing import ClassVar
 
 from risk_plugin.errors import FieldError, UserError
 from risk_plugin.sim.conflict import CONFLICT_COLUMNS
@@ -27,6 +28,11 @@ REACT_STATISTICS = ("p_q05", "p_mean", "flag")
 DEFAULT_FLAG_THRESHOLD = 0.5  # a model that names no operating point of its own
 MAX_SAMPLES = 10_000  # see the module docstring: memory per vehicle grows with it, accuracy does not need more
 SOURCES = ("dpm", "ttc")
+# uncertainty signals the plugin can log beside p_std, each as a risk-log column of its name, for
+# `risk-plugin uncertainty` (docs/architecture.md §3): "gal_std" the spread of gal_samples passes with the
+# paper's Gal-scope masks (branches included); "ood_hidden" the familiarity of the head's hidden layer
+SIGNALS = ("gal_std", "ood_hidden")
+FALLBACKS = ("none", "ttc")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -69,10 +75,37 @@ class PluginConfig:
     # bank for a head-scope model (where the draw is a third of the MC batch)
     fresh_masks: bool | None = None
     sensors: SensorConfig = field(default_factory=SensorConfig)
+    # extra uncertainty signals (SIGNALS) logged as columns of their own; the served familiarity
+    # (`ood`, risk_plugin.model.familiarity) needs none: it is logged whenever the model carries a fit
+    signals: tuple[str, ...] = ()
+    gal_samples: int = 10  # passes of the "gal_std" signal
+    # a camera fault put on the rendered images before the model sees them (sim/image_faults.py)
+    image_fault: str = "none"
+    # "ttc": a vehicle whose window the model calls unfamiliar (ood >= 1) brakes on SUMO's TTC instead
+    # of the DPM (--react brake with the DPM as its source); "none": the DPM whatever its familiarity
+    fallback: str = "none"
+    ADDED_AT_DEFAULT: ClassVar[tuple[str, ...]] = ("signals", "gal_samples", "image_fault", "fallback")
 
     def __post_init__(self) -> None:
         def bad(name: str, problem: str) -> FieldError:
             return FieldError("PluginConfig", name, problem)
+
+        object.__setattr__(self, "signals", tuple(dict.fromkeys(self.signals)))
+        unknown_signal = [s for s in self.signals if s not in SIGNALS]
+        if unknown_signal:
+            raise bad("signals", f"names an unknown signal {unknown_signal[0]!r}: one of {', '.join(SIGNALS)}")
+        if isinstance(self.gal_samples, bool) or not isinstance(self.gal_samples, int) or not 2 <= self.gal_samples <= 1000:
+            raise bad("gal_samples", f"must be an integer in [2, 1000], got {self.gal_samples!r}")
+        if self.fallback not in FALLBACKS:
+            raise bad("fallback", f"must be one of {', '.join(FALLBACKS)}, got {self.fallback!r}")
+        if self.fallback == "ttc" and not (self.ttc_baseline and "ttc" in self.baselines):
+            raise bad("fallback", "ttc needs the TTC baseline (SSM device)")
+        from risk_plugin.sim.image_faults import parse_fault
+
+        try:
+            parse_fault(self.image_fault)
+        except UserError as exc:
+            raise bad("image_fault", str(exc)) from None
 
         if self.samples < 0:
             raise bad("samples", f"must be >= 0, got {self.samples}")

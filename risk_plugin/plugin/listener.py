@@ -12,6 +12,12 @@ Each step (libsumo or traci alike, registered with ``sim.addStepListener``):
 4. the verdict goes back into SUMO (``risk.p``, ``risk.std``, ``risk.mode``, ``risk.flag``, colour,
    optional braking) and into the risk log.
 
+Uncertainty beyond the MC spread: a model that carries a familiarity fit
+(:mod:`risk_plugin.model.familiarity`) gets ``risk.ood`` and an ``ood`` log column (``>= 1``: the
+window is less familiar than 99 % of the windows it was fitted on); ``PluginConfig.signals`` adds
+further signals as log columns (for ``risk-plugin uncertainty``); with ``fallback="ttc"`` a vehicle
+whose window is unfamiliar brakes on SUMO's TTC instead of the DPM.
+
 Ground truth (SUMO collisions plus the box check) is the frame loop's, for the log.
 """
 from __future__ import annotations
@@ -59,6 +65,8 @@ class _Track:
 
 # (time, all vehicle states, {equipped id: camera images}, {equipped id: RiskEstimate}) per frame
 FrameHook = Callable[[float, list[VehicleState], dict[str, dict[str, np.ndarray]], dict[str, Any]], None]
+# (time, vehicle ids, {"fused": [B, D], "hidden": [B, H]} numpy) per prediction: traffic-eval --features
+FeatureSink = Callable[[float, list[str], dict[str, np.ndarray]], None]
 
 
 class RiskPlugin(StepListener):
@@ -67,7 +75,7 @@ class RiskPlugin(StepListener):
     def __init__(self, sim: Any, *, model: Any, model_meta: dict[str, Any], bridge: Any,
                  config: PluginConfig, equip: EquipPolicy, log: Any, step_length_s: float,
                  action_fn: ActionFn = sumo_action, summarize: Callable | None = None,
-                 on_frame: FrameHook | None = None) -> None:
+                 on_frame: FrameHook | None = None, feature_sink: FeatureSink | None = None) -> None:
         self.sim = sim
         self.model = model
         self.meta = model_meta
@@ -100,6 +108,22 @@ class RiskPlugin(StepListener):
         self.brakes: dict[str, float] = {}  # vehicle id -> first time a reaction braked it
         self.flagged_ids: set[str] = set()  # vehicles the DPM has flagged at least once (run's progress bar)
         self.on_frame = on_frame
+        self.feature_sink = feature_sink
+        from risk_plugin.sim.image_faults import parse_fault
+
+        self._fault = parse_fault(self.cfg.image_fault, self.cameras)
+        self._fault_rng = np.random.default_rng(self.cfg.seed * 1_000_003 + 17)
+        self._familiarity = getattr(model, "familiarity", None)
+        self._gal_model: Any = None  # the same weights with Gal-scope masks, for the "gal_std" signal
+        if self.cfg.fallback != "none" and self._familiarity is None:
+            from risk_plugin.errors import UserError
+
+            raise UserError("--fallback ttc needs a model with a familiarity fit (model.json familiarity; "
+                            "risk-plugin familiarity fits one)")
+        # the log's uncertainty columns, named before the first row (RiskLog.add_columns)
+        self.uncertainty_columns = (("ood",) if self._familiarity is not None else ()) + tuple(self.cfg.signals)
+        if self.uncertainty_columns and hasattr(log, "add_columns"):
+            log.add_columns(self.uncertainty_columns)
         if summarize is None:  # the log keeps the modes, not the mixture: fit it only where it decides one
             import functools
 
@@ -149,7 +173,8 @@ class RiskPlugin(StepListener):
         self._frame += 1
         for vid, vf in tick.vehicles.items():
             if vf.images is not None:
-                stacked = np.stack([vf.images[c].transpose(2, 0, 1) for c in self.cameras])  # K,3,H,W
+                seen = self._fault.apply(vf.images, self._fault_rng) if self._fault.active else vf.images
+                stacked = np.stack([seen[c].transpose(2, 0, 1) for c in self.cameras])  # K,3,H,W
                 self.tracks[vid].frames.append((frame, stacked, vf.state_row, np.asarray(vf.action, dtype=np.float32)))
         due = phase == self.cfg.every - 1 if self.cfg.every > 1 else True
         by_id = {s.vehicle_id: s for s in tick.states}
@@ -188,15 +213,21 @@ class RiskPlugin(StepListener):
             gen = torch.Generator().manual_seed(self.cfg.seed * 1_000_003)
             self._mask_bank = self.model.sample_masks(self.cfg.samples, 1, generator=gen,
                                                       device=self.model.head_out.weight.device)
-        probs = mc_predict(self.model, {"images": images, "state": state, "action": action}, self.cfg.samples,
+        batch = {"images": images, "state": state, "action": action}
+        wants_features = self._familiarity is not None or self.feature_sink is not None
+        features: dict[str, Any] | None = {} if wants_features else None
+        probs = mc_predict(self.model, batch, self.cfg.samples,
                            seed=self.cfg.seed * 1_000_003 + frame, bf16=self.cfg.bf16,
-                           masks=None if self._fresh_masks else self._mask_bank)
+                           masks=None if self._fresh_masks else self._mask_bank, features_out=features)
         estimates = self._summarize(probs.numpy())
+        extra = self._uncertainty(batch, features, frame, len(ready))
         latency_ms = (time.perf_counter() - t0) * 1000.0
+        if self.feature_sink is not None and features:
+            self.feature_sink(now, ready, {k: v.numpy() for k, v in features.items()})
         self.predict_s += latency_ms / 1000.0
         self.evaluations += 1
         sim = self.sim
-        for vid, est in zip(ready, estimates, strict=True):
+        for i, (vid, est) in enumerate(zip(ready, estimates, strict=True)):
             track = self.tracks[vid]
             risk = smoothed_risk(track.smoothed, est.p_mean, now, self.cfg.flag_time_constant_s)  # p_mean when off
             track.smoothed = (risk, now)
@@ -207,16 +238,22 @@ class RiskPlugin(StepListener):
             sim.vehicle.setParameter(vid, "risk.p", f"{est.p_mean:.4f}")
             sim.vehicle.setParameter(vid, "risk.std", f"{est.p_std:.4f}")
             sim.vehicle.setParameter(vid, "risk.mode", est.mode)
+            ood = float(extra["ood"][i]) if "ood" in extra else math.nan
+            if "ood" in extra:
+                sim.vehicle.setParameter(vid, "risk.ood", f"{ood:.3f}")
             sim.vehicle.setParameter(vid, "risk.flag", "1" if flagged else "0")
             if self.cfg.color_by_risk:
                 sim.vehicle.setColor(vid, risk_color(est.p_mean))
             self.log.append(time_s=now, vehicle_id=vid, method="dpm", p_mean=est.p_mean, p_std=est.p_std,
                             p_q05=est.p_q05, p_q95=est.p_q95, mode=est.mode, flagged=flagged,
-                            n_samples=self.cfg.samples, latency_ms=latency_ms)
+                            n_samples=self.cfg.samples, latency_ms=latency_ms,
+                            **{k: float(v[i]) for k, v in extra.items()})
             ttc_flag = False
             if self.cfg.ttc_baseline:
                 ttc_flag = self._log_ttc(now, vid, by_id[vid], states)
-            if self.cfg.react_source == "dpm":
+            if self.cfg.react_source == "dpm" and self.cfg.fallback == "ttc" and ood >= 1.0:
+                trigger = hold = ttc_flag  # the model does not know this window: SUMO's TTC decides
+            elif self.cfg.react_source == "dpm":
                 # Hysteresis: brake on a confident flag, hold while the vehicle is still flagged.
                 # Releasing as soon as p_q05 dips (it flickers while a crossing car is in front)
                 # would drive the vehicle into the very car it stopped for.
@@ -229,6 +266,38 @@ class RiskPlugin(StepListener):
             if self.cfg.react == "brake":
                 self._react(vid, trigger, hold, by_id[vid].speed_mps, now)
         return dict(zip(ready, estimates, strict=True))
+
+    def _uncertainty(self, batch: dict[str, Any], features: dict[str, Any] | None, frame: int,
+                     n: int) -> dict[str, np.ndarray]:
+        """The uncertainty columns of this prediction's rows: ``ood`` and each of ``cfg.signals``."""
+        out: dict[str, np.ndarray] = {}
+        fam = self._familiarity
+        if fam is not None and features:
+            out["ood"] = fam.score(features, "fused")
+        for name in self.cfg.signals:
+            if name == "ood_hidden":
+                out[name] = fam.score(features, "hidden") if fam is not None and features and "hidden" in fam.fits \
+                    else np.full(n, np.nan)
+            elif name == "gal_std":
+                from risk_plugin.model.dpm import mc_predict
+
+                probs = mc_predict(self._gal(), batch, self.cfg.gal_samples, seed=self.cfg.seed * 1_000_003 + frame + 1,
+                                   bf16=self.cfg.bf16)
+                out[name] = probs.numpy().std(axis=0, ddof=1)
+        return out
+
+    def _gal(self) -> Any:
+        """The served model's weights with the paper's Gal-scope masks (built once)."""
+        if self._gal_model is None:
+            from dataclasses import replace
+
+            from risk_plugin.model.dpm import DPM
+
+            gal = DPM(replace(self.model.config, mc_scope="gal"))
+            gal.load_state_dict(self.model.state_dict())
+            gal.calibration = self.model.calibration
+            self._gal_model = gal.to(self.model.head_out.weight.device).eval()
+        return self._gal_model
 
     def _react(self, vid: str, trigger: bool, hold: bool, speed_mps: float, now: float) -> None:
         """Brake to a stop on ``trigger``; keep braking while ``hold`` lasts and ``brake_release_s``

@@ -39,15 +39,22 @@ FLUSH_ROWS = 2000
 _PART = re.compile(r"^part-(\d+)\.parquet$")
 
 
-def _schema() -> Any:
+def _schema(extra: tuple[str, ...] = ()) -> Any:
+    """The log's columns; ``extra``: the uncertainty columns a run adds (float32, NaN where a row has none)."""
     import pyarrow as pa
 
-    return pa.schema([
+    return pa.schema([*_base_fields(), *((c, pa.float32()) for c in extra)])
+
+
+def _base_fields() -> list[Any]:
+    import pyarrow as pa
+
+    return [
         ("time_s", pa.float64()), ("vehicle_id", pa.string()), ("method", pa.string()),
         ("p_mean", pa.float32()), ("p_std", pa.float32()), ("p_q05", pa.float32()), ("p_q95", pa.float32()),
         ("mode", pa.string()), ("flagged", pa.bool_()), ("n_samples", pa.int32()), ("latency_ms", pa.float32()),
         ("measure", pa.float64()),
-    ])
+    ]
 
 
 def parts_dir(path: str | os.PathLike[str]) -> Path:
@@ -125,7 +132,7 @@ class RiskLog:
     """Streams rows to ``<log>.parts/``; ``close(collisions)`` writes the final log with ground truth."""
 
     def __init__(self, path: str | os.PathLike[str], *, flush_rows: int = FLUSH_ROWS,
-                 flush_s: float = FLUSH_S) -> None:
+                 flush_s: float = FLUSH_S, extra_columns: tuple[str, ...] = ()) -> None:
         path = Path(path)
         if path.suffix not in (".parquet", ".csv"):
             raise ValueError(f"risk log must end in .parquet or .csv, got {path.name}")
@@ -148,7 +155,9 @@ class RiskLog:
             self._release()
             raise UserError(f"risk log {path}: cannot create {self.parts} ({_reason(exc)})") from None
         self._stale = True  # parts an earlier, unfinished run may have left: removed before our first
-        self._rows: dict[str, list[Any]] = {c: [] for c in COLUMNS}
+        self.extra_columns = tuple(extra_columns)  # the uncertainty columns (ood, ...): NaN where a row has none
+        self._columns = COLUMNS + self.extra_columns
+        self._rows: dict[str, list[Any]] = {c: [] for c in self._columns}
         self._oldest: float | None = None  # monotonic time of the oldest row in memory
         self._flush_rows = flush_rows
         self._flush_s = flush_s
@@ -156,6 +165,18 @@ class RiskLog:
         self.n_rows = 0  # rows appended
         self.rows_on_disk = 0  # rows in complete parts
         self._closed = False
+
+    def add_columns(self, names: tuple[str, ...]) -> None:
+        """Add uncertainty columns (float32) before the first row: the plugin names them once it
+        knows its model (the log is opened first, to take its lock)."""
+        if self.n_rows:
+            raise ValueError("columns can only be added to a risk log before its first row")
+        clash = [c for c in names if c in COLUMNS or c in TRUTH_COLUMNS]
+        if clash:
+            raise ValueError(f"{clash[0]!r} is a column of every risk log")
+        self.extra_columns = tuple(dict.fromkeys((*self.extra_columns, *names)))
+        self._columns = COLUMNS + self.extra_columns
+        self._rows = {c: [] for c in self._columns}
 
     @property
     def partial(self) -> Path:
@@ -166,6 +187,8 @@ class RiskLog:
         row.setdefault("measure", math.nan)  # a baseline's own value (TTC in s, DRAC in m/s²); NaN for the DPM
         for c in COLUMNS:
             self._rows[c].append(row[c])
+        for c in self.extra_columns:
+            self._rows[c].append(row.get(c, math.nan))
         self.n_rows += 1
         if self._oldest is None:
             self._oldest = time.monotonic()
@@ -188,7 +211,7 @@ class RiskLog:
 
         if not self._rows["time_s"]:
             return
-        table = pa.table(self._rows, schema=_schema())
+        table = pa.table(self._rows, schema=_schema(self.extra_columns))
         part = self.parts / _part_name(self._next_part)
         try:
             self._clear_stale()
@@ -197,7 +220,7 @@ class RiskLog:
         except OSError as exc:
             raise self._write_error(f"cannot write {part.name}", exc) from exc
         # one assignment: a KeyboardInterrupt (SIGTERM) lands before or after all four stores, not between
-        empty: dict[str, list[Any]] = {c: [] for c in COLUMNS}
+        empty: dict[str, list[Any]] = {c: [] for c in self._columns}
         self._next_part, self.rows_on_disk, self._rows, self._oldest = (
             self._next_part + 1, self.rows_on_disk + table.num_rows, empty, None)
 
@@ -284,7 +307,7 @@ class RiskLog:
         import pyarrow.parquet as pq
 
         tables = [pq.read_table(self.parts / _part_name(n)) for n in range(1, self._next_part)]
-        return pa.concat_tables(tables) if tables else _schema().empty_table()
+        return pa.concat_tables(tables) if tables else _schema(self.extra_columns).empty_table()
 
     def _write_error(self, what: str, exc: OSError) -> LogWriteError:
         kept = (f"the {self.rows_on_disk} rows written before are in {self.parts} (read_log reads them)"

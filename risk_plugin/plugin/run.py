@@ -101,15 +101,17 @@ class RunResult:
 
 
 def run(config: RunConfig, *, model: Any = None, model_meta: dict[str, Any] | None = None,
-        bridge: Any = None, on_frame: Any = None, progress: bool = False) -> RunResult:
+        bridge: Any = None, on_frame: Any = None, progress: bool = False, feature_sink: Any = None) -> RunResult:
     """Run the plugin to the end (``end_s``, the scenario's end, or no vehicles left); ``progress``:
-    a bar on stderr (:class:`RunProgress`)."""
+    a bar on stderr (:class:`RunProgress`); ``feature_sink``: given every prediction's fused features
+    (:data:`~risk_plugin.plugin.listener.FeatureSink`, what ``traffic-eval --features`` keeps)."""
     import torch
 
     threads = torch.get_num_threads()
     torch.set_num_threads(config.torch_threads)
     try:
-        return _run(config, model=model, model_meta=model_meta, bridge=bridge, on_frame=on_frame, progress=progress)
+        return _run(config, model=model, model_meta=model_meta, bridge=bridge, on_frame=on_frame, progress=progress,
+                    feature_sink=feature_sink)
     finally:
         torch.set_num_threads(threads)
 
@@ -144,7 +146,7 @@ class RunProgress:
 
 
 def _run(config: RunConfig, *, model: Any, model_meta: dict[str, Any] | None, bridge: Any, on_frame: Any,
-         progress: bool) -> RunResult:
+         progress: bool, feature_sink: Any = None) -> RunResult:
     import tempfile
 
     from risk_plugin.sim.contacts import collision_times
@@ -216,6 +218,8 @@ def _run(config: RunConfig, *, model: Any, model_meta: dict[str, Any] | None, br
             kwargs: dict[str, Any] = {"action_fn": action_fn} if action_fn is not None else {}
             if on_frame is not None:
                 kwargs["on_frame"] = on_frame
+            if feature_sink is not None:
+                kwargs["feature_sink"] = feature_sink
             plugin = RiskPlugin(sim, model=model, model_meta=model_meta, bridge=bridge, config=pc,
                                 equip=watch,  # type: ignore[arg-type]  # an EquipPolicy that counts
                                 log=log, step_length_s=dt, **kwargs)

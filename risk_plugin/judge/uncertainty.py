@@ -1,0 +1,413 @@
+"""Uncertainty signals judged as a user relies on them: ``risk-plugin familiarity`` and ``risk-plugin uncertainty``.
+
+A signal of "do not trust this risk" is worth what it does on held-out runs, two ways (issue
+"Uncertainty that tells the user when not to trust the risk"):
+
+* **a detector of the unfamiliar** — AUROC of the signal, the windows of a familiar evaluation
+  (held-out nets like the training ones) against those of each unfamiliar kind (an unseen junction
+  type, an OSM city, other vehicle classes, camera faults, ...). For a vehicle-mix evaluation only
+  the windows of the non-passenger vehicles count as unfamiliar (the class the model never saw);
+* **a guard on the risk** — the DPM's warning trade-off (:mod:`risk_plugin.judge.decision`) on the
+  windows the signal calls *certain* (below its cutoff) against all windows, pooled over every
+  evaluation given; and the *fallback*: on the windows called uncertain, SUMO's TTC flag as served
+  decides instead of the DPM (what ``run --fallback ttc`` does in the loop), against the DPM alone
+  and TTC alone on the same rows.
+
+Signals (higher = less trustworthy): ``p_std`` (the served MC spread), ``gal_std`` (the spread of
+Gal-scope passes, logged by ``--signals gal_std``), ``ood`` and ``ood_hidden`` (the familiarity
+scores of :mod:`risk_plugin.model.familiarity` on the fused and hidden features, computed here from
+the features ``traffic-eval --features`` kept, so one run serves every fit). A signal's cutoff is
+its ``quantile`` (the fit's, 0.99) over the windows the familiarity was fitted on: ``ood`` is
+scaled so that its cutoff is 1.
+"""
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from risk_plugin.errors import UserError
+
+SIGNALS = ("p_std", "gal_std", "ood", "ood_hidden")
+FRAME_S = 0.05
+SUMMARY_BUDGETS = (1, 2, 3, 5, 7, 10, 15, 20)  # per equipped hour: the part of the trade-off a user runs at
+
+
+# -- reading traffic-eval directories -------------------------------------------------------------
+def _eval_report(eval_dir: Path) -> dict[str, Any]:
+    path = eval_dir / "traffic_eval.json"
+    if not path.is_file():
+        raise UserError(f"{eval_dir}: no traffic_eval.json (not a traffic-eval directory, or unfinished)")
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError) as exc:
+        raise UserError(f"{path} cannot be read: {exc}") from None
+
+
+def _load_features(path: Path) -> dict[str, np.ndarray]:
+    try:
+        with np.load(path) as z:
+            return {k: z[k] for k in z.files}
+    except (OSError, ValueError, KeyError) as exc:
+        raise UserError(f"{path} is corrupt or not a features file: {exc}") from None
+
+
+def eval_features(eval_dir: str | Path, *, weights_sha256: str | None = None) -> list[tuple[str, dict[str, np.ndarray]]]:
+    """``(net_id, features)`` of every net of a ``traffic-eval --features`` directory; refuses one run
+    with other weights than ``weights_sha256`` (features of another model mean nothing to this one)."""
+    eval_dir = Path(eval_dir)
+    report = _eval_report(eval_dir)
+    if weights_sha256 is not None and report.get("model_weights_sha256") not in (None, weights_sha256):
+        raise UserError(f"{eval_dir} was run with other weights than the model's (model_weights_sha256 differs)")
+    out = []
+    for net_id in report["nets"]:
+        path = eval_dir / "runs" / f"{net_id}.features.npz"
+        if not path.is_file():
+            raise UserError(f"{eval_dir}: net {net_id} has no features file (run traffic-eval with --features)")
+        out.append((net_id, _load_features(path)))
+    if not out:
+        raise UserError(f"{eval_dir}: no nets")
+    return out
+
+
+def vehicle_class(vehicle_id: str) -> str:
+    """The vClass a factory demand gives a vehicle id: mixed classes are ``<class>_<n>`` (randomTrips'
+    ``--prefix``), passenger cars plain numbers; an id of the user's own demand counts as passenger."""
+    from risk_plugin.data.factory import MIX_VCLASSES
+
+    head = vehicle_id.rsplit("/", 1)[-1].split("_", 1)[0]
+    return head if head in MIX_VCLASSES else "passenger"
+
+
+def eval_rows(eval_dir: str | Path, familiarity: Any = None) -> tuple[Any, dict[str, Any]]:
+    """The DPM rows of a traffic-eval directory (vehicle ids prefixed ``<net>/``) with, per row,
+    ``ttc_flag`` (SUMO's TTC as served at the same prediction, False where it had no row),
+    ``vclass``, ``net``, and ``ood``/``ood_hidden`` when ``familiarity`` is given (from the kept
+    features; NaN where the fit lacks that kind). Also the evaluation's report."""
+    import pyarrow as pa
+    import pyarrow.compute as pc
+
+    from risk_plugin.plugin.risklog import read_log
+
+    eval_dir = Path(eval_dir)
+    report = _eval_report(eval_dir)
+    tables = []
+    for net_id in report["nets"]:
+        log = read_log(eval_dir / "runs" / f"{net_id}.parquet")
+        dpm = log.filter(pc.equal(log.column("method"), "dpm"))
+        vids = dpm.column("vehicle_id").to_pylist()
+        times = dpm.column("time_s").to_numpy(zero_copy_only=False).astype(np.float64)
+        ttc = log.filter(pc.equal(log.column("method"), "ttc"))
+        ttc_at = {(v, round(float(t), 3)): bool(f) for v, t, f in zip(
+            ttc.column("vehicle_id").to_pylist(), ttc.column("time_s").to_pylist(), ttc.column("flagged").to_pylist(),
+            strict=True)}
+        cols: dict[str, Any] = {
+            "ttc_flag": pa.array([ttc_at.get((v, round(float(t), 3)), False) for v, t in zip(vids, times, strict=True)]),
+            "vclass": pa.array([vehicle_class(v) for v in vids]),
+            "net": pa.array([net_id] * len(vids), pa.string()),
+        }
+        if familiarity is not None:
+            feats = _load_features(eval_dir / "runs" / f"{net_id}.features.npz")
+            fv = feats["vehicle_id"].astype(str).tolist()
+            ft = feats["time_s"].astype(np.float64)
+            if fv != vids or not np.allclose(ft, times):
+                raise UserError(f"{eval_dir}: net {net_id}'s features do not match its risk log row for row "
+                                f"(a run written by another traffic-eval?)")
+            for name, kind in (("ood", "fused"), ("ood_hidden", "hidden")):
+                cols[name] = pa.array(familiarity.fits[kind].score(feats[kind]) if kind in familiarity.fits
+                                      else np.full(len(vids), np.nan))
+        for name, col in cols.items():
+            if name in dpm.column_names:
+                dpm = dpm.drop_columns([name])
+            dpm = dpm.append_column(name, col)
+        dpm = dpm.set_column(dpm.column_names.index("vehicle_id"), "vehicle_id",
+                             pa.array([f"{net_id}/{v}" for v in vids], pa.string()))
+        tables.append(dpm)
+    if not tables:
+        raise UserError(f"{eval_dir}: no nets")
+    return pa.concat_tables(tables, promote_options="default"), report
+
+
+def signal_values(rows: Any, signal: str) -> np.ndarray:
+    """The signal per row (float64; NaN where the rows do not carry it)."""
+    if signal not in rows.column_names:
+        return np.full(rows.num_rows, np.nan)
+    return rows.column(signal).to_numpy(zero_copy_only=False).astype(np.float64)
+
+
+# -- fitting ----------------------------------------------------------------------------------------
+def fit_from_evals(model_dir: str | Path, evals: Sequence[str | Path], *, components: int, quantile: float) -> Any:
+    """A familiarity fit of the model in ``model_dir`` on the features of ``evals``, with the cutoffs of
+    the logged signals (p_std, gal_std) at the same quantile of those windows."""
+    from risk_plugin.model.checkpoint import weights_sha256
+    from risk_plugin.model.familiarity import FEATURES, Familiarity, fit_familiarity
+
+    sha = weights_sha256(model_dir)
+    rows: dict[str, list[np.ndarray]] = {k: [] for k in FEATURES}
+    nets = 0
+    for e in evals:
+        for _, feats in eval_features(e, weights_sha256=sha):
+            for k in FEATURES:
+                if len(feats[k]):
+                    rows[k].append(feats[k].astype(np.float64))
+            nets += 1
+    fam = fit_familiarity(rows, components=components, quantile=quantile,
+                          provenance={"fitted_on": [str(Path(e)) for e in evals], "nets": nets})
+    logged: dict[str, list[np.ndarray]] = {"p_std": [], "gal_std": []}
+    for e in evals:
+        table, _ = eval_rows(e)
+        for s, parts in logged.items():
+            v = signal_values(table, s)
+            parts.append(v[np.isfinite(v)])
+    block = {**fam.block, "signal_cutoffs": {s: float(np.quantile(np.concatenate(v), quantile))
+                                             for s, v in logged.items() if sum(map(len, v))}}
+    return Familiarity(fam.fits, block)
+
+
+def write_fitted_model(model_dir: str | Path, evals: Sequence[str | Path], out: str | Path, *, components: int,
+                       quantile: float, command: str, log: Any = None) -> dict[str, Any]:
+    """Copy the model to ``out`` with a familiarity fit on ``evals``; returns the model.json block."""
+    from risk_plugin.files import atomic_write_text, check_output_dir
+    from risk_plugin.model import checkpoint
+    from risk_plugin.model.shipped import resolve_model_dir
+
+    say = log or (lambda m: None)
+    src = resolve_model_dir(str(model_dir) if model_dir is not None else None)
+    out = check_output_dir(out, what="--out")
+    if out.resolve() == src.resolve():
+        raise UserError(f"--out {out} is the model itself; write the fitted copy elsewhere")
+    fam = fit_from_evals(src, evals, components=components, quantile=quantile)
+    fam = type(fam)(fam.fits, {**fam.block, "command": command})
+    model, meta = checkpoint.load(src)
+    keep = {k: v for k, v in meta.items() if k not in checkpoint.RESERVED}
+    keep["familiarity_from"] = {"dir": str(src)}
+    checkpoint.save(out, model, keep, calibration_provenance={k: v for k, v in (meta.get("calibration") or {}).items()
+                                                              if k not in ("scale", "bias")} or None,
+                    familiarity=fam)
+    for name in (checkpoint.SPLIT, checkpoint.CARD):
+        if (src / name).is_file():
+            atomic_write_text(out / name, (src / name).read_text())
+    block = checkpoint.read_meta(out)["familiarity"]
+    say(f"familiarity: {block['rows']} windows of {block['nets']} nets; cutoffs {block['signal_cutoffs']}")
+    if (out / checkpoint.CARD).is_file():
+        from risk_plugin.judge.traffic_eval import put_card_section
+
+        put_card_section(out, FIT_BEGIN, FIT_END, fit_card_section(block))
+    return block
+
+
+FIT_BEGIN = "<!-- familiarity: begin -->"
+FIT_END = "<!-- familiarity: end -->"
+
+
+def fit_card_section(block: dict[str, Any]) -> str:
+    return (f"## Familiarity (risk.ood)\n\n`{block.get('command', '')}`\n\n"
+            f"A probabilistic-PCA Gaussian ({block['components']} components) of the fused features of "
+            f"{block['rows']} windows of {block['nets']} nets ({', '.join(block['fitted_on'])}); `ood` is each "
+            f"window's Mahalanobis distance over the {block['quantile']:g} quantile of those windows' own: "
+            f"`ood >= 1` is a window less familiar than {block['quantile']:.0%} of them.\n")
+
+
+# -- judging ------------------------------------------------------------------------------------------
+def _auroc(familiar: np.ndarray, unfamiliar: np.ndarray) -> float | None:
+    from sklearn.metrics import roc_auc_score
+
+    a, b = familiar[np.isfinite(familiar)], unfamiliar[np.isfinite(unfamiliar)]
+    if not len(a) or not len(b):
+        return None
+    return float(roc_auc_score(np.r_[np.zeros(len(a)), np.ones(len(b))], np.r_[a, b]))
+
+
+def unfamiliar_rows(table: Any, report: dict[str, Any]) -> Any:
+    """The rows that are unfamiliar in an unfamiliar evaluation: with a vehicle mix, those of the
+    mixed classes (the passenger cars around them are the trained kind); otherwise all."""
+    import pyarrow.compute as pc
+
+    if (report.get("config", {}).get("factory") or {}).get("vehicle_mix"):
+        return table.filter(pc.not_equal(table.column("vclass"), "passenger"))
+    return table
+
+
+def _summary(points: list[dict[str, Any]]) -> float | None:
+    shares = [p["share_warned_1s"] for p in points if p["budget_per_hour"] in SUMMARY_BUDGETS]
+    return float(np.mean(shares)) if shares and all(s is not None for s in shares) else None
+
+
+def _tradeoff(rows: Any, *, every: int, time_constant_s: float, flag_at: Any = None) -> dict[str, Any]:
+    """The DPM's operating points (:func:`~risk_plugin.judge.decision.method_tradeoff`) on ``rows``,
+    without the curve; ``flag_at``: the flag rule (the fallback's)."""
+    from risk_plugin.judge.decision import method_tradeoff
+
+    t = method_tradeoff(rows, "dpm", eval_interval_s=every * FRAME_S, time_constant_s=time_constant_s,
+                        flag_at=flag_at)
+    return {"rows": t["rows"], "hours": t["hours"],
+            "collisions": t["operating_points"][0]["collisions"],
+            "operating_points": [{k: p[k] for k in ("budget_per_hour", "threshold", "warned", "warned_1s",
+                                                    "share_warned_1s", "false_onsets_per_hour", "mean_lead_s")}
+                                 for p in t["operating_points"]],
+            "mean_share_warned_1s": _summary(t["operating_points"])}
+
+
+def _ttc_alone(rows: Any, *, every: int) -> dict[str, Any]:
+    from risk_plugin.judge.decision import warning_outcome
+    from risk_plugin.plugin.risklog import FlagTimeline
+
+    hours = max(rows.num_rows * every * FRAME_S / 3600.0, 1e-12)
+    flags = rows.column("ttc_flag").to_numpy(zero_copy_only=False).astype(bool)
+    o = warning_outcome(FlagTimeline.of(rows), flags, hours)
+    return {k: o[k] for k in ("collisions", "warned", "warned_1s", "share_warned_1s", "false_onsets_per_hour",
+                              "mean_lead_s")}
+
+
+def judge_uncertainty(familiar: str | Path, unfamiliar: dict[str, str | Path], *, familiarity: Any = None,
+                      truth: str = "rule", signals: Sequence[str] = SIGNALS, log: Any = None) -> dict[str, Any]:
+    """See the module docstring: per kind and signal the detector's AUROC (and the share of unfamiliar /
+    familiar windows above the cutoff); pooled, the guard and the fallback."""
+    import pyarrow as pa
+    import pyarrow.compute as pc
+
+    from risk_plugin.judge.decision import truth_rows
+
+    say = log or (lambda m: None)
+    if not unfamiliar:
+        raise UserError("--unfamiliar names no kind=DIR")
+    cutoffs: dict[str, float] = {"ood": 1.0}
+    if familiarity is not None:
+        q = familiarity.block.get("quantile")
+        cutoffs.update(familiarity.block.get("signal_cutoffs") or {})
+        cutoffs["ood_hidden"] = 1.0 if "hidden" in familiarity.fits else math.nan
+    else:
+        q = None
+    say(f"uncertainty: familiar {familiar}")
+    fam_rows, fam_report = eval_rows(familiar, familiarity)
+    every = int(fam_report["config"]["plugin"]["every"])
+    tau = float(fam_report["config"]["plugin"].get("flag_time_constant_s") or 0.0)
+    kinds: dict[str, Any] = {}
+    pooled = [fam_rows]
+    for kind, d in unfamiliar.items():
+        say(f"uncertainty: {kind} {d}")
+        rows, report = eval_rows(d, familiarity)
+        if int(report["config"]["plugin"]["every"]) != every:
+            raise UserError(f"{d} predicts every {report['config']['plugin']['every']} frames, {familiar} every "
+                            f"{every}: judge runs made alike")
+        pooled.append(rows)
+        odd = unfamiliar_rows(rows, report)
+        per_signal = {}
+        for s in signals:
+            a, b = signal_values(fam_rows, s), signal_values(odd, s)
+            c = cutoffs.get(s, math.nan)
+            per_signal[s] = {"auroc": _auroc(a, b),
+                             "mean_familiar": float(np.nanmean(a)) if np.isfinite(a).any() else None,
+                             "mean_unfamiliar": float(np.nanmean(b)) if np.isfinite(b).any() else None,
+                             "unfamiliar_above_cutoff": float(np.mean(b[np.isfinite(b)] >= c))
+                             if np.isfinite(c) and np.isfinite(b).any() else None,
+                             "familiar_above_cutoff": float(np.mean(a[np.isfinite(a)] >= c))
+                             if np.isfinite(c) and np.isfinite(a).any() else None}
+        kinds[kind] = {"dir": str(d), "rows": odd.num_rows, "signals": per_signal}
+    everything = truth_rows(pa.concat_tables(pooled, promote_options="default"), truth)
+    guard: dict[str, Any] = {"all": _tradeoff(everything, every=every, time_constant_s=tau),
+                             "ttc_alone": _ttc_alone(everything, every=every)}
+    for s in signals:
+        c = cutoffs.get(s, math.nan)
+        v = signal_values(everything, s)
+        if not (np.isfinite(c) and np.isfinite(v).any()):
+            continue
+        certain = np.isfinite(v) & (v < c)
+        entry = {"cutoff": c, "share_uncertain": float(1.0 - certain.mean()),
+                 "certain": _tradeoff(everything.filter(pa.array(certain)), every=every, time_constant_s=tau)}
+        ttc_flag = everything.column("ttc_flag").to_numpy(zero_copy_only=False).astype(bool)
+        entry["fallback_ttc"] = _tradeoff(everything, every=every, time_constant_s=tau,
+                                          flag_at=lambda score, t, certain=certain, ttc=ttc_flag:
+                                          np.where(certain, score >= t, ttc))
+        guard[s] = entry
+    del pc
+    return {"familiar": str(familiar), "truth": truth, "quantile": q, "cutoffs": cutoffs, "every": every,
+            "flag_time_constant_s": tau, "familiar_rows": fam_rows.num_rows, "kinds": kinds, "guard": guard,
+            "targets": targets(kinds, guard)}
+
+
+def targets(kinds: dict[str, Any], guard: dict[str, Any]) -> dict[str, Any]:
+    """The issue's targets per signal: AUROC >= 0.80 on every kind; the guarded trade-off strictly
+    better than all windows'; the fallback at least as good as the better of the DPM and TTC."""
+    out = {}
+    base = guard["all"]["mean_share_warned_1s"]
+    ttc = guard["ttc_alone"]
+    for s in dict.fromkeys(s for k in kinds.values() for s in k["signals"]):
+        aurocs = [k["signals"][s]["auroc"] for k in kinds.values()]
+        g = guard.get(s)
+        out[s] = {"min_auroc": min(aurocs) if all(a is not None for a in aurocs) else None,
+                  "auroc_target_met": all(a is not None and a >= 0.80 for a in aurocs),
+                  "guard_better": (g["certain"]["mean_share_warned_1s"] or 0.0) > (base or 0.0) if g else None}
+        if g:
+            fb = {p["budget_per_hour"]: p for p in g["fallback_ttc"]["operating_points"]}
+            dp = {p["budget_per_hour"]: p for p in guard["all"]["operating_points"]}
+            rate = ttc["false_onsets_per_hour"]
+            at = [b for b in fb if b >= rate - 1e-9]
+            b0 = min(at) if at else None
+            out[s]["fallback_at_ttc_rate"] = ({"budget_per_hour": b0, "fallback_warned_1s": fb[b0]["warned_1s"],
+                                               "dpm_warned_1s": dp[b0]["warned_1s"], "ttc_warned_1s": ttc["warned_1s"]}
+                                              if b0 is not None else None)
+    return out
+
+
+# -- the report ------------------------------------------------------------------------------------------
+def _f(v: Any, fmt: str = ".3f") -> str:
+    return "–" if v is None or (isinstance(v, float) and not math.isfinite(v)) else format(v, fmt)
+
+
+def uncertainty_markdown(res: dict[str, Any]) -> str:
+    signals = sorted({s for k in res["kinds"].values() for s in k["signals"]}, key=lambda s: SIGNALS.index(s)
+                     if s in SIGNALS else 99)
+    lines = ["## Uncertainty: which signal says when not to trust the risk\n",
+             f"Familiar windows: {res['familiar']} ({res['familiar_rows']} DPM windows). Detector: AUROC of each "
+             f"signal, familiar against unfamiliar windows (higher = the signal is larger on the unfamiliar); in "
+             f"brackets the share of unfamiliar / familiar windows at or above the signal's cutoff.\n",
+             "| kind | windows | " + " | ".join(signals) + " |", "|---|---|" + "---|" * len(signals)]
+    for kind, k in res["kinds"].items():
+        cells = []
+        for s in signals:
+            e = k["signals"][s]
+            share = (f" ({_f(e['unfamiliar_above_cutoff'], '.0%')} / {_f(e['familiar_above_cutoff'], '.0%')})"
+                     if e["unfamiliar_above_cutoff"] is not None else "")
+            cells.append(_f(e["auroc"]) + share)
+        lines.append(f"| {kind} | {k['rows']} | " + " | ".join(cells) + " |")
+    g = res["guard"]
+    lines += ["", f"Guard and fallback, every window of the evaluations above, pooled ({res['truth']} collisions; share of the collisions "
+              f"warned at least 1 s ahead at each false-onset budget per equipped hour; mean over budgets "
+              f"{', '.join(map(str, SUMMARY_BUDGETS))}):", ""]
+    budgets = [p["budget_per_hour"] for p in g["all"]["operating_points"] if p["budget_per_hour"] in (1, 3, 5, 10, 20)]
+    lines += ["| windows | rows | collisions | " + " | ".join(f"≤{b:g}/h" for b in budgets) + " | mean |",
+              "|---|---|---|" + "---|" * (len(budgets) + 1)]
+
+    def row(name: str, t: dict[str, Any]) -> str:
+        pts = {p["budget_per_hour"]: p for p in t["operating_points"]}
+        return (f"| {name} | {t['rows']} | {t['collisions']} | "
+                + " | ".join(f"{_f(pts[b]['share_warned_1s'], '.2f')} ({pts[b]['warned_1s']})" for b in budgets)
+                + f" | {_f(t['mean_share_warned_1s'], '.3f')} |")
+
+    lines.append(row("all (DPM)", g["all"]))
+    for s in signals:
+        if s in g:
+            lines.append(row(f"{s} < {g[s]['cutoff']:.4g} ({g[s]['share_uncertain']:.1%} uncertain)", g[s]["certain"]))
+    for s in signals:
+        if s in g:
+            lines.append(row(f"DPM, TTC where {s} ≥ cutoff", g[s]["fallback_ttc"]))
+    t = g["ttc_alone"]
+    lines += ["", f"TTC alone as served: {t['warned_1s']} of {t['collisions']} collisions warned at least 1 s ahead "
+              f"({_f(t['share_warned_1s'], '.2f')}) at {t['false_onsets_per_hour']:.1f} false onsets per equipped hour.",
+              ""]
+    for s in signals:
+        tg = res["targets"].get(s)
+        if tg is None:
+            continue
+        fb = tg.get("fallback_at_ttc_rate")
+        lines.append(f"- {s}: lowest AUROC {_f(tg['min_auroc'])} (target ≥ 0.80: {'met' if tg['auroc_target_met'] else 'not met'})"
+                     + (f"; guard {'better' if tg['guard_better'] else 'not better'} than all windows"
+                        if tg["guard_better"] is not None else "")
+                     + (f"; at TTC's rate (≤{fb['budget_per_hour']:g}/h) the fallback warns {fb['fallback_warned_1s']} "
+                        f"≥1 s ahead, the DPM {fb['dpm_warned_1s']}, TTC {fb['ttc_warned_1s']}" if fb else ""))
+    return "\n".join(lines) + "\n"

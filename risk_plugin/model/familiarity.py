@@ -1,0 +1,210 @@
+"""Familiarity: how far a window's fused features lie from the windows a model was fitted on.
+
+The MC-dropout spread (``p_std``) does not say when the model sees something new (docs/traffic.md
+§7: AUROC 0.52 on an OSM town against factory nets). A density of the model's own features does:
+a Gaussian fitted to the deterministic fused features of familiar windows (the branch outputs that
+enter the head, :meth:`~risk_plugin.model.dpm.DPM.forward` ``features_out``) scores each new
+window by its Mahalanobis distance to them. This is the feature-density family of
+Lee et al. (2018), "A Simple Unified Framework for Detecting Out-of-Distribution Samples and
+Adversarial Attacks" (Mahalanobis score), and Mukhoti et al. (2023), "Deep Deterministic
+Uncertainty" (a Gaussian density of the features of one deterministic pass).
+
+The fused features have ~1,500 dimensions and are strongly correlated, so the Gaussian is the
+probabilistic PCA of Tipping & Bishop (1999): the ``components`` leading eigenvectors keep their own
+variances and every other direction shares the mean of the remaining eigenvalues. Its Mahalanobis
+distance is ``sum_k (v_k . (x - mu))^2 / l_k + |r|^2 / s2`` (``r`` the part of ``x - mu`` outside the
+leading components): a direction the familiar windows never moved in costs as much as its residual
+variance says, not ``1/eps``.
+
+Which way is critical: **higher is less familiar**. The served score is ``ood = d2 / threshold_d2``,
+with ``threshold_d2`` the ``quantile`` (0.99) of d2 over the fitted windows: ``ood >= 1`` means the
+window is less familiar than 99 % of the familiar ones. Fitting reads the features a
+``traffic-eval --features`` wrote (one ``runs/<net>.features.npy`` per net); the fit travels with
+the weights as ``familiarity.safetensors`` plus a ``familiarity`` block in ``model.json``.
+"""
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from risk_plugin.errors import UserError
+
+FILE = "familiarity.safetensors"
+FEATURES = ("fused", "hidden")  # which features a fit reads (DPM.forward features_out)
+DEFAULT_COMPONENTS = 64
+DEFAULT_QUANTILE = 0.99
+
+
+@dataclass(frozen=True)
+class GaussianFit:
+    """One probabilistic-PCA Gaussian: mean [D], leading components [k, D] (rows orthonormal), their
+    variances [k], the residual variance ``s2`` of every other direction, and the served threshold."""
+
+    mean: np.ndarray
+    components: np.ndarray
+    variances: np.ndarray
+    residual_variance: float
+    threshold_d2: float
+
+    @property
+    def dim(self) -> int:
+        return int(self.mean.shape[0])
+
+    def d2(self, x: np.ndarray) -> np.ndarray:
+        """Squared Mahalanobis distance of each row of ``x`` [N, D] (float64, [N])."""
+        x = np.asarray(x, dtype=np.float64)
+        if x.ndim != 2 or x.shape[1] != self.dim:
+            raise ValueError(f"features must be [N, {self.dim}], got {list(x.shape)}")
+        z = x - self.mean
+        proj = z @ self.components.T  # [N, k]
+        residual = np.einsum("nd,nd->n", z, z) - np.einsum("nk,nk->n", proj, proj)
+        return (proj ** 2 / self.variances).sum(axis=1) + np.maximum(residual, 0.0) / self.residual_variance
+
+    def score(self, x: np.ndarray) -> np.ndarray:
+        """``d2 / threshold_d2``: 1 at the familiar windows' ``quantile`` (see the module docstring)."""
+        return self.d2(x) / self.threshold_d2
+
+
+class FeatureMoments:
+    """Running count, sum and sum of outer products of feature rows (float64): memory flat in rows."""
+
+    def __init__(self, dim: int) -> None:
+        self.n = 0
+        self.sum = np.zeros(dim)
+        self.outer = np.zeros((dim, dim))
+
+    def add(self, x: np.ndarray) -> None:
+        x = np.asarray(x, dtype=np.float64)
+        if not np.isfinite(x).all():
+            raise ValueError("features contain NaN/inf")
+        self.n += x.shape[0]
+        self.sum += x.sum(axis=0)
+        self.outer += x.T @ x
+
+    def fit(self, *, components: int, floor: float = 1e-8) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+        """Mean, leading components, their variances and the residual variance (ddof=1)."""
+        if self.n < 2:
+            raise UserError(f"a familiarity fit needs at least 2 feature rows, got {self.n}")
+        dim = self.sum.shape[0]
+        mean = self.sum / self.n
+        cov = (self.outer - self.n * np.outer(mean, mean)) / (self.n - 1)
+        evals, evecs = np.linalg.eigh((cov + cov.T) / 2.0)
+        order = np.argsort(evals)[::-1]
+        evals, evecs = np.maximum(evals[order], floor), evecs[:, order]
+        k = max(1, min(int(components), dim - 1, self.n - 1))
+        rest = evals[k:]
+        s2 = float(max(rest.mean() if rest.size else floor, floor))
+        return mean, evecs[:, :k].T.copy(), evals[:k].copy(), s2
+
+
+@dataclass(frozen=True)
+class Familiarity:
+    """The fits of a model (one per feature kind in :data:`FEATURES`) and where they came from."""
+
+    fits: dict[str, GaussianFit]
+    block: dict[str, Any]  # the model.json "familiarity" block (provenance, quantile, components)
+
+    def score(self, features: dict[str, Any], kind: str = "fused") -> np.ndarray:
+        x = features[kind]
+        x = x.detach().cpu().numpy() if hasattr(x, "detach") else np.asarray(x)
+        return self.fits[kind].score(x)
+
+
+def fit_familiarity(rows: dict[str, list[np.ndarray]], *, components: int = DEFAULT_COMPONENTS,
+                    quantile: float = DEFAULT_QUANTILE, provenance: dict[str, Any] | None = None) -> Familiarity:
+    """Fit one Gaussian per feature kind on ``rows`` ({kind: [arrays [N_i, D]]}); the threshold is the
+    ``quantile`` of the fitted rows' own d2."""
+    if not 0.5 <= quantile < 1.0:
+        raise UserError(f"the familiarity quantile must be in [0.5, 1), got {quantile}")
+    fits: dict[str, GaussianFit] = {}
+    n_rows = 0
+    for kind, arrays in rows.items():
+        arrays = [a for a in arrays if len(a)]
+        if not arrays:
+            raise UserError(f"no {kind} feature rows to fit a familiarity on")
+        moments = FeatureMoments(arrays[0].shape[1])
+        for a in arrays:
+            moments.add(a)
+        mean, comps, variances, s2 = moments.fit(components=components)
+        fit = GaussianFit(mean, comps, variances, s2, 1.0)
+        d2 = np.concatenate([fit.d2(a) for a in arrays])
+        fits[kind] = GaussianFit(mean, comps, variances, s2, float(np.quantile(d2, quantile)))
+        n_rows = moments.n
+    block = {"file": FILE, "quantile": quantile, "components": components, "rows": n_rows,
+             "features": sorted(fits), **(provenance or {})}
+    return Familiarity(fits, block)
+
+
+def to_tensors(fam: Familiarity) -> dict[str, Any]:
+    import torch
+
+    out: dict[str, Any] = {}
+    for kind, f in fam.fits.items():
+        out[f"{kind}.mean"] = torch.from_numpy(f.mean.astype(np.float32))
+        out[f"{kind}.components"] = torch.from_numpy(f.components.astype(np.float32))
+        out[f"{kind}.variances"] = torch.from_numpy(f.variances.astype(np.float32))
+        out[f"{kind}.scalars"] = torch.tensor([f.residual_variance, f.threshold_d2], dtype=torch.float32)
+    return out
+
+
+def save_familiarity(directory: str | Path, fam: Familiarity) -> dict[str, Any]:
+    """Write ``familiarity.safetensors`` into ``directory``; returns the model.json block (with its sha256)."""
+    from safetensors.torch import save as st_save
+
+    from risk_plugin.files import atomic_write_bytes
+
+    data = st_save(to_tensors(fam), metadata={"format": "risk-plugin-familiarity"})
+    atomic_write_bytes(Path(directory) / FILE, data)
+    return {**fam.block, "sha256": hashlib.sha256(data).hexdigest()}
+
+
+def load_familiarity(directory: str | Path, block: Any, *, feature_dims: dict[str, int]) -> Familiarity:
+    """The fit a model.json ``familiarity`` block names; a missing, corrupt or mismatched file is one
+    UserError. ``feature_dims``: the width of each feature kind this model produces."""
+    from safetensors import SafetensorError
+    from safetensors.torch import load as st_load
+
+    if not isinstance(block, dict) or block.get("file") != FILE:
+        raise UserError(f"model.json: familiarity must be an object naming file {FILE!r}, got {block!r}")
+    path = Path(directory) / FILE
+    try:
+        data = path.read_bytes()
+    except OSError as exc:
+        raise UserError(f"checkpoint {directory}: model.json names a familiarity fit but {FILE} cannot be read "
+                        f"({exc.strerror or exc})") from None
+    if block.get("sha256") not in (None, hashlib.sha256(data).hexdigest()):
+        raise UserError(f"checkpoint {directory}: {FILE} does not match model.json's sha256 (files from "
+                        f"different fits?)")
+    try:
+        tensors = {k: v.numpy().astype(np.float64) for k, v in st_load(data).items()}
+    except (SafetensorError, OSError, ValueError, RuntimeError) as exc:
+        raise UserError(f"checkpoint {path} is corrupt or not a safetensors file: {exc}") from None
+    fits: dict[str, GaussianFit] = {}
+    for kind in block.get("features") or ():
+        try:
+            mean, comps = tensors[f"{kind}.mean"], tensors[f"{kind}.components"]
+            variances, (s2, thr) = tensors[f"{kind}.variances"], tensors[f"{kind}.scalars"]
+        except (KeyError, ValueError):
+            raise UserError(f"checkpoint {path}: no complete {kind!r} fit in it") from None
+        dim = feature_dims.get(kind)
+        ok = (dim is not None and mean.shape == (dim,) and comps.ndim == 2 and comps.shape[1] == dim
+              and variances.shape == (comps.shape[0],))
+        if not ok:
+            raise UserError(f"checkpoint {path}: the {kind!r} fit is for {mean.shape[0]}-wide features, the "
+                            f"model's are {dim}")
+        if not all(np.isfinite(a).all() for a in (mean, comps, variances)) or not (s2 > 0 and thr > 0) \
+                or (variances <= 0).any():
+            raise UserError(f"checkpoint {path}: the {kind!r} fit holds NaN/inf or a variance <= 0")
+        fits[kind] = GaussianFit(mean, comps, variances, float(s2), float(thr))
+    if "fused" not in fits:
+        raise UserError(f"checkpoint {path}: the familiarity fit has no 'fused' features")
+    return Familiarity(fits, dict(block))
+
+
+def feature_dims(model: Any) -> dict[str, int]:
+    """The width of each feature kind ``model`` (a DPM) writes into ``features_out``."""
+    return {"fused": int(model.head_fc.in_features), "hidden": int(model.head_fc.out_features)}
