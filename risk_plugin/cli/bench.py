@@ -1,5 +1,5 @@
-"""``risk-plugin bench NAME``: the benchmarks (``sim``, ``render``, ``mc``, ``generate``, ``step``: timed
-figures, ``--repeats``), the plugin's memory soak (``soak``) and the renderer's (``render-soak``).
+"""``risk-plugin bench NAME``: the benchmarks (``sim``, ``render``, ``mc``, ``generate``, ``step``,
+``uncertainty``: timed figures, ``--repeats``), the plugin's memory soak (``soak``) and the renderer's (``render-soak``).
 Each prints one JSON object per figure (the soak: per memory sample, then a summary)."""
 from __future__ import annotations
 
@@ -15,6 +15,8 @@ BENCHES: dict[str, tuple[str, str, str]] = {
     "mc": ("risk_plugin.bench.mc", "bench_mc", "MC-dropout passes: seconds for 1 to 1000 passes"),
     "generate": ("risk_plugin.bench.generate", "bench_generate", "dataset generation: episodes per second by workers"),
     "step": ("risk_plugin.bench.step", "bench_step", "the plugin's realtime factor and idle overhead"),
+    "uncertainty": ("risk_plugin.bench.uncertainty", "bench_uncertainty",
+                    "what the uncertainty signals cost: per prediction of 16 vehicles, and the RTF with risk.ood"),
 }
 RENDER_SOAK = "risk_plugin.bench.render:soak"
 
@@ -36,6 +38,11 @@ def add_bench(sub: argparse._SubParsersAction) -> None:
             option(b, "--traffic-sim-s", type=float, default=90.0, help="simulated seconds of that figure")
             option(b, "--threads", type=int, field="RunConfig.torch_threads",
                    help="torch threads while timing (run's default)")
+        if name == "uncertainty":
+            option(b, "--model", required=True, help="a model with a familiarity fit (risk-plugin familiarity)")
+            option(b, "--threads", type=int, field="RunConfig.torch_threads", help="torch threads while timing")
+            option(b, "--gal-samples", type=int, default=8, help="passes of the gal_std signal")
+            option(b, "--sim-s", type=float, default=10.0, help="simulated seconds per realtime-factor run")
         b.set_defaults(func=_cmd_bench)
     _add_soak(bsub)
     _add_render_soak(bsub)
@@ -55,6 +62,11 @@ def _cmd_bench(args: argparse.Namespace) -> int:
             raise UserError(f"--threads must be >= 1, got {args.threads}")
         extra = {"model_dir": args.model, "traffic_sumocfg": args.traffic_sumocfg, "traffic_sim_s": args.traffic_sim_s,
                  "threads": args.threads}
+    if args.bench == "uncertainty":
+        if args.threads < 1 or args.gal_samples < 2 or not args.sim_s > 0:
+            raise UserError("--threads must be >= 1, --gal-samples >= 2 and --sim-s > 0")
+        extra = {"model_dir": args.model, "threads": args.threads, "gal_samples": args.gal_samples,
+                 "sim_s": args.sim_s}
     for row in getattr(importlib.import_module(module), func)(repeats=args.repeats, **extra):
         print_json(row)
     return 0

@@ -18,7 +18,8 @@ TRAFFIC_ONLY = ("equip_probability", "equip_ids", "equip_vtype", "careless_share
                 "select", "calm_probability", "before", "near_miss", "label_truth")
 # the own-net and demand-mix flags: (argparse dest, FactoryConfig field, conversion)
 USER_NET_FLAGS = (("factory_net", "net_file", None), ("factory_osm", "osm_file", None),
-                  ("vehicle_mix", "vehicle_mix", "mix"), ("pedestrian_period", "pedestrian_period_s", None))
+                  ("vehicle_mix", "vehicle_mix", "mix"), ("pedestrian_period", "pedestrian_period_s", None),
+                  ("careless_style", "careless_style", None))
 FACTORY_FLAGS = ("factory_seed", "kinds", "junction_types", "insert_until", "factory_careless_share",
                  *(dest for dest, _, _ in USER_NET_FLAGS))
 
@@ -130,6 +131,10 @@ def user_net_options(g: Any, *, prefix: str = "") -> None:
                 "(bus, coach, truck, trailer, delivery, taxi, emergency, motorcycle, moped, bicycle)")
     option(g, "--pedestrian-period", type=float, default=None, field="FactoryConfig.pedestrian_period_s",
            default_text="no pedestrians", help="a person trip (walking) departs every this many seconds")
+    option(g, "--careless-style", default=None, field="FactoryConfig.careless_style",
+           default_text=default_of("FactoryConfig.careless_style"),
+           help="how the careless drivers are careless: ignore_foes (the training factory's: ignore right of "
+                "way, run reds) or tailgate (held out: quarter-second headway, 30 %% over the limit)")
 
 
 def user_net_fields(args: argparse.Namespace) -> dict[str, Any]:

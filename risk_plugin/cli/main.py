@@ -133,6 +133,10 @@ def _add_plugin_args(p: argparse.ArgumentParser, *, model_field: str) -> None:
                 "(0: on each prediction alone)")
     option(p, "--react", field="PluginConfig.react", choices=("none", "brake"), help="reaction to a confident flag")
     option(p, "--react-source", field="PluginConfig.react_source", choices=("dpm", "ttc"), help="which warning brakes")
+    option(p, "--fallback", field="PluginConfig.fallback", choices=("none", "ttc"),
+           help="ttc: a vehicle whose window the model calls unfamiliar (risk.ood >= 1; needs a model with a "
+                "familiarity fit) brakes on SUMO's TTC instead of the DPM")
+    uncertainty_options(p)
     option(p, "--react-quantile", type=float, field="PluginConfig.react_quantile_threshold",
            default_text="the model's (model.json serving.react_quantile_threshold), else 0.5",
            help="brake when p_q05 >= this")
@@ -168,7 +172,7 @@ def _plugin_config(args: argparse.Namespace) -> Any:
                         brake_release_s=args.brake_release,
                         ttc_threshold_s=args.ttc_threshold, ttc_baseline=not args.no_ttc,
                         baselines=csv_list(args.baselines), color_by_risk=not args.no_color, seed=args.seed, bf16=args.bf16,
-                        fresh_masks=args.fresh_masks)
+                        fresh_masks=args.fresh_masks, fallback=args.fallback, **uncertainty_fields(args))
 
 
 def _add_run(sub: argparse._SubParsersAction) -> None:
@@ -499,6 +503,8 @@ from risk_plugin.cli.evaluation import (  # noqa: E402
     add_traffic_eval,
     add_traffic_pool,
     add_uncertainty,
+    uncertainty_fields,
+    uncertainty_options,
 )
 from risk_plugin.cli.model import add_cv, add_experiment, add_predict, add_train  # noqa: E402
 

@@ -119,12 +119,14 @@ class FactoryConfig:
     speed_kmh: tuple[float, float] = (30.0, 70.0)
     lanes: tuple[int, int] = (1, 3)
     careless_share: float = 0.25  # share of drivers of the careless vType
+    careless_style: str = "ignore_foes"  # how they are careless (CARELESS_STYLES)
     net_file: str | None = None  # the user's .net.xml(.gz): demand over it instead of generated nets
     osm_file: str | None = None  # the user's OpenStreetMap extract, imported with netconvert
     vehicle_mix: tuple[tuple[str, float], ...] = ()  # (vClass, share of departures) beside passenger cars
     pedestrian_period_s: float | None = None  # a person trip every this many seconds (None: no persons)
     # added after factories, datasets and models were saved: left out of to_dict at their defaults
-    ADDED_AT_DEFAULT: ClassVar[tuple[str, ...]] = ("net_file", "osm_file", "vehicle_mix", "pedestrian_period_s")
+    ADDED_AT_DEFAULT: ClassVar[tuple[str, ...]] = ("net_file", "osm_file", "vehicle_mix", "pedestrian_period_s",
+                                                  "careless_style")
 
     @property
     def user_net(self) -> str | None:
@@ -160,6 +162,8 @@ class FactoryConfig:
             raise bad("insert_until_s", f"must be within [10, 86400] s, got {self.insert_until_s}")
         if not (isinstance(self.careless_share, int | float) and 0.0 <= self.careless_share <= 1.0):
             raise bad("careless_share", f"must be within [0, 1], got {self.careless_share}")
+        if self.careless_style not in CARELESS_STYLES:
+            raise bad("careless_style", f"must be one of {', '.join(CARELESS_STYLES)}, got {self.careless_style!r}")
         if self.net_file and self.osm_file:
             raise bad("net_file", "and {osm_file} exclude each other: give one net", also=("osm_file",))
         for name in ("net_file", "osm_file"):
@@ -329,14 +333,25 @@ def _single_junction(spec: NetSpec, where: Path) -> None:
               f"netconvert ({spec.net_id})")
 
 
-def vtypes_xml(careless_share: float, mix: tuple[tuple[str, float], ...] = ()) -> str:
-    """The drivers: ordinary Krauss drivers and a share of careless ones (see the module doc); one
-    vType per class of the mix (SUMO's default size and dynamics for that vClass)."""
+# How the careless drivers are careless. ``ignore_foes`` (what the training factory makes): they ignore
+# foes with right of way at any speed, drive through red, are impatient and follow closely.
+# ``tailgate`` (never in training: a held-out behaviour for the uncertainty evaluation): they keep
+# every right of way but follow at a quarter-second headway and half a metre, speed 30 % over the
+# limit, dawdle hard (sigma 1) and change lanes assertively into small gaps.
+CARELESS_STYLES = {
+    "ignore_foes": ('sigma="0.9" tau="0.4" impatience="1.0" speedFactor="1.15" speedDev="0.1" jmIgnoreFoeProb="0.8"'
+                    ' jmIgnoreFoeSpeed="100" jmIgnoreJunctionFoeProb="0.8" jmDriveAfterRedTime="3"'
+                    ' jmDriveAfterYellowTime="3" jmTimegapMinor="0"'),
+    "tailgate": ('sigma="1.0" tau="0.25" minGap="0.5" accel="3.5" decel="6" speedFactor="1.3" speedDev="0.1"'
+                 ' impatience="0.5" lcAssertive="5" lcCooperative="0" lcSpeedGain="5" lcImpatience="1"'),
+}
+
+
+def vtypes_xml(careless_share: float, mix: tuple[tuple[str, float], ...] = (), style: str = "ignore_foes") -> str:
+    """The drivers: ordinary Krauss drivers and a share of careless ones (see the module doc and
+    :data:`CARELESS_STYLES`); one vType per class of the mix (SUMO's default size and dynamics for that vClass)."""
     normal = '<vType id="normal" vClass="passenger" sigma="0.5" tau="1.0" impatience="0.0"/>'
-    careless = ('<vType id="careless" vClass="passenger" sigma="0.9" tau="0.4" impatience="1.0"'
-                ' speedFactor="1.15" speedDev="0.1" jmIgnoreFoeProb="0.8" jmIgnoreFoeSpeed="100"'
-                ' jmIgnoreJunctionFoeProb="0.8" jmDriveAfterRedTime="3" jmDriveAfterYellowTime="3"'
-                ' jmTimegapMinor="0" color="1,0.3,0"/>')
+    careless = f'<vType id="careless" vClass="passenger" {CARELESS_STYLES[style]} color="1,0.3,0"/>'
     share = round(float(careless_share), 6)
     normal = normal.replace("/>", f' probability="{1 - share:g}"/>')
     careless = careless.replace("/>", f' probability="{share:g}"/>')
@@ -401,7 +416,7 @@ def build_net(spec: NetSpec, config: FactoryConfig, out_dir: str | Path) -> Path
             _single_junction(spec, work)
         else:
             _netgenerate(spec, work)
-        (work / "vtypes.add.xml").write_text(vtypes_xml(config.careless_share, config.vehicle_mix))
+        (work / "vtypes.add.xml").write_text(vtypes_xml(config.careless_share, config.vehicle_mix, config.careless_style))
         _random_trips(spec, config, work)
         (work / SUMOCFG).write_text(sumocfg_xml(config.insert_until_s + 120.0, routes))
         (work / SPEC_JSON).write_text(json.dumps(spec.to_json(), indent=2, sort_keys=True) + "\n")
