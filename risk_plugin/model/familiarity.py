@@ -19,7 +19,7 @@ variance says, not ``1/eps``.
 Which way is critical: **higher is less familiar**. The served score is ``ood = d2 / threshold_d2``,
 with ``threshold_d2`` the ``quantile`` (0.99) of d2 over the fitted windows: ``ood >= 1`` means the
 window is less familiar than 99 % of the familiar ones. Fitting reads the features a
-``traffic-eval --features`` wrote (one ``runs/<net>.features.npy`` per net); the fit travels with
+``traffic-eval --features`` wrote (one ``runs/<net>.features.npz`` per net); the fit travels with
 the weights as ``familiarity.safetensors`` plus a ``familiarity`` block in ``model.json``.
 """
 from __future__ import annotations

@@ -69,6 +69,22 @@ FrameHook = Callable[[float, list[VehicleState], dict[str, dict[str, np.ndarray]
 FeatureSink = Callable[[float, list[str], dict[str, np.ndarray]], None]
 
 
+def brake_signals(cfg: PluginConfig, est: Any, *, flagged: bool, ttc_flag: bool, ood: float) -> tuple[bool, bool]:
+    """(trigger, hold) of the brake for one vehicle's prediction: what ``--react-source`` says, and with
+    ``--fallback ttc`` SUMO's TTC flag where the model calls the window unfamiliar (``ood >= 1``)."""
+    if cfg.react_source == "dpm" and cfg.fallback == "ttc" and ood >= 1.0:
+        return ttc_flag, ttc_flag  # the model does not know this window: SUMO's TTC decides
+    if cfg.react_source == "dpm":
+        # Hysteresis: brake on a confident flag, hold while the vehicle is still flagged.
+        # Releasing as soon as p_q05 dips (it flickers while a crossing car is in front)
+        # would drive the vehicle into the very car it stopped for.
+        on = cfg.react_on
+        trigger = flagged if on == "flag" else \
+            (est.p_mean if on == "p_mean" else est.p_q05) >= cfg.react_quantile_threshold
+        return bool(trigger), flagged
+    return ttc_flag, ttc_flag
+
+
 class RiskPlugin(StepListener):
     """See the module docstring; a ``traci.StepListener`` (libsumo accepts the same class)."""
 
@@ -251,18 +267,7 @@ class RiskPlugin(StepListener):
             ttc_flag = False
             if self.cfg.ttc_baseline:
                 ttc_flag = self._log_ttc(now, vid, by_id[vid], states)
-            if self.cfg.react_source == "dpm" and self.cfg.fallback == "ttc" and ood >= 1.0:
-                trigger = hold = ttc_flag  # the model does not know this window: SUMO's TTC decides
-            elif self.cfg.react_source == "dpm":
-                # Hysteresis: brake on a confident flag, hold while the vehicle is still flagged.
-                # Releasing as soon as p_q05 dips (it flickers while a crossing car is in front)
-                # would drive the vehicle into the very car it stopped for.
-                on = self.cfg.react_on
-                trigger = flagged if on == "flag" else \
-                    (est.p_mean if on == "p_mean" else est.p_q05) >= self.cfg.react_quantile_threshold
-                hold = flagged
-            else:
-                trigger = hold = ttc_flag
+            trigger, hold = brake_signals(self.cfg, est, flagged=flagged, ttc_flag=ttc_flag, ood=ood)
             if self.cfg.react == "brake":
                 self._react(vid, trigger, hold, by_id[vid].speed_mps, now)
         return dict(zip(ready, estimates, strict=True))

@@ -1,0 +1,115 @@
+"""Issue 33 end to end with real SUMO, pybullet and a tiny model: traffic-eval keeps the features,
+``familiarity`` fits them, the served ``ood`` equals the offline score, ``uncertainty`` judges it,
+and ``--fallback ttc`` hands the brake to TTC exactly where ``ood >= 1``."""
+from __future__ import annotations
+
+import json
+import math
+from types import SimpleNamespace
+
+import numpy as np
+import pyarrow.compute as pc
+import pytest
+
+from risk_plugin.errors import UserError
+from risk_plugin.plugin.config import PluginConfig
+from risk_plugin.plugin.listener import brake_signals
+from risk_plugin.plugin.risklog import read_log
+
+
+def _eval(tiny_model_dir, out, **plugin):
+    from risk_plugin.data.factory import FactoryConfig
+    from risk_plugin.judge.traffic_eval import TrafficEvalConfig, run_traffic_eval
+
+    cfg = TrafficEvalConfig(model=str(tiny_model_dir), end_s=12.0, equip_probability=1.0,
+                            factory=FactoryConfig(nets=1, seed=1, kinds=("junction",), insert_until_s=10.0),
+                            plugin=PluginConfig(samples=2, every=2, baselines=("ttc",), **plugin))
+    return cfg, run_traffic_eval(cfg, out=out, features=True)
+
+
+@pytest.mark.slow
+def test_features_fit_serve_and_judge(tmp_path, tiny_model_dir, one_torch_thread):
+    from risk_plugin.judge.traffic_eval import run_traffic_eval
+    from risk_plugin.judge.uncertainty import eval_rows, judge_uncertainty, write_fitted_model
+    from risk_plugin.model.checkpoint import load, read_meta
+
+    cfg, report = _eval(tiny_model_dir, tmp_path / "fit", signals=("gal_std",), gal_samples=2)
+    net = next(iter(report["nets"]))
+    log = read_log(tmp_path / "fit" / "runs" / f"{net}.parquet")
+    dpm = log.filter(pc.equal(log.column("method"), "dpm"))
+    with np.load(tmp_path / "fit" / "runs" / f"{net}.features.npz") as z:
+        # one feature row per DPM row, in the log's order
+        assert z["vehicle_id"].tolist() == dpm.column("vehicle_id").to_pylist()
+        assert np.allclose(z["time_s"], dpm.column("time_s").to_numpy())
+        assert z["fused"].shape[0] == dpm.num_rows > 20 and z["hidden"].shape == (dpm.num_rows, 8)
+    gal = dpm.column("gal_std").to_numpy()
+    assert np.isfinite(gal).all() and (gal >= 0).all()  # a spread over 2 Gal-scope passes per row
+    ttc = log.filter(pc.equal(log.column("method"), "ttc"))
+    assert np.isnan(ttc.column("gal_std").to_numpy()).all()  # baselines carry no DPM signal
+
+    # an evaluation run before --features is run again (its nets lack the files), not kept
+    (tmp_path / "fit" / "runs" / f"{net}.features.npz").unlink()
+    run_traffic_eval(cfg, out=tmp_path / "fit", features=True)
+    assert (tmp_path / "fit" / "runs" / f"{net}.features.npz").is_file()
+
+    block = write_fitted_model(tiny_model_dir, [tmp_path / "fit"], tmp_path / "fitted", components=4, quantile=0.9,
+                               command="test")
+    assert block["rows"] == dpm.num_rows and block["nets"] == 1 and block["quantile"] == 0.9
+    assert set(block["signal_cutoffs"]) == {"p_std", "gal_std"}
+    assert block["signal_cutoffs"]["gal_std"] == pytest.approx(np.quantile(gal, 0.9))
+    model, meta = load(tmp_path / "fitted")
+    assert model.familiarity is not None and read_meta(tmp_path / "fitted")["familiarity"]["sha256"] == block["sha256"]
+    rows, _ = eval_rows(tmp_path / "fit", model.familiarity)
+    offline = rows.column("ood").to_numpy()
+    # the threshold is the fit's own 0.9 quantile: a tenth of the fitted windows at or above 1
+    assert np.mean(offline >= 1.0) == pytest.approx(0.1, abs=1.5 / len(offline) + 0.01)
+
+    # served: the same traffic with the fitted model logs ood, and it is the offline score
+    cfg2, _ = _eval(tmp_path / "fitted", tmp_path / "served")
+    served = read_log(tmp_path / "served" / "runs" / f"{net}.parquet")
+    s_dpm = served.filter(pc.equal(served.column("method"), "dpm"))
+    assert s_dpm.column("vehicle_id").to_pylist() == dpm.column("vehicle_id").to_pylist()
+    # (the kept features are float16, the served ones float32: up to about 1 % apart on this tiny fit)
+    assert np.allclose(s_dpm.column("ood").to_numpy(), offline, rtol=2e-2, atol=2e-3)
+    assert "gal_std" not in served.column_names  # only the signals asked for
+
+    # a dark camera: another evaluation, judged against the familiar one
+    _eval(tmp_path / "fitted", tmp_path / "dark", image_fault="dark")
+    res = judge_uncertainty(tmp_path / "fit", {"dark": tmp_path / "dark"}, familiarity=model.familiarity)
+    sig = res["kinds"]["dark"]["signals"]
+    assert set(sig) == {"p_std", "gal_std", "ood", "ood_hidden"}
+    assert sig["gal_std"]["auroc"] is None  # the dark run did not log gal_std
+    assert 0.0 <= sig["ood"]["auroc"] <= 1.0 and sig["ood"]["familiar_above_cutoff"] == pytest.approx(
+        np.mean(offline >= 1.0))
+    g = res["guard"]
+    assert g["all"]["rows"] == 2 * dpm.num_rows  # both evaluations pooled (no vehicle left out: no contacts)
+    assert g["ood"]["certain"]["rows"] == round(g["all"]["rows"] * (1 - g["ood"]["share_uncertain"]))
+    json.dumps(res)  # the report is JSON as written
+
+
+def test_fallback_hands_the_brake_to_ttc_only_where_the_model_does_not_know():
+    est = SimpleNamespace(p_mean=0.9, p_q05=0.8)
+    dpm = PluginConfig(react="brake", react_quantile_threshold=0.5)
+    fb = PluginConfig(react="brake", react_quantile_threshold=0.5, fallback="ttc")
+    # familiar window: the DPM decides, with or without the fallback
+    for cfg in (dpm, fb):
+        assert brake_signals(cfg, est, flagged=True, ttc_flag=False, ood=0.5) == (True, True)
+    # unfamiliar window: with the fallback TTC decides both the trigger and the hold
+    assert brake_signals(fb, est, flagged=True, ttc_flag=False, ood=1.0) == (False, False)
+    assert brake_signals(fb, SimpleNamespace(p_mean=0.0, p_q05=0.0), flagged=False, ttc_flag=True,
+                         ood=3.0) == (True, True)
+    assert brake_signals(dpm, est, flagged=True, ttc_flag=False, ood=3.0) == (True, True)
+    # no familiarity score (NaN) never falls back; a TTC source ignores the DPM whatever ood says
+    assert brake_signals(fb, est, flagged=True, ttc_flag=False, ood=math.nan) == (True, True)
+    ttc = PluginConfig(react="brake", react_source="ttc", fallback="ttc")
+    assert brake_signals(ttc, est, flagged=True, ttc_flag=False, ood=0.1) == (False, False)
+
+
+def test_fallback_without_a_fit_is_refused_before_sumo_starts(tmp_path, tiny_model_dir):
+    from risk_plugin.plugin.run import RunConfig, run
+
+    log = tmp_path / "risk.parquet"
+    with pytest.raises(UserError, match="familiarity"):
+        run(RunConfig(scenario="from_right", model=str(tiny_model_dir), log=str(log),
+                      plugin=PluginConfig(samples=2, react="brake", fallback="ttc")))
+    assert not log.exists()

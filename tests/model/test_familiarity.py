@@ -1,0 +1,370 @@
+"""Familiarity: the probabilistic-PCA Mahalanobis distance worked out by hand, the moments, the fit's
+threshold, the file it travels in (and every way that file can be wrong), and the checkpoint round trip."""
+from __future__ import annotations
+
+import hashlib
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from risk_plugin.errors import UserError
+from risk_plugin.model import checkpoint
+from risk_plugin.model.dpm import DPM, ModelConfig, mc_predict
+from risk_plugin.model.familiarity import (
+    FILE,
+    FeatureMoments,
+    GaussianFit,
+    feature_dims,
+    fit_familiarity,
+    load_familiarity,
+    save_familiarity,
+    to_tensors,
+)
+
+DIMS = {"fused": 5, "hidden": 3}  # a fake model's feature widths (load_familiarity's feature_dims)
+
+
+def _rows(n: int, stds, *, seed: int = 0, mean=None) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    x = rng.normal(size=(n, len(stds))) * np.asarray(stds, dtype=np.float64)
+    return x + (0.0 if mean is None else np.asarray(mean, dtype=np.float64))
+
+
+def _cov_of(mean, comps, variances, s2) -> np.ndarray:
+    """The covariance a probabilistic-PCA fit stands for: its components' variances plus s2 elsewhere."""
+    d = mean.shape[0]
+    return comps.T @ np.diag(variances) @ comps + s2 * (np.eye(d) - comps.T @ comps)
+
+
+def _fam(seed: int = 0):
+    rows = {"fused": [_rows(300, [3.0, 2.0, 1.0, 0.5, 0.2], seed=seed)],
+            "hidden": [_rows(300, [1.0, 4.0, 0.3], seed=seed + 1)]}
+    return fit_familiarity(rows, components=2, quantile=0.9, provenance={"fitted_on": ["here"]})
+
+
+# -- the distance by hand ---------------------------------------------------------------------------
+def test_d2_by_hand_axis_component():
+    # one kept direction e1 with variance 4; the other two share the residual variance 1
+    fit = GaussianFit(mean=np.zeros(3), components=np.array([[1.0, 0.0, 0.0]]), variances=np.array([4.0]),
+                      residual_variance=1.0, threshold_d2=1.5)
+    x = np.array([[2.0, 1.0, 1.0],    # 2^2/4 + (1 + 1)/1 = 3
+                  [0.0, 0.0, 0.0],    # at the mean: 0
+                  [-4.0, 0.0, 3.0]])  # 16/4 + 9/1 = 13
+    np.testing.assert_allclose(fit.d2(x), [3.0, 0.0, 13.0])
+    np.testing.assert_allclose(fit.score(x), [2.0, 0.0, 13.0 / 1.5])  # d2 / threshold
+
+
+def test_d2_by_hand_oblique_component_and_mean():
+    # kept direction (1, 1, 0)/sqrt2 with variance 2, residual variance 0.5, mean (1, 0, -1)
+    v = np.array([[1.0, 1.0, 0.0]]) / np.sqrt(2.0)
+    fit = GaussianFit(mean=np.array([1.0, 0.0, -1.0]), components=v, variances=np.array([2.0]),
+                      residual_variance=0.5, threshold_d2=3.0)
+    # z = x - mean = (1, 1, 1): projection sqrt2 -> 2/2 = 1; residual |z|^2 - 2 = 1 -> 1/0.5 = 2; d2 = 3
+    # z = (1, -1, 0): orthogonal to v -> residual 2 -> 2/0.5 = 4
+    x = np.array([[2.0, 1.0, 0.0], [2.0, -1.0, -1.0]])
+    np.testing.assert_allclose(fit.d2(x), [3.0, 4.0])
+    np.testing.assert_allclose(fit.score(x), [1.0, 4.0 / 3.0])
+
+
+def test_d2_refuses_features_of_another_width():
+    fit = GaussianFit(np.zeros(3), np.eye(3)[:1], np.ones(1), 1.0, 1.0)
+    with pytest.raises(ValueError, match=r"\[N, 3\]"):
+        fit.d2(np.zeros((2, 4)))
+
+
+def test_all_but_one_components_is_the_exact_mahalanobis_distance():
+    stds = [3.0, 2.0, 1.0, 0.5]
+    x = _rows(500, stds, seed=1)
+    m = FeatureMoments(4)
+    m.add(x)
+    mean, comps, variances, s2 = m.fit(components=3)  # D - 1 kept: the residual is one direction
+    fit = GaussianFit(mean, comps, variances, s2, 1.0)
+    mu, cov = x.mean(axis=0), np.cov(x, rowvar=False)
+    q = _rows(20, [4.0] * 4, seed=2)
+    z = q - mu
+    exact = np.einsum("nd,de,ne->n", z, np.linalg.inv(cov), z)
+    np.testing.assert_allclose(fit.d2(q), exact, rtol=1e-8)
+    # the fitted variances are the known ones (sorted), within sampling error
+    np.testing.assert_allclose(np.r_[variances, s2], np.square(stds), rtol=0.15)
+    # one component only is not the full distance (the two middle directions then share one variance)
+    m1 = GaussianFit(*m.fit(components=1), 1.0)
+    assert not np.allclose(m1.d2(q), exact, rtol=1e-3)
+
+
+def test_components_are_capped_at_d_minus_1_and_rows_minus_1():
+    m = FeatureMoments(4)
+    m.add(_rows(50, [1.0, 2.0, 3.0, 4.0]))
+    assert m.fit(components=100)[1].shape == (3, 4)
+    m = FeatureMoments(4)
+    m.add(_rows(3, [1.0, 2.0, 3.0, 4.0]))  # 3 rows span 2 directions around their mean
+    _, comps, _, _ = m.fit(components=100)
+    assert comps.shape == (2, 4)
+    np.testing.assert_allclose(comps @ comps.T, np.eye(2), atol=1e-10)  # rows orthonormal
+
+
+# -- moments ------------------------------------------------------------------------------------------
+def test_moments_in_chunks_equal_numpy_on_all_rows():
+    x = _rows(10, [2.0, 1.0, 0.5], seed=3, mean=[10.0, -5.0, 1.0])
+    chunked = FeatureMoments(3)
+    for part in (x[:3], x[3:4], x[4:]):
+        chunked.add(part)
+    whole = FeatureMoments(3)
+    whole.add(x)
+    assert chunked.n == 10
+    for m in (chunked, whole):
+        mean, comps, variances, s2 = m.fit(components=2)  # D - 1: the fit holds the whole covariance
+        np.testing.assert_allclose(mean, np.mean(x, axis=0), rtol=1e-12)
+        np.testing.assert_allclose(_cov_of(mean, comps, variances, s2), np.cov(x, rowvar=False, ddof=1),
+                                   rtol=1e-9, atol=1e-12)
+
+
+def test_moments_refuse_nan_and_inf_and_keep_what_they_had():
+    m = FeatureMoments(2)
+    m.add(np.array([[1.0, 2.0], [3.0, 4.0]]))
+    for bad in (np.array([[np.nan, 1.0]]), np.array([[1.0, np.inf]])):
+        with pytest.raises(ValueError, match="NaN"):
+            m.add(bad)
+    assert m.n == 2
+    np.testing.assert_allclose(m.fit(components=1)[0], [2.0, 3.0])  # the refused rows left no trace
+
+
+@pytest.mark.parametrize("n", [0, 1])
+def test_moments_need_two_rows(n):
+    m = FeatureMoments(3)
+    if n:
+        m.add(np.ones((n, 3)))
+    with pytest.raises(UserError, match="at least 2"):
+        m.fit(components=1)
+
+
+# -- fit_familiarity ----------------------------------------------------------------------------------
+def test_threshold_is_the_quantile_of_the_fitted_rows_own_d2():
+    stds = [3.0, 2.0, 1.0, 0.5, 0.2]
+    parts = [_rows(700, stds, seed=4), _rows(600, stds, seed=5), _rows(700, stds, seed=6)]
+    fam = fit_familiarity({"fused": parts}, components=2, quantile=0.9)
+    fit = fam.fits["fused"]
+    allrows = np.concatenate(parts)
+    assert fit.threshold_d2 == pytest.approx(np.quantile(fit.d2(allrows), 0.9))
+    share = float(np.mean(fit.score(allrows) >= 1.0))
+    assert share == pytest.approx(0.1, abs=0.02)
+    # rows far from the data are far less familiar than the cutoff
+    far = allrows[:50] + 30.0
+    assert fit.score(far).min() > 50.0
+    assert fam.block["rows"] == 2000 and fam.block["quantile"] == 0.9 and fam.block["features"] == ["fused"]
+
+
+def test_fit_per_kind_and_provenance_in_the_block():
+    fam = _fam()
+    assert sorted(fam.fits) == ["fused", "hidden"]
+    assert fam.fits["fused"].dim == 5 and fam.fits["hidden"].dim == 3
+    assert fam.block["features"] == ["fused", "hidden"] and fam.block["fitted_on"] == ["here"]
+    # Familiarity.score reads the named kind, a torch tensor as well as an array
+    x = _rows(4, [1.0] * 3, seed=9)
+    np.testing.assert_allclose(fam.score({"hidden": torch.from_numpy(x)}, "hidden"), fam.fits["hidden"].score(x))
+
+
+@pytest.mark.parametrize("quantile", [0.2, 1.0, 0.4999])
+def test_invalid_quantile_is_a_user_error(quantile):
+    with pytest.raises(UserError, match="quantile"):
+        fit_familiarity({"fused": [_rows(20, [1.0, 1.0])]}, quantile=quantile)
+
+
+def test_no_rows_of_a_kind_is_a_user_error():
+    with pytest.raises(UserError, match="no fused feature rows"):
+        fit_familiarity({"fused": [np.zeros((0, 3))]})
+
+
+# -- the file ------------------------------------------------------------------------------------------
+def test_save_load_round_trip(tmp_path):
+    fam = _fam()
+    block = save_familiarity(tmp_path, fam)
+    data = (tmp_path / FILE).read_bytes()
+    assert block["sha256"] == hashlib.sha256(data).hexdigest() and block["file"] == FILE
+    back = load_familiarity(tmp_path, json.loads(json.dumps(block)), feature_dims=DIMS)  # as model.json holds it
+    assert sorted(back.fits) == ["fused", "hidden"]
+    for kind, x in (("fused", _rows(30, [5.0] * 5, seed=7)), ("hidden", _rows(30, [5.0] * 3, seed=8))):
+        f = fam.fits[kind]
+        # stored as float32: the loaded fit is the float32 rounding of the fitted one, exactly
+        f32 = GaussianFit(*(a.astype(np.float32).astype(np.float64) for a in (f.mean, f.components, f.variances)),
+                          float(np.float32(f.residual_variance)), float(np.float32(f.threshold_d2)))
+        np.testing.assert_array_equal(back.fits[kind].score(x), f32.score(x))
+        np.testing.assert_allclose(back.fits[kind].score(x), f.score(x), rtol=1e-5)
+    # and saving what was loaded writes the same bytes (float32 -> float32 is exact)
+    again = tmp_path / "again"
+    again.mkdir()
+    assert save_familiarity(again, back)["sha256"] == block["sha256"]
+
+
+def test_corrupt_file_is_a_user_error(tmp_path):
+    block = save_familiarity(tmp_path, _fam())
+    path = tmp_path / FILE
+    data = bytearray(path.read_bytes())
+    data[:8] = b"\xff" * 8  # the header length: absurd
+    path.write_bytes(bytes(data))
+    block["sha256"] = hashlib.sha256(bytes(data)).hexdigest()  # so the sha check is not what catches it
+    with pytest.raises(UserError, match="corrupt"):
+        load_familiarity(tmp_path, block, feature_dims=DIMS)
+
+
+def test_changed_bytes_fail_the_sha256(tmp_path):
+    block = save_familiarity(tmp_path, _fam())
+    path = tmp_path / FILE
+    data = bytearray(path.read_bytes())
+    data[-1] ^= 0x01  # one bit of the last tensor
+    path.write_bytes(bytes(data))
+    with pytest.raises(UserError, match="sha256"):
+        load_familiarity(tmp_path, block, feature_dims=DIMS)
+
+
+def test_missing_file_is_a_user_error(tmp_path):
+    block = save_familiarity(tmp_path, _fam())
+    (tmp_path / FILE).unlink()
+    with pytest.raises(UserError, match="cannot be read"):
+        load_familiarity(tmp_path, block, feature_dims=DIMS)
+
+
+def test_width_mismatch_is_a_user_error(tmp_path):
+    block = save_familiarity(tmp_path, _fam())
+    with pytest.raises(UserError, match=r"'fused' fit is for 5-wide features, the model's are 6"):
+        load_familiarity(tmp_path, block, feature_dims={"fused": 6, "hidden": 3})
+    with pytest.raises(UserError, match=r"'hidden' fit .* model's are None"):
+        load_familiarity(tmp_path, block, feature_dims={"fused": 5})
+
+
+def test_bad_blocks_are_user_errors(tmp_path):
+    block = save_familiarity(tmp_path, _fam())
+    for bad in (None, [1], {**block, "file": "other.safetensors"}):
+        with pytest.raises(UserError, match="familiarity must be an object"):
+            load_familiarity(tmp_path, bad, feature_dims=DIMS)
+    with pytest.raises(UserError, match="no complete 'extra' fit"):
+        load_familiarity(tmp_path, {**block, "features": ["fused", "extra"]}, feature_dims=DIMS)
+    with pytest.raises(UserError, match="no 'fused' features"):
+        load_familiarity(tmp_path, {**block, "features": ["hidden"]}, feature_dims=DIMS)
+
+
+def _write_tensors(directory, tensors) -> dict:
+    from safetensors.torch import save as st_save
+
+    data = st_save(tensors)
+    (directory / FILE).write_bytes(data)
+    return {"file": FILE, "features": ["fused"], "sha256": hashlib.sha256(data).hexdigest()}
+
+
+@pytest.mark.parametrize("where", ["mean", "components", "variances", "s2_nan", "threshold_zero", "variance_zero"])
+def test_nan_or_nonpositive_values_are_user_errors(tmp_path, where):
+    t = {k: v for k, v in to_tensors(_fam()).items() if k.startswith("fused.")}
+    if where in ("mean", "components", "variances"):
+        t[f"fused.{where}"].view(-1)[0] = float("nan")
+    elif where == "s2_nan":
+        t["fused.scalars"][0] = float("nan")
+    elif where == "threshold_zero":
+        t["fused.scalars"][1] = 0.0
+    else:
+        t["fused.variances"][1] = 0.0
+    block = _write_tensors(tmp_path, t)
+    with pytest.raises(UserError, match=r"NaN/inf or a variance <= 0"):
+        load_familiarity(tmp_path, block, feature_dims=DIMS)
+
+
+# -- with a model ---------------------------------------------------------------------------------------
+def _batch(b: int, *, seed: int = 0, k: int = 1, size: int = 32, t: int = 5) -> dict[str, torch.Tensor]:
+    g = torch.Generator().manual_seed(seed)
+    return {"images": torch.randint(0, 256, (b, k, t, 3, size, size), dtype=torch.uint8, generator=g),
+            "state": torch.randn(b, t, 10, generator=g), "action": torch.randn(b, t, 2, generator=g)}
+
+
+def _features(model: DPM, batch) -> dict[str, torch.Tensor]:
+    d: dict[str, torch.Tensor] = {}
+    with torch.no_grad():
+        logits = model(batch["images"], batch["state"], batch["action"], n_samples=0, features_out=d)
+    d["logits"] = logits
+    return d
+
+
+def test_features_are_what_the_head_reads(tiny_model_dir):
+    model, _ = checkpoint.load(tiny_model_dir)
+    # 1 camera x 4 filters x (32/8)^2 grid + 8 LSTM units; head_hidden 8
+    assert feature_dims(model) == {"fused": 1 * 4 * 4 * 4 + 8, "hidden": 8}
+    batch = _batch(6)
+    d = _features(model, batch)
+    assert d["fused"].shape == (6, 72) and d["hidden"].shape == (6, 8)
+    with torch.no_grad():
+        np.testing.assert_allclose(d["hidden"].numpy(), model.head_fc(d["fused"]).numpy(), rtol=1e-5, atol=1e-6)
+        logits = model.head_out(torch.relu(d["hidden"])).view(1, -1)
+    np.testing.assert_allclose(d["logits"].numpy(), logits.numpy(), rtol=1e-5, atol=1e-6)
+    # a Gal-scope model's stochastic passes rerun the branches: no deterministic features then
+    empty: dict[str, torch.Tensor] = {}
+    with torch.no_grad():
+        model(batch["images"], batch["state"], batch["action"], n_samples=2, features_out=empty)
+    assert empty == {}
+
+
+def test_checkpoint_carries_the_fit(tiny_model_dir, tmp_path):
+    model, meta = checkpoint.load(tiny_model_dir)
+    assert model.familiarity is None
+    d = _features(model, _batch(40, seed=1))
+    fam = fit_familiarity({k: [d[k].numpy().astype(np.float64)] for k in ("fused", "hidden")},
+                          components=8, quantile=0.9)
+    keep = {k: v for k, v in meta.items() if k not in checkpoint.RESERVED}
+    fitted = checkpoint.save(tmp_path / "fitted", model, keep, familiarity=fam)
+    m2, meta2 = checkpoint.load(fitted)
+    assert m2.familiarity is not None and meta2["note"] == "untrained, for tests"
+    assert meta2["familiarity"]["sha256"] == hashlib.sha256((fitted / FILE).read_bytes()).hexdigest()
+    probe = _features(m2, _batch(5, seed=2))
+    for kind in ("fused", "hidden"):
+        np.testing.assert_allclose(m2.familiarity.score(probe, kind), fam.score(probe, kind), rtol=1e-5)
+    # the fitted rows score below 1 in about 90 % of cases (the 0.9 quantile), reloaded too
+    assert np.mean(m2.familiarity.score(d) < 1.0) == pytest.approx(0.9, abs=0.05)
+
+    # saved again with the default familiarity="model": the model's own fit goes along, bytes unchanged
+    keep2 = {k: v for k, v in meta2.items() if k not in checkpoint.RESERVED}
+    copy = checkpoint.save(tmp_path / "copy", m2, keep2)
+    m3, meta3 = checkpoint.load(copy)
+    assert m3.familiarity is not None
+    assert meta3["familiarity"]["sha256"] == meta2["familiarity"]["sha256"]
+    np.testing.assert_array_equal(m3.familiarity.score(probe), m2.familiarity.score(probe))
+
+    # familiarity=None: no fit written, none named, none loaded
+    bare = checkpoint.save(tmp_path / "bare", m2, keep2, familiarity=None)
+    assert not (bare / FILE).exists()
+    assert "familiarity" not in json.loads((bare / checkpoint.META).read_text())
+    assert checkpoint.load(bare)[0].familiarity is None
+
+
+def test_checkpoint_with_a_width_mismatched_fit_is_refused(tiny_model_dir, tmp_path):
+    model, meta = checkpoint.load(tiny_model_dir)
+    wrong = fit_familiarity({"fused": [_rows(50, [1.0] * 7)]}, components=2)  # 7-wide, the model's are 72
+    keep = {k: v for k, v in meta.items() if k not in checkpoint.RESERVED}
+    out = checkpoint.save(tmp_path / "wrong", model, keep, familiarity=wrong)
+    with pytest.raises(UserError, match="7-wide features, the model's are 72"):
+        checkpoint.load(out)
+
+
+def _model(scope: str) -> DPM:
+    torch.manual_seed(0)
+    cfg = ModelConfig(cameras=("dash",), image_size=32, state_dim=10, action_dim=2, stem_stride=8, filters=4,
+                      stem_channels=4, lstm_hidden=8, head_hidden=8, mc_scope=scope)
+    return DPM(cfg).eval()
+
+
+@pytest.mark.parametrize("scope", ["head", "gal"])
+@pytest.mark.parametrize("max_rows", [None, 12])
+def test_mc_predict_features_change_nothing(scope, max_rows):
+    model = _model(scope)
+    batch = _batch(4, seed=3)
+    plain = mc_predict(model, batch, 10, seed=5, max_rows=max_rows)
+    d: dict[str, torch.Tensor] = {}
+    with_features = mc_predict(model, batch, 10, seed=5, max_rows=max_rows, features_out=d)
+    torch.testing.assert_close(with_features, plain, rtol=0, atol=0)
+    assert float(plain.std(dim=0).max()) > 0  # the passes differ: dropout is on
+    # the features are those of the deterministic net
+    det = _features(model, batch)
+    torch.testing.assert_close(d["fused"], det["fused"])
+    torch.testing.assert_close(d["hidden"], det["hidden"])
+    # n_samples=0: the deterministic probabilities, features as well
+    d0: dict[str, torch.Tensor] = {}
+    p0 = mc_predict(model, batch, 0, seed=5, features_out=d0)
+    torch.testing.assert_close(p0, torch.sigmoid(det["logits"]))
+    torch.testing.assert_close(d0["fused"], det["fused"])
