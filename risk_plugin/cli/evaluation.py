@@ -339,6 +339,9 @@ def add_familiarity(sub: argparse._SubParsersAction) -> None:
                    help=f"leading components the Gaussian keeps (default: {DEFAULT_COMPONENTS})")
     p.add_argument("--quantile", type=float, default=DEFAULT_QUANTILE,
                    help=f"the fitted windows' quantile where ood is 1 (default: {DEFAULT_QUANTILE})")
+    p.add_argument("--per-class", action="store_true",
+                   help="one Gaussian for the windows a collision follows within the horizon and one for the rest "
+                        "(a window scores under the class it is nearer): rare dangerous windows are not unfamiliar")
     p.set_defaults(func=_cmd_familiarity)
 
 
@@ -352,7 +355,7 @@ def _cmd_familiarity(args: argparse.Namespace) -> int:
     if args.components < 1:
         raise UserError(f"--components must be >= 1, got {args.components}")
     block = write_fitted_model(args.model, args.evals, args.out, components=args.components, quantile=args.quantile,
-                               command=command_line(args, ["risk-plugin", "familiarity"]),
+                               command=command_line(args, ["risk-plugin", "familiarity"]), per_class=args.per_class,
                                log=lambda m: print(m, file=sys.stderr, flush=True))
     print(f"familiarity of {block['rows']} windows ({block['nets']} nets) written to {args.out}")
     return 0

@@ -34,6 +34,7 @@ from risk_plugin.errors import UserError
 
 SIGNALS = ("p_std", "gal_std", "ood", "ood_hidden")
 FRAME_S = 0.05
+MIN_CLASS_ROWS = 20  # a class-conditional fit needs this many windows of a class
 SUMMARY_BUDGETS = (1, 2, 3, 5, 7, 10, 15, 20)  # per equipped hour: the part of the trade-off a user runs at
 
 
@@ -118,7 +119,7 @@ def eval_rows(eval_dir: str | Path, familiarity: Any = None) -> tuple[Any, dict[
                 raise UserError(f"{eval_dir}: net {net_id}'s features do not match its risk log row for row "
                                 f"(a run written by another traffic-eval?)")
             for name, kind in (("ood", "fused"), ("ood_hidden", "hidden")):
-                cols[name] = pa.array(familiarity.fits[kind].score(feats[kind]) if kind in familiarity.fits
+                cols[name] = pa.array(familiarity.score(feats, kind) if familiarity.has(kind)
                                       else np.full(len(vids), np.nan))
         for name, col in cols.items():
             if name in dpm.column_names:
@@ -140,23 +141,46 @@ def signal_values(rows: Any, signal: str) -> np.ndarray:
 
 
 # -- fitting ----------------------------------------------------------------------------------------
-def fit_from_evals(model_dir: str | Path, evals: Sequence[str | Path], *, components: int, quantile: float) -> Any:
+def fit_from_evals(model_dir: str | Path, evals: Sequence[str | Path], *, components: int, quantile: float,
+                   per_class: bool = False) -> Any:
     """A familiarity fit of the model in ``model_dir`` on the features of ``evals``, with the cutoffs of
-    the logged signals (p_std, gal_std) at the same quantile of those windows."""
+    the logged signals (p_std, gal_std) at the same quantile of those windows. ``per_class``: one
+    Gaussian for the windows a collision follows within the horizon (any contact) and one for the
+    rest (DDU's class-conditional density), so a rare dangerous window is not unfamiliar for being rare."""
     from risk_plugin.model.checkpoint import weights_sha256
-    from risk_plugin.model.familiarity import FEATURES, Familiarity, fit_familiarity
+    from risk_plugin.model.familiarity import CLASS_SEP, FEATURES, Familiarity, fit_familiarity
+    from risk_plugin.plugin.risklog import HORIZON_S
 
     sha = weights_sha256(model_dir)
-    rows: dict[str, list[np.ndarray]] = {k: [] for k in FEATURES}
+    rows: dict[str, list[np.ndarray]] = {}
     nets = 0
     for e in evals:
-        for _, feats in eval_features(e, weights_sha256=sha):
+        table, _ = eval_rows(e) if per_class else (None, None)
+        by_net = {}
+        if table is not None:
+            ahead = np.nan_to_num(table.column("time_to_collision_s").to_numpy(zero_copy_only=False).astype(float),
+                                  nan=np.inf) <= HORIZON_S
+            nets_col = np.asarray(table.column("net").to_pylist(), dtype=object)
+            by_net = {n: ahead[nets_col == n] for n in dict.fromkeys(nets_col.tolist())}
+        for net_id, feats in eval_features(e, weights_sha256=sha):
             for k in FEATURES:
-                if len(feats[k]):
-                    rows[k].append(feats[k].astype(np.float64))
+                x = feats[k].astype(np.float64)
+                if not len(x):
+                    continue
+                if per_class:
+                    pos = by_net[net_id]
+                    if len(pos) != len(x):
+                        raise UserError(f"{e}: net {net_id}'s features do not match its risk log row for row")
+                    rows.setdefault(k, []).append(x[~pos])
+                    rows.setdefault(k + CLASS_SEP + "collision", []).append(x[pos])
+                else:
+                    rows.setdefault(k, []).append(x)
             nets += 1
+    # a class with too few windows for a Gaussian (no collision in the runs) is left out
+    rows = {k: v for k, v in rows.items() if CLASS_SEP not in k or sum(map(len, v)) >= MIN_CLASS_ROWS}
+    classes = ["calm", "collision"] if any(CLASS_SEP in k for k in rows) else ["calm"] if per_class else ["all"]
     fam = fit_familiarity(rows, components=components, quantile=quantile,
-                          provenance={"fitted_on": [str(Path(e)) for e in evals], "nets": nets})
+                          provenance={"fitted_on": [str(Path(e)) for e in evals], "nets": nets, "classes": classes})
     logged: dict[str, list[np.ndarray]] = {"p_std": [], "gal_std": []}
     for e in evals:
         table, _ = eval_rows(e)
@@ -169,7 +193,7 @@ def fit_from_evals(model_dir: str | Path, evals: Sequence[str | Path], *, compon
 
 
 def write_fitted_model(model_dir: str | Path, evals: Sequence[str | Path], out: str | Path, *, components: int,
-                       quantile: float, command: str, log: Any = None) -> dict[str, Any]:
+                       quantile: float, command: str, per_class: bool = False, log: Any = None) -> dict[str, Any]:
     """Copy the model to ``out`` with a familiarity fit on ``evals``; returns the model.json block."""
     from risk_plugin.files import atomic_write_text, check_output_dir
     from risk_plugin.model import checkpoint
@@ -180,7 +204,7 @@ def write_fitted_model(model_dir: str | Path, evals: Sequence[str | Path], out: 
     out = check_output_dir(out, what="--out")
     if out.resolve() == src.resolve():
         raise UserError(f"--out {out} is the model itself; write the fitted copy elsewhere")
-    fam = fit_from_evals(src, evals, components=components, quantile=quantile)
+    fam = fit_from_evals(src, evals, components=components, quantile=quantile, per_class=per_class)
     fam = type(fam)(fam.fits, {**fam.block, "command": command})
     model, meta = checkpoint.load(src)
     keep = {k: v for k, v in meta.items() if k not in checkpoint.RESERVED}
@@ -206,7 +230,9 @@ FIT_END = "<!-- familiarity: end -->"
 
 def fit_card_section(block: dict[str, Any]) -> str:
     return (f"## Familiarity (risk.ood)\n\n`{block.get('command', '')}`\n\n"
-            f"A probabilistic-PCA Gaussian ({block['components']} components) of the fused features of "
+            f"A probabilistic-PCA Gaussian ({block['components']} components"
+            f"{', one per class: ' + ' and '.join(block['classes']) if len(block.get('classes', [])) > 1 else ''}) "
+            f"of the fused features of "
             f"{block['rows']} windows of {block['nets']} nets ({', '.join(block['fitted_on'])}); `ood` is each "
             f"window's Mahalanobis distance over the {block['quantile']:g} quantile of those windows' own: "
             f"`ood >= 1` is a window less familiar than {block['quantile']:.0%} of them.\n")
@@ -279,7 +305,7 @@ def judge_uncertainty(familiar: str | Path, unfamiliar: dict[str, str | Path], *
     if familiarity is not None:
         q = familiarity.block.get("quantile")
         cutoffs.update(familiarity.block.get("signal_cutoffs") or {})
-        cutoffs["ood_hidden"] = 1.0 if "hidden" in familiarity.fits else math.nan
+        cutoffs["ood_hidden"] = 1.0 if familiarity.has("hidden") else math.nan
     else:
         q = None
     say(f"uncertainty: familiar {familiar}")

@@ -35,6 +35,7 @@ from risk_plugin.errors import UserError
 
 FILE = "familiarity.safetensors"
 FEATURES = ("fused", "hidden")  # which features a fit reads (DPM.forward features_out)
+CLASS_SEP = "|"  # "fused|collision": the fit of one class of windows
 DEFAULT_COMPONENTS = 64
 DEFAULT_QUANTILE = 0.99
 
@@ -103,15 +104,27 @@ class FeatureMoments:
 
 @dataclass(frozen=True)
 class Familiarity:
-    """The fits of a model (one per feature kind in :data:`FEATURES`) and where they came from."""
+    """The fits of a model and where they came from. A key of ``fits`` is a feature kind of
+    :data:`FEATURES` (``"fused"``), or a kind and a class (``"fused|collision"``): a class-conditional
+    fit (DDU's Gaussian per class) keeps one Gaussian per class of windows, and a window's score is
+    its score under the class it is most familiar to."""
 
     fits: dict[str, GaussianFit]
     block: dict[str, Any]  # the model.json "familiarity" block (provenance, quantile, components)
 
+    def keys_of(self, kind: str) -> list[str]:
+        return [k for k in self.fits if k == kind or k.startswith(kind + CLASS_SEP)]
+
+    def has(self, kind: str) -> bool:
+        return bool(self.keys_of(kind))
+
     def score(self, features: dict[str, Any], kind: str = "fused") -> np.ndarray:
         x = features[kind]
         x = x.detach().cpu().numpy() if hasattr(x, "detach") else np.asarray(x)
-        return self.fits[kind].score(x)
+        keys = self.keys_of(kind)
+        if not keys:
+            raise KeyError(f"no {kind!r} fit")
+        return np.min([self.fits[k].score(x) for k in keys], axis=0)
 
 
 def fit_familiarity(rows: dict[str, list[np.ndarray]], *, components: int = DEFAULT_COMPONENTS,
@@ -133,7 +146,8 @@ def fit_familiarity(rows: dict[str, list[np.ndarray]], *, components: int = DEFA
         fit = GaussianFit(mean, comps, variances, s2, 1.0)
         d2 = np.concatenate([fit.d2(a) for a in arrays])
         fits[kind] = GaussianFit(mean, comps, variances, s2, float(np.quantile(d2, quantile)))
-        n_rows = moments.n
+        if kind.split(CLASS_SEP, 1)[0] == "fused":
+            n_rows += moments.n
     block = {"file": FILE, "quantile": quantile, "components": components, "rows": n_rows,
              "features": sorted(fits), **(provenance or {})}
     return Familiarity(fits, block)
@@ -190,7 +204,7 @@ def load_familiarity(directory: str | Path, block: Any, *, feature_dims: dict[st
             variances, (s2, thr) = tensors[f"{kind}.variances"], tensors[f"{kind}.scalars"]
         except (KeyError, ValueError):
             raise UserError(f"checkpoint {path}: no complete {kind!r} fit in it") from None
-        dim = feature_dims.get(kind)
+        dim = feature_dims.get(kind.split(CLASS_SEP, 1)[0])
         ok = (dim is not None and mean.shape == (dim,) and comps.ndim == 2 and comps.shape[1] == dim
               and variances.shape == (comps.shape[0],))
         if not ok:
@@ -200,7 +214,7 @@ def load_familiarity(directory: str | Path, block: Any, *, feature_dims: dict[st
                 or (variances <= 0).any():
             raise UserError(f"checkpoint {path}: the {kind!r} fit holds NaN/inf or a variance <= 0")
         fits[kind] = GaussianFit(mean, comps, variances, float(s2), float(thr))
-    if "fused" not in fits:
+    if not any(k.split(CLASS_SEP, 1)[0] == "fused" for k in fits):
         raise UserError(f"checkpoint {path}: the familiarity fit has no 'fused' features")
     return Familiarity(fits, dict(block))
 

@@ -281,7 +281,7 @@ class RiskPlugin(StepListener):
             out["ood"] = fam.score(features, "fused")
         for name in self.cfg.signals:
             if name == "ood_hidden":
-                out[name] = fam.score(features, "hidden") if fam is not None and features and "hidden" in fam.fits \
+                out[name] = fam.score(features, "hidden") if fam is not None and features and fam.has("hidden") \
                     else np.full(n, np.nan)
             elif name == "gal_std":
                 from risk_plugin.model.dpm import mc_predict
