@@ -362,15 +362,14 @@ def _cmd_familiarity(args: argparse.Namespace) -> int:
 
 
 def _kind_dirs(text: str) -> dict[str, str]:
-    from risk_plugin.errors import UserError
-
+    """``--unfamiliar``'s KIND=DIR list (an argparse type: a bad item is argparse's one-line error)."""
     out: dict[str, str] = {}
     for item in csv_list(text):
         kind, sep, d = item.partition("=")
         if not sep or not kind or not d:
-            raise UserError(f"--unfamiliar takes KIND=DIR items, got {item!r}")
+            raise argparse.ArgumentTypeError(f"takes KIND=DIR items, got {item!r}")
         if kind in out:
-            raise UserError(f"--unfamiliar names kind {kind!r} twice")
+            raise argparse.ArgumentTypeError(f"names kind {kind!r} twice")
         out[kind] = d
     return out
 

@@ -128,6 +128,12 @@ class LogWriteError(UserError):
     written before are."""
 
 
+def _check_extra_columns(names: tuple[str, ...]) -> None:
+    clash = [c for c in names if c in COLUMNS or c in TRUTH_COLUMNS or c in TRUTH_TIME_COLUMNS.values()]
+    if clash:
+        raise ValueError(f"{clash[0]!r} is a column of every risk log")
+
+
 class RiskLog:
     """Streams rows to ``<log>.parts/``; ``close(collisions)`` writes the final log with ground truth."""
 
@@ -136,6 +142,7 @@ class RiskLog:
         path = Path(path)
         if path.suffix not in (".parquet", ".csv"):
             raise ValueError(f"risk log must end in .parquet or .csv, got {path.name}")
+        _check_extra_columns(tuple(extra_columns))
         # Opened now, not at the first flush: pyarrow's Parquet and filesystem modules load here,
         # at start-up (+30 MB RSS once), instead of showing as a memory jump an hour into a run.
         import pyarrow.parquet  # noqa: F401
@@ -155,7 +162,8 @@ class RiskLog:
             self._release()
             raise UserError(f"risk log {path}: cannot create {self.parts} ({_reason(exc)})") from None
         self._stale = True  # parts an earlier, unfinished run may have left: removed before our first
-        self.extra_columns = tuple(extra_columns)  # the uncertainty columns (ood, ...): NaN where a row has none
+        # the uncertainty columns (ood, ...): NaN where a row has none (checked before the lock is taken)
+        self.extra_columns = tuple(dict.fromkeys(extra_columns))
         self._columns = COLUMNS + self.extra_columns
         self._rows: dict[str, list[Any]] = {c: [] for c in self._columns}
         self._oldest: float | None = None  # monotonic time of the oldest row in memory
@@ -171,9 +179,7 @@ class RiskLog:
         knows its model (the log is opened first, to take its lock)."""
         if self.n_rows:
             raise ValueError("columns can only be added to a risk log before its first row")
-        clash = [c for c in names if c in COLUMNS or c in TRUTH_COLUMNS]
-        if clash:
-            raise ValueError(f"{clash[0]!r} is a column of every risk log")
+        _check_extra_columns(names)
         self.extra_columns = tuple(dict.fromkeys((*self.extra_columns, *names)))
         self._columns = COLUMNS + self.extra_columns
         self._rows = {c: [] for c in self._columns}

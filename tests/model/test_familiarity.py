@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import re
 
 import numpy as np
 import pytest
@@ -13,6 +14,7 @@ from risk_plugin.errors import UserError
 from risk_plugin.model import checkpoint
 from risk_plugin.model.dpm import DPM, ModelConfig, mc_predict
 from risk_plugin.model.familiarity import (
+    CLASS_SEP,
     FILE,
     FeatureMoments,
     GaussianFit,
@@ -174,6 +176,29 @@ def test_invalid_quantile_is_a_user_error(quantile):
 def test_no_rows_of_a_kind_is_a_user_error():
     with pytest.raises(UserError, match="no fused feature rows"):
         fit_familiarity({"fused": [np.zeros((0, 3))]})
+
+
+def test_class_conditional_score_is_the_nearer_class(tmp_path):
+    calm = _rows(400, [1.0, 1.0, 1.0], seed=10, mean=[-10.0, 0.0, 0.0])
+    coll = _rows(100, [1.0, 1.0, 1.0], seed=11, mean=[10.0, 0.0, 0.0])
+    fam = fit_familiarity({"fused": [calm], f"fused{CLASS_SEP}collision": [coll]}, components=1, quantile=0.9)
+    assert fam.block["rows"] == 500  # both classes' windows
+    assert fam.has("fused") and not fam.has("hidden")
+    probe = np.array([[-10.0, 0.0, 0.0], [10.0, 0.0, 0.0], [0.0, 0.0, 0.0]])
+    each = [fam.fits[k].score(probe) for k in ("fused", f"fused{CLASS_SEP}collision")]
+    got = fam.score({"fused": probe})
+    np.testing.assert_array_equal(got, np.minimum(*each))
+    assert got[0] < 1.0 and got[1] < 1.0 and got[2] > 5.0  # each centre is familiar, the gap is not
+    assert each[0][1] > 50.0  # the collision centre, under the calm Gaussian alone, is far out
+    with pytest.raises(KeyError):
+        fam.score({"hidden": probe}, "hidden")
+    # the class fits travel in the file like the plain ones
+    block = save_familiarity(tmp_path, fam)
+    assert block["features"] == ["fused", f"fused{CLASS_SEP}collision"]
+    back = load_familiarity(tmp_path, block, feature_dims={"fused": 3})
+    np.testing.assert_allclose(back.score({"fused": probe}), got, rtol=1e-5)
+    with pytest.raises(UserError, match=re.escape("fit is for 3-wide features, the model's are 4")):
+        load_familiarity(tmp_path, block, feature_dims={"fused": 4})
 
 
 # -- the file ------------------------------------------------------------------------------------------

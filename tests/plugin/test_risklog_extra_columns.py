@@ -101,11 +101,6 @@ def test_a_log_without_extras_has_exactly_the_old_schema(tmp_path):
     assert _fields(pq.read_table(log.close({})).schema) == OLD_SCHEMA
 
 
-@pytest.mark.xfail(reason="add_columns checks COLUMNS and TRUTH_COLUMNS but not the truth-time columns "
-                          "(TRUTH_TIME_COLUMNS: time_to_rule_collision_s, time_to_sumo_collision_s) that "
-                          "close(truths=...) appends: the final log then holds that name twice and "
-                          "read_log cannot read it ('Can't unify schema with duplicate field names')",
-                   strict=True)
 def test_add_columns_refuses_a_truth_time_column(tmp_path):
     log = RiskLog(tmp_path / "risk.parquet")
     with pytest.raises(ValueError, match="column"):
@@ -113,10 +108,6 @@ def test_add_columns_refuses_a_truth_time_column(tmp_path):
     log.abandon()
 
 
-@pytest.mark.xfail(reason="RiskLog(extra_columns=...) skips the clash check add_columns does: a name of "
-                          "COLUMNS is then appended twice per row and the first flush fails with pyarrow's "
-                          "ArrowInvalid ('Column 3 named p_mean expected length 1 but got length 2')",
-                   strict=True)
 def test_extra_columns_at_open_are_checked_like_added_ones(tmp_path):
     try:
         log = RiskLog(tmp_path / "risk.parquet", extra_columns=("p_mean",))

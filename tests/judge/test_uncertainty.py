@@ -1,0 +1,90 @@
+"""risk-plugin uncertainty / familiarity: the vehicle class of an id, the detector's AUROC by hand, and
+the bad inputs of the commands (and of run's --fallback) as one-line errors."""
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from risk_plugin.judge.uncertainty import _auroc, vehicle_class
+from tests.helpers import one_line_error, run_cli
+
+REPO = Path(__file__).resolve().parents[2]
+SUMOCFG = REPO / "sumo_nets" / "intersection_traffic.sumocfg"
+
+
+@pytest.mark.parametrize("vid, vclass", [
+    ("net/bus_3", "bus"),
+    ("net/17", "passenger"),
+    ("bicycle_0", "bicycle"),
+    ("grid_4/truck_12", "truck"),  # only the last part of a prefixed id counts
+    ("a/b/motorcycle_1", "motorcycle"),
+    ("busy_1", "passenger"),  # not a mix class
+    ("flow_ab.3", "passenger"),  # the user's own demand
+    ("ego", "passenger"),
+])
+def test_vehicle_class(vid, vclass):
+    assert vehicle_class(vid) == vclass
+
+
+def test_auroc_by_hand():
+    assert _auroc(np.array([0.0, 1.0]), np.array([2.0, 3.0])) == 1.0  # every unfamiliar above
+    assert _auroc(np.array([2.0, 3.0]), np.array([0.0, 1.0])) == 0.0
+    assert _auroc(np.array([1.0, 1.0]), np.array([1.0, 1.0])) == 0.5  # ties: no information
+    # pairs (familiar < unfamiliar): 0<1, 0<3, 2<3 yes; 2<1 no -> 3/4
+    assert _auroc(np.array([0.0, 2.0]), np.array([1.0, 3.0])) == pytest.approx(0.75)
+    # NaN rows do not count; nothing left on a side: no AUROC
+    assert _auroc(np.array([0.0, math.nan]), np.array([math.nan, 1.0])) == 1.0
+    assert _auroc(np.array([math.nan]), np.array([1.0])) is None
+    assert _auroc(np.array([0.0]), np.array([])) is None
+
+
+@pytest.mark.parametrize("unfamiliar", ["bad", "a=", "=dir", "a=x,a=y"])
+def test_uncertainty_unfamiliar_without_kind_is_one_line(tmp_path, unfamiliar):
+    rc, _, err = run_cli(["uncertainty", "--familiar", str(tmp_path / "fam"), "--unfamiliar", unfamiliar,
+                          "--out", str(tmp_path / "out")])
+    assert "--unfamiliar" in one_line_error(rc, err)
+    assert not (tmp_path / "out").exists()
+
+
+def test_uncertainty_unknown_signal_is_one_line(tmp_path):
+    rc, _, err = run_cli(["uncertainty", "--familiar", str(tmp_path / "fam"), "--unfamiliar", f"osm={tmp_path}",
+                          "--signals", "p_std,nope", "--out", str(tmp_path / "out")])
+    line = one_line_error(rc, err)
+    assert "nope" in line and "p_std, gal_std, ood, ood_hidden" in line
+    assert not (tmp_path / "out").exists()
+
+
+def test_familiarity_of_missing_evals_is_one_line(tmp_path):
+    rc, _, err = run_cli(["familiarity", "--evals", "/nonexistent", "--out", str(tmp_path / "out")])
+    line = one_line_error(rc, err)
+    assert "/nonexistent" in line and "traffic_eval.json" in line
+    assert not (tmp_path / "out").exists()
+    rc, _, err = run_cli(["familiarity", "--evals", "/nonexistent", "--out", str(tmp_path / "out"),
+                          "--components", "0"])
+    assert "--components" in one_line_error(rc, err)
+
+
+def test_run_fallback_bogus_is_a_usage_error():
+    rc, _, err = run_cli(["run", "--fallback", "bogus", "x.sumocfg"])
+    assert rc == 2 and "--fallback" in err and "bogus" in err
+
+
+def test_run_gal_samples_error_names_the_flag(tmp_path):
+    rc, _, err = run_cli(["run", str(SUMOCFG), "--equip-probability", "0.5", "--gal-samples", "1",
+                          "--log", str(tmp_path / "risk.parquet")])
+    line = one_line_error(rc, err)
+    assert "--gal-samples" in line and "[2, 1000]" in line
+    assert not (tmp_path / "risk.parquet").exists()
+
+
+def test_run_fallback_ttc_needs_a_familiarity_fit(tmp_path):
+    # the shipped model carries no fit: refused (after SUMO starts, within ~2 s), no log written
+    log = tmp_path / "risk.parquet"
+    rc, _, err = run_cli(["run", str(SUMOCFG), "--fallback", "ttc", "--equip-probability", "0.5", "--end", "1",
+                          "--log", str(log), "--no-progress"])
+    line = one_line_error(rc, err)
+    assert "--fallback ttc" in line and "familiarity" in line
+    assert not log.exists()
