@@ -378,7 +378,7 @@ def add_uncertainty(sub: argparse._SubParsersAction) -> None:
     from risk_plugin.judge.uncertainty import SIGNALS
 
     p = add_command(sub, "uncertainty", help="judge uncertainty signals: detector of the unfamiliar, guard on the risk",
-                    description="Scores each uncertainty signal (p_std, gal_std, ood, ood_hidden) on traffic-eval "
+                    description="Scores each uncertainty signal (p_std, mode, gal_std, ood, ood_hidden) on traffic-eval "
                                 "runs of --model: as a detector (AUROC, the --familiar windows against each "
                                 "--unfamiliar kind's) and as a guard (the DPM's warning trade-off on the windows "
                                 "the signal calls certain against all, and with SUMO's TTC deciding where it "

@@ -13,7 +13,8 @@ A signal of "do not trust this risk" is worth what it does on held-out runs, two
   decides instead of the DPM (what ``run --fallback ttc`` does in the loop), against the DPM alone
   and TTC alone on the same rows.
 
-Signals (higher = less trustworthy): ``p_std`` (the served MC spread), ``gal_std`` (the spread of
+Signals (higher = less trustworthy): ``p_std`` (the served MC spread), ``mode`` (the served
+``risk.mode`` other than ``certain``), ``gal_std`` (the spread of
 Gal-scope passes, logged by ``--signals gal_std``), ``ood`` and ``ood_hidden`` (the familiarity
 scores of :mod:`risk_plugin.model.familiarity` on the fused and hidden features, computed here from
 the features ``traffic-eval --features`` kept, so one run serves every fit). A signal's cutoff is
@@ -32,7 +33,7 @@ import numpy as np
 
 from risk_plugin.errors import UserError
 
-SIGNALS = ("p_std", "gal_std", "ood", "ood_hidden")
+SIGNALS = ("p_std", "mode", "gal_std", "ood", "ood_hidden")
 FRAME_S = 0.05
 MIN_CLASS_ROWS = 20  # a class-conditional fit needs this many windows of a class
 SUMMARY_BUDGETS = (1, 2, 3, 5, 7, 10, 15, 20)  # per equipped hour: the part of the trade-off a user runs at
@@ -134,7 +135,10 @@ def eval_rows(eval_dir: str | Path, familiarity: Any = None) -> tuple[Any, dict[
 
 
 def signal_values(rows: Any, signal: str) -> np.ndarray:
-    """The signal per row (float64; NaN where the rows do not carry it)."""
+    """The signal per row (float64; NaN where the rows do not carry it). ``mode``: 1 where the served
+    ``risk.mode`` is not ``certain`` (uncertain or conflicting), else 0."""
+    if signal == "mode":
+        return (np.asarray(rows.column("mode").to_pylist(), dtype=object) != "certain").astype(np.float64)
     if signal not in rows.column_names:
         return np.full(rows.num_rows, np.nan)
     return rows.column(signal).to_numpy(zero_copy_only=False).astype(np.float64)
@@ -301,7 +305,7 @@ def judge_uncertainty(familiar: str | Path, unfamiliar: dict[str, str | Path], *
     say = log or (lambda m: None)
     if not unfamiliar:
         raise UserError("--unfamiliar names no kind=DIR")
-    cutoffs: dict[str, float] = {"ood": 1.0}
+    cutoffs: dict[str, float] = {"ood": 1.0, "mode": 0.5}
     if familiarity is not None:
         q = familiarity.block.get("quantile")
         cutoffs.update(familiarity.block.get("signal_cutoffs") or {})

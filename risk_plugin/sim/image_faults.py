@@ -10,7 +10,8 @@ named by a short string (``PluginConfig.image_fault``, ``--image-fault``):
 * ``noise``       — Gaussian pixel noise, std 40 of 255, drawn from a seeded generator;
 * ``drop:CAMERA`` — that camera's images all black (a dead camera), the others as rendered.
 
-Images are ``H x W x 3`` uint8, as the bridge renders them; each fault returns new arrays.
+Images are ``H x W x 3`` uint8, as the bridge renders them; a fault never modifies its input (the
+cameras it leaves alone are passed through as they are).
 """
 from __future__ import annotations
 

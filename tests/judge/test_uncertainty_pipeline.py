@@ -77,7 +77,7 @@ def test_features_fit_serve_and_judge(tmp_path, tiny_model_dir, one_torch_thread
     _eval(tmp_path / "fitted", tmp_path / "dark", image_fault="dark")
     res = judge_uncertainty(tmp_path / "fit", {"dark": tmp_path / "dark"}, familiarity=model.familiarity)
     sig = res["kinds"]["dark"]["signals"]
-    assert set(sig) == {"p_std", "gal_std", "ood", "ood_hidden"}
+    assert set(sig) == {"p_std", "mode", "gal_std", "ood", "ood_hidden"}
     assert sig["gal_std"]["auroc"] is None  # the dark run did not log gal_std
     assert 0.0 <= sig["ood"]["auroc"] <= 1.0 and sig["ood"]["familiar_above_cutoff"] == pytest.approx(
         np.mean(offline >= 1.0))
