@@ -8,7 +8,8 @@ STAMP := $(VENV)/.installed
 
 # (traffic-eval-N and traffic-calibration-eval-N are pattern targets: make skips pattern rules for .PHONY)
 .PHONY: venv demo test test-all lint clean traffic-data traffic-train traffic-calibrate traffic-eval traffic-pool \
-	traffic-recalibrate traffic-model traffic-brake-rule traffic-closed-loop traffic-decision
+	traffic-recalibrate traffic-model traffic-brake-rule traffic-closed-loop traffic-decision \
+	traffic-familiarity traffic-uncertainty
 
 $(STAMP): pyproject.toml Makefile
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -193,6 +194,32 @@ traffic-decision: $(STAMP)
 	$(VENV)/bin/risk-plugin traffic-eval --model $(or $(MODEL),traffic) --out $(TRAFFIC)/eval12 --factory-seed 12 \
 	  --nets 4 --insert-until 240 --end 300 --equip-probability 0.4 --samples 30 --every 10
 	$(VENV)/bin/risk-plugin contacts $(TRAFFIC)/eval12 --out $(TRAFFIC)/contacts --per-kind 6
+
+# Issue 33: the traffic model's familiarity (risk.ood) and the uncertainty evaluation (docs/traffic.md §8).
+# The fit: the fused features of 16 nets of factory seed 20 (the trained junction types; no model has run them);
+# judged on seed 12 (familiar: the trained types) against unfamiliar kinds of input.
+UNC_FLAGS = --end 200 --insert-until 180 --every 10 --samples 30 --features --signals gal_std --gal-samples 8 \
+	--model $(or $(MODEL),traffic)
+TRAINED_TYPES = priority,traffic_light,right_before_left
+traffic-familiarity: $(STAMP)
+	$(VENV)/bin/risk-plugin traffic-eval --out $(TRAFFIC)/unc/fit20 --nets 16 --factory-seed 20 \
+	  --junction-types $(TRAINED_TYPES) $(UNC_FLAGS)
+	$(VENV)/bin/risk-plugin familiarity --model $(or $(MODEL),traffic) --evals $(TRAFFIC)/unc/fit20 --per-class \
+	  --out $(TRAFFIC)/model_familiar
+traffic-uncertainty: traffic-familiarity
+	$(VENV)/bin/risk-plugin traffic-eval --out $(TRAFFIC)/unc/fam12 --nets 12 --factory-seed 12 --junction-types $(TRAINED_TYPES) $(UNC_FLAGS)
+	$(VENV)/bin/risk-plugin traffic-eval --out $(TRAFFIC)/unc/allway12 --nets 8 --factory-seed 12 --junction-types allway_stop $(UNC_FLAGS)
+	$(VENV)/bin/risk-plugin traffic-eval --out $(TRAFFIC)/unc/osm --nets 3 --osm sumo_nets/town.osm $(UNC_FLAGS)
+	$(VENV)/bin/risk-plugin traffic-eval --out $(TRAFFIC)/unc/vclass12 --nets 8 --factory-seed 12 --junction-types $(TRAINED_TYPES) \
+	  --vehicle-mix bus:0.05,truck:0.1,bicycle:0.15,motorcycle:0.05 --equip-vclass all $(UNC_FLAGS)
+	$(VENV)/bin/risk-plugin traffic-eval --out $(TRAFFIC)/unc/tailgate12 --nets 8 --factory-seed 12 --junction-types $(TRAINED_TYPES) \
+	  --careless-style tailgate $(UNC_FLAGS)
+	for fault in dark blur drop:dash; do \
+	  $(VENV)/bin/risk-plugin traffic-eval --out $(TRAFFIC)/unc/$$(echo $$fault | tr -d :)12 --nets 6 --factory-seed 12 \
+	    --junction-types $(TRAINED_TYPES) --image-fault $$fault $(UNC_FLAGS) || exit 1; done
+	$(VENV)/bin/risk-plugin uncertainty --model $(TRAFFIC)/model_familiar --familiar $(TRAFFIC)/unc/fam12 \
+	  --unfamiliar allway_stop=$(TRAFFIC)/unc/allway12,osm_town=$(TRAFFIC)/unc/osm,vehicle_classes=$(TRAFFIC)/unc/vclass12,tailgaters=$(TRAFFIC)/unc/tailgate12,dark=$(TRAFFIC)/unc/dark12,blur=$(TRAFFIC)/unc/blur12,dash_camera_dead=$(TRAFFIC)/unc/dropdash12 \
+	  --out $(TRAFFIC)/unc/judged
 
 clean:
 	rm -rf $(VENV) demo_out .pytest_cache

@@ -85,8 +85,9 @@ def vehicle_class(vehicle_id: str) -> str:
     return head if head in MIX_VCLASSES else "passenger"
 
 
-def eval_rows(eval_dir: str | Path, familiarity: Any = None) -> tuple[Any, dict[str, Any]]:
-    """The DPM rows of a traffic-eval directory (vehicle ids prefixed ``<net>/``) with, per row,
+def eval_rows(eval_dir: str | Path, familiarity: Any = None, *, label: str | None = None) -> tuple[Any, dict[str, Any]]:
+    """The DPM rows of a traffic-eval directory (vehicle ids prefixed ``<net>/``, and ``<label>/``
+    before that when given: evaluations of one factory seed share net ids) with, per row,
     ``ttc_flag`` (SUMO's TTC as served at the same prediction, False where it had no row),
     ``vclass``, ``net``, and ``ood``/``ood_hidden`` when ``familiarity`` is given (from the kept
     features; NaN where the fit lacks that kind). Also the evaluation's report."""
@@ -126,8 +127,9 @@ def eval_rows(eval_dir: str | Path, familiarity: Any = None) -> tuple[Any, dict[
             if name in dpm.column_names:
                 dpm = dpm.drop_columns([name])
             dpm = dpm.append_column(name, col)
+        prefix = f"{label}/{net_id}" if label else net_id
         dpm = dpm.set_column(dpm.column_names.index("vehicle_id"), "vehicle_id",
-                             pa.array([f"{net_id}/{v}" for v in vids], pa.string()))
+                             pa.array([f"{prefix}/{v}" for v in vids], pa.string()))
         tables.append(dpm)
     if not tables:
         raise UserError(f"{eval_dir}: no nets")
@@ -212,7 +214,7 @@ def write_fitted_model(model_dir: str | Path, evals: Sequence[str | Path], out: 
     fam = type(fam)(fam.fits, {**fam.block, "command": command})
     model, meta = checkpoint.load(src)
     keep = {k: v for k, v in meta.items() if k not in checkpoint.RESERVED}
-    keep["familiarity_from"] = {"dir": str(src)}
+    keep["familiarity_from"] = {"dir": str(model_dir) if model_dir is not None else "traffic"}  # as given
     checkpoint.save(out, model, keep, calibration_provenance={k: v for k, v in (meta.get("calibration") or {}).items()
                                                               if k not in ("scale", "bias")} or None,
                     familiarity=fam)
@@ -313,14 +315,14 @@ def judge_uncertainty(familiar: str | Path, unfamiliar: dict[str, str | Path], *
     else:
         q = None
     say(f"uncertainty: familiar {familiar}")
-    fam_rows, fam_report = eval_rows(familiar, familiarity)
+    fam_rows, fam_report = eval_rows(familiar, familiarity, label="familiar")
     every = int(fam_report["config"]["plugin"]["every"])
     tau = float(fam_report["config"]["plugin"].get("flag_time_constant_s") or 0.0)
     kinds: dict[str, Any] = {}
     pooled = [fam_rows]
     for kind, d in unfamiliar.items():
         say(f"uncertainty: {kind} {d}")
-        rows, report = eval_rows(d, familiarity)
+        rows, report = eval_rows(d, familiarity, label=f"kind={kind}")
         if int(report["config"]["plugin"]["every"]) != every:
             raise UserError(f"{d} predicts every {report['config']['plugin']['every']} frames, {familiar} every "
                             f"{every}: judge runs made alike")
@@ -376,8 +378,8 @@ def targets(kinds: dict[str, Any], guard: dict[str, Any]) -> dict[str, Any]:
             fb = {p["budget_per_hour"]: p for p in g["fallback_ttc"]["operating_points"]}
             dp = {p["budget_per_hour"]: p for p in guard["all"]["operating_points"]}
             rate = ttc["false_onsets_per_hour"]
-            at = [b for b in fb if b >= rate - 1e-9]
-            b0 = min(at) if at else None
+            at = [b for b in fb if b <= rate + 1e-9]  # the largest budget within TTC's own rate
+            b0 = max(at) if at else None
             out[s]["fallback_at_ttc_rate"] = ({"budget_per_hour": b0, "fallback_warned_1s": fb[b0]["warned_1s"],
                                                "dpm_warned_1s": dp[b0]["warned_1s"], "ttc_warned_1s": ttc["warned_1s"]}
                                               if b0 is not None else None)
@@ -438,6 +440,6 @@ def uncertainty_markdown(res: dict[str, Any]) -> str:
         lines.append(f"- {s}: lowest AUROC {_f(tg['min_auroc'])} (target ≥ 0.80: {'met' if tg['auroc_target_met'] else 'not met'})"
                      + (f"; guard {'better' if tg['guard_better'] else 'not better'} than all windows"
                         if tg["guard_better"] is not None else "")
-                     + (f"; at TTC's rate (≤{fb['budget_per_hour']:g}/h) the fallback warns {fb['fallback_warned_1s']} "
+                     + (f"; within TTC's false-onset rate (≤{fb['budget_per_hour']:g}/h) the fallback warns {fb['fallback_warned_1s']} "
                         f"≥1 s ahead, the DPM {fb['dpm_warned_1s']}, TTC {fb['ttc_warned_1s']}" if fb else ""))
     return "\n".join(lines) + "\n"
