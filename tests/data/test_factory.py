@@ -630,7 +630,10 @@ OLD_FACTORY_KEYS = {"nets", "seed", "kinds", "junction_types", "insert_until_s",
 def test_to_dict_leaves_the_new_fields_out_at_their_defaults():
     assert set(to_dict(FactoryConfig())) == OLD_FACTORY_KEYS
     assert set(to_dict(SMALL)) == OLD_FACTORY_KEYS
-    assert set(FactoryConfig.ADDED_AT_DEFAULT) == {"net_file", "osm_file", "vehicle_mix", "pedestrian_period_s"}
+    assert set(FactoryConfig.ADDED_AT_DEFAULT) == {"net_file", "osm_file", "vehicle_mix", "pedestrian_period_s",
+                                                   "careless_style"}
+    d = to_dict(FactoryConfig(careless_style="tailgate"))
+    assert set(d) == OLD_FACTORY_KEYS | {"careless_style"} and d["careless_style"] == "tailgate"
     # each one appears once it is set, and only it
     d = to_dict(FactoryConfig(vehicle_mix=(("bus", 0.05),)))
     assert set(d) == OLD_FACTORY_KEYS | {"vehicle_mix"} and d["vehicle_mix"] == [["bus", 0.05]]
@@ -648,7 +651,8 @@ def test_to_dict_leaves_the_new_fields_out_at_their_defaults():
     ev = to_dict(TrafficEvalConfig(factory=FactoryConfig()))
     assert set(ev["factory"]) == OLD_FACTORY_KEYS
     assert set(ev) == {f.name for f in dataclasses.fields(TrafficEvalConfig)} - set(TrafficEvalConfig.ADDED_AT_DEFAULT)
-    assert set(ev["plugin"]) == {f.name for f in dataclasses.fields(type(TrafficEvalConfig().plugin))}
+    plugin_type = type(TrafficEvalConfig().plugin)
+    assert set(ev["plugin"]) == {f.name for f in dataclasses.fields(plugin_type)} - set(plugin_type.ADDED_AT_DEFAULT)
 
 
 def test_saved_factory_configs_of_the_shipped_models_keep_their_bytes():
@@ -707,3 +711,19 @@ def test_small_factory_json_and_sumocfgs_have_no_new_keys_or_files(small_factory
         assert text == factory_mod.sumocfg_xml(SMALL.insert_until_s + 120.0)
         assert ET.fromstring(text).find("input/route-files").get("value") == "trips.rou.xml"
         assert len(ET.fromstring((small_factory / net_id / "vtypes.add.xml").read_text()).findall("vType")) == 0
+
+
+def test_careless_styles_by_hand():
+    from risk_plugin.data.factory import vtypes_xml
+
+    # the default is byte for byte the careless vType every factory, corpus and model was built with
+    assert ('<vType id="careless" vClass="passenger" sigma="0.9" tau="0.4" impatience="1.0" speedFactor="1.15" '
+            'speedDev="0.1" jmIgnoreFoeProb="0.8" jmIgnoreFoeSpeed="100" jmIgnoreJunctionFoeProb="0.8" '
+            'jmDriveAfterRedTime="3" jmDriveAfterYellowTime="3" jmTimegapMinor="0" color="1,0.3,0" '
+            'probability="0.25"/>') in vtypes_xml(0.25)
+    tail = vtypes_xml(0.25, style="tailgate")
+    # tailgaters keep every right of way (no junction-model overrides) but follow at 0.25 s and 0.5 m
+    assert 'tau="0.25"' in tail and 'minGap="0.5"' in tail and 'speedFactor="1.3"' in tail
+    assert "jmIgnore" not in tail and "jmDriveAfterRed" not in tail
+    with pytest.raises(FieldError, match="careless_style"):
+        FactoryConfig(careless_style="reckless")
