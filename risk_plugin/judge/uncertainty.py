@@ -186,7 +186,8 @@ def fit_from_evals(model_dir: str | Path, evals: Sequence[str | Path], *, compon
     rows = {k: v for k, v in rows.items() if CLASS_SEP not in k or sum(map(len, v)) >= MIN_CLASS_ROWS}
     classes = ["calm", "collision"] if any(CLASS_SEP in k for k in rows) else ["calm"] if per_class else ["all"]
     fam = fit_familiarity(rows, components=components, quantile=quantile,
-                          provenance={"fitted_on": [str(Path(e)) for e in evals], "nets": nets, "classes": classes})
+                          provenance={"fitted_on": [str(Path(e)) for e in evals], "nets": nets, "classes": classes,
+                                      "factories": [_factory_of(e) for e in evals]})
     logged: dict[str, list[np.ndarray]] = {"p_std": [], "gal_std": []}
     for e in evals:
         table, _ = eval_rows(e)
@@ -196,6 +197,13 @@ def fit_from_evals(model_dir: str | Path, evals: Sequence[str | Path], *, compon
     block = {**fam.block, "signal_cutoffs": {s: float(np.quantile(np.concatenate(v), quantile))
                                              for s, v in logged.items() if sum(map(len, v))}}
     return Familiarity(fam.fits, block)
+
+
+def _factory_of(eval_dir: str | Path) -> dict[str, Any]:
+    """What made an evaluation's nets (its saved factory config), for the fit's provenance."""
+    f = _eval_report(Path(eval_dir))["config"]["factory"]
+    return {k: f[k] for k in ("seed", "nets", "kinds", "junction_types", "osm_file", "net_file", "vehicle_mix",
+                              "careless_style") if k in f}
 
 
 def write_fitted_model(model_dir: str | Path, evals: Sequence[str | Path], out: str | Path, *, components: int,
@@ -235,13 +243,19 @@ FIT_END = "<!-- familiarity: end -->"
 
 
 def fit_card_section(block: dict[str, Any]) -> str:
+    nets = "; ".join(
+        f"{f['nets']} nets of factory seed {f['seed']}" + (f" over {Path(f.get('osm_file') or f.get('net_file')).name}"
+                                                          if f.get("osm_file") or f.get("net_file") else
+                                                          f", junction types {', '.join(f['junction_types'])}")
+        for f in block.get("factories", [])) or ", ".join(block["fitted_on"])
+    classes = block.get("classes", [])
     return (f"## Familiarity (risk.ood)\n\n`{block.get('command', '')}`\n\n"
             f"A probabilistic-PCA Gaussian ({block['components']} components"
-            f"{', one per class: ' + ' and '.join(block['classes']) if len(block.get('classes', [])) > 1 else ''}) "
-            f"of the fused features of "
-            f"{block['rows']} windows of {block['nets']} nets ({', '.join(block['fitted_on'])}); `ood` is each "
+            f"{', one per class: ' + ' and '.join(classes) if len(classes) > 1 else ''}) of the fused features of "
+            f"{block['rows']} windows ({nets}; traffic-eval --features runs of this model); `risk.ood` is each "
             f"window's Mahalanobis distance over the {block['quantile']:g} quantile of those windows' own: "
-            f"`ood >= 1` is a window less familiar than {block['quantile']:.0%} of them.\n")
+            f"`risk.ood >= 1` is a window less familiar than {block['quantile']:.0%} of them. What it detects and "
+            f"what it does not: `risk-plugin uncertainty`.\n")
 
 
 # -- judging ------------------------------------------------------------------------------------------
