@@ -204,7 +204,7 @@ TRAINED_TYPES = priority,traffic_light,right_before_left
 traffic-familiarity: $(STAMP)
 	$(VENV)/bin/risk-plugin traffic-eval --out $(TRAFFIC)/unc/fit20 --nets 16 --factory-seed 20 \
 	  --junction-types $(TRAINED_TYPES) $(UNC_FLAGS)
-	$(VENV)/bin/risk-plugin familiarity --model $(or $(MODEL),traffic) --evals $(TRAFFIC)/unc/fit20 --per-class \
+	$(VENV)/bin/risk-plugin familiarity --model $(or $(MODEL),traffic) --evals $(TRAFFIC)/unc/fit20 --per-camera \
 	  --out $(TRAFFIC)/model_familiar
 traffic-uncertainty: traffic-familiarity
 	$(VENV)/bin/risk-plugin traffic-eval --out $(TRAFFIC)/unc/fam12 --nets 12 --factory-seed 12 --junction-types $(TRAINED_TYPES) $(UNC_FLAGS)

@@ -342,6 +342,9 @@ def add_familiarity(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--per-class", action="store_true",
                    help="one Gaussian for the windows a collision follows within the horizon and one for the rest "
                         "(a window scores under the class it is nearer): rare dangerous windows are not unfamiliar")
+    p.add_argument("--per-camera", action="store_true",
+                   help="one Gaussian per camera (its columns of the ConvLSTM output); a window scores by its least "
+                        "familiar camera, so one dead or unlike camera is not averaged away")
     p.set_defaults(func=_cmd_familiarity)
 
 
@@ -356,6 +359,7 @@ def _cmd_familiarity(args: argparse.Namespace) -> int:
         raise UserError(f"--components must be >= 1, got {args.components}")
     block = write_fitted_model(args.model, args.evals, args.out, components=args.components, quantile=args.quantile,
                                command=command_line(args, ["risk-plugin", "familiarity"]), per_class=args.per_class,
+                               per_camera=args.per_camera,
                                log=lambda m: print(m, file=sys.stderr, flush=True))
     print(f"familiarity of {block['rows']} windows ({block['nets']} nets) written to {args.out}")
     return 0

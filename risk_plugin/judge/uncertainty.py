@@ -148,13 +148,22 @@ def signal_values(rows: Any, signal: str) -> np.ndarray:
 
 # -- fitting ----------------------------------------------------------------------------------------
 def fit_from_evals(model_dir: str | Path, evals: Sequence[str | Path], *, components: int, quantile: float,
-                   per_class: bool = False) -> Any:
+                   per_class: bool = False, per_camera: bool = False) -> Any:
     """A familiarity fit of the model in ``model_dir`` on the features of ``evals``, with the cutoffs of
     the logged signals (p_std, gal_std) at the same quantile of those windows. ``per_class``: one
     Gaussian for the windows a collision follows within the horizon (any contact) and one for the
-    rest (DDU's class-conditional density), so a rare dangerous window is not unfamiliar for being rare."""
-    from risk_plugin.model.checkpoint import weights_sha256
-    from risk_plugin.model.familiarity import CLASS_SEP, FEATURES, Familiarity, fit_familiarity
+    rest (DDU's class-conditional density), so a rare dangerous window is not unfamiliar for being rare.
+    ``per_camera``: the fused features' Gaussian is one per camera (its columns of the ConvLSTM
+    output), a window scored by its least familiar camera."""
+    from risk_plugin.model.checkpoint import read_meta, weights_sha256
+    from risk_plugin.model.familiarity import (
+        CLASS_SEP,
+        FEATURES,
+        PART_SEP,
+        Familiarity,
+        camera_columns,
+        fit_familiarity,
+    )
     from risk_plugin.plugin.risklog import HORIZON_S
 
     sha = weights_sha256(model_dir)
@@ -185,9 +194,18 @@ def fit_from_evals(model_dir: str | Path, evals: Sequence[str | Path], *, compon
     # a class with too few windows for a Gaussian (no collision in the runs) is left out
     rows = {k: v for k, v in rows.items() if CLASS_SEP not in k or sum(map(len, v)) >= MIN_CLASS_ROWS}
     classes = ["calm", "collision"] if any(CLASS_SEP in k for k in rows) else ["calm"] if per_class else ["all"]
-    fam = fit_familiarity(rows, components=components, quantile=quantile,
+    indexes: dict[str, np.ndarray] = {}
+    if per_camera:
+        columns = camera_columns(read_meta(model_dir)["model_config"])  # read_meta gives a ModelConfig
+        for key in [k for k in rows if k.split(CLASS_SEP, 1)[0] == "fused"]:
+            arrays = rows.pop(key)
+            for cam, ix in columns.items():
+                part = f"fused{PART_SEP}{cam}" + key[len("fused"):]
+                rows[part], indexes[part] = arrays, ix
+    fam = fit_familiarity(rows, components=components, quantile=quantile, indexes=indexes,
                           provenance={"fitted_on": [str(Path(e)) for e in evals], "nets": nets, "classes": classes,
-                                      "factories": [_factory_of(e) for e in evals]})
+                                      "factories": [_factory_of(e) for e in evals],
+                                      "parts": sorted(columns) if per_camera else ["all"]})
     logged: dict[str, list[np.ndarray]] = {"p_std": [], "gal_std": []}
     for e in evals:
         table, _ = eval_rows(e)
@@ -207,7 +225,8 @@ def _factory_of(eval_dir: str | Path) -> dict[str, Any]:
 
 
 def write_fitted_model(model_dir: str | Path, evals: Sequence[str | Path], out: str | Path, *, components: int,
-                       quantile: float, command: str, per_class: bool = False, log: Any = None) -> dict[str, Any]:
+                       quantile: float, command: str, per_class: bool = False, per_camera: bool = False,
+                       log: Any = None) -> dict[str, Any]:
     """Copy the model to ``out`` with a familiarity fit on ``evals``; returns the model.json block."""
     from risk_plugin.files import atomic_write_text, check_output_dir
     from risk_plugin.model import checkpoint
@@ -218,7 +237,8 @@ def write_fitted_model(model_dir: str | Path, evals: Sequence[str | Path], out: 
     out = check_output_dir(out, what="--out")
     if out.resolve() == src.resolve():
         raise UserError(f"--out {out} is the model itself; write the fitted copy elsewhere")
-    fam = fit_from_evals(src, evals, components=components, quantile=quantile, per_class=per_class)
+    fam = fit_from_evals(src, evals, components=components, quantile=quantile, per_class=per_class,
+                         per_camera=per_camera)
     fam = type(fam)(fam.fits, {**fam.block, "command": command})
     model, meta = checkpoint.load(src)
     keep = {k: v for k, v in meta.items() if k not in checkpoint.RESERVED}
@@ -251,7 +271,9 @@ def fit_card_section(block: dict[str, Any]) -> str:
     classes = block.get("classes", [])
     return (f"## Familiarity (risk.ood)\n\n`{block.get('command', '')}`\n\n"
             f"A probabilistic-PCA Gaussian ({block['components']} components"
-            f"{', one per class: ' + ' and '.join(classes) if len(classes) > 1 else ''}) of the fused features of "
+            f"{', one per class: ' + ' and '.join(classes) if len(classes) > 1 else ''}"
+            f"{', one per camera: ' + ', '.join(block['parts']) if len(block.get('parts', [])) > 1 else ''}"
+            f"{' scored by the least familiar' if len(block.get('parts', [])) > 1 else ''}) of the fused features of "
             f"{block['rows']} windows ({nets}; traffic-eval --features runs of this model); `risk.ood` is each "
             f"window's Mahalanobis distance over the {block['quantile']:g} quantile of those windows' own: "
             f"`risk.ood >= 1` is a window less familiar than {block['quantile']:.0%} of them. What it detects and "

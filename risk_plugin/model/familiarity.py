@@ -36,6 +36,12 @@ from risk_plugin.errors import UserError
 FILE = "familiarity.safetensors"
 FEATURES = ("fused", "hidden")  # which features a fit reads (DPM.forward features_out)
 CLASS_SEP = "|"  # "fused|collision": the fit of one class of windows
+PART_SEP = "@"  # "fused@dash": the fit of one part of the features (one camera's)
+
+
+def base_kind(key: str) -> str:
+    """``"fused@dash|collision"`` -> ``"fused"``."""
+    return key.split(CLASS_SEP, 1)[0].split(PART_SEP, 1)[0]
 DEFAULT_COMPONENTS = 64
 DEFAULT_QUANTILE = 0.99
 
@@ -43,21 +49,28 @@ DEFAULT_QUANTILE = 0.99
 @dataclass(frozen=True)
 class GaussianFit:
     """One probabilistic-PCA Gaussian: mean [D], leading components [k, D] (rows orthonormal), their
-    variances [k], the residual variance ``s2`` of every other direction, and the served threshold."""
+    variances [k], the residual variance ``s2`` of every other direction, and the served threshold.
+    ``index``: the columns of the features it reads (a part of them, e.g. one camera's), None: all."""
 
     mean: np.ndarray
     components: np.ndarray
     variances: np.ndarray
     residual_variance: float
     threshold_d2: float
+    index: np.ndarray | None = None
 
     @property
     def dim(self) -> int:
         return int(self.mean.shape[0])
 
     def d2(self, x: np.ndarray) -> np.ndarray:
-        """Squared Mahalanobis distance of each row of ``x`` [N, D] (float64, [N])."""
+        """Squared Mahalanobis distance of each row of ``x`` [N, D] (float64, [N]); with ``index``,
+        of those columns of ``x``."""
         x = np.asarray(x, dtype=np.float64)
+        if self.index is not None:
+            if x.ndim != 2 or x.shape[1] <= int(self.index.max()):
+                raise ValueError(f"features must be [N, > {int(self.index.max())}], got {list(x.shape)}")
+            x = x[:, self.index]
         if x.ndim != 2 or x.shape[1] != self.dim:
             raise ValueError(f"features must be [N, {self.dim}], got {list(x.shape)}")
         z = x - self.mean
@@ -105,15 +118,17 @@ class FeatureMoments:
 @dataclass(frozen=True)
 class Familiarity:
     """The fits of a model and where they came from. A key of ``fits`` is a feature kind of
-    :data:`FEATURES` (``"fused"``), or a kind and a class (``"fused|collision"``): a class-conditional
-    fit (DDU's Gaussian per class) keeps one Gaussian per class of windows, and a window's score is
-    its score under the class it is most familiar to."""
+    :data:`FEATURES` (``"fused"``), optionally a part of it (``"fused@dash"``: one camera's columns)
+    and a class (``"fused|collision"``). A class-conditional fit (DDU's Gaussian per class) keeps one
+    Gaussian per class of windows: a part's score is the window's score under the class it is most
+    familiar to. A fit per part (per camera) scores a window by its least familiar part: one dead or
+    unlike camera is not averaged away by the others."""
 
     fits: dict[str, GaussianFit]
     block: dict[str, Any]  # the model.json "familiarity" block (provenance, quantile, components)
 
     def keys_of(self, kind: str) -> list[str]:
-        return [k for k in self.fits if k == kind or k.startswith(kind + CLASS_SEP)]
+        return [k for k in self.fits if base_kind(k) == kind]
 
     def has(self, kind: str) -> bool:
         return bool(self.keys_of(kind))
@@ -124,13 +139,17 @@ class Familiarity:
         keys = self.keys_of(kind)
         if not keys:
             raise KeyError(f"no {kind!r} fit")
-        return np.min([self.fits[k].score(x) for k in keys], axis=0)
+        parts: dict[str, list[str]] = {}
+        for k in keys:
+            parts.setdefault(k.split(CLASS_SEP, 1)[0], []).append(k)
+        return np.max([np.min([self.fits[k].score(x) for k in ks], axis=0) for ks in parts.values()], axis=0)
 
 
 def fit_familiarity(rows: dict[str, list[np.ndarray]], *, components: int = DEFAULT_COMPONENTS,
-                    quantile: float = DEFAULT_QUANTILE, provenance: dict[str, Any] | None = None) -> Familiarity:
-    """Fit one Gaussian per feature kind on ``rows`` ({kind: [arrays [N_i, D]]}); the threshold is the
-    ``quantile`` of the fitted rows' own d2."""
+                    quantile: float = DEFAULT_QUANTILE, provenance: dict[str, Any] | None = None,
+                    indexes: dict[str, np.ndarray] | None = None) -> Familiarity:
+    """Fit one Gaussian per key on ``rows`` ({key: [arrays [N_i, D]]}); the threshold is the
+    ``quantile`` of the fitted rows' own d2. ``indexes``: {key: the columns of its rows it fits}."""
     if not 0.5 <= quantile < 1.0:
         raise UserError(f"the familiarity quantile must be in [0.5, 1), got {quantile}")
     fits: dict[str, GaussianFit] = {}
@@ -139,15 +158,19 @@ def fit_familiarity(rows: dict[str, list[np.ndarray]], *, components: int = DEFA
         arrays = [a for a in arrays if len(a)]
         if not arrays:
             raise UserError(f"no {kind} feature rows to fit a familiarity on")
-        moments = FeatureMoments(arrays[0].shape[1])
+        index = None if indexes is None else indexes.get(kind)
+        if index is not None:
+            index = np.asarray(index, dtype=np.int64)
+        moments = FeatureMoments(arrays[0].shape[1] if index is None else len(index))
         for a in arrays:
-            moments.add(a)
+            moments.add(a if index is None else a[:, index])
         mean, comps, variances, s2 = moments.fit(components=components)
-        fit = GaussianFit(mean, comps, variances, s2, 1.0)
+        fit = GaussianFit(mean, comps, variances, s2, 1.0, index)
         d2 = np.concatenate([fit.d2(a) for a in arrays])
-        fits[kind] = GaussianFit(mean, comps, variances, s2, float(np.quantile(d2, quantile)))
-        if kind.split(CLASS_SEP, 1)[0] == "fused":
-            n_rows += moments.n
+        fits[kind] = GaussianFit(mean, comps, variances, s2, float(np.quantile(d2, quantile)), index)
+        if base_kind(kind) == "fused" and kind.split(CLASS_SEP, 1)[0] == min(
+                k.split(CLASS_SEP, 1)[0] for k in rows if base_kind(k) == "fused"):
+            n_rows += moments.n  # the windows, counted over the classes of one part
     block = {"file": FILE, "quantile": quantile, "components": components, "rows": n_rows,
              "features": sorted(fits), **(provenance or {})}
     return Familiarity(fits, block)
@@ -162,6 +185,8 @@ def to_tensors(fam: Familiarity) -> dict[str, Any]:
         out[f"{kind}.components"] = torch.from_numpy(f.components.astype(np.float32))
         out[f"{kind}.variances"] = torch.from_numpy(f.variances.astype(np.float32))
         out[f"{kind}.scalars"] = torch.tensor([f.residual_variance, f.threshold_d2], dtype=torch.float32)
+        if f.index is not None:
+            out[f"{kind}.index"] = torch.from_numpy(f.index.astype(np.int64))
     return out
 
 
@@ -204,7 +229,15 @@ def load_familiarity(directory: str | Path, block: Any, *, feature_dims: dict[st
             variances, (s2, thr) = tensors[f"{kind}.variances"], tensors[f"{kind}.scalars"]
         except (KeyError, ValueError):
             raise UserError(f"checkpoint {path}: no complete {kind!r} fit in it") from None
-        dim = feature_dims.get(kind.split(CLASS_SEP, 1)[0])
+        full = feature_dims.get(base_kind(kind))
+        index = tensors.get(f"{kind}.index")
+        if index is not None:
+            if full is None or index.ndim != 1 or not len(index) or (index != np.round(index)).any() \
+                    or index.min() < 0 or index.max() >= full:
+                raise UserError(f"checkpoint {path}: the {kind!r} fit reads columns outside the model's "
+                                f"{full}-wide features")
+            index = index.astype(np.int64)
+        dim = full if index is None else len(index)
         ok = (dim is not None and mean.shape == (dim,) and comps.ndim == 2 and comps.shape[1] == dim
               and variances.shape == (comps.shape[0],))
         if not ok:
@@ -213,10 +246,19 @@ def load_familiarity(directory: str | Path, block: Any, *, feature_dims: dict[st
         if not all(np.isfinite(a).all() for a in (mean, comps, variances)) or not (s2 > 0 and thr > 0) \
                 or (variances <= 0).any():
             raise UserError(f"checkpoint {path}: the {kind!r} fit holds NaN/inf or a variance <= 0")
-        fits[kind] = GaussianFit(mean, comps, variances, float(s2), float(thr))
-    if not any(k.split(CLASS_SEP, 1)[0] == "fused" for k in fits):
+        fits[kind] = GaussianFit(mean, comps, variances, float(s2), float(thr), index)
+    if not any(base_kind(k) == "fused" for k in fits):
         raise UserError(f"checkpoint {path}: the familiarity fit has no 'fused' features")
     return Familiarity(fits, dict(block))
+
+
+def camera_columns(model_config: Any) -> dict[str, np.ndarray]:
+    """Each camera's columns of the fused features: the ConvLSTM's last hidden state comes first,
+    flattened as (grid row, grid column, camera, filter) (channels-last, the cameras as conv groups;
+    ``ConvLSTMCell.step``), then the state branch's output."""
+    cams, f, g = tuple(model_config.cameras), int(model_config.filters), int(model_config.grid)
+    idx = np.arange(g * g * len(cams) * f).reshape(g * g, len(cams), f)
+    return {cam: idx[:, k, :].reshape(-1) for k, cam in enumerate(cams)}
 
 
 def feature_dims(model: Any) -> dict[str, int]:

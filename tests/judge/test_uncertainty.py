@@ -53,7 +53,7 @@ def test_uncertainty_unknown_signal_is_one_line(tmp_path):
     rc, _, err = run_cli(["uncertainty", "--familiar", str(tmp_path / "fam"), "--unfamiliar", f"osm={tmp_path}",
                           "--signals", "p_std,nope", "--out", str(tmp_path / "out")])
     line = one_line_error(rc, err)
-    assert "nope" in line and "p_std, gal_std, ood, ood_hidden" in line
+    assert "nope" in line and "p_std, mode, gal_std, ood, ood_hidden" in line
     assert not (tmp_path / "out").exists()
 
 
@@ -80,11 +80,11 @@ def test_run_gal_samples_error_names_the_flag(tmp_path):
     assert not (tmp_path / "risk.parquet").exists()
 
 
-def test_run_fallback_ttc_needs_a_familiarity_fit(tmp_path):
-    # the shipped model carries no fit: refused (after SUMO starts, within ~2 s), no log written
+def test_run_fallback_ttc_needs_a_familiarity_fit(tmp_path, tiny_model_dir):
+    # a model without a fit: refused (after SUMO starts, within ~2 s), no log written
     log = tmp_path / "risk.parquet"
-    rc, _, err = run_cli(["run", str(SUMOCFG), "--fallback", "ttc", "--equip-probability", "0.5", "--end", "1",
-                          "--log", str(log), "--no-progress"])
+    rc, _, err = run_cli(["run", str(SUMOCFG), "--model", str(tiny_model_dir), "--fallback", "ttc",
+                          "--equip-probability", "0.5", "--end", "1", "--log", str(log), "--no-progress"])
     line = one_line_error(rc, err)
     assert "--fallback ttc" in line and "familiarity" in line
     assert not log.exists()

@@ -393,3 +393,71 @@ def test_mc_predict_features_change_nothing(scope, max_rows):
     p0 = mc_predict(model, batch, 0, seed=5, features_out=d0)
     torch.testing.assert_close(p0, torch.sigmoid(det["logits"]))
     torch.testing.assert_close(d0["fused"], det["fused"])
+
+
+# -- a fit per camera (issue 33: one dead camera is not averaged away) ------------------------------
+def test_camera_columns_follow_the_convlstm_layout_by_hand():
+    from types import SimpleNamespace
+
+    from risk_plugin.model.familiarity import camera_columns
+
+    # 2 cameras, 2 filters, a 2x2 grid: the flat order is (cell, camera, filter)
+    cols = camera_columns(SimpleNamespace(cameras=("left", "dash"), filters=2, grid=2))
+    assert cols["left"].tolist() == [0, 1, 4, 5, 8, 9, 12, 13]
+    assert cols["dash"].tolist() == [2, 3, 6, 7, 10, 11, 14, 15]
+
+
+def test_camera_columns_match_the_models_fused_features():
+    import torch
+
+    from risk_plugin.model.dpm import DPM, ModelConfig, mc_predict
+    from risk_plugin.model.familiarity import camera_columns
+
+    cfg = ModelConfig(cameras=("left", "dash"), image_size=32, state_dim=4, action_dim=2, stem_stride=8,
+                      filters=4, stem_channels=4, lstm_hidden=8, head_hidden=8, mc_scope="head")
+    torch.manual_seed(0)
+    model = DPM(cfg).eval()
+    g = torch.Generator().manual_seed(0)
+    images = torch.randint(0, 256, (2, 2, 5, 3, 32, 32), generator=g, dtype=torch.uint8)
+    batch = {"images": images, "state": torch.randn(2, 5, 4, generator=g), "action": torch.randn(2, 5, 2, generator=g)}
+    before: dict = {}
+    mc_predict(model, batch, 2, seed=0, features_out=before)
+    dark = dict(batch, images=images.clone())
+    dark["images"][:, 1] = 0  # the dash camera dies
+    after: dict = {}
+    mc_predict(model, dark, 2, seed=0, features_out=after)
+    cols = camera_columns(cfg)
+    changed = (before["fused"] != after["fused"]).any(dim=0).numpy()
+    # only the dash camera's columns (and the state branch's, which does not see images: none) change
+    assert changed[cols["dash"]].all() and not changed[cols["left"]].any()
+    assert not changed[4 * 4 * 2 * 4:].any()
+
+
+def test_a_window_scores_by_its_least_familiar_part_and_its_nearest_class():
+    from risk_plugin.model.familiarity import Familiarity, GaussianFit
+
+    def unit(dim, index, threshold=1.0):  # identity covariance, mean 0: d2 = |x|^2
+        return GaussianFit(np.zeros(dim), np.eye(dim)[:1], np.ones(1), 1.0, threshold, np.asarray(index))
+
+    fam = Familiarity({"fused@a": unit(2, [0, 1]), "fused@a|collision": unit(2, [0, 1], threshold=4.0),
+                       "fused@b": unit(1, [2])}, {})
+    x = np.array([[1.0, 1.0, 0.5], [0.0, 0.0, 3.0]])
+    # row 0: part a min(2/1, 2/4) = 0.5, part b 0.25 -> 0.5; row 1: a 0, b 9 -> 9
+    assert fam.score({"fused": x}).tolist() == pytest.approx([0.5, 9.0])
+
+
+def test_a_per_camera_fit_round_trips_and_a_bad_index_is_refused(tmp_path):
+    from risk_plugin.model.familiarity import fit_familiarity, load_familiarity, save_familiarity
+
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(300, 6))
+    fam = fit_familiarity({"fused@a": [x], "fused@b": [x]}, components=2, quantile=0.9,
+                          indexes={"fused@a": np.array([0, 1, 2]), "fused@b": np.array([3, 4, 5])})
+    assert fam.fits["fused@a"].dim == 3 and fam.block["rows"] == 300
+    block = save_familiarity(tmp_path, fam)
+    back = load_familiarity(tmp_path, block, feature_dims={"fused": 6})
+    assert back.fits["fused@b"].index.tolist() == [3, 4, 5]
+    assert np.allclose(back.score({"fused": x}), fam.score({"fused": x}), rtol=1e-5)
+    # the same file read for a model whose features are narrower than the columns it names
+    with pytest.raises(UserError, match="columns outside"):
+        load_familiarity(tmp_path, block, feature_dims={"fused": 5})
