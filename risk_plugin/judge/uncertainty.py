@@ -320,6 +320,22 @@ def _tradeoff(rows: Any, *, every: int, time_constant_s: float, flag_at: Any = N
             "mean_share_warned_1s": _summary(t["operating_points"])}
 
 
+def _ranking(rows: Any, mask: np.ndarray) -> dict[str, Any]:
+    """Is the risk worse where the signal says uncertain? The DPM's AUROC and Brier score on the rows
+    of ``mask`` against "a collision follows within the horizon" (the rows' truth)."""
+    from sklearn.metrics import roc_auc_score
+
+    from risk_plugin.plugin.risklog import HORIZON_S
+
+    p = rows.column("p_mean").to_numpy(zero_copy_only=False).astype(np.float64)[mask]
+    ttc = rows.column("time_to_collision_s").to_numpy(zero_copy_only=False).astype(np.float64)[mask]
+    y = np.nan_to_num(ttc, nan=np.inf) <= HORIZON_S
+    return {"rows": int(mask.sum()), "positives": int(y.sum()),
+            "auroc": float(roc_auc_score(y, p)) if 0 < y.sum() < len(y) else None,
+            "brier": float(np.mean((p - y) ** 2)) if len(y) else None,
+            "mean_p": float(p.mean()) if len(p) else None, "positive_share": float(y.mean()) if len(y) else None}
+
+
 def _ttc_alone(rows: Any, *, every: int) -> dict[str, Any]:
     from risk_plugin.judge.decision import warning_outcome
     from risk_plugin.plugin.risklog import FlagTimeline
@@ -391,6 +407,7 @@ def judge_uncertainty(familiar: str | Path, unfamiliar: dict[str, str | Path], *
         entry["fallback_ttc"] = _tradeoff(everything, every=every, time_constant_s=tau,
                                           flag_at=lambda score, t, certain=certain, ttc=ttc_flag:
                                           np.where(certain, score >= t, ttc))
+        entry["ranking"] = {"certain": _ranking(everything, certain), "uncertain": _ranking(everything, ~certain)}
         guard[s] = entry
     del pc
     return {"familiar": str(familiar), "truth": truth, "quantile": q, "cutoffs": cutoffs, "every": every,
@@ -464,6 +481,17 @@ def uncertainty_markdown(res: dict[str, Any]) -> str:
     for s in signals:
         if s in g:
             lines.append(row(f"DPM, TTC where {s} ≥ cutoff", g[s]["fallback_ttc"]))
+    lines += ["", "Is the risk worse where the signal says uncertain? The DPM's AUROC (and Brier score; mean p "
+              "against the share of windows a collision follows within 5 s) on the windows on either side of the cutoff:",
+              "", "| signal | certain windows | AUROC | Brier | mean p / share | uncertain windows | AUROC | Brier | "
+              "mean p / share |", "|---|---|---|---|---|---|---|---|---|"]
+    for s in signals:
+        if s in g and "ranking" in g[s]:
+            c, u = g[s]["ranking"]["certain"], g[s]["ranking"]["uncertain"]
+            lines.append(f"| {s} | {c['rows']} ({c['positives']} +) | {_f(c['auroc'])} | {_f(c['brier'], '.4f')} | "
+                         f"{_f(c['mean_p'], '.4f')} / {_f(c['positive_share'], '.4f')} | {u['rows']} ({u['positives']} +) | "
+                         f"{_f(u['auroc'])} | {_f(u['brier'], '.4f')} | {_f(u['mean_p'], '.4f')} / "
+                         f"{_f(u['positive_share'], '.4f')} |")
     t = g["ttc_alone"]
     lines += ["", f"TTC alone as served: {t['warned_1s']} of {t['collisions']} collisions warned at least 1 s ahead "
               f"({_f(t['share_warned_1s'], '.2f')}) at {t['false_onsets_per_hour']:.1f} false onsets per equipped hour.",
