@@ -84,6 +84,8 @@ def test_features_fit_serve_and_judge(tmp_path, tiny_model_dir, one_torch_thread
     g = res["guard"]
     assert g["all"]["rows"] == 2 * dpm.num_rows  # both evaluations pooled (no vehicle left out: no contacts)
     assert g["ood"]["certain"]["rows"] == round(g["all"]["rows"] * (1 - g["ood"]["share_uncertain"]))
+    rk = g["ood"]["ranking"]  # the two sides of the cutoff split the rows and their positives
+    assert rk["certain"]["rows"] + rk["uncertain"]["rows"] == g["all"]["rows"]
     json.dumps(res)  # the report is JSON as written
 
 
