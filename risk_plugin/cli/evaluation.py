@@ -357,6 +357,8 @@ def _cmd_familiarity(args: argparse.Namespace) -> int:
 
     if args.components < 1:
         raise UserError(f"--components must be >= 1, got {args.components}")
+    if not 0.5 <= args.quantile < 1.0:  # before any features are read
+        raise UserError(f"--quantile must be in [0.5, 1), got {args.quantile}")
     block = write_fitted_model(args.model, args.evals, args.out, components=args.components, quantile=args.quantile,
                                command=command_line(args, ["risk-plugin", "familiarity"]), per_class=args.per_class,
                                per_camera=args.per_camera,

@@ -88,3 +88,10 @@ def test_run_fallback_ttc_needs_a_familiarity_fit(tmp_path, tiny_model_dir):
     line = one_line_error(rc, err)
     assert "--fallback ttc" in line and "familiarity" in line
     assert not log.exists()
+
+
+@pytest.mark.parametrize("flags,named", [(["--quantile", "1.5"], "--quantile"), (["--components", "0"], "--components")])
+def test_familiarity_bad_numbers_are_one_line_before_any_work(tmp_path, flags, named):
+    rc, _, err = run_cli(["familiarity", "--evals", str(tmp_path / "nothing"), "--out", str(tmp_path / "out"), *flags])
+    line = one_line_error(rc, err)
+    assert named in line and not (tmp_path / "out").exists()
