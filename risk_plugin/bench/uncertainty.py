@@ -51,11 +51,9 @@ def bench_uncertainty(*, repeats: int = 5, model_dir: str | None = None, threads
 
 def _prediction_ms(model: Any, fam: Any, *, samples: int, gal_samples: int, repeats: int,
                    machine: dict[str, Any]) -> list[dict]:
-    import dataclasses
-
     import torch
 
-    from risk_plugin.model.dpm import DPM, mc_predict
+    from risk_plugin.model.dpm import gal_scope_copy, mc_predict
 
     cfg = model.config
     g = torch.Generator().manual_seed(0)
@@ -63,9 +61,7 @@ def _prediction_ms(model: Any, fam: Any, *, samples: int, gal_samples: int, repe
     batch = {"images": torch.randint(0, 256, (VEHICLES, k, t, 3, s, s), generator=g, dtype=torch.uint8),
              "state": torch.randn(VEHICLES, t, cfg.state_dim, generator=g),
              "action": torch.randn(VEHICLES, t, cfg.action_dim, generator=g)}
-    gal = DPM(dataclasses.replace(cfg, mc_scope="gal"))
-    gal.load_state_dict(model.state_dict())
-    gal.eval()
+    gal = gal_scope_copy(model)
     bank = model.sample_masks(samples, 1, generator=torch.Generator().manual_seed(0),
                               device=model.head_out.weight.device)
 

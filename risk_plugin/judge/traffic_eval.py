@@ -188,7 +188,9 @@ class FeatureKeeper:
     """The fused features of every prediction of one run, kept for ``risk-plugin familiarity``."""
 
     def __init__(self) -> None:
-        self.parts: dict[str, list[np.ndarray]] = {"fused": [], "hidden": []}
+        from risk_plugin.model.familiarity import FEATURES
+
+        self.parts: dict[str, list[np.ndarray]] = {k: [] for k in FEATURES}
         self.time_s: list[np.ndarray] = []
         self.vehicle_id: list[str] = []
 
@@ -225,7 +227,7 @@ def _run_net(config: TrafficEvalConfig, sumocfg: Path, log: Path, model: Any, me
                                      vclasses=config.equip_vclasses))
     keeper = FeatureKeeper() if features is not None else None
     result = run(rc, model=model, model_meta=meta, feature_sink=keeper)
-    if keeper is not None and features is not None:
+    if keeper is not None:
         keeper.save(features)
     s = result.summary()
     return {k: s[k] for k in ("simulated_s", "wall_s", "realtime_factor", "evaluations", "equipped_vehicles",

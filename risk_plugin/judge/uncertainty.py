@@ -76,6 +76,15 @@ def eval_features(eval_dir: str | Path, *, weights_sha256: str | None = None) ->
     return out
 
 
+def check_rows_match(features: dict[str, np.ndarray], vehicle_ids: list[str], times: np.ndarray,
+                     where: str) -> None:
+    """A net's kept features are one row per DPM row of its risk log, in its order: refuse them otherwise."""
+    if features["vehicle_id"].astype(str).tolist() != vehicle_ids or \
+            not np.allclose(features["time_s"].astype(np.float64), times):
+        raise UserError(f"{where}'s features do not match its risk log row for row (a run written by another "
+                        f"traffic-eval?)")
+
+
 def vehicle_class(vehicle_id: str) -> str:
     """The vClass a factory demand gives a vehicle id: mixed classes are ``<class>_<n>`` (randomTrips'
     ``--prefix``), passenger cars plain numbers; an id of the user's own demand counts as passenger."""
@@ -115,11 +124,7 @@ def eval_rows(eval_dir: str | Path, familiarity: Any = None, *, label: str | Non
         }
         if familiarity is not None:
             feats = _load_features(eval_dir / "runs" / f"{net_id}.features.npz")
-            fv = feats["vehicle_id"].astype(str).tolist()
-            ft = feats["time_s"].astype(np.float64)
-            if fv != vids or not np.allclose(ft, times):
-                raise UserError(f"{eval_dir}: net {net_id}'s features do not match its risk log row for row "
-                                f"(a run written by another traffic-eval?)")
+            check_rows_match(feats, vids, times, f"{eval_dir}: net {net_id}")
             for name, kind in (("ood", "fused"), ("ood_hidden", "hidden")):
                 cols[name] = pa.array(familiarity.score(feats, kind) if familiarity.has(kind)
                                       else np.full(len(vids), np.nan))
@@ -168,24 +173,29 @@ def fit_from_evals(model_dir: str | Path, evals: Sequence[str | Path], *, compon
 
     sha = weights_sha256(model_dir)
     rows: dict[str, list[np.ndarray]] = {}
+    logged: dict[str, list[np.ndarray]] = {"p_std": [], "gal_std": []}  # the logged signals' cutoffs
     nets = 0
     for e in evals:
-        table, _ = eval_rows(e) if per_class else (None, None)
-        by_net = {}
-        if table is not None:
-            ahead = np.nan_to_num(table.column("time_to_collision_s").to_numpy(zero_copy_only=False).astype(float),
-                                  nan=np.inf) <= HORIZON_S
-            nets_col = np.asarray(table.column("net").to_pylist(), dtype=object)
-            by_net = {n: ahead[nets_col == n] for n in dict.fromkeys(nets_col.tolist())}
+        table, _ = eval_rows(e)  # read once: the class labels and the logged signals
+        for s, parts in logged.items():
+            v = signal_values(table, s)
+            parts.append(v[np.isfinite(v)])
+        ahead = np.nan_to_num(table.column("time_to_collision_s").to_numpy(zero_copy_only=False).astype(float),
+                              nan=np.inf) <= HORIZON_S
+        net_of = np.asarray(table.column("net").to_pylist(), dtype=object)
+        vids = [v.split("/", 1)[1] for v in table.column("vehicle_id").to_pylist()]  # less the "<net>/" prefix
+        times = table.column("time_s").to_numpy(zero_copy_only=False).astype(np.float64)
         for net_id, feats in eval_features(e, weights_sha256=sha):
+            on = net_of == net_id
+            if per_class:
+                check_rows_match(feats, [v for v, o in zip(vids, on, strict=True) if o], times[on],
+                                 f"{e}: net {net_id}")
+            pos = ahead[on]
             for k in FEATURES:
                 x = feats[k].astype(np.float64)
                 if not len(x):
                     continue
                 if per_class:
-                    pos = by_net[net_id]
-                    if len(pos) != len(x):
-                        raise UserError(f"{e}: net {net_id}'s features do not match its risk log row for row")
                     rows.setdefault(k, []).append(x[~pos])
                     rows.setdefault(k + CLASS_SEP + "collision", []).append(x[pos])
                 else:
@@ -206,12 +216,6 @@ def fit_from_evals(model_dir: str | Path, evals: Sequence[str | Path], *, compon
                           provenance={"fitted_on": [str(Path(e)) for e in evals], "nets": nets, "classes": classes,
                                       "factories": [_factory_of(e) for e in evals],
                                       "parts": sorted(columns) if per_camera else ["all"]})
-    logged: dict[str, list[np.ndarray]] = {"p_std": [], "gal_std": []}
-    for e in evals:
-        table, _ = eval_rows(e)
-        for s, parts in logged.items():
-            v = signal_values(table, s)
-            parts.append(v[np.isfinite(v)])
     block = {**fam.block, "signal_cutoffs": {s: float(np.quantile(np.concatenate(v), quantile))
                                              for s, v in logged.items() if sum(map(len, v))}}
     return Familiarity(fam.fits, block)
@@ -352,7 +356,6 @@ def judge_uncertainty(familiar: str | Path, unfamiliar: dict[str, str | Path], *
     """See the module docstring: per kind and signal the detector's AUROC (and the share of unfamiliar /
     familiar windows above the cutoff); pooled, the guard and the fallback."""
     import pyarrow as pa
-    import pyarrow.compute as pc
 
     from risk_plugin.judge.decision import truth_rows
 
@@ -409,7 +412,6 @@ def judge_uncertainty(familiar: str | Path, unfamiliar: dict[str, str | Path], *
                                           np.where(certain, score >= t, ttc))
         entry["ranking"] = {"certain": _ranking(everything, certain), "uncertain": _ranking(everything, ~certain)}
         guard[s] = entry
-    del pc
     return {"familiar": str(familiar), "truth": truth, "quantile": q, "cutoffs": cutoffs, "every": every,
             "flag_time_constant_s": tau, "familiar_rows": fam_rows.num_rows, "kinds": kinds, "guard": guard,
             "targets": targets(kinds, guard)}

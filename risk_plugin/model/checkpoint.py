@@ -65,6 +65,8 @@ def save(directory: str | Path, model: DPM, meta: Mapping[str, Any] | None = Non
     from safetensors.torch import save as st_save
 
     if isinstance(familiarity, str):
+        if familiarity != "model":
+            raise ValueError(f"familiarity must be a Familiarity, None or 'model', got {familiarity!r}")
         familiarity = getattr(model, "familiarity", None)
 
     meta = dict(meta or {})

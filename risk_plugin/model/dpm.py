@@ -520,6 +520,17 @@ def _autocast(bf16: bool, device: torch.device) -> contextlib.AbstractContextMan
     return torch.autocast(device.type, dtype=torch.bfloat16) if bf16 else contextlib.nullcontext()
 
 
+def gal_scope_copy(model: DPM) -> DPM:
+    """The same weights and calibration with the paper's Gal-scope masks (every connection, the
+    branches included): the ``gal_std`` signal's model. In eval mode, on the model's device."""
+    import dataclasses
+
+    gal = DPM(dataclasses.replace(model.config, mc_scope="gal"))
+    gal.load_state_dict(model.state_dict())
+    gal.calibration = model.calibration
+    return gal.to(model.head_out.weight.device).eval()
+
+
 def mc_predict(model: DPM, batch: Mapping[str, Tensor], n_samples: int, *, seed: int, bf16: bool = False,
                max_rows: int | None = None, masks: Masks | None = None,
                features_out: dict[str, Tensor] | None = None) -> Tensor:

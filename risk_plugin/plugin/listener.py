@@ -294,14 +294,9 @@ class RiskPlugin(StepListener):
     def _gal(self) -> Any:
         """The served model's weights with the paper's Gal-scope masks (built once)."""
         if self._gal_model is None:
-            from dataclasses import replace
+            from risk_plugin.model.dpm import gal_scope_copy
 
-            from risk_plugin.model.dpm import DPM
-
-            gal = DPM(replace(self.model.config, mc_scope="gal"))
-            gal.load_state_dict(self.model.state_dict())
-            gal.calibration = self.model.calibration
-            self._gal_model = gal.to(self.model.head_out.weight.device).eval()
+            self._gal_model = gal_scope_copy(self.model)
         return self._gal_model
 
     def _react(self, vid: str, trigger: bool, hold: bool, speed_mps: float, now: float) -> None:

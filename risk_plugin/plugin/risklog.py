@@ -43,18 +43,12 @@ def _schema(extra: tuple[str, ...] = ()) -> Any:
     """The log's columns; ``extra``: the uncertainty columns a run adds (float32, NaN where a row has none)."""
     import pyarrow as pa
 
-    return pa.schema([*_base_fields(), *((c, pa.float32()) for c in extra)])
-
-
-def _base_fields() -> list[Any]:
-    import pyarrow as pa
-
-    return [
+    return pa.schema([
         ("time_s", pa.float64()), ("vehicle_id", pa.string()), ("method", pa.string()),
         ("p_mean", pa.float32()), ("p_std", pa.float32()), ("p_q05", pa.float32()), ("p_q95", pa.float32()),
         ("mode", pa.string()), ("flagged", pa.bool_()), ("n_samples", pa.int32()), ("latency_ms", pa.float32()),
-        ("measure", pa.float64()),
-    ]
+        ("measure", pa.float64()), *((c, pa.float32()) for c in extra),
+    ])
 
 
 def parts_dir(path: str | os.PathLike[str]) -> Path:

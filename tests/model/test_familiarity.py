@@ -461,3 +461,11 @@ def test_a_per_camera_fit_round_trips_and_a_bad_index_is_refused(tmp_path):
     # the same file read for a model whose features are narrower than the columns it names
     with pytest.raises(UserError, match="columns outside"):
         load_familiarity(tmp_path, block, feature_dims={"fused": 5})
+
+
+def test_checkpoint_save_takes_model_none_or_a_fit_for_familiarity(tmp_path, tiny_model_dir):
+    from risk_plugin.model import checkpoint
+
+    model, _ = checkpoint.load(tiny_model_dir)
+    with pytest.raises(ValueError, match="familiarity must be"):
+        checkpoint.save(tmp_path / "m", model, familiarity="yes")
