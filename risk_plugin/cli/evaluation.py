@@ -77,10 +77,15 @@ def uncertainty_options(p: Any) -> None:
     option(p, "--gal-samples", type=int, field="PluginConfig.gal_samples", help="passes of the gal_std signal")
     option(p, "--image-fault", field="PluginConfig.image_fault",
            help="a camera fault put on the images before the model sees them: none, dark, blur, noise, drop:CAMERA")
+    option(p, "--ablate", field="PluginConfig.ablate", convert=",".join, default_text="none",
+           help="inputs withheld from the model, each replaced by its training average (what each input adds): "
+                "cameras or one camera's name, ego, radar, road, conflict, comma-separated")
 
 
 def uncertainty_fields(args: Any) -> dict[str, Any]:
-    return {"signals": csv_list(args.signals), "gal_samples": args.gal_samples, "image_fault": args.image_fault}
+    """The fields of PluginConfig that :func:`uncertainty_options` sets (also --ablate: what the model is shown)."""
+    return {"signals": csv_list(args.signals), "gal_samples": args.gal_samples, "image_fault": args.image_fault,
+            "ablate": csv_list(args.ablate)}
 
 
 # -- traffic-eval -----------------------------------------------------------------------------
@@ -318,6 +323,43 @@ def _cmd_contacts(args: argparse.Namespace) -> int:
     else:
         print(contact_kinds_markdown(res["kinds"]), end="")
         print(f"sheets: {', '.join(res['sheets'])}")
+    return 0
+
+
+# -- ablation --------------------------------------------------------------------------------
+def add_ablation(sub: argparse._SubParsersAction) -> None:
+    p = add_command(sub, "ablation", help="what each input adds: traffic-evals of one model with inputs withheld, side by side",
+                    description="Reads traffic-eval directories of one model on the same nets and traffic, each run "
+                                "with its own --ablate (one without: all inputs), and scores them side by side per "
+                                "truth: AUROC, AP, the warning at SUMO's TTC's false-onset rate and at most 10 per "
+                                "equipped hour, calm frames flagged. Writes OUT/ablation.md and .json.")
+    p.add_argument("evals", nargs="+", help="traffic-eval directories (the first is the reference row)")
+    p.add_argument("--out", required=True, help="where ablation.md and .json go")
+    p.add_argument("--card", default=None, metavar="MODEL_DIR", help="also put the table into this model's MODEL_CARD.md")
+    p.add_argument("--json", action="store_true", help="print the result as one JSON object")
+    p.set_defaults(func=_cmd_ablation)
+
+
+def _cmd_ablation(args: argparse.Namespace) -> int:
+    import json
+    from pathlib import Path
+
+    from risk_plugin.cli.model import command_line
+    from risk_plugin.files import atomic_write_text, check_output_dir
+    from risk_plugin.judge.ablation import ablation_markdown, ablation_table
+
+    out = check_output_dir(args.out, what="--out")
+    res = ablation_table(args.evals)
+    res["command"] = command_line(args, ["risk-plugin", "ablation"])
+    text = f"`{res['command']}`\n\n" + ablation_markdown(res)
+    if args.card:
+        from risk_plugin.judge.traffic_eval import put_card_section
+
+        put_card_section(args.card, "<!-- ablation: begin -->", "<!-- ablation: end -->", "## What each input adds\n\n" + text)
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(Path(out) / "ablation.json", json.dumps(res, indent=2) + "\n")
+    atomic_write_text(Path(out) / "ablation.md", text)
+    print_json(res) if args.json else print(text, end="")
     return 0
 
 

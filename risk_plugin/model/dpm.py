@@ -411,7 +411,7 @@ class DPM(nn.Module):
 
     def forward(self, images: Tensor, state: Tensor | None = None, action: Tensor | None = None, *,
                 n_samples: int, generator: torch.Generator | None = None, masks: Masks | None = None,
-                features_out: dict[str, Tensor] | None = None) -> Tensor:
+                features_out: dict[str, Tensor] | None = None, conv_fill: Tensor | None = None) -> Tensor:
         """Collision logits ``[max(n_samples, 1), B]``.
 
         ``n_samples=0``: the deterministic net (no dropout), returned as ``[1, B]`` so callers never
@@ -425,6 +425,9 @@ class DPM(nn.Module):
         ``"hidden"`` [B, head_hidden], ``head_fc`` of them before the ReLU (what the familiarity
         density of :mod:`risk_plugin.model.familiarity` reads). Only where the branches are
         deterministic: ``mc_scope="head"`` or ``n_samples=0``; otherwise it is left empty.
+
+        ``conv_fill`` [D_conv] (the ConvLSTM output flattened as in ``"fused"``): where finite, it
+        replaces the branch output (mean ablation of cameras: :mod:`risk_plugin.plugin.ablation`).
         """
         self._check_shapes(images, state, action)
         cfg = self.config
@@ -464,6 +467,10 @@ class DPM(nn.Module):
                 outs.append(h)
             seq = outs
         assert h is not None
+        if conv_fill is not None:
+            fill = conv_fill.to(device=h.device, dtype=h.dtype)
+            flat = h.reshape(h.shape[0], -1)
+            h = torch.where(torch.isnan(fill), flat, fill).view_as(h)
         branches = [(h, "conv_out")]  # (branch output, its mask's name), in head_fc's column order
 
         if cfg.uses_state:
@@ -533,7 +540,7 @@ def gal_scope_copy(model: DPM) -> DPM:
 
 def mc_predict(model: DPM, batch: Mapping[str, Tensor], n_samples: int, *, seed: int, bf16: bool = False,
                max_rows: int | None = None, masks: Masks | None = None,
-               features_out: dict[str, Tensor] | None = None) -> Tensor:
+               features_out: dict[str, Tensor] | None = None, conv_fill: Tensor | None = None) -> Tensor:
     """Collision probabilities ``[n_samples, B]`` (``[1, B]`` for ``n_samples=0``), float32, each
     pass through ``model.calibration`` (:mod:`risk_plugin.model.calibration`; the identity unless
     the checkpoint carries one).
@@ -547,6 +554,7 @@ def mc_predict(model: DPM, batch: Mapping[str, Tensor], n_samples: int, *, seed:
     plugin draws one such bank per run, so a frame costs no random numbers (``seed`` is then unused).
     ``features_out`` receives the deterministic fused features (see :meth:`DPM.forward`): free for a
     head-scope model (its branches run once anyway), one extra deterministic pass for a Gal-scope one.
+    ``conv_fill``: the camera branch's mean ablation (:meth:`DPM.forward`).
     """
     if n_samples < 0:
         raise ValueError(f"n_samples must be >= 0, got {n_samples}")
@@ -564,10 +572,10 @@ def mc_predict(model: DPM, batch: Mapping[str, Tensor], n_samples: int, *, seed:
     b = images.shape[0]
     with torch.inference_mode(), _autocast(bf16, device):
         if n_samples == 0:
-            logits = model(images, state, action, n_samples=0, features_out=features_out)
+            logits = model(images, state, action, n_samples=0, features_out=features_out, conv_fill=conv_fill)
         else:
             if features_out is not None and model.config.mc_scope != "head":
-                model(images, state, action, n_samples=0, features_out=features_out)
+                model(images, state, action, n_samples=0, features_out=features_out, conv_fill=conv_fill)
                 features_out = None
             if masks is None:
                 masks = model.sample_masks(n_samples, b, generator=gen, device=device)
@@ -578,7 +586,7 @@ def mc_predict(model: DPM, batch: Mapping[str, Tensor], n_samples: int, *, seed:
             per_chunk = n_samples if not max_rows else max(1, max_rows // max(b, 1))
             chunks = [model(images, state, action, n_samples=min(per_chunk, n_samples - i),
                             masks={k: v[i:i + per_chunk] for k, v in masks.items()},
-                            features_out=features_out if i == 0 else None)
+                            features_out=features_out if i == 0 else None, conv_fill=conv_fill)
                       for i in range(0, n_samples, per_chunk)]
             logits = chunks[0] if len(chunks) == 1 else torch.cat(chunks, dim=0)
     logits = logits.float()

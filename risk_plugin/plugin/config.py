@@ -84,13 +84,20 @@ class PluginConfig:
     # "ttc": a vehicle whose window the model calls unfamiliar (ood >= 1) brakes on SUMO's TTC instead
     # of the DPM (--react brake with the DPM as its source); "none": the DPM whatever its familiarity
     fallback: str = "none"
-    ADDED_AT_DEFAULT: ClassVar[tuple[str, ...]] = ("signals", "gal_samples", "image_fault", "fallback")
+    # inputs withheld from the model, each replaced by its training average (risk_plugin/plugin/ablation.py:
+    # cameras or one camera's name, ego, radar, road, conflict): what each input adds, for the ablation
+    # table of the model card. Checked against the model's inputs by resolve_for_model
+    ablate: tuple[str, ...] = ()
+    ADDED_AT_DEFAULT: ClassVar[tuple[str, ...]] = ("signals", "gal_samples", "image_fault", "fallback", "ablate")
 
     def __post_init__(self) -> None:
         def bad(name: str, problem: str) -> FieldError:
             return FieldError("PluginConfig", name, problem)
 
         object.__setattr__(self, "signals", tuple(dict.fromkeys(self.signals)))
+        object.__setattr__(self, "ablate", tuple(dict.fromkeys(self.ablate)))
+        if any(not isinstance(a, str) or not a for a in self.ablate):
+            raise bad("ablate", f"must name input groups (cameras, a camera, ego, radar, road, conflict), got {self.ablate!r}")
         unknown_signal = [s for s in self.signals if s not in SIGNALS]
         if unknown_signal:
             raise bad("signals", f"names an unknown signal {unknown_signal[0]!r}: one of {', '.join(SIGNALS)}")
@@ -224,7 +231,12 @@ def served_state_index(meta: dict, cameras: tuple[str, ...]) -> list[int] | None
 
 
 def resolve_for_model(config: PluginConfig, meta: dict) -> PluginConfig:
-    """``config`` with every model-dependent default (None) replaced by the model's own value."""
+    """``config`` with every model-dependent default (None) replaced by the model's own value; its
+    ``ablate`` checked against the inputs the model reads (one line naming a group it does not)."""
+    if config.ablate:
+        from risk_plugin.plugin.ablation import check_ablation
+
+        check_ablation(config.ablate, meta)
     if config.flag_time_constant_s is None:
         config = replace(config, flag_time_constant_s=model_flag_time_constant(meta))
     for key in ("flag_threshold", "react_quantile_threshold"):

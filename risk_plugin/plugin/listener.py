@@ -130,6 +130,9 @@ class RiskPlugin(StepListener):
         self._fault = parse_fault(self.cfg.image_fault, self.cameras)
         self._fault_rng = np.random.default_rng(self.cfg.seed * 1_000_003 + 17)
         self._familiarity = getattr(model, "familiarity", None)
+        from risk_plugin.plugin.ablation import build_ablation
+
+        self._ablation = build_ablation(self.cfg.ablate, model, model_meta)  # inputs withheld (--ablate)
         self._gal_model: Any = None  # the same weights with Gal-scope masks, for the "gal_std" signal
         if self.cfg.fallback != "none" and self._familiarity is None:
             from risk_plugin.errors import UserError
@@ -223,8 +226,11 @@ class RiskPlugin(StepListener):
         images = torch.from_numpy(np.stack([np.stack([f[1] for f in self.tracks[v].frames], axis=1)
                                             for v in ready]))  # B,K,T,3,H,W
         state = np.stack([np.stack([f[2] for f in self.tracks[v].frames]) for v in ready])
-        state = torch.from_numpy(state if self._state_index is None else state[..., self._state_index])
-        action = torch.from_numpy(np.stack([np.stack([f[3] for f in self.tracks[v].frames]) for v in ready]))
+        state = state if self._state_index is None else state[..., self._state_index]
+        action = np.stack([np.stack([f[3] for f in self.tracks[v].frames]) for v in ready])
+        if self._ablation.active:
+            state, action = self._ablation.apply_inputs(state, action)
+        state, action = torch.from_numpy(state), torch.from_numpy(action)
         if self.cfg.samples and not self._fresh_masks and self._mask_bank is None:
             gen = torch.Generator().manual_seed(self.cfg.seed * 1_000_003)
             self._mask_bank = self.model.sample_masks(self.cfg.samples, 1, generator=gen,
@@ -234,7 +240,8 @@ class RiskPlugin(StepListener):
         features: dict[str, Any] | None = {} if wants_features else None
         probs = mc_predict(self.model, batch, self.cfg.samples,
                            seed=self.cfg.seed * 1_000_003 + frame, bf16=self.cfg.bf16,
-                           masks=None if self._fresh_masks else self._mask_bank, features_out=features)
+                           masks=None if self._fresh_masks else self._mask_bank, features_out=features,
+                           conv_fill=self._ablation.conv_fill)
         estimates = self._summarize(probs.numpy())
         extra = self._uncertainty(batch, features, frame, len(ready))
         latency_ms = (time.perf_counter() - t0) * 1000.0
@@ -287,7 +294,7 @@ class RiskPlugin(StepListener):
                 from risk_plugin.model.dpm import mc_predict
 
                 probs = mc_predict(self._gal(), batch, self.cfg.gal_samples, seed=self.cfg.seed * 1_000_003 + frame + 1,
-                                   bf16=self.cfg.bf16)
+                                   bf16=self.cfg.bf16, conv_fill=self._ablation.conv_fill)
                 out[name] = probs.numpy().std(axis=0, ddof=1)
         return out
 

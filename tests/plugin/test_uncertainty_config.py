@@ -1,4 +1,4 @@
-"""PluginConfig's uncertainty fields (signals, gal_samples, image_fault, fallback): what each refuses,
+"""PluginConfig's uncertainty fields (signals, gal_samples, image_fault, fallback) and ablate: what each refuses,
 and that a saved config leaves them out at their defaults (ADDED_AT_DEFAULT) so old configs keep their bytes."""
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ from risk_plugin.config import from_mapping, to_dict
 from risk_plugin.errors import FieldError
 from risk_plugin.plugin.config import PluginConfig
 
-NEW = ("signals", "gal_samples", "image_fault", "fallback")
+NEW = ("signals", "gal_samples", "image_fault", "fallback", "ablate")
 
 
 @pytest.mark.parametrize("kwargs, field, words", [
@@ -26,6 +26,7 @@ NEW = ("signals", "gal_samples", "image_fault", "fallback")
     ({"image_fault": "drop"}, "image_fault", "'drop'"),
     ({"fallback": "ttc", "ttc_baseline": False}, "fallback", "TTC baseline"),
     ({"fallback": "ttc", "baselines": ("drac",)}, "fallback", "TTC baseline"),
+    ({"ablate": ("radar", "")}, "ablate", "input groups"),
 ])
 def test_bad_values_are_field_errors_naming_the_field(kwargs, field, words):
     with pytest.raises(FieldError) as info:
@@ -52,7 +53,7 @@ def test_saved_config_leaves_the_new_fields_out_at_their_defaults():
     # every older field is still written
     assert set(saved) == {f.name for f in dataclasses.fields(PluginConfig)} - set(NEW)
     # the defaults given explicitly are still the defaults: left out too
-    assert to_dict(PluginConfig(signals=(), gal_samples=10, image_fault="none", fallback="none")) == saved
+    assert to_dict(PluginConfig(signals=(), gal_samples=10, image_fault="none", fallback="none", ablate=())) == saved
     # and the old dict builds the same config
     assert from_mapping(PluginConfig, saved) == PluginConfig()
 
