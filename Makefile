@@ -9,7 +9,7 @@ STAMP := $(VENV)/.installed
 # (traffic-eval-N and traffic-calibration-eval-N are pattern targets: make skips pattern rules for .PHONY)
 .PHONY: venv demo test test-all lint clean traffic-data traffic-train traffic-calibrate traffic-eval traffic-pool \
 	traffic-recalibrate traffic-model traffic-brake-rule traffic-closed-loop traffic-decision \
-	traffic-familiarity traffic-uncertainty
+	traffic-familiarity traffic-uncertainty traffic-warning traffic-ablation traffic-closed-loop-31
 
 $(STAMP): pyproject.toml Makefile
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -220,6 +220,30 @@ traffic-uncertainty: traffic-familiarity
 	$(VENV)/bin/risk-plugin uncertainty --model $(TRAFFIC)/model_familiar --familiar $(TRAFFIC)/unc/fam12 \
 	  --unfamiliar allway_stop=$(TRAFFIC)/unc/allway12,osm_town=$(TRAFFIC)/unc/osm,vehicle_classes=$(TRAFFIC)/unc/vclass12,tailgaters=$(TRAFFIC)/unc/tailgate12,dark=$(TRAFFIC)/unc/dark12,blur=$(TRAFFIC)/unc/blur12,dash_camera_dead=$(TRAFFIC)/unc/dropdash12 \
 	  --out $(TRAFFIC)/unc/judged
+
+# Issue 31: the warning head (risk_plugin/model/warning.py), fitted on the runs of the uncertainty evaluations above
+# (every net of them spent: factory seeds 20 and 12), judged on 12 nets of factory seed 30 that no model had run
+# (all four junction types); the ablation of the inputs on 4 of those nets; the closed loop on 6 nets of seed 31.
+WARN_FLAGS = --insert-until 240 --end 300 --equip-probability 0.4 --samples 30 --every 10 --model $(or $(MODEL),traffic)
+WARN_EVALS = $(TRAFFIC)/unc/fit20,$(TRAFFIC)/unc/fam12,$(TRAFFIC)/unc/allway12,$(TRAFFIC)/unc/tailgate12,$(TRAFFIC)/unc/vclass12
+traffic-warning: $(STAMP)
+	$(VENV)/bin/risk-plugin traffic-eval --out $(TRAFFIC)/warn/held30 --nets 12 --factory-seed 30 $(WARN_FLAGS)
+	$(VENV)/bin/risk-plugin warning-fit --model $(or $(MODEL),traffic) --evals $(WARN_EVALS) --judge $(TRAFFIC)/warn/held30 \
+	  --out $(TRAFFIC)/model_warning
+ABLATIONS = none cameras conflict radar road ego
+traffic-ablation: $(STAMP)
+	for a in $(ABLATIONS); do \
+	  $(VENV)/bin/risk-plugin traffic-eval --out $(TRAFFIC)/ablation/$$a --factory-seed 30 --nets 4 --insert-until 180 \
+	    --end 200 --equip-probability 0.4 --samples 30 --every 10 --model $(or $(MODEL),traffic) \
+	    $$([ $$a = none ] || echo --ablate $$a) || exit 1; done
+	$(VENV)/bin/risk-plugin ablation $(foreach a,$(ABLATIONS),$(TRAFFIC)/ablation/$(a)) --out $(TRAFFIC)/ablation/table
+LOOP31 = $(foreach n,grid-0000 spider-0001 random-0002 junction-0003 random-0010 spider-0009,$(TRAFFIC)/loop_nets31/$(n)/scenario.sumocfg)
+# BRAKE_MODEL: the model whose flag the dpm variant brakes on (default: the shipped one; $(TRAFFIC)/model_warning: the head's)
+traffic-closed-loop-31: $(STAMP)
+	$(VENV)/bin/risk-plugin factory $(TRAFFIC)/loop_nets31 --nets 12 --seed 31 --insert-until 240
+	$(VENV)/bin/risk-plugin sweep --out $(or $(LOOP_OUT),$(TRAFFIC)/closed_loop31) --sumocfg $(LOOP31) \
+	  --variants none,dpm,ttc --react brake $(subst --model $(or $(MODEL),traffic),--model $(or $(BRAKE_MODEL),$(MODEL),traffic),$(LOOP_FLAGS))
+	$(VENV)/bin/risk-plugin report $(or $(LOOP_OUT),$(TRAFFIC)/closed_loop31) --truth sumo > $(or $(LOOP_OUT),$(TRAFFIC)/closed_loop31)/summary_sumo.md
 
 clean:
 	rm -rf $(VENV) demo_out .pytest_cache

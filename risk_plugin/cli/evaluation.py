@@ -326,6 +326,79 @@ def _cmd_contacts(args: argparse.Namespace) -> int:
     return 0
 
 
+# -- warning-fit -----------------------------------------------------------------------------
+def add_warning_fit(sub: argparse._SubParsersAction) -> None:
+    from risk_plugin.judge.warning_fit import (
+        DEFAULT_BUDGET_PER_HOUR,
+        DEFAULT_LEAD_S,
+        DEFAULT_TARGET_HORIZON_S,
+    )
+
+    p = add_command(sub, "warning-fit", help="fit the warning head (when to warn, learned for the event) on traffic-eval runs",
+                    description="Reads the risk logs of --evals (traffic-eval runs of --model, without reaction) and "
+                                "fits the warning head: a small net over the DPM's risk and SUMO's readings of the same "
+                                "vehicle (TTC, DRAC, PET, 2-D TTC), each with its change and recent maximum, trained to "
+                                "rise --lead to --target-horizon seconds before a collision of --truth. Its threshold "
+                                "warns the most collisions at least --lead ahead within --budget false onsets per "
+                                "equipped hour on those runs. Writes a copy of the model with it (warning.safetensors, "
+                                "model.json warning): served, risk.flag is the head's. --judge scores it on other "
+                                "traffic-evals, offline exactly as served, beside the DPM and SUMO's TTC.")
+    p.add_argument("--model", default=None, help="model directory or name (default: the shipped model)")
+    p.add_argument("--evals", required=True, type=csv_list, help="comma list of traffic-eval directories to fit on")
+    p.add_argument("--out", required=True, help="the fitted model's directory")
+    p.add_argument("--judge", type=csv_list, default=(), help="comma list of traffic-eval directories to judge it on")
+    p.add_argument("--truth", default="rule", help="the collisions it learns: rule, sumo or any (default: rule)")
+    p.add_argument("--lead", type=float, default=DEFAULT_LEAD_S,
+                   help=f"s: a warning later than this before the collision is too late (default: {DEFAULT_LEAD_S:g})")
+    p.add_argument("--target-horizon", type=float, default=DEFAULT_TARGET_HORIZON_S,
+                   help=f"s: the earliest the head is taught to rise (default: {DEFAULT_TARGET_HORIZON_S:g})")
+    p.add_argument("--budget", type=float, default=DEFAULT_BUDGET_PER_HOUR,
+                   help=f"false warning onsets per equipped hour the threshold may cost (default: {DEFAULT_BUDGET_PER_HOUR:g})")
+    p.add_argument("--seed", type=int, default=0, help="the head's initialisation and batch order (default: 0)")
+    p.add_argument("--json", action="store_true", help="print the result as one JSON object")
+    p.set_defaults(func=_cmd_warning_fit)
+
+
+def _cmd_warning_fit(args: argparse.Namespace) -> int:
+    import json
+    import sys
+    from pathlib import Path
+
+    from risk_plugin.cli.model import command_line
+    from risk_plugin.files import atomic_write_text, check_output_dir
+    from risk_plugin.judge.warning_fit import judge_head, judge_markdown, write_warning_model
+    from risk_plugin.sim.contacts import check_truth
+
+    check_truth(args.truth)
+    out = check_output_dir(args.out, what="--out")
+    for d in args.judge:  # before the fit: a judge set that is not there fails now, not after it
+        if not (Path(d) / "traffic_eval.json").is_file():
+            from risk_plugin.errors import UserError
+
+            raise UserError(f"--judge {d}: no traffic_eval.json (not a traffic-eval directory, or unfinished)")
+    command = command_line(args, ["risk-plugin", "warning-fit"])
+    head = write_warning_model(args.model, args.evals, out, command=command, truth=args.truth, lead_s=args.lead,
+                               target_horizon_s=args.target_horizon, budget_per_hour=args.budget, seed=args.seed,
+                               log=lambda m: print(m, file=sys.stderr, flush=True))
+    point = head.block["in_sample"]
+    res: dict = {"command": command, "threshold": head.threshold, "in_sample": point}
+    text = (f"`{command}`\n\nThe warning head: fitted on {head.block['nets']} nets ({head.block['rows']} predictions); "
+            f"risk.flag = warning >= {head.threshold:.4g}, chosen there: {point['warned']} of {point['collisions']} "
+            f"collisions warned, {point['warned_in_time']} at least {args.lead:g} s ahead, "
+            f"{point['false_onsets_per_hour']:.1f} false onsets per equipped hour (in sample).\n\n")
+    if args.judge:
+        res["judged"] = judge_head(args.judge, head)
+        text += judge_markdown(res["judged"])
+    atomic_write_text(Path(out) / "warning_fit.json", json.dumps(res, indent=2) + "\n")
+    atomic_write_text(Path(out) / "warning_fit.md", text)
+    from risk_plugin.judge.traffic_eval import put_card_section
+
+    if (Path(out) / "MODEL_CARD.md").is_file():
+        put_card_section(out, "<!-- warning: begin -->", "<!-- warning: end -->", "## The warning head\n\n" + text)
+    print_json(res) if args.json else print(text, end="")
+    return 0
+
+
 # -- ablation --------------------------------------------------------------------------------
 def add_ablation(sub: argparse._SubParsersAction) -> None:
     p = add_command(sub, "ablation", help="what each input adds: traffic-evals of one model with inputs withheld, side by side",

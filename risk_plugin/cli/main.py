@@ -504,6 +504,7 @@ from risk_plugin.cli.evaluation import (  # noqa: E402
     add_traffic_eval,
     add_traffic_pool,
     add_uncertainty,
+    add_warning_fit,
     uncertainty_fields,
     uncertainty_options,
 )
@@ -512,7 +513,7 @@ from risk_plugin.cli.model import add_cv, add_experiment, add_predict, add_train
 COMMANDS: tuple[Callable[[argparse._SubParsersAction], None], ...] = (
     _add_simulate, _add_run, _add_sweep, _add_report, add_brake_rule, add_bench, _add_demo, add_factory, add_generate, add_dataset, add_train,
     add_cv, add_experiment, add_predict, add_delay_sweep, add_plugin_eval, add_traffic_eval,
-    add_traffic_pool, add_calibrate, add_contacts, add_familiarity, add_uncertainty, add_ablation)
+    add_traffic_pool, add_calibrate, add_contacts, add_familiarity, add_uncertainty, add_ablation, add_warning_fit)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -94,13 +94,16 @@ def warning_outcome(timeline: FlagTimeline, flagged: np.ndarray, hours: float) -
     return out
 
 
-def _thresholds(score: np.ndarray) -> np.ndarray:
+def thresholds_of(score: np.ndarray) -> np.ndarray:
+    """The thresholds a trade-off curve tries on ``score``: every finite value when there are few, else
+    quantiles dense in the upper tail (the budgets flag a small share of rows) and the top value
+    (``method="lower"`` quantiles never reach it: flagging only the highest row is a point too)."""
     finite = np.unique(score[np.isfinite(score)])
     if len(finite) <= CURVE_POINTS:
         return finite
-    # the budgets flag a small share of rows: quantiles dense in the upper tail
     levels = 1.0 - np.geomspace(1e-5, 0.5, CURVE_POINTS)
-    return np.unique(np.quantile(score[np.isfinite(score)], levels, method="lower"))
+    return np.unique(np.append(np.quantile(score[np.isfinite(score)], levels, method="lower"),
+                               finite[-1]))
 
 
 def method_tradeoff(rows: Any, method: str, *, eval_interval_s: float, time_constant_s: float = 0.0,
@@ -112,7 +115,7 @@ def method_tradeoff(rows: Any, method: str, *, eval_interval_s: float, time_cons
     timeline = FlagTimeline.of(rows, horizon_s=horizon_s)
     hours = max(rows.num_rows * eval_interval_s / 3600.0, 1e-12)
     score = method_score(rows, method, time_constant_s=time_constant_s)
-    thresholds = _thresholds(score) if flag_at is None else [*_thresholds(score), math.inf]
+    thresholds = thresholds_of(score) if flag_at is None else [*thresholds_of(score), math.inf]
     flag = flag_at or (lambda s, t: s >= t)
     curve = [{"threshold": float(t), **warning_outcome(timeline, flag(score, t), hours)} for t in thresholds]
     points = []
@@ -142,21 +145,24 @@ def decision_table(table: Any, *, eval_interval_s: float, truth: str = "rule", t
                                                  time_constant_s=time_constant_s if method == "dpm" else 0.0,
                                                  horizon_s=horizon_s)
     out["headline"] = headline(out["methods"])
+    if "warning" in out["methods"]:  # the served warning of a model with a warning head (model/warning.py)
+        out["headline_warning"] = headline(out["methods"], method="warning")
     return out
 
 
-def headline(methods: dict[str, Any], *, reference: str = "ttc") -> dict[str, Any] | None:
-    """At the false-onset rate of ``reference`` as served: the DPM's best point within that rate
-    beside the reference's own (warned, at least 1 s ahead, mean lead)."""
-    if "dpm" not in methods or reference not in methods:
+def headline(methods: dict[str, Any], *, reference: str = "ttc", method: str = "dpm") -> dict[str, Any] | None:
+    """At the false-onset rate of ``reference`` as served: ``method``'s best point within that rate
+    beside the reference's own (warned, at least 1 s ahead, mean lead). The point is under the key
+    ``dpm`` whichever method it is (the headline's shape is one)."""
+    if method not in methods or reference not in methods:
         return None
     ref = methods[reference]["as_logged"]
     rate = ref["false_onsets_per_hour"]
-    dpm = methods["dpm"]
+    dpm = methods[method]
     within = [c for c in dpm["curve"] if c["false_onsets_per_hour"] <= rate + 1e-9]
     best = max(within, key=lambda c: (c["warned"], c["warned_1s"], c["mean_lead_s"] or 0.0,
                                       -c["false_onsets_per_hour"]), default=None)
-    out = {"reference": reference, "false_onsets_per_hour": rate, "collisions": ref["collisions"],
+    out = {"method": method, "reference": reference, "false_onsets_per_hour": rate, "collisions": ref["collisions"],
            "reference_warned": ref["warned"], "reference_warned_1s": ref["warned_1s"],
            "reference_mean_lead_s": ref["mean_lead_s"], "dpm": best}
     if best is not None:
@@ -184,17 +190,18 @@ def _f(v: Any, fmt: str) -> str:
     return "–" if v is None or (isinstance(v, float) and math.isnan(v)) else format(v, fmt)
 
 
-def headline_sentence(decision: dict[str, Any]) -> str:
-    h = decision.get("headline")
+def headline_sentence(decision: dict[str, Any], key: str = "headline") -> str:
+    h = decision.get(key)
     if not h:
         return "no headline: the DPM or SUMO's TTC is not in the log"
     d = h["dpm"]
+    who = "the warning head" if h.get("method") == "warning" else "the DPM"
     if d is None:
-        return (f"at TTC's {h['false_onsets_per_hour']:.1f} false onsets per equipped hour the DPM has no "
+        return (f"at TTC's {h['false_onsets_per_hour']:.1f} false onsets per equipped hour {who} has no "
                 f"threshold that stays within it ({decision['truth']} collisions)")
     gain = h.get("lead_gain_s")
     return (f"at TTC's false-alarm rate ({h['false_onsets_per_hour']:.1f} false "
-            f"onsets per equipped hour) the DPM warns {d['warned']} of {h['collisions']} "
+            f"onsets per equipped hour) {who} warns {d['warned']} of {h['collisions']} "
             f"({d['warned_1s']} at least 1 s ahead), TTC {h['reference_warned']} ({h['reference_warned_1s']}); "
             f"mean lead {_f(d['mean_lead_s'], '.2f')} s vs {_f(h['reference_mean_lead_s'], '.2f')} s"
             + (f" ({gain:+.2f} s)" if gain is not None else ""))
@@ -202,8 +209,9 @@ def headline_sentence(decision: dict[str, Any]) -> str:
 
 def decision_markdown(decision: dict[str, Any], *, budgets: Sequence[float] = (1, 2, 5, 10, 20, 50, 100)) -> str:
     """The operating points as a table: one row per method and false-onset budget, then as logged."""
+    warning = f" And {headline_sentence(decision, 'headline_warning')}." if decision.get("headline_warning") else ""
     lines = [f"Warnings against {decision['truth']} collisions (horizon {decision['horizon_s']:g} s): "
-             + headline_sentence(decision) + ".", "",
+             + headline_sentence(decision) + "." + warning, "",
              "| method | false onsets / h (budget) | threshold | warned | ≥ 1 s | ≥ 2 s | mean lead s | median lead s |",
              "|---|---|---|---|---|---|---|---|"]
     for method, m in decision["methods"].items():

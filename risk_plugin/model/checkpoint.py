@@ -26,7 +26,7 @@ SPLIT = "split.json"  # train's episode split (learn.splits); travels with the w
 FORMAT = "risk-plugin-dpm"
 FORMAT_VERSION = 1
 RESERVED = ("format", "format_version", "project_version", "torch_version", "model_config", "cameras",
-            "inputs", "image_size", "seq_len", "normalization", "tensors", "calibration", "familiarity")
+            "inputs", "image_size", "seq_len", "normalization", "tensors", "calibration", "familiarity", "warning")
 
 # which config fields decide the shape of which weights (for messages that name the culprit)
 _SHAPE_FIELDS: tuple[tuple[str, tuple[str, ...]], ...] = (
@@ -50,7 +50,8 @@ def _fields_for(name: str, cfg: ModelConfig) -> str:
 
 
 def save(directory: str | Path, model: DPM, meta: Mapping[str, Any] | None = None, *,
-         calibration_provenance: Mapping[str, Any] | None = None, familiarity: Any = "model") -> Path:
+         calibration_provenance: Mapping[str, Any] | None = None, familiarity: Any = "model",
+         warning: Any = "model") -> Path:
     """Write ``model.safetensors`` + ``model.json`` into ``directory`` (created if needed); returns it.
 
     ``meta`` adds JSON-able entries, e.g. ``training_data_fingerprint``, ``metrics``, ``train_config``;
@@ -61,6 +62,7 @@ def save(directory: str | Path, model: DPM, meta: Mapping[str, Any] | None = Non
     ``familiarity`` (:mod:`risk_plugin.model.familiarity`): the fit written beside the weights as
     ``familiarity.safetensors`` and named in ``model.json``; ``"model"`` (the default) keeps the
     model's own (``model.familiarity``, so a recalibrated copy keeps it), None writes none.
+    ``warning`` (:mod:`risk_plugin.model.warning`): the warning head, ``warning.safetensors``, the same way.
     """
     from safetensors.torch import save as st_save
 
@@ -68,6 +70,10 @@ def save(directory: str | Path, model: DPM, meta: Mapping[str, Any] | None = Non
         if familiarity != "model":
             raise ValueError(f"familiarity must be a Familiarity, None or 'model', got {familiarity!r}")
         familiarity = getattr(model, "familiarity", None)
+    if isinstance(warning, str):
+        if warning != "model":
+            raise ValueError(f"warning must be a WarningHead, None or 'model', got {warning!r}")
+        warning = getattr(model, "warning", None)
 
     meta = dict(meta or {})
     clash = sorted(set(meta) & set(RESERVED))
@@ -103,6 +109,11 @@ def save(directory: str | Path, model: DPM, meta: Mapping[str, Any] | None = Non
         from risk_plugin.model.familiarity import save_familiarity
 
         doc["familiarity"] = save_familiarity(directory, familiarity)
+    if warning is not None:  # likewise
+        from risk_plugin.model.warning import save_warning
+
+        doc["warning"] = save_warning(directory, warning)
+    if familiarity is not None or warning is not None:
         text = json.dumps(doc, indent=2, sort_keys=False, allow_nan=False)
     atomic_write_bytes(directory / META, (text + "\n").encode())
     return directory
@@ -209,6 +220,11 @@ def load(directory: str | Path, *, device: str | torch.device = "cpu") -> tuple[
         from risk_plugin.model.familiarity import feature_dims, load_familiarity
 
         model.familiarity = load_familiarity(directory, doc["familiarity"], feature_dims=feature_dims(model))
+    if "warning" in doc:
+        from risk_plugin.model.warning import check_calibration, load_warning
+
+        model.warning = load_warning(directory, doc["warning"])
+        check_calibration(model.warning, model.calibration, directory)
     return model.to(device).eval(), doc
 
 

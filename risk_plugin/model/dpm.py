@@ -275,6 +275,8 @@ class DPM(nn.Module):
         # the feature density of risk_plugin.model.familiarity (model.json "familiarity"), None when the
         # checkpoint carries none: like the calibration, not a weight
         self.familiarity: Any = None
+        # the warning head of risk_plugin.model.warning (model.json "warning"), None when the checkpoint has none
+        self.warning: Any = None
         k, g = len(cfg.cameras), cfg.grid
         # patchify stem: one stride=kernel=stem_stride conv per camera (grouped), before any dropout
         ch = 3

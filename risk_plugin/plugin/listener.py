@@ -61,6 +61,7 @@ class _Track:
     holding: bool = False  # braked by the reaction and held until the warning clears
     clear_since: float | None = None  # when a held vehicle's warning last cleared
     smoothed: tuple[float, float] | None = None  # (flag_time_constant_s average of p_mean, at time)
+    warn_history: list = field(default_factory=list)  # the warning head's base rows of the last predictions
 
 
 # (time, all vehicle states, {equipped id: camera images}, {equipped id: RiskEstimate}) per frame
@@ -133,6 +134,16 @@ class RiskPlugin(StepListener):
         from risk_plugin.plugin.ablation import build_ablation
 
         self._ablation = build_ablation(self.cfg.ablate, model, model_meta)  # inputs withheld (--ablate)
+        self._warning = getattr(model, "warning", None)  # the warning head: risk.flag is its (model/warning.py)
+        if self._warning is not None:
+            from risk_plugin.model.warning import MEASURES
+
+            missing = [m for m, _ in MEASURES if not (self.cfg.ttc_baseline and m in self.cfg.baselines)]
+            if missing:
+                from risk_plugin.errors import UserError
+
+                raise UserError(f"the model's warning head reads SUMO's {', '.join(m for m, _ in MEASURES)}; "
+                                f"this run does not read {', '.join(missing)} (--baselines, --no-ttc)")
         self._gal_model: Any = None  # the same weights with Gal-scope masks, for the "gal_std" signal
         if self.cfg.fallback != "none" and self._familiarity is None:
             from risk_plugin.errors import UserError
@@ -254,7 +265,11 @@ class RiskPlugin(StepListener):
             track = self.tracks[vid]
             risk = smoothed_risk(track.smoothed, est.p_mean, now, self.cfg.flag_time_constant_s)  # p_mean when off
             track.smoothed = (risk, now)
-            flagged = bool(risk >= self.cfg.flag_threshold)
+            dpm_flagged = bool(risk >= self.cfg.flag_threshold)
+            readings = self._read_baselines(vid, by_id[vid], states) if self.cfg.ttc_baseline else {}
+            warning = self._warn(track, est, readings) if self._warning is not None else None
+            # the served flag: the warning head's where the model has one, else the DPM's own
+            flagged = dpm_flagged if warning is None else bool(warning >= self._warning.threshold)
             track.flagged = flagged
             if flagged:
                 self.flagged_ids.add(vid)
@@ -264,16 +279,19 @@ class RiskPlugin(StepListener):
             ood = float(extra["ood"][i]) if "ood" in extra else math.nan
             if "ood" in extra:
                 sim.vehicle.setParameter(vid, "risk.ood", f"{ood:.3f}")
+            if warning is not None:
+                sim.vehicle.setParameter(vid, "risk.warn", f"{warning:.4f}")
             sim.vehicle.setParameter(vid, "risk.flag", "1" if flagged else "0")
             if self.cfg.color_by_risk:
                 sim.vehicle.setColor(vid, risk_color(est.p_mean))
             self.log.append(time_s=now, vehicle_id=vid, method="dpm", p_mean=est.p_mean, p_std=est.p_std,
-                            p_q05=est.p_q05, p_q95=est.p_q95, mode=est.mode, flagged=flagged,
+                            p_q05=est.p_q05, p_q95=est.p_q95, mode=est.mode, flagged=dpm_flagged,
                             n_samples=self.cfg.samples, latency_ms=latency_ms,
                             **{k: float(v[i]) for k, v in extra.items()})
-            ttc_flag = False
-            if self.cfg.ttc_baseline:
-                ttc_flag = self._log_ttc(now, vid, by_id[vid], states)
+            ttc_flag = self._log_baselines(now, vid, readings) if self.cfg.ttc_baseline else False
+            if warning is not None:
+                self.log.append(time_s=now, vehicle_id=vid, method="warning", p_mean=warning, p_std=0.0, p_q05=warning,
+                                p_q95=warning, mode="certain", flagged=flagged, n_samples=0, latency_ms=0.0)
             trigger, hold = brake_signals(self.cfg, est, flagged=flagged, ttc_flag=ttc_flag, ood=ood)
             if self.cfg.react == "brake":
                 self._react(vid, trigger, hold, by_id[vid].speed_mps, now)
@@ -333,15 +351,29 @@ class RiskPlugin(StepListener):
         elif tr.holding:
             self.sim.vehicle.setSpeed(vid, 0.0)
 
-    def _log_ttc(self, now: float, vid: str, state: VehicleState, states: list[VehicleState]) -> bool:
-        """The baselines (SUMO's SSM device, the 2-D TTC: plugin/baselines.py) on the same vehicle, each
-        logged as a method of its own with its raw measure; whether SUMO's TTC warns."""
+    def _read_baselines(self, vid: str, state: VehicleState, states: list[VehicleState]) -> dict[str, float]:
+        """Each baseline's raw measure of the vehicle now (SUMO's SSM device, the 2-D TTC: plugin/baselines.py)."""
+        from risk_plugin.plugin.baselines import BASELINES
+
+        return {name: BASELINES[name].read(self.sim, vid, state, states) for name in self.cfg.baselines}
+
+    def _warn(self, track: _Track, est: Any, readings: dict[str, float]) -> float:
+        """The warning head's score of this prediction, from the vehicle's earlier ones (model/warning.py)."""
+        from risk_plugin.model.warning import HISTORY, MEASURES, base_row, row_features
+
+        base = base_row(est.p_mean, est.p_q05, est.p_q95, est.p_std, [readings[m] for m, _ in MEASURES])
+        x = row_features(track.warn_history, base)
+        track.warn_history = [*track.warn_history[-(HISTORY - 2):], base] if HISTORY > 1 else []
+        return float(self._warning.score(x[None, :])[0])
+
+    def _log_baselines(self, now: float, vid: str, readings: dict[str, float]) -> bool:
+        """The baselines' readings, each logged as a method of its own with its raw measure; whether
+        SUMO's TTC warns."""
         from risk_plugin.plugin.baselines import BASELINES, baseline_threshold
 
         ttc_flag = False
-        for name in self.cfg.baselines:
+        for name, value in readings.items():
             b = BASELINES[name]
-            value = b.read(self.sim, vid, state, states)
             threshold = baseline_threshold(name, ttc_threshold_s=self.cfg.ttc_threshold_s)
             flagged = b.warns(value, threshold)
             if name == "ttc":  # the encoding report.ttc_encoded reads TTC thresholds back from

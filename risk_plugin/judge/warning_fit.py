@@ -1,0 +1,299 @@
+"""``risk-plugin warning-fit``: the warning head (:mod:`risk_plugin.model.warning`) fitted on the risk
+logs of traffic-evaluations (runs without reaction), and the same head scored on other runs.
+
+The fit reads, per net, the DPM's rows and SUMO's readings of the same vehicle at the same
+prediction, builds each row's features in time order (as the plugin does), labels them by a
+truth (:mod:`risk_plugin.sim.contacts`; vehicles whose only contacts the truth does not count are
+left out) and trains the head for the event. Its threshold is the one that, on the same runs,
+warns the most collisions at least ``lead_s`` ahead within ``budget`` false onsets per equipped
+hour (ties: the fewest false onsets): in-sample, so judge it on other nets
+(:func:`score_with_head` puts the head's rows into any risk log as method ``warning``).
+"""
+from __future__ import annotations
+
+import json
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from risk_plugin.errors import UserError
+from risk_plugin.model.warning import (
+    MEASURES,
+    WarningHead,
+    base_row,
+    event_targets,
+    features_in_time,
+    train_head,
+)
+
+DEFAULT_BUDGET_PER_HOUR = 10.0
+DEFAULT_LEAD_S = 1.0
+DEFAULT_TARGET_HORIZON_S = 3.0
+
+
+def _report(eval_dir: Path) -> dict[str, Any]:
+    path = eval_dir / "traffic_eval.json"
+    if not path.is_file():
+        raise UserError(f"{eval_dir}: no traffic_eval.json (not a traffic-eval directory, or unfinished)")
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError) as exc:
+        raise UserError(f"{path} cannot be read: {exc}") from None
+
+
+def log_features(log: Any) -> tuple[Any, np.ndarray]:
+    """The DPM rows of one risk log and each row's warning-head features (their order), from the
+    DPM's risk and the baselines' measures of the same vehicle and time (no reading: no encounter)."""
+    import pyarrow.compute as pc
+
+    dpm = log.filter(pc.equal(log.column("method"), "dpm"))
+    vids = dpm.column("vehicle_id").to_pylist()
+    times = dpm.column("time_s").to_numpy(zero_copy_only=False).astype(np.float64)
+    at = {(v, round(float(t), 3)): i for i, (v, t) in enumerate(zip(vids, times, strict=True))}
+    measures = np.full((len(vids), len(MEASURES)), np.nan)
+    for j, (name, _) in enumerate(MEASURES):
+        rows = log.filter(pc.equal(log.column("method"), name))
+        if rows.num_rows == 0 or "measure" not in rows.column_names:
+            raise UserError(f"the risk log has no {name} readings: the warning head reads SUMO's {', '.join(m for m, _ in MEASURES)} "
+                            f"(run with the default --baselines)")
+        values = rows.column("measure").to_numpy(zero_copy_only=False).astype(np.float64)
+        for v, t, m in zip(rows.column("vehicle_id").to_pylist(), rows.column("time_s").to_pylist(), values, strict=True):
+            i = at.get((v, round(float(t), 3)))
+            if i is not None:
+                measures[i, j] = m
+    col = {c: dpm.column(c).to_numpy(zero_copy_only=False).astype(np.float64) for c in ("p_mean", "p_q05", "p_q95", "p_std")}
+    base = np.stack([base_row(col["p_mean"][i], col["p_q05"][i], col["p_q95"][i], col["p_std"][i], measures[i])
+                     for i in range(len(vids))]) if vids else np.zeros((0, 4 + 2 * len(MEASURES)), np.float32)
+    return dpm, features_in_time(vids, times, base)
+
+
+def eval_logs(evals: Sequence[str | Path]) -> list[tuple[str, Any]]:
+    """(``<eval>/<net>``, risk log) of every net of each traffic-evaluation, in order."""
+    from risk_plugin.plugin.risklog import read_log
+
+    out = []
+    for e in evals:
+        e = Path(e)
+        report = _report(e)
+        for net in report["nets"]:
+            out.append((f"{e.name}/{net}", read_log(e / "runs" / f"{net}.parquet")))
+    return out
+
+
+def _truth_dpm(log: Any, truth: str) -> tuple[Any, np.ndarray, np.ndarray]:
+    """The DPM rows scored by ``truth`` (judge.decision.truth_rows), their features, and a keep mask."""
+    import pyarrow.compute as pc
+
+    from risk_plugin.judge.decision import truth_rows
+
+    dpm, x = log_features(log)
+    kept = truth_rows(log, truth)
+    kept = kept.filter(pc.equal(kept.column("method"), "dpm"))
+    keep_ids = set(kept.column("vehicle_id").to_pylist())
+    mask = np.array([v in keep_ids for v in dpm.column("vehicle_id").to_pylist()], dtype=bool)
+    return kept, x[mask], mask
+
+
+def fit_warning_head(evals: Sequence[str | Path], *, truth: str = "rule", lead_s: float = DEFAULT_LEAD_S,
+                     target_horizon_s: float = DEFAULT_TARGET_HORIZON_S, budget_per_hour: float = DEFAULT_BUDGET_PER_HOUR,
+                     hidden: int = 32, epochs: int = 8, seed: int = 0,
+                     log: Callable[[str], None] = lambda m: None) -> tuple[WarningHead, dict[str, Any]]:
+    """The head fitted on every net of ``evals`` and its threshold (module docstring); with the
+    in-sample operating point."""
+    from risk_plugin.plugin.risklog import HORIZON_S
+    from risk_plugin.sim.contacts import check_truth
+
+    check_truth(truth)
+    if not 0 <= lead_s < target_horizon_s <= HORIZON_S:
+        raise UserError(f"need 0 <= --lead ({lead_s}) < --target-horizon ({target_horizon_s}) <= the horizon ({HORIZON_S} s)")
+    if not budget_per_hour > 0:
+        raise UserError(f"--budget must be > 0 false onsets per hour, got {budget_per_hour}")
+    xs, ys, ws, scored = [], [], [], []
+    for name, table in eval_logs(evals):
+        kept, x, _ = _truth_dpm(table, truth)
+        y, w = event_targets(kept.column("time_to_collision_s").to_numpy(zero_copy_only=False), lead_s=lead_s,
+                             horizon_s=target_horizon_s)
+        xs.append(x)
+        ys.append(y)
+        ws.append(w)
+        scored.append((name, kept))
+    if not xs:
+        raise UserError("no nets in these evaluations")
+    x, y, w = np.concatenate(xs), np.concatenate(ys), np.concatenate(ws)
+    log(f"warning-fit: {len(x)} predictions of {len(scored)} nets, {int(y.sum())} of them {lead_s:g}-{target_horizon_s:g} s "
+        f"before a {truth} collision")
+    weights = train_head(x, y, w, hidden=hidden, epochs=epochs, seed=seed)
+    head = WarningHead(weights["mean"], weights["std"], weights["w1"], weights["b1"], weights["w2"], float(weights["b2"][0]),
+                       threshold=1.0, block={})
+    scores = [head.score(xi) for xi in xs]
+    point = choose_threshold(scored, scores, lead_s=lead_s, budget_per_hour=budget_per_hour)
+    head.threshold = point["threshold"]
+    head.block = {"truth": truth, "lead_s": lead_s, "target_horizon_s": target_horizon_s, "budget_per_hour": budget_per_hour,
+                  "hidden": hidden, "epochs": epochs, "seed": seed, "rows": int(len(x)), "nets": len(scored),
+                  "fitted_on": [str(e) for e in evals], "in_sample": point}
+    return head, point
+
+
+def choose_threshold(scored: Sequence[tuple[str, Any]], scores: Sequence[np.ndarray], *, lead_s: float,
+                     budget_per_hour: float, eval_interval_s: float | None = None) -> dict[str, Any]:
+    """The threshold on ``scores`` (one array per table of ``scored``) that warns the most collisions at
+    least ``lead_s`` ahead within ``budget_per_hour`` false onsets (ties: more warned, then fewer false onsets)."""
+    from risk_plugin.judge.decision import thresholds_of, warning_outcome
+    from risk_plugin.plugin.risklog import FlagTimeline
+
+    vids, times, ttc = [], [], []
+    for name, table in scored:
+        vids += [f"{name}:{v}" for v in table.column("vehicle_id").to_pylist()]
+        times.append(table.column("time_s").to_numpy(zero_copy_only=False).astype(np.float64))
+        ttc.append(table.column("time_to_collision_s").to_numpy(zero_copy_only=False).astype(np.float64))
+    timeline = FlagTimeline(vids, np.concatenate(times), np.concatenate(ttc))
+    s = np.concatenate(scores)
+    interval = eval_interval_s if eval_interval_s is not None else _interval(scored)
+    hours = max(len(s) * interval / 3600.0, 1e-12)
+    best = None
+    for t in thresholds_of(s):
+        flag = s >= t
+        o = warning_outcome(timeline, flag, hours)
+        if o["false_onsets_per_hour"] > budget_per_hour + 1e-9:
+            continue
+        in_time = int((timeline.leads_s(flag) >= lead_s - 1e-9).sum())
+        key = (in_time, o["warned"], -o["false_onsets_per_hour"])
+        if best is None or key > best[0]:
+            best = (key, {"threshold": float(t), "warned_in_time": in_time, **o})
+    if best is None:
+        raise UserError(f"no threshold keeps within {budget_per_hour:g} false onsets per hour on these runs")
+    return best[1]
+
+
+def _interval(scored: Sequence[tuple[str, Any]]) -> float:
+    """The prediction interval of the logs (the smallest step between one vehicle's rows)."""
+    for _, table in scored:
+        vids = np.asarray(table.column("vehicle_id").to_pylist(), dtype=object)
+        t = table.column("time_s").to_numpy(zero_copy_only=False).astype(np.float64)
+        order = np.lexsort((t, vids.astype(str)))
+        same = vids[order][1:] == vids[order][:-1]
+        steps = np.diff(t[order])[same]
+        steps = steps[steps > 1e-9]
+        if len(steps):
+            return float(np.round(steps.min(), 3))
+    raise UserError("cannot tell the prediction interval from these logs (no vehicle with two predictions)")
+
+
+def score_with_head(log: Any, head: WarningHead) -> Any:
+    """``log`` with the head's rows added as method ``warning`` (``p_mean`` the score, ``flagged`` at
+    its threshold), what the plugin logs when it serves the head."""
+    import pyarrow as pa
+    import pyarrow.compute as pc
+
+    # a run that served the head logged its rows already: they are replaced, not doubled
+    log = log.filter(pc.not_equal(log.column("method"), "warning"))
+    dpm, x = log_features(log)
+    score = head.score(x).astype(np.float32)
+    cols = {}
+    for name in log.column_names:
+        c = dpm.column(name)
+        if name == "method":
+            c = pa.array(["warning"] * dpm.num_rows, pa.string())
+        elif name in ("p_mean", "p_q05", "p_q95"):
+            c = pa.array(score, c.type)
+        elif name == "p_std":
+            c = pa.array(np.zeros(dpm.num_rows, np.float32), c.type)
+        elif name == "flagged":
+            c = pa.array(score >= head.threshold, pa.bool_())
+        elif name == "measure":
+            c = pa.array(np.full(dpm.num_rows, np.nan), c.type)
+        cols[name] = c
+    return pa.concat_tables([log, pa.table(cols, schema=log.schema)])
+
+
+def judge_head(evals: Sequence[str | Path], head: WarningHead, *, truths: Sequence[str] = ("rule", "sumo")) -> dict[str, Any]:
+    """The decision (:func:`risk_plugin.judge.decision.decision_table`) of the DPM, SUMO's TTC and the
+    head on every net of ``evals`` (runs the head never saw), scored offline exactly as served."""
+    import pyarrow as pa
+
+    from risk_plugin.judge.decision import decision_table, strip_curves
+
+    tables = []
+    for name, log in eval_logs(evals):
+        t = score_with_head(log, head)
+        t = t.set_column(t.column_names.index("vehicle_id"), "vehicle_id",
+                         pa.array([f"{name}:{v}" for v in t.column("vehicle_id").to_pylist()], pa.string()))
+        tables.append(t.select([c for c in t.column_names if c in _JUDGED_COLUMNS]))
+    if not tables:
+        raise UserError("no nets to judge the warning head on")
+    table = pa.concat_tables(tables, promote_options="default")
+    interval = _interval([("all", table.filter(pa.compute.equal(table.column("method"), "dpm")))])
+    out = {"evals": [str(e) for e in evals], "nets": len(tables), "eval_interval_s": interval, "decisions": {}}
+    for truth in truths:
+        d = decision_table(table, eval_interval_s=interval, truth=truth, methods=("dpm", "ttc", "warning"))
+        out["decisions"][truth] = strip_curves(d)
+        out["decisions"][truth]["calm_flagged_share"] = _calm_shares(table, truth, head.threshold)
+    return out
+
+
+_JUDGED_COLUMNS = ("time_s", "vehicle_id", "method", "p_mean", "p_std", "p_q05", "p_q95", "mode", "flagged", "n_samples",
+                   "latency_ms", "measure", "collided_later", "time_to_collision_s", "time_to_rule_collision_s",
+                   "time_to_sumo_collision_s")
+
+
+def _calm_shares(table: Any, truth: str, threshold: float) -> dict[str, float]:
+    """Calm frames flagged as served, per method (dpm and ttc as logged; the warning at its threshold)."""
+    import pyarrow.compute as pc
+
+    from risk_plugin.judge.decision import truth_rows
+    from risk_plugin.plugin.risklog import FlagTimeline
+
+    scored = truth_rows(table, truth)
+    out = {}
+    for method in ("dpm", "ttc", "warning"):
+        rows = scored.filter(pc.equal(scored.column("method"), method))
+        if rows.num_rows == 0:
+            continue
+        tl = FlagTimeline.of(rows)
+        flags = tl.sorted_flags(rows.column("flagged").to_numpy(zero_copy_only=False).astype(bool))
+        out[method] = float(flags[tl.calm].mean()) if tl.calm.any() else 0.0
+    return out
+
+
+def judge_markdown(res: dict[str, Any]) -> str:
+    from risk_plugin.judge.decision import decision_markdown
+
+    parts = [f"The warning head judged on {res['nets']} nets it was not fitted on ({', '.join(res['evals'])}); "
+             f"scored offline from their risk logs exactly as the plugin serves it.", ""]
+    for truth, d in res["decisions"].items():
+        calm = ", ".join(f"{m} {100 * v:.2f} %" for m, v in d["calm_flagged_share"].items())
+        parts += [decision_markdown(d), f"Calm frames flagged as served ({truth}): {calm}.", ""]
+    return "\n".join(parts)
+
+
+def write_warning_model(model_dir: str | Path | None, evals: Sequence[str | Path], out: str | Path, *, command: str,
+                        log: Callable[[str], None] = lambda m: None, **fit: Any) -> WarningHead:
+    """A copy of the model in ``model_dir`` (or the shipped one) with the head fitted on ``evals`` (its
+    weights, calibration and familiarity unchanged); the card gets the fit's section."""
+    from risk_plugin.files import atomic_write_text, check_output_dir
+    from risk_plugin.model import checkpoint
+    from risk_plugin.model.shipped import resolve_model_dir
+
+    src = resolve_model_dir(str(model_dir) if model_dir is not None else None)
+    out = check_output_dir(out, what="--out")
+    if out.resolve() == src.resolve():
+        raise UserError(f"--out {out} is the model itself; write the fitted copy elsewhere")
+    sha = checkpoint.weights_sha256(src)
+    for e in evals:
+        judged = _report(Path(e)).get("model_weights_sha256")
+        if judged not in (None, sha):
+            raise UserError(f"{e} ran other weights than {src}: the head reads this model's risk, fit it on its own runs")
+    head, _ = fit_warning_head(evals, log=log, **fit)
+    model, meta = checkpoint.load(src)
+    head.block = {**head.block, "command": command, "calibration": {"scale": model.calibration.scale,
+                                                                   "bias": model.calibration.bias}}
+    model.warning = head
+    keep = {k: v for k, v in meta.items() if k not in checkpoint.RESERVED}
+    checkpoint.save(out, model, keep, calibration_provenance={k: v for k, v in (meta.get("calibration") or {}).items()
+                                                              if k not in ("scale", "bias")} or None)
+    for name in (checkpoint.SPLIT, checkpoint.CARD):
+        if (src / name).is_file():
+            atomic_write_text(out / name, (src / name).read_text())
+    return head
