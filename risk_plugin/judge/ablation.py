@@ -95,7 +95,8 @@ def ablation_markdown(res: dict[str, Any]) -> str:
     lines = [f"What each input adds (mean ablation: the model is not retrained; each withheld input is replaced by its "
              f"training average at every prediction): {res['nets']} held-out nets of factory seed {res['factory_seed']} "
              f"({', '.join(res['junction_types'] or ())}), {res['end_s']:g} s each, {100 * res['equip_probability']:.0f} % "
-             f"equipped, the same traffic in every row.", ""]
+             f"equipped, the same traffic in every row. AUROC and AP rank every prediction against any contact within "
+             f"5 s (the evaluation's pooled table), the same in both truths' tables.", ""]
     for truth in TRUTHS:
         ref = res["rows"][0][truth]
         lines += [f"{'Rule' if truth == 'rule' else 'SUMO-reported'} collisions ({ref['collisions']}); SUMO's TTC as served "
