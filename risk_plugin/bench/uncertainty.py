@@ -4,7 +4,8 @@
   timed alternately: ``served`` (``mc_predict`` as the plugin calls it without a familiarity fit),
   ``with_ood`` (the same call filling the fused features, plus the familiarity score: what a model
   with a fit serves), ``gal_std`` (the extra ``--gal-samples`` passes with Gal-scope masks that
-  the ``gal_std`` signal runs); each with its ratio to ``served`` (median of side-by-side ratios);
+  the ``gal_std`` signal runs), ``warning_head`` (a model with a warning head: its score for each of
+  the 16 vehicles as the plugin computes it, each row from its vehicle's history, scored in one batch); each with its ratio to ``served`` (median of side-by-side ratios);
 * ``realtime_factor_16`` — the plugin in SUMO with 16 equipped vehicles (``bench step``'s setting),
   the model with and without its familiarity fit, alternately; ``ratio`` the median of the
   side-by-side wall-time ratios (the issue's target: RTF drops by at most 15 %, ratio <= 1/0.85).
@@ -16,6 +17,8 @@ from __future__ import annotations
 import statistics
 import time
 from typing import Any
+
+import numpy as np
 
 VEHICLES = 16
 
@@ -77,6 +80,21 @@ def _prediction_ms(model: Any, fam: Any, *, samples: int, gal_samples: int, repe
         mc_predict(gal, batch, gal_samples, seed=1).std(dim=0)
 
     calls = {"served": served, "with_ood": with_ood, "gal_std": gal_std}
+    head = getattr(model, "warning", None)
+    if head is not None:
+        from risk_plugin.model.warning import HISTORY, base_row, row_features
+
+        histories: list[list[Any]] = [[] for _ in range(VEHICLES)]
+
+        def warning_head() -> None:
+            rows = []
+            for v in range(VEHICLES):  # each vehicle's row from its own history, one batch: as the listener
+                base = base_row(0.01, 0.005, 0.02, 0.003, [1.2, 2.5, float("nan"), 3.0])
+                rows.append(row_features(histories[v], base))
+                histories[v] = [*histories[v][-(HISTORY - 2):], base]
+            head.score(np.stack(rows))
+
+        calls["warning_head"] = warning_head
     for f in calls.values():  # warm-up
         f()
     times: dict[str, list[float]] = {n: [] for n in calls}

@@ -135,15 +135,16 @@ class RiskPlugin(StepListener):
 
         self._ablation = build_ablation(self.cfg.ablate, model, model_meta)  # inputs withheld (--ablate)
         self._warning = getattr(model, "warning", None)  # the warning head: risk.flag is its (model/warning.py)
+        self.warnings: list[str] = []  # what the run's result says besides its figures
         if self._warning is not None:
             from risk_plugin.model.warning import MEASURES
 
             missing = [m for m, _ in MEASURES if not (self.cfg.ttc_baseline and m in self.cfg.baselines)]
-            if missing:
-                from risk_plugin.errors import UserError
-
-                raise UserError(f"the model's warning head reads SUMO's {', '.join(m for m, _ in MEASURES)}; "
-                                f"this run does not read {', '.join(missing)} (--baselines, --no-ttc)")
+            if missing:  # a run without SUMO's readings still runs: its flag is the DPM's own
+                self._warning = None
+                self.warnings.append(f"the model's warning head reads SUMO's {', '.join(m for m, _ in MEASURES)}; "
+                                     f"without {', '.join(missing)} (--baselines, --no-ttc) risk.flag is the DPM's own "
+                                     f"(p >= {self.cfg.flag_threshold:g})")
         self._gal_model: Any = None  # the same weights with Gal-scope masks, for the "gal_std" signal
         if self.cfg.fallback != "none" and self._familiarity is None:
             from risk_plugin.errors import UserError
@@ -261,13 +262,16 @@ class RiskPlugin(StepListener):
         self.predict_s += latency_ms / 1000.0
         self.evaluations += 1
         sim = self.sim
+        readings_of = {vid: self._read_baselines(vid, by_id[vid], states) if self.cfg.ttc_baseline else {}
+                       for vid in ready}
+        warnings = self._warn(ready, estimates, readings_of) if self._warning is not None else None
         for i, (vid, est) in enumerate(zip(ready, estimates, strict=True)):
             track = self.tracks[vid]
             risk = smoothed_risk(track.smoothed, est.p_mean, now, self.cfg.flag_time_constant_s)  # p_mean when off
             track.smoothed = (risk, now)
             dpm_flagged = bool(risk >= self.cfg.flag_threshold)
-            readings = self._read_baselines(vid, by_id[vid], states) if self.cfg.ttc_baseline else {}
-            warning = self._warn(track, est, readings) if self._warning is not None else None
+            readings = readings_of[vid]
+            warning = None if warnings is None else float(warnings[i])
             # the served flag: the warning head's where the model has one, else the DPM's own
             flagged = dpm_flagged if warning is None else bool(warning >= self._warning.threshold)
             track.flagged = flagged
@@ -357,14 +361,19 @@ class RiskPlugin(StepListener):
 
         return {name: BASELINES[name].read(self.sim, vid, state, states) for name in self.cfg.baselines}
 
-    def _warn(self, track: _Track, est: Any, readings: dict[str, float]) -> float:
-        """The warning head's score of this prediction, from the vehicle's earlier ones (model/warning.py)."""
+    def _warn(self, ready: list[str], estimates: list[Any], readings_of: dict[str, dict[str, float]]) -> np.ndarray:
+        """The warning head's score of this prediction of each vehicle, each from its earlier ones
+        (model/warning.py), scored in one batch."""
         from risk_plugin.model.warning import HISTORY, MEASURES, base_row, row_features
 
-        base = base_row(est.p_mean, est.p_q05, est.p_q95, est.p_std, [readings[m] for m, _ in MEASURES])
-        x = row_features(track.warn_history, base)
-        track.warn_history = [*track.warn_history[-(HISTORY - 2):], base] if HISTORY > 1 else []
-        return float(self._warning.score(x[None, :])[0])
+        rows = []
+        for vid, est in zip(ready, estimates, strict=True):
+            track = self.tracks[vid]
+            readings = readings_of[vid]
+            base = base_row(est.p_mean, est.p_q05, est.p_q95, est.p_std, [readings[m] for m, _ in MEASURES])
+            rows.append(row_features(track.warn_history, base))
+            track.warn_history = [*track.warn_history[-(HISTORY - 2):], base] if HISTORY > 1 else []
+        return self._warning.score(np.stack(rows))
 
     def _log_baselines(self, now: float, vid: str, readings: dict[str, float]) -> bool:
         """The baselines' readings, each logged as a method of its own with its raw measure; whether

@@ -278,7 +278,7 @@ def _run(config: RunConfig, *, model: Any, model_meta: dict[str, Any] | None, br
                               "sumo_collisions": dict(plugin.sumo_collisions) if plugin else {},
                               "rule_collisions": truths["rule"], "contacts": contacts,
                               "first_flag": _first_flags(written),
-                              "warnings": watch.warnings(evaluated=equipped)})
+                              "warnings": watch.warnings(evaluated=equipped) + (plugin.warnings if plugin else [])})
     tmpdir.cleanup()
     return result
 

@@ -423,3 +423,34 @@ def test_the_command_writes_the_model_with_its_head_and_judges_it(tmp_path, tiny
     dpm, x = log_features(eval_logs([ev])[0][1])
     flagged = score_with_head(eval_logs([ev])[0][1], model.warning).slice(5 * dpm.num_rows).column("flagged")
     assert flagged.to_pylist() == (model.warning.score(x) >= res["threshold"]).tolist()
+
+
+def test_the_shipped_head_served_in_sumo_equals_its_offline_score(tmp_path):
+    """The plugin's warning rows (real SUMO, the shipped model) are what score_with_head computes from
+    the same log's DPM and baseline rows, and risk.flag follows the head's threshold."""
+    import numpy as np
+    import pyarrow.compute as pc
+
+    from risk_plugin.judge.warning_fit import score_with_head
+    from risk_plugin.model.checkpoint import load
+    from risk_plugin.model.shipped import shipped_model_dir
+    from risk_plugin.plugin.config import PluginConfig
+    from risk_plugin.plugin.risklog import read_log
+    from risk_plugin.plugin.run import RunConfig, run
+    from risk_plugin.sim.equip import EquipPolicy
+    from tests.helpers import build_tiny_net
+
+    cfg = build_tiny_net(tmp_path / "net")
+    log = tmp_path / "risk.parquet"
+    run(RunConfig(sumocfg=str(cfg), model="traffic", end_s=20.0, log=str(log),
+                  plugin=PluginConfig(samples=4, every=10), equip=EquipPolicy(probability=1.0, seed=0)))
+    table = read_log(log)
+    served = table.filter(pc.equal(table.column("method"), "warning"))
+    dpm = table.filter(pc.equal(table.column("method"), "dpm"))
+    assert served.num_rows == dpm.num_rows > 10
+    head = load(shipped_model_dir())[0].warning
+    offline = score_with_head(table, head)
+    offline = offline.filter(pc.equal(offline.column("method"), "warning"))
+    s, o = (np.asarray(t.column("p_mean")) for t in (served, offline))
+    assert np.abs(s - o).max() < 1e-5
+    assert np.array_equal(np.asarray(served.column("flagged")), o >= head.threshold)
