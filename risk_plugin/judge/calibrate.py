@@ -252,7 +252,10 @@ def calibrate(config: CalibrateConfig, *, out: str | Path, command: str | None =
                        "flag_time_constant_s": choice["time_constant_s"],
                        "react_quantile_threshold": choice["threshold"]}
     keep["calibrated_from"] = {"dir": str(src), "command": meta.get("command")}
-    checkpoint.save(out, model, keep, calibration_provenance=fitted)
+    if getattr(model, "warning", None) is not None:  # it reads the calibrated risk: fitted on the old one
+        say("calibrate: the source's warning head read the risk of the old calibration and is left out; "
+            "refit it on runs of the calibrated model (risk-plugin warning-fit)")
+    checkpoint.save(out, model, keep, calibration_provenance=fitted, warning=None)
     written = checkpoint.read_meta(out)
     split = src / checkpoint.SPLIT
     if split.is_file():  # the same weights: a fine-tune of the calibrated model can keep their split

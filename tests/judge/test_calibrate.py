@@ -240,3 +240,26 @@ def test_traffic_eval_refuses_the_nets_the_model_was_calibrated_on():
     _refuse_calibration_nets(meta, FactoryConfig(nets=2, seed=1))  # other nets: fine
     with pytest.raises(UserError, match="calibrated on nets of factory seed 2"):
         _refuse_calibration_nets(meta, FactoryConfig(nets=2, seed=2))
+
+
+def test_calibrate_leaves_out_a_warning_head_fitted_on_the_old_risk(tmp_path, tiny_model_dir):
+    """The head reads the calibrated p: a recalibrated copy cannot keep it (it would be refused on load)."""
+    from risk_plugin.model import checkpoint
+    from risk_plugin.model.warning import WIDTH, WarningHead
+
+    model, meta = load(tiny_model_dir)
+    rng = np.random.default_rng(0)
+    model.warning = WarningHead(np.zeros(WIDTH), np.ones(WIDTH), rng.normal(size=(4, WIDTH)), np.zeros(4),
+                                rng.normal(size=4), 0.0, 0.5, {"calibration": {"scale": 1.0, "bias": 0.0}})
+    src = tmp_path / "with_head"
+    checkpoint.save(src, model, {k: v for k, v in meta.items() if k not in checkpoint.RESERVED})
+    assert load(src)[0].warning is not None
+    ev = _eval_dir(tmp_path / "eval", src)
+    said: list[str] = []
+    out = tmp_path / "calibrated"
+    calibrate(CalibrateConfig(model=str(src), evals=(str(ev),), max_false_flags_per_hour=30,
+                              max_calm_flagged_share=0.01, confidence=0), out=out, command="risk-plugin calibrate ...",
+              log=said.append)
+    again, meta2 = load(out)
+    assert again.warning is None and "warning" not in meta2 and not (out / "warning.safetensors").exists()
+    assert any("warning head" in m and "left out" in m for m in said)
