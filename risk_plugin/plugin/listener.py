@@ -145,6 +145,11 @@ class RiskPlugin(StepListener):
                 self.warnings.append(f"the model's warning head reads SUMO's {', '.join(m for m, _ in MEASURES)}; "
                                      f"without {', '.join(missing)} (--baselines, --no-ttc) risk.flag is the DPM's own "
                                      f"(p >= {self.cfg.flag_threshold:g})")
+            elif config.flag_threshold is not None and config.flag_threshold != resolve_for_model(
+                    PluginConfig(), model_meta).flag_threshold:
+                self.warnings.append(f"risk.flag is the model's warning head's (risk.warn >= {self._warning.threshold:.4g}): "
+                                     f"--flag-threshold {config.flag_threshold:g} sets only the DPM's own flag "
+                                     f"(the log's dpm rows)")
         self._gal_model: Any = None  # the same weights with Gal-scope masks, for the "gal_std" signal
         if self.cfg.fallback != "none" and self._familiarity is None:
             from risk_plugin.errors import UserError

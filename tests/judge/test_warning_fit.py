@@ -454,3 +454,29 @@ def test_the_shipped_head_served_in_sumo_equals_its_offline_score(tmp_path):
     s, o = (np.asarray(t.column("p_mean")) for t in (served, offline))
     assert np.abs(s - o).max() < 1e-5
     assert np.array_equal(np.asarray(served.column("flagged")), o >= head.threshold)
+
+
+def test_without_sumos_readings_or_with_another_flag_threshold_the_run_says_what_risk_flag_is(tmp_path):
+    import pyarrow.compute as pc
+
+    from risk_plugin.plugin.config import PluginConfig
+    from risk_plugin.plugin.risklog import read_log
+    from risk_plugin.plugin.run import RunConfig, run
+    from risk_plugin.sim.equip import EquipPolicy
+    from tests.helpers import build_tiny_net
+
+    cfg = build_tiny_net(tmp_path / "net")
+    equip = EquipPolicy(probability=1.0, seed=0)
+    log = tmp_path / "a.parquet"
+    res = run(RunConfig(sumocfg=str(cfg), model="traffic", end_s=8.0, log=str(log), equip=equip,
+                        plugin=PluginConfig(samples=2, every=10, ttc_baseline=False)))
+    said = res.summary()["warnings"]
+    assert any("risk.flag is the DPM's own (p >= 0.087276)" in w for w in said), said
+    table = read_log(log)
+    assert not pc.any(pc.equal(table.column("method"), "warning")).as_py()
+    res = run(RunConfig(sumocfg=str(cfg), model="traffic", end_s=8.0, log=str(tmp_path / "b.parquet"), equip=equip,
+                        plugin=PluginConfig(samples=2, every=10, flag_threshold=0.3)))
+    assert any("--flag-threshold 0.3 sets only the DPM's own flag" in w for w in res.summary()["warnings"])
+    res = run(RunConfig(sumocfg=str(cfg), model="traffic", end_s=8.0, log=str(tmp_path / "c.parquet"), equip=equip,
+                        plugin=PluginConfig(samples=2, every=10)))
+    assert not [w for w in res.summary()["warnings"] if "warning head" in w]
