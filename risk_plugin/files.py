@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import contextlib
 import os
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping
 from pathlib import Path
 
 TMP_MARK = ".tmp-"
@@ -94,3 +94,22 @@ def check_output_file(path: str | os.PathLike[str], *, what: str) -> Path:
         raise UserError(f"{what} {path} is a directory")
     check_output_dir(path.parent if str(path.parent) else Path("."), what=f"{what}'s folder")
     return path
+
+
+def read_sidecar(directory: str | Path, name: str, block: Mapping[str, object], what: str) -> bytes:
+    """The bytes of a file ``model.json`` names beside the weights (``what``: e.g. "a familiarity fit"),
+    checked against the block's ``sha256`` when it has one; one UserError when it cannot be read or
+    does not match."""
+    import hashlib
+
+    from risk_plugin.errors import UserError
+
+    try:
+        data = (Path(directory) / name).read_bytes()
+    except OSError as exc:
+        raise UserError(f"checkpoint {directory}: model.json names {what} but {name} cannot be read "
+                        f"({exc.strerror or exc})") from None
+    if block.get("sha256") not in (None, hashlib.sha256(data).hexdigest()):
+        raise UserError(f"checkpoint {directory}: {name} does not match model.json's sha256 (files from "
+                        f"different fits?)")
+    return data

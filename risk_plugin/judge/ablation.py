@@ -10,7 +10,6 @@ per truth.
 """
 from __future__ import annotations
 
-import json
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -21,16 +20,6 @@ SAME = ("model", "factory", "equip_probability", "end_s", "seed")  # config keys
 PLUGIN_SAME = ("samples", "every", "seed", "flag_threshold", "flag_time_constant_s")
 TRUTHS = ("rule", "sumo")
 BUDGET_PER_HOUR = 10.0
-
-
-def _read(directory: str | Path) -> dict[str, Any]:
-    path = Path(directory) / "traffic_eval.json"
-    if not path.is_file():
-        raise UserError(f"{path} not found: each ablation is a finished traffic-eval directory")
-    try:
-        return json.loads(path.read_text())
-    except (OSError, ValueError) as exc:
-        raise UserError(f"{path}: not a readable traffic-eval result ({exc})") from None
 
 
 def label(report: dict[str, Any]) -> str:
@@ -64,7 +53,9 @@ def ablation_table(directories: Sequence[str | Path]) -> dict[str, Any]:
     first difference when the evaluations did not run the same model on the same traffic."""
     if not directories:
         raise UserError("no evaluations given")
-    reports = [(str(d), _read(d)) for d in directories]
+    from risk_plugin.judge.calibrate import read_eval_report
+
+    reports = [(str(d), read_eval_report(d)) for d in directories]
     first_dir, first = reports[0]
     for d, r in reports[1:]:
         for key in SAME:

@@ -23,7 +23,6 @@ scaled so that its cutoff is 1.
 """
 from __future__ import annotations
 
-import json
 import math
 from collections.abc import Sequence
 from pathlib import Path
@@ -32,6 +31,7 @@ from typing import Any
 import numpy as np
 
 from risk_plugin.errors import UserError
+from risk_plugin.judge.calibrate import read_eval_report
 
 SIGNALS = ("p_std", "mode", "gal_std", "ood", "ood_hidden")
 FRAME_S = 0.05
@@ -40,16 +40,6 @@ SUMMARY_BUDGETS = (1, 2, 3, 5, 7, 10, 15, 20)  # per equipped hour: the part of 
 
 
 # -- reading traffic-eval directories -------------------------------------------------------------
-def _eval_report(eval_dir: Path) -> dict[str, Any]:
-    path = eval_dir / "traffic_eval.json"
-    if not path.is_file():
-        raise UserError(f"{eval_dir}: no traffic_eval.json (not a traffic-eval directory, or unfinished)")
-    try:
-        return json.loads(path.read_text())
-    except (OSError, ValueError) as exc:
-        raise UserError(f"{path} cannot be read: {exc}") from None
-
-
 def _load_features(path: Path) -> dict[str, np.ndarray]:
     try:
         with np.load(path) as z:
@@ -62,7 +52,7 @@ def eval_features(eval_dir: str | Path, *, weights_sha256: str | None = None) ->
     """``(net_id, features)`` of every net of a ``traffic-eval --features`` directory; refuses one run
     with other weights than ``weights_sha256`` (features of another model mean nothing to this one)."""
     eval_dir = Path(eval_dir)
-    report = _eval_report(eval_dir)
+    report = read_eval_report(eval_dir)
     if weights_sha256 is not None and report.get("model_weights_sha256") not in (None, weights_sha256):
         raise UserError(f"{eval_dir} was run with other weights than the model's (model_weights_sha256 differs)")
     out = []
@@ -106,7 +96,7 @@ def eval_rows(eval_dir: str | Path, familiarity: Any = None, *, label: str | Non
     from risk_plugin.plugin.risklog import read_log
 
     eval_dir = Path(eval_dir)
-    report = _eval_report(eval_dir)
+    report = read_eval_report(eval_dir)
     tables = []
     for net_id in report["nets"]:
         log = read_log(eval_dir / "runs" / f"{net_id}.parquet")
@@ -223,7 +213,7 @@ def fit_from_evals(model_dir: str | Path, evals: Sequence[str | Path], *, compon
 
 def _factory_of(eval_dir: str | Path) -> dict[str, Any]:
     """What made an evaluation's nets (its saved factory config), for the fit's provenance."""
-    f = _eval_report(Path(eval_dir))["config"]["factory"]
+    f = read_eval_report(Path(eval_dir))["config"]["factory"]
     return {k: f[k] for k in ("seed", "nets", "kinds", "junction_types", "osm_file", "net_file", "vehicle_mix",
                               "careless_style") if k in f}
 

@@ -11,7 +11,6 @@ hour (ties: the fewest false onsets): in-sample, so judge it on other nets
 """
 from __future__ import annotations
 
-import json
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
@@ -31,16 +30,6 @@ from risk_plugin.model.warning import (
 DEFAULT_BUDGET_PER_HOUR = 10.0
 DEFAULT_LEAD_S = 1.0
 DEFAULT_TARGET_HORIZON_S = 3.0
-
-
-def _report(eval_dir: Path) -> dict[str, Any]:
-    path = eval_dir / "traffic_eval.json"
-    if not path.is_file():
-        raise UserError(f"{eval_dir}: no traffic_eval.json (not a traffic-eval directory, or unfinished)")
-    try:
-        return json.loads(path.read_text())
-    except (OSError, ValueError) as exc:
-        raise UserError(f"{path} cannot be read: {exc}") from None
 
 
 def log_features(log: Any) -> tuple[Any, np.ndarray]:
@@ -71,13 +60,13 @@ def log_features(log: Any) -> tuple[Any, np.ndarray]:
 
 def eval_logs(evals: Sequence[str | Path]) -> list[tuple[str, Any]]:
     """(``<eval>/<net>``, risk log) of every net of each traffic-evaluation, in order."""
+    from risk_plugin.judge.calibrate import read_eval_report
     from risk_plugin.plugin.risklog import read_log
 
     out = []
     for e in evals:
         e = Path(e)
-        report = _report(e)
-        for net in report["nets"]:
+        for net in read_eval_report(e)["nets"]:
             out.append((f"{e.name}/{net}", read_log(e / "runs" / f"{net}.parquet")))
     return out
 
@@ -229,7 +218,7 @@ def judge_head(evals: Sequence[str | Path], head: WarningHead, *, truths: Sequen
     for truth in truths:
         d = decision_table(table, eval_interval_s=interval, truth=truth, methods=("dpm", "ttc", "warning"))
         out["decisions"][truth] = strip_curves(d)
-        out["decisions"][truth]["calm_flagged_share"] = _calm_shares(table, truth, head.threshold)
+        out["decisions"][truth]["calm_flagged_share"] = _calm_shares(table, truth)
     return out
 
 
@@ -238,8 +227,8 @@ _JUDGED_COLUMNS = ("time_s", "vehicle_id", "method", "p_mean", "p_std", "p_q05",
                    "time_to_sumo_collision_s")
 
 
-def _calm_shares(table: Any, truth: str, threshold: float) -> dict[str, float]:
-    """Calm frames flagged as served, per method (dpm and ttc as logged; the warning at its threshold)."""
+def _calm_shares(table: Any, truth: str) -> dict[str, float]:
+    """Calm frames flagged as served, per method (each as logged; the warning's rows are flagged at its threshold)."""
     import pyarrow.compute as pc
 
     from risk_plugin.judge.decision import truth_rows
@@ -280,10 +269,12 @@ def write_warning_model(model_dir: str | Path | None, evals: Sequence[str | Path
     out = check_output_dir(out, what="--out")
     if out.resolve() == src.resolve():
         raise UserError(f"--out {out} is the model itself; write the fitted copy elsewhere")
+    from risk_plugin.judge.calibrate import read_eval_report
+
     sha = checkpoint.weights_sha256(src)
     for e in evals:
-        judged = _report(Path(e)).get("model_weights_sha256")
-        if judged not in (None, sha):
+        judged = read_eval_report(e)["model_weights_sha256"]
+        if judged != sha:
             raise UserError(f"{e} ran other weights than {src}: the head reads this model's risk, fit it on its own runs")
     head, _ = fit_warning_head(evals, log=log, **fit)
     model, meta = checkpoint.load(src)

@@ -209,15 +209,10 @@ def load_familiarity(directory: str | Path, block: Any, *, feature_dims: dict[st
 
     if not isinstance(block, dict) or block.get("file") != FILE:
         raise UserError(f"model.json: familiarity must be an object naming file {FILE!r}, got {block!r}")
+    from risk_plugin.files import read_sidecar
+
     path = Path(directory) / FILE
-    try:
-        data = path.read_bytes()
-    except OSError as exc:
-        raise UserError(f"checkpoint {directory}: model.json names a familiarity fit but {FILE} cannot be read "
-                        f"({exc.strerror or exc})") from None
-    if block.get("sha256") not in (None, hashlib.sha256(data).hexdigest()):
-        raise UserError(f"checkpoint {directory}: {FILE} does not match model.json's sha256 (files from "
-                        f"different fits?)")
+    data = read_sidecar(directory, FILE, block, "a familiarity fit")
     try:
         tensors = {k: v.numpy().astype(np.float64) for k, v in st_load(data).items()}
     except (SafetensorError, OSError, ValueError, RuntimeError) as exc:

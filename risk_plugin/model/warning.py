@@ -183,14 +183,10 @@ def load_warning(directory: str | Path, block: Any) -> WarningHead:
     threshold = block.get("threshold")
     if isinstance(threshold, bool) or not isinstance(threshold, int | float) or not 0.0 <= threshold <= 1.0:
         raise UserError(f"model.json: warning.threshold must be a number in [0, 1], got {threshold!r}")
+    from risk_plugin.files import read_sidecar
+
     path = Path(directory) / FILE
-    try:
-        data = path.read_bytes()
-    except OSError as exc:
-        raise UserError(f"checkpoint {directory}: model.json names a warning head but {FILE} cannot be read "
-                        f"({exc.strerror or exc})") from None
-    if block.get("sha256") not in (None, hashlib.sha256(data).hexdigest()):
-        raise UserError(f"checkpoint {directory}: {FILE} does not match model.json's sha256 (files from different fits?)")
+    data = read_sidecar(directory, FILE, block, "a warning head")
     try:
         t = {k: v.double().numpy() for k, v in st_load(data).items()}
         if t["b2"].shape != (1,):

@@ -52,7 +52,7 @@ def test_evaluations_of_other_traffic_or_twice_the_same_inputs_are_refused(tmp_p
     again = _write(tmp_path, "again", _report([], auroc=0.9, warned_1s=4))
     with pytest.raises(UserError, match="both 'all inputs'"):
         ablation_table([full, again])
-    with pytest.raises(UserError, match="not found"):
+    with pytest.raises(UserError, match="no traffic_eval.json"):
         ablation_table([tmp_path / "missing"])
 
 

@@ -278,7 +278,7 @@ def _eval_dir(root, *, sha: str = "abc", nets=("n0", "n1"), seed: int = 0, write
     if write_logs:
         for n in nets:
             _write_net(root / "runs" / f"{n}.parquet", rng)
-    (root / "traffic_eval.json").write_text(json.dumps({"nets": list(nets), "model_weights_sha256": sha}))
+    (root / "traffic_eval.json").write_text(json.dumps({"nets": {n: {} for n in nets}, "model_weights_sha256": sha}))
     return root
 
 
@@ -361,7 +361,7 @@ def test_runs_without_a_collision_or_nets_are_refused(tmp_path):
     import pyarrow.parquet as pq
 
     pq.write_table(_table(rows), calm / "runs" / "n.parquet")
-    (calm / "traffic_eval.json").write_text(json.dumps({"nets": ["n"]}))
+    (calm / "traffic_eval.json").write_text(json.dumps({"nets": {"n": {}}, "model_weights_sha256": "abc"}))
     with pytest.raises(UserError, match="needs rows on both sides"):
         fit_warning_head([calm])
 
