@@ -1,16 +1,19 @@
 """``risk-plugin bench step``: the plugin's speed inside SUMO.
 
 * ``realtime_factor`` — simulated seconds per wall second with 1, 4 and 16 equipped vehicles,
-  3 cameras, 100 MC passes, a prediction every 20 Hz frame, on the built-in intersection with
-  traffic (``intersection_traffic.sumocfg``, demand scaled so 16 vehicles are on the road), with
-  one torch thread (``--threads``, as ``run`` has by default);
+  3 cameras, 100 MC passes, on the built-in intersection with traffic
+  (``intersection_traffic.sumocfg``, demand scaled so 16 vehicles are on the road), with one torch
+  thread (``--threads``, as ``run`` has by default); once with a prediction every 20 Hz frame
+  (``every`` 1, the most work a run can ask) and once at the model's own interval (model.json
+  ``serving.every``, what ``run`` serves by default: the shipped traffic model predicts every 10th
+  frame, and only the 5 frames of each window are drawn);
 * ``realtime_factor_beside_busy`` — the same, with one busy process (a Python loop, one core)
   running beside it, as a user's editor, a second run or a sweep worker would; timed alternately
   with the alone runs, and ``ratio_to_alone`` the median of the side-by-side ratios;
 * ``realtime_factor_traffic`` — a whole ``risk-plugin run`` (the same path a user runs: SUMO,
   bridge, Kalman sensors, MC batch, TTC baseline, risk log) on a traffic sumocfg, by default SUMO's
   own signalised crossing example (``tools/game/cross.sumocfg`` of the eclipse-sumo wheel), with
-  30 % of the vehicles equipped, 100 passes, a prediction every frame;
+  30 % of the vehicles equipped, 100 passes, at the model's own interval (as ``run`` by default);
 * ``idle_overhead_ratio`` — wall time with the plugin loaded but nothing equipped over wall time
   without it, same traffic, interleaved runs in rotated order, the median of the side-by-side ratios;
   once with an equip rule that can equip nobody, and once (``idle_overhead_ratio_waiting``) with one
@@ -47,7 +50,7 @@ def _traffic_cfg() -> Path:
 
 
 def _timed(model: Any, bridge: Any, *, equipped: int | None, samples: int, sim_s: float, seed: int,
-           equip: EquipPolicy | None = None, model_meta: dict | None = None) -> dict:
+           equip: EquipPolicy | None = None, model_meta: dict | None = None, every: int = 1) -> dict:
     from risk_plugin.sim.session import SessionConfig, SumoSession
 
     cfg = SessionConfig(sumocfg=str(_traffic_cfg()), step_length_s=0.05, seed=seed,
@@ -60,7 +63,7 @@ def _timed(model: Any, bridge: Any, *, equipped: int | None, samples: int, sim_s
         if equipped is not None:
             equip = equip or EquipPolicy(probability=1.0 if equipped else 0.0, seed=seed, max_equipped=equipped)
             plugin = RiskPlugin(s.sim, model=model, model_meta=model_meta or {}, bridge=bridge, equip=equip, log=_NullLog(),
-                                config=PluginConfig(samples=samples, ttc_baseline=False, seed=seed),
+                                config=PluginConfig(samples=samples, every=every, ttc_baseline=False, seed=seed),
                                 step_length_s=0.05)
             lid = s.sim.addStepListener(plugin)
         n = int(round(sim_s / 0.05))
@@ -96,7 +99,7 @@ def sumo_crossing_example() -> Path:
 
 
 def traffic_rtf(*, model_dir: str | None, sumocfg: str | None, sim_s: float, equip_probability: float = 0.3,
-                samples: int = 100, seed: int = 0, threads: int = 1) -> dict:
+                samples: int = 100, seed: int = 0, threads: int = 1, every: int = 1) -> dict:
     """One ``run`` on a traffic sumocfg: its real-time factor, equipped vehicles and evaluations."""
     import tempfile
 
@@ -105,12 +108,12 @@ def traffic_rtf(*, model_dir: str | None, sumocfg: str | None, sim_s: float, equ
     cfg_path = str(sumocfg or sumo_crossing_example())
     with tempfile.TemporaryDirectory(prefix="risk-plugin-bench-") as tmp:
         res = run(RunConfig(sumocfg=cfg_path, end_s=sim_s, model=model_dir, log=str(Path(tmp) / "risk.parquet"),
-                            plugin=PluginConfig(samples=samples, every=1, seed=seed),
+                            plugin=PluginConfig(samples=samples, every=every, seed=seed),
                             equip=EquipPolicy(probability=equip_probability, seed=seed), torch_threads=threads))
     return {"bench": "step", "figure": "realtime_factor_traffic", "unit": "sim_s/wall_s",
             "value": round(res.simulated_s / res.wall_s, 3), "sumocfg": cfg_path, "sim_s": res.simulated_s,
             "wall_s": round(res.wall_s, 1), "equip_probability": equip_probability, "equipped": res.equipped,
-            "evaluations": res.evaluations, "n_samples": samples, "every": 1}
+            "evaluations": res.evaluations, "n_samples": samples, "every": every}
 
 
 def bench_step(*, repeats: int = 3, model_dir: str | None = None, sim_s: float = 10.0,
@@ -131,6 +134,7 @@ def _bench_step(*, repeats: int, model_dir: str | None, sim_s: float, traffic_su
     from risk_plugin.learn.provenance import hardware_info
     from risk_plugin.model.checkpoint import load
     from risk_plugin.model.shipped import resolve_model_dir
+    from risk_plugin.plugin.config import model_every
     from risk_plugin.sim.frames import RecordConfig, open_bridge
 
     machine = {"cpu": hardware_info()["cpu"], "torch_threads": threads}
@@ -141,15 +145,18 @@ def _bench_step(*, repeats: int, model_dir: str | None, sim_s: float, traffic_su
     rows: list[dict] = []
     with open_bridge(net, RecordConfig(cameras=cams, image_size=int(model.config.image_size))) as bridge:
         _timed(model, bridge, equipped=1, samples=100, sim_s=1.0, seed=0, model_meta=meta)  # warm-up
-        for n in (1, 4, 16):
+        served = model_every(meta)
+        for n, every in [(n, k) for k in dict.fromkeys((1, served)) for n in (1, 4, 16)]:
             alone, busy = [], []
             for r in range(repeats):  # alternately, so a slow spell of the machine hits both alike
-                alone.append(_timed(model, bridge, equipped=n, samples=100, sim_s=sim_s, seed=r, model_meta=meta))
+                alone.append(_timed(model, bridge, equipped=n, samples=100, sim_s=sim_s, seed=r, model_meta=meta,
+                                    every=every))
                 with busy_process():
-                    busy.append(_timed(model, bridge, equipped=n, samples=100, sim_s=sim_s, seed=r, model_meta=meta))
+                    busy.append(_timed(model, bridge, equipped=n, samples=100, sim_s=sim_s, seed=r, model_meta=meta,
+                                       every=every))
             common = {"unit": "sim_s/wall_s", "equipped": n, "n_samples": 100, "cameras": len(cams),
-                      "image_size": model.config.image_size, "mc_scope": model.config.mc_scope, "every": 1,
-                      "sim_s": sim_s, "repeats": repeats, **machine}
+                      "image_size": model.config.image_size, "mc_scope": model.config.mc_scope, "every": every,
+                      "model_every": served, "sim_s": sim_s, "repeats": repeats, **machine}
             for figure, runs in (("realtime_factor", alone), ("realtime_factor_beside_busy", busy)):
                 rtf = statistics.median(r["sim_s"] / r["wall_s"] for r in runs)
                 row = {"bench": "step", "figure": figure, "value": round(rtf, 3), **common,
@@ -158,7 +165,8 @@ def _bench_step(*, repeats: int, model_dir: str | None, sim_s: float, traffic_su
                     row["ratio_to_alone"] = round(statistics.median(a["wall_s"] / b["wall_s"]
                                                                     for a, b in zip(alone, busy, strict=True)), 3)
                 rows.append(row)
-        rows.append({**traffic_rtf(model_dir=model_dir, sumocfg=traffic_sumocfg, sim_s=traffic_sim_s, threads=threads),
+        rows.append({**traffic_rtf(model_dir=model_dir, sumocfg=traffic_sumocfg, sim_s=traffic_sim_s, threads=threads,
+                                   every=served),
                      **machine})
         idle_sim_s = 600.0  # long enough that the plugin's listener call, not timer noise, is measured
         absent = EquipPolicy(vtype="no-such-vtype")

@@ -126,7 +126,9 @@ def add_traffic_eval(sub: argparse._SubParsersAction) -> None:
     option(p, "--equip-vclass", field="TrafficEvalConfig.equip_vclasses", convert=vclasses_text,
            help="the vClasses --equip-probability draws from, or all")
     option(p, "--samples", type=int, default=plugin_default("samples"), help="MC passes per prediction")
-    option(p, "--every", type=int, default=plugin_default("every"), help="predict every k-th 20 Hz frame")
+    option(p, "--every", type=int, default=None,
+           default_text="the model's (model.json serving.every: the interval it was judged at), else 1",
+           help="predict every k-th 20 Hz frame")
     option(p, "--flag-time-constant", type=float, default=plugin_default("flag_time_constant_s"),
            default_text="the model's (model.json serving.flag_time_constant_s), else 0",
            help="s: flag on an exponential average of each vehicle's p_mean (0: on each prediction)")
@@ -154,13 +156,16 @@ def _cmd_traffic_eval(args: argparse.Namespace) -> int:
     from risk_plugin.judge.traffic_eval import TrafficEvalConfig, run_traffic_eval
     from risk_plugin.plugin.config import PluginConfig
 
+    from risk_plugin.plugin.config import served_every
+
+    every = args.every if args.every is not None else served_every(args.model)
     cfg = TrafficEvalConfig(
         model=args.model, factory=FactoryConfig(nets=args.nets, seed=args.factory_seed,
                                                 junction_types=csv_list(args.junction_types), kinds=csv_list(args.kinds),
                                                 insert_until_s=args.insert_until, **user_net_fields(args)),
         trained_junction_types=csv_list(args.trained_junction_types), equip_probability=args.equip_probability,
         equip_vclasses=vclasses_of(args.equip_vclass),
-        end_s=args.end, seed=args.seed, plugin=PluginConfig(samples=args.samples, every=args.every,
+        end_s=args.end, seed=args.seed, plugin=PluginConfig(samples=args.samples, every=every,
                                                             flag_time_constant_s=args.flag_time_constant,
                                                             baselines=csv_list(args.baselines),
                                                             **uncertainty_fields(args)))

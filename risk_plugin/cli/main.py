@@ -123,7 +123,9 @@ def _add_plugin_args(p: argparse.ArgumentParser, *, model_field: str) -> None:
     option(p, "--model", field=model_field, default_text="the shipped model",
            help="model directory (model.safetensors + model.json)")
     option(p, "--samples", type=int, field="PluginConfig.samples", help="MC-dropout passes per prediction (0: the deterministic net; at most 10,000)")
-    option(p, "--every", type=int, field="PluginConfig.every", help="predict every K-th 20 Hz frame")
+    option(p, "--every", type=int, field="PluginConfig.every", default=None,
+           default_text="the model's (model.json serving.every: the interval it was judged at), else 1",
+           help="predict every K-th 20 Hz frame")
     option(p, "--flag-threshold", type=float, field="PluginConfig.flag_threshold",
            default_text="the model's (model.json serving.flag_threshold), else 0.5",
            help="risk.flag = 1 when p_mean >= this")
@@ -166,7 +168,10 @@ def _add_plugin_args(p: argparse.ArgumentParser, *, model_field: str) -> None:
 def _plugin_config(args: argparse.Namespace) -> Any:
     from risk_plugin.plugin.config import PluginConfig
 
-    return PluginConfig(samples=args.samples, every=args.every, flag_threshold=args.flag_threshold,
+    from risk_plugin.plugin.config import served_every
+
+    every = args.every if args.every is not None else served_every(args.model)
+    return PluginConfig(samples=args.samples, every=every, flag_threshold=args.flag_threshold,
                         flag_time_constant_s=args.flag_time_constant, react=args.react, react_source=args.react_source,
                         react_quantile_threshold=args.react_quantile, react_on=args.react_on, brake_decel_mps2=args.brake_decel,
                         brake_release_s=args.brake_release,

@@ -250,7 +250,8 @@ def calibrate(config: CalibrateConfig, *, out: str | Path, command: str | None =
     # brake on "p_q05 above the operating point", as the uncalibrated default brakes on p_q05 >= 0.5
     keep["serving"] = {**(meta.get("serving") or {}), "flag_threshold": choice["threshold"],
                        "flag_time_constant_s": choice["time_constant_s"],
-                       "react_quantile_threshold": choice["threshold"]}
+                       "react_quantile_threshold": choice["threshold"],
+                       "every": every}  # the operating point holds at the interval it was chosen at
     keep["calibrated_from"] = {"dir": str(src), "command": meta.get("command")}
     if getattr(model, "warning", None) is not None:  # it reads the calibrated risk: fitted on the old one
         say("calibrate: the source's warning head read the risk of the old calibration and is left out; "

@@ -110,6 +110,12 @@ def fit_warning_head(evals: Sequence[str | Path], *, truth: str = "rule", lead_s
         scored.append((name, kept))
     if not xs:
         raise UserError("no nets in these evaluations")
+    intervals = sorted({i for i in (_interval_or_none(named) for named in scored) if i is not None})
+    if not intervals:
+        raise UserError("cannot tell the prediction interval from these logs (no vehicle with two predictions)")
+    if len(intervals) > 1:  # its change and running maximum are per prediction: one interval only
+        raise UserError(f"these evaluations predicted at different intervals ({', '.join(f'{i:g} s' for i in intervals)}): "
+                        "fit the warning head on runs of one --every")
     x, y, w = np.concatenate(xs), np.concatenate(ys), np.concatenate(ws)
     log(f"warning-fit: {len(x)} predictions of {len(scored)} nets, {int(y.sum())} of them {lead_s:g}-{target_horizon_s:g} s "
         f"before a {truth} collision")
@@ -119,7 +125,7 @@ def fit_warning_head(evals: Sequence[str | Path], *, truth: str = "rule", lead_s
     scores = [head.score(xi) for xi in xs]
     point = choose_threshold(scored, scores, lead_s=lead_s, budget_per_hour=budget_per_hour)
     head.threshold = point["threshold"]
-    head.block = {"truth": truth, "lead_s": lead_s, "target_horizon_s": target_horizon_s, "budget_per_hour": budget_per_hour,
+    head.block = {"eval_interval_s": intervals[0], "truth": truth, "lead_s": lead_s, "target_horizon_s": target_horizon_s, "budget_per_hour": budget_per_hour,
                   "hidden": hidden, "epochs": epochs, "seed": seed, "rows": int(len(x)), "nets": len(scored),
                   "fitted_on": [str(e) for e in evals], "in_sample": point}
     return head, point
@@ -168,6 +174,13 @@ def _interval(scored: Sequence[tuple[str, Any]]) -> float:
         if len(steps):
             return float(np.round(steps.min(), 3))
     raise UserError("cannot tell the prediction interval from these logs (no vehicle with two predictions)")
+
+
+def _interval_or_none(named: tuple[str, Any]) -> float | None:
+    try:
+        return _interval([named])
+    except UserError:  # a net where no vehicle was predicted twice says nothing of the interval
+        return None
 
 
 def score_with_head(log: Any, head: WarningHead) -> Any:
@@ -282,6 +295,10 @@ def write_warning_model(model_dir: str | Path | None, evals: Sequence[str | Path
                                                                    "bias": model.calibration.bias}}
     model.warning = head
     keep = {k: v for k, v in meta.items() if k not in checkpoint.RESERVED}
+    from risk_plugin.judge.traffic_eval import FRAME_S
+
+    # served by default at the interval it was fitted at (model.json serving.every)
+    keep["serving"] = {**(meta.get("serving") or {}), "every": int(round(head.block["eval_interval_s"] / FRAME_S))}
     checkpoint.save(out, model, keep, calibration_provenance={k: v for k, v in (meta.get("calibration") or {}).items()
                                                               if k not in ("scale", "bias")} or None)
     for name in (checkpoint.SPLIT, checkpoint.CARD):

@@ -38,7 +38,9 @@ FALLBACKS = ("none", "ttc")
 @dataclass(frozen=True, kw_only=True)
 class PluginConfig:
     samples: int = 100
-    every: int = 1  # predict every k-th 20 Hz frame
+    # predict every k-th 20 Hz frame. The CLI's default is the model's own (model.json serving.every,
+    # :func:`model_every`: the interval it was judged at and its warning head fitted at)
+    every: int = 1
     # risk.flag = p_mean (or its average, below) >= this. None: the model's own operating point
     # (model.json "serving": {"flag_threshold": ...}, chosen on traffic by `risk-plugin calibrate`),
     # DEFAULT_FLAG_THRESHOLD where it names none (see resolve_for_model)
@@ -179,6 +181,24 @@ def model_flag_time_constant(meta: dict) -> float:
     return float(tau)
 
 
+def model_every(meta: dict) -> int:
+    """The prediction interval a model's ``model.json`` asks to be served at (``serving.every``: every
+    K-th 20 Hz frame, the interval its figures were judged and its warning head fitted at), else 1."""
+    k = _serving(meta).get("every", 1)
+    if isinstance(k, bool) or not isinstance(k, int) or k < 1:
+        raise UserError(f"model.json: serving.every must be an integer >= 1 (frames), got {k!r}")
+    return k
+
+
+def served_every(model: str | None) -> int:
+    """:func:`model_every` of a model directory or shipped name (None: the default model): the CLI's
+    ``--every`` when none is given."""
+    from risk_plugin.model.checkpoint import read_meta
+    from risk_plugin.model.shipped import resolve_model_dir
+
+    return model_every(read_meta(resolve_model_dir(model)))
+
+
 def model_radar(meta: dict) -> RadarConfig | None:
     """The radar a model must be served with: its ``model.json`` ``radar`` block (the dataset's
     :class:`RadarConfig`), the default one for a model that reads radar columns without a block,
@@ -237,6 +257,7 @@ def resolve_for_model(config: PluginConfig, meta: dict) -> PluginConfig:
         from risk_plugin.plugin.ablation import check_ablation
 
         check_ablation(config.ablate, meta)
+    model_every(meta)  # a bad serving.every is refused with the rest of the block, before SUMO starts
     if config.flag_time_constant_s is None:
         config = replace(config, flag_time_constant_s=model_flag_time_constant(meta))
     for key in ("flag_threshold", "react_quantile_threshold"):

@@ -43,7 +43,7 @@ from risk_plugin.plugin.config import (
     smoothed_risk,
 )
 from risk_plugin.sim.equip import EquipPolicy, sensor_seed
-from risk_plugin.sim.frames import ActionFn, FrameLoop, RecordConfig, sumo_action
+from risk_plugin.sim.frames import FRAME_PERIOD_S, ActionFn, FrameLoop, RecordConfig, sumo_action
 
 
 def risk_color(p: float) -> tuple[int, int, int, int]:
@@ -150,6 +150,13 @@ class RiskPlugin(StepListener):
                 self.warnings.append(f"risk.flag is the model's warning head's (risk.warn >= {self._warning.threshold:.4g}): "
                                      f"--flag-threshold {config.flag_threshold:g} sets only the DPM's own flag "
                                      f"(the log's dpm rows)")
+        fitted_s = (self._warning.block.get("eval_interval_s") if self._warning is not None else None)
+        if isinstance(fitted_s, int | float) and abs(self.cfg.every * FRAME_PERIOD_S - fitted_s) > 1e-6:
+            # its features are per prediction (the change since the last one, the maximum over the last
+            # few): at another interval they mean other times, and its threshold was never judged there
+            self.warnings.append(f"the model's warning head was fitted on a prediction every {fitted_s:g} s; this run "
+                                 f"predicts every {self.cfg.every * FRAME_PERIOD_S:g} s (--every {self.cfg.every}): "
+                                 f"its risk.flag is not the one judged (--every {round(fitted_s / FRAME_PERIOD_S)} is)")
         self._gal_model: Any = None  # the same weights with Gal-scope masks, for the "gal_std" signal
         if self.cfg.fallback != "none" and self._familiarity is None:
             from risk_plugin.errors import UserError

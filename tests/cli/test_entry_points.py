@@ -88,10 +88,11 @@ def test_cli_defaults_are_the_config_classes_defaults():
     parser = build_parser()
     run = parser.parse_args(["run", "--scenario", "from_right"])
     pc, rc = PluginConfig(), RunConfig(scenario="x")
-    assert (run.samples, run.every, run.flag_threshold, run.react, run.react_source, run.react_quantile,
+    assert (run.samples, run.flag_threshold, run.react, run.react_source, run.react_quantile,
             run.brake_decel, run.brake_release, run.ttc_threshold) == (
-        pc.samples, pc.every, pc.flag_threshold, pc.react, pc.react_source, pc.react_quantile_threshold,
+        pc.samples, pc.flag_threshold, pc.react, pc.react_source, pc.react_quantile_threshold,
         pc.brake_decel_mps2, pc.brake_release_s, pc.ttc_threshold_s)
+    assert run.every is None  # the model's own interval (model.json serving.every), like --flag-threshold
     assert (run.delay, run.seed, run.end, run.model, run.log) == (rc.delay_s, rc.seed, rc.end_s, rc.model, rc.log)
     assert run.equip_probability == EquipPolicy().probability and run.equip_ids == ""
     sweep = parser.parse_args(["sweep", "--out", "o"])

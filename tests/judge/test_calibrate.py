@@ -133,7 +133,7 @@ def test_the_served_rule_is_the_one_that_warns_most(tmp_path, tiny_model_dir):
     best = max(cands, key=lambda c: (c["warned_collisions"], c["mean_lead_time_s"] or 0.0))
     assert (choice["time_constant_s"], choice["threshold"]) == (best["time_constant_s"], best["threshold"])
     assert written["serving"] == {"flag_time_constant_s": best["time_constant_s"], "flag_threshold": best["threshold"],
-                                  "react_quantile_threshold": best["threshold"]}
+                                  "react_quantile_threshold": best["threshold"], "every": 10}
 
 
 def test_net_counts_agree_with_score_rows(tmp_path, tiny_model_dir):

@@ -310,7 +310,7 @@ def test_the_fit_learns_to_warn_the_collisions_the_ttc_sees_coming(synthetic, fi
     assert point["false_onsets_per_hour"] == 0.0
     assert point["mean_lead_s"] == 3.0 and point["median_lead_s"] == 3.0
     assert head.threshold == point["threshold"] and 0.0 < head.threshold < 1.0
-    assert head.block == {"truth": "rule", "lead_s": 1.0, "target_horizon_s": 3.0, "budget_per_hour": 10.0,
+    assert head.block == {"eval_interval_s": DT, "truth": "rule", "lead_s": 1.0, "target_horizon_s": 3.0, "budget_per_hour": 10.0,
                           "hidden": 16, "epochs": 30, "seed": 0, "rows": 1128, "nets": 2,
                           "fitted_on": [str(synthetic)], "in_sample": point}
     # the head ranks every row 1-3 s before a collision above every calm vehicle's row (the DPM's spikes
@@ -367,6 +367,23 @@ def test_runs_without_a_collision_or_nets_are_refused(tmp_path):
 
 
 # -- the written model and the command --------------------------------------------------------------
+def test_runs_at_two_prediction_intervals_are_refused_in_one_line(tmp_path, synthetic):
+    import pyarrow.compute as pc
+
+    from risk_plugin.plugin.risklog import read_log
+
+    other = _eval_dir(tmp_path / "other", nets=("n0",))
+    path = other / "runs" / "n0.parquet"
+    table = read_log(path)
+    import pyarrow.parquet as pq
+
+    # every other prediction kept: the same runs at twice the interval
+    k = pc.round(pc.divide(table.column("time_s"), DT)).cast("int64")
+    pq.write_table(table.filter(pc.equal(pc.bit_wise_and(k, 1), 0)), path)
+    with pytest.raises(UserError, match=rf"different intervals \({DT:g} s, {2 * DT:g} s\): fit the warning head on runs of one --every"):
+        fit_warning_head([synthetic, other], hidden=4, epochs=1)
+
+
 def test_write_warning_model_refuses_runs_of_other_weights_and_the_model_as_out(tmp_path, tiny_model_dir):
     other = _eval_dir(tmp_path / "other", sha="0" * 64, write_logs=False)
     with pytest.raises(UserError, match="ran other weights than"):
@@ -419,6 +436,8 @@ def test_the_command_writes_the_model_with_its_head_and_judges_it(tmp_path, tiny
     assert served["false_onsets_per_hour"] == pytest.approx(point["false_onsets_per_hour"])
     assert served["warned_1s"] == point["warned_in_time"]
     assert res["judged"]["eval_interval_s"] == DT and res["judged"]["nets"] == 1
+    # the head is served by default at the interval it was fitted at
+    assert meta["warning"]["eval_interval_s"] == DT and meta["serving"]["every"] == round(DT / 0.05)
     # and the head in the written model scores the runs as the fitted one did
     dpm, x = log_features(eval_logs([ev])[0][1])
     flagged = score_with_head(eval_logs([ev])[0][1], model.warning).slice(5 * dpm.num_rows).column("flagged")
@@ -480,3 +499,9 @@ def test_without_sumos_readings_or_with_another_flag_threshold_the_run_says_what
     res = run(RunConfig(sumocfg=str(cfg), model="traffic", end_s=8.0, log=str(tmp_path / "c.parquet"), equip=equip,
                         plugin=PluginConfig(samples=2, every=10)))
     assert not [w for w in res.summary()["warnings"] if "warning head" in w]
+    # at another interval than the head's fit (0.5 s) the run says its flag is not the judged one
+    res = run(RunConfig(sumocfg=str(cfg), model="traffic", end_s=8.0, log=str(tmp_path / "d.parquet"), equip=equip,
+                        plugin=PluginConfig(samples=2, every=2)))
+    assert [w for w in res.summary()["warnings"] if "warning head" in w] == [
+        "the model's warning head was fitted on a prediction every 0.5 s; this run predicts every 0.1 s (--every 2): "
+        "its risk.flag is not the one judged (--every 10 is)"]

@@ -388,6 +388,27 @@ def test_a_model_with_a_bad_serving_block_is_refused_before_sumo_starts(tmp_path
     assert not log.exists()
 
 
+def test_a_model_names_the_interval_it_is_served_at_and_the_cli_defaults_to_it():
+    from risk_plugin.plugin.config import model_every, resolve_for_model, served_every
+
+    assert model_every({"serving": {"every": 10}}) == 10
+    assert model_every({}) == model_every({"serving": {}}) == 1  # a model that names none: every frame
+    for bad in (0, -2, 1.5, "10", True):
+        with pytest.raises(UserError, match=r"serving.every must be an integer >= 1 \(frames\), got"):
+            model_every({"serving": {"every": bad}})
+        with pytest.raises(UserError, match="serving.every must be an integer"):
+            resolve_for_model(PluginConfig(), {"serving": {"every": bad}})
+    # the shipped traffic model was judged (and its warning head fitted) at one prediction every 0.5 s;
+    # the paper model at every frame, as the demo runs it
+    assert served_every(None) == served_every("traffic") == 10 and served_every("paper") == 1
+    from risk_plugin.cli.main import _plugin_config, build_parser
+
+    parser = build_parser()
+    for argv, every in ((["run", "x.sumocfg"], 10), (["run", "x.sumocfg", "--model", "paper"], 1),
+                        (["run", "x.sumocfg", "--every", "3"], 3), (["sweep", "--out", "o", "--sumocfg", "x.sumocfg"], 10)):
+        assert _plugin_config(parser.parse_args(argv)).every == every, argv
+
+
 def test_the_model_chooses_the_flag_time_constant_unless_told():
     from risk_plugin.plugin.config import resolve_for_model
 
