@@ -10,6 +10,10 @@
 * ``realtime_factor_beside_busy`` — the same, with one busy process (a Python loop, one core)
   running beside it, as a user's editor, a second run or a sweep worker would; timed alternately
   with the alone runs, and ``ratio_to_alone`` the median of the side-by-side ratios;
+* each of these twice (``render``): the cameras drawn by a render worker (``worker``,
+  :mod:`render.worker`, what ``run`` does by default when it does not predict every frame) and in the
+  run's own process (``in_process``), interleaved, with ``ratio_to_in_process`` the median of
+  side-by-side ratios;
 * ``realtime_factor_traffic`` — a whole ``risk-plugin run`` (the same path a user runs: SUMO,
   bridge, Kalman sensors, MC batch, TTC baseline, risk log) on a traffic sumocfg, by default SUMO's
   own signalised crossing example (``tools/game/cross.sumocfg`` of the eclipse-sumo wheel), with
@@ -99,7 +103,8 @@ def sumo_crossing_example() -> Path:
 
 
 def traffic_rtf(*, model_dir: str | None, sumocfg: str | None, sim_s: float, equip_probability: float = 0.3,
-                samples: int = 100, seed: int = 0, threads: int = 1, every: int = 1) -> dict:
+                samples: int = 100, seed: int = 0, threads: int = 1, every: int = 1,
+                render_worker: bool | None = None) -> dict:
     """One ``run`` on a traffic sumocfg: its real-time factor, equipped vehicles and evaluations."""
     import tempfile
 
@@ -109,11 +114,13 @@ def traffic_rtf(*, model_dir: str | None, sumocfg: str | None, sim_s: float, equ
     with tempfile.TemporaryDirectory(prefix="risk-plugin-bench-") as tmp:
         res = run(RunConfig(sumocfg=cfg_path, end_s=sim_s, model=model_dir, log=str(Path(tmp) / "risk.parquet"),
                             plugin=PluginConfig(samples=samples, every=every, seed=seed),
-                            equip=EquipPolicy(probability=equip_probability, seed=seed), torch_threads=threads))
+                            equip=EquipPolicy(probability=equip_probability, seed=seed), torch_threads=threads,
+                            render_worker=render_worker))
     return {"bench": "step", "figure": "realtime_factor_traffic", "unit": "sim_s/wall_s",
             "value": round(res.simulated_s / res.wall_s, 3), "sumocfg": cfg_path, "sim_s": res.simulated_s,
             "wall_s": round(res.wall_s, 1), "equip_probability": equip_probability, "equipped": res.equipped,
-            "evaluations": res.evaluations, "n_samples": samples, "every": every}
+            "evaluations": res.evaluations, "n_samples": samples, "every": every,
+            "render": "worker" if (render_worker if render_worker is not None else every > 1) else "in_process"}
 
 
 def bench_step(*, repeats: int = 3, model_dir: str | None = None, sim_s: float = 10.0,
@@ -143,27 +150,34 @@ def _bench_step(*, repeats: int, model_dir: str | None, sim_s: float, traffic_su
     cams = tuple(model.config.cameras)
     net = Path(str(resources.files("sumo_nets") / "intersection.net.xml"))
     rows: list[dict] = []
-    with open_bridge(net, RecordConfig(cameras=cams, image_size=int(model.config.image_size))) as bridge:
-        _timed(model, bridge, equipped=1, samples=100, sim_s=1.0, seed=0, model_meta=meta)  # warm-up
+    record = RecordConfig(cameras=cams, image_size=int(model.config.image_size))
+    with open_bridge(net, record) as bridge, open_bridge(net, record, worker=True) as worker:
+        bridges = {"in_process": bridge, "worker": worker}
+        for b in bridges.values():
+            _timed(model, b, equipped=1, samples=100, sim_s=1.0, seed=0, model_meta=meta)  # warm-up
         served = model_every(meta)
         for n, every in [(n, k) for k in dict.fromkeys((1, served)) for n in (1, 4, 16)]:
-            alone, busy = [], []
-            for r in range(repeats):  # alternately, so a slow spell of the machine hits both alike
-                alone.append(_timed(model, bridge, equipped=n, samples=100, sim_s=sim_s, seed=r, model_meta=meta,
-                                    every=every))
-                with busy_process():
-                    busy.append(_timed(model, bridge, equipped=n, samples=100, sim_s=sim_s, seed=r, model_meta=meta,
-                                       every=every))
+            runs: dict[tuple[str, bool], list[dict]] = {(m, b): [] for m in bridges for b in (False, True)}
+            for r in range(repeats):  # interleaved, so a slow spell of the machine hits every kind alike
+                for (render, beside_busy), out in runs.items():
+                    with busy_process() if beside_busy else contextlib.nullcontext():
+                        out.append(_timed(model, bridges[render], equipped=n, samples=100, sim_s=sim_s, seed=r,
+                                          model_meta=meta, every=every))
             common = {"unit": "sim_s/wall_s", "equipped": n, "n_samples": 100, "cameras": len(cams),
                       "image_size": model.config.image_size, "mc_scope": model.config.mc_scope, "every": every,
                       "model_every": served, "sim_s": sim_s, "repeats": repeats, **machine}
-            for figure, runs in (("realtime_factor", alone), ("realtime_factor_beside_busy", busy)):
-                rtf = statistics.median(r["sim_s"] / r["wall_s"] for r in runs)
-                row = {"bench": "step", "figure": figure, "value": round(rtf, 3), **common,
-                       "mean_equipped_measured": round(statistics.mean(r["mean_equipped"] for r in runs), 2)}
-                if runs is busy:
-                    row["ratio_to_alone"] = round(statistics.median(a["wall_s"] / b["wall_s"]
-                                                                    for a, b in zip(alone, busy, strict=True)), 3)
+            for (render, beside_busy), timed in runs.items():
+                rtf = statistics.median(t["sim_s"] / t["wall_s"] for t in timed)
+                row = {"bench": "step", "figure": "realtime_factor_beside_busy" if beside_busy else "realtime_factor",
+                       "value": round(rtf, 3), "render": render, **common,
+                       "mean_equipped_measured": round(statistics.mean(t["mean_equipped"] for t in timed), 2)}
+                # medians of side-by-side ratios (the same seed, seconds apart)
+                if beside_busy:
+                    row["ratio_to_alone"] = round(statistics.median(
+                        a["wall_s"] / b["wall_s"] for a, b in zip(runs[render, False], timed, strict=True)), 3)
+                if render == "worker":
+                    row["ratio_to_in_process"] = round(statistics.median(
+                        a["wall_s"] / b["wall_s"] for a, b in zip(runs["in_process", beside_busy], timed, strict=True)), 3)
                 rows.append(row)
         rows.append({**traffic_rtf(model_dir=model_dir, sumocfg=traffic_sumocfg, sim_s=traffic_sim_s, threads=threads,
                                    every=served),

@@ -154,9 +154,7 @@ def _cmd_traffic_eval(args: argparse.Namespace) -> int:
     from risk_plugin.cli.data import user_net_fields
     from risk_plugin.data.factory import FactoryConfig
     from risk_plugin.judge.traffic_eval import TrafficEvalConfig, run_traffic_eval
-    from risk_plugin.plugin.config import PluginConfig
-
-    from risk_plugin.plugin.config import served_every
+    from risk_plugin.plugin.config import PluginConfig, served_every
 
     every = args.every if args.every is not None else served_every(args.model)
     cfg = TrafficEvalConfig(

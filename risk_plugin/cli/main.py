@@ -166,9 +166,7 @@ def _add_plugin_args(p: argparse.ArgumentParser, *, model_field: str) -> None:
 
 
 def _plugin_config(args: argparse.Namespace) -> Any:
-    from risk_plugin.plugin.config import PluginConfig
-
-    from risk_plugin.plugin.config import served_every
+    from risk_plugin.plugin.config import PluginConfig, served_every
 
     every = args.every if args.every is not None else served_every(args.model)
     return PluginConfig(samples=args.samples, every=every, flag_threshold=args.flag_threshold,
@@ -201,6 +199,11 @@ def _add_run(sub: argparse._SubParsersAction) -> None:
            help="SUMO's --scale: the sumocfg's traffic demand times this (2 doubles every flow)")
     option(p, "--threads", type=int, field="RunConfig.torch_threads",
            help="torch threads for the model (one is fastest beside anything else that runs)")
+    workers = p.add_mutually_exclusive_group()
+    workers.add_argument("--render-worker", dest="render_worker", action="store_const", const=True, default=None,
+                         help="draw the cameras in a second process, the same pixels (default: so when --every > 1)")
+    workers.add_argument("--no-render-worker", dest="render_worker", action="store_const", const=False,
+                         help="draw the cameras in this process")
     p.add_argument("--no-progress", action="store_true",
                    help="no progress bar (there is none either when stderr is not a terminal)")
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
@@ -225,6 +228,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
                     model=args.model, cameras=cameras, end_s=args.end,
                     step_length_s=None if args.keep_step_length else 0.05, log=args.log, gui=args.gui,
                     plugin=_plugin_config(args), equip=equip, ssm_file=args.ssm_file, scale=args.scale,
+                    render_worker=args.render_worker,
                     torch_threads=args.threads)
     result = run(cfg, progress=not args.no_progress and sys.stderr.isatty())
     summary = result.summary()

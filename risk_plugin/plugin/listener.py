@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import math
 import time
+import zlib
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -62,6 +63,10 @@ class _Track:
     clear_since: float | None = None  # when a held vehicle's warning last cleared
     smoothed: tuple[float, float] | None = None  # (flag_time_constant_s average of p_mean, at time)
     warn_history: list = field(default_factory=list)  # the warning head's base rows of the last predictions
+    # its phase of --every: predicted on the frames f with (f + phase) % every == every - 1. Drawn from
+    # its id, so the vehicles' predictions (and the drawing of their windows) spread over the frames
+    # instead of all falling on one: a render worker then draws at an even pace
+    phase: int = 0
 
 
 # (time, all vehicle states, {equipped id: camera images}, {equipped id: RiskEstimate}) per frame
@@ -119,6 +124,8 @@ class RiskPlugin(StepListener):
             else self.model.config.mc_scope == "gal"
         self._mask_bank: Any = None  # the run's MC-dropout masks when not fresh, drawn at the first prediction
         self._frame = 0  # frames served since the plugin started: the phase of --every, the MC seed
+        # (render ticket, frame, holds due vehicles) drawn by a render worker and not yet fetched
+        self._inflight: list[tuple[int, int, bool]] = []
         self._attached = False
         self.evaluations = 0
         self.predict_s = 0.0
@@ -129,7 +136,6 @@ class RiskPlugin(StepListener):
         from risk_plugin.sim.image_faults import parse_fault
 
         self._fault = parse_fault(self.cfg.image_fault, self.cameras)
-        self._fault_rng = np.random.default_rng(self.cfg.seed * 1_000_003 + 17)
         self._familiarity = getattr(model, "familiarity", None)
         from risk_plugin.plugin.ablation import build_ablation
 
@@ -191,7 +197,7 @@ class RiskPlugin(StepListener):
                 # the class is asked only when the policy filters by it (every TraCI call costs)
                 vclass = sim.vehicle.getVehicleClass(vid) if self.equip.needs_vclass else None
                 if self.equip.equips(vid, sim.vehicle.getTypeID(vid), vclass):
-                    self.tracks[vid] = _Track()
+                    self.tracks[vid] = _Track(phase=zlib.crc32(vid.encode()) % self.cfg.every)
                     self.frames.spawn(vid, sensor_seed=sensor_seed(self.cfg.seed, vid))
         if not self.tracks:
             return True  # idle: nothing equipped, nothing else to do
@@ -205,27 +211,60 @@ class RiskPlugin(StepListener):
         if not self.tracks:
             return True
         frame = self._frame
-        phase = frame % self.cfg.every
-        frames_until_due = (self.cfg.every - 1 - phase) % self.cfg.every
-        tick = self.frames.tick(observe=frames_until_due < self.seq_len)
+        every = self.cfg.every
+        until_due = {vid: (every - 1 - (frame + tr.phase) % every) % every for vid, tr in self.tracks.items()}
+        due_ids = [vid for vid, k in until_due.items() if k == 0]
+        # only the frames of a coming window are drawn; with a render worker they are drawn while SUMO
+        # steps on, the due vehicles' first, and fetched when a prediction needs them (a frame hook
+        # wants them at once)
+        observe = True if every <= self.seq_len else [vid for vid, k in until_due.items() if k < self.seq_len]
+        tick = self.frames.tick(observe=observe, defer_images=self.on_frame is None, urgent=due_ids)
         assert tick is not None
         for vid in self.tracks:
             self._note_collision(vid, self.frames.contact(vid))
         if tick.frame is None:
             return True
         self._frame += 1
+        self._inflight.extend((ticket, frame, urgent) for ticket, _, urgent in tick.pending)
+        drawn = {vid for _, vids, _ in tick.pending for vid in vids}
         for vid, vf in tick.vehicles.items():
             if vf.images is not None:
-                seen = self._fault.apply(vf.images, self._fault_rng) if self._fault.active else vf.images
-                stacked = np.stack([seen[c].transpose(2, 0, 1) for c in self.cameras])  # K,3,H,W
-                self.tracks[vid].frames.append((frame, stacked, vf.state_row, np.asarray(vf.action, dtype=np.float32)))
-        due = phase == self.cfg.every - 1 if self.cfg.every > 1 else True
+                self.tracks[vid].frames.append((frame, self._seen(vid, frame, vf.images), vf.state_row,
+                                                np.asarray(vf.action, dtype=np.float32)))
+            elif vid in drawn:  # its pictures come with the frame's ticket (_collect_images)
+                self.tracks[vid].frames.append((frame, None, vf.state_row, np.asarray(vf.action, dtype=np.float32)))
+        due = [vid for vid in tick.vehicles if until_due.get(vid) == 0]
         by_id = {s.vehicle_id: s for s in tick.states}
-        verdicts = self._predict(tick.time_s, list(tick.vehicles), frame, by_id, tick.states) if due else {}
+        verdicts = self._predict(tick.time_s, due, frame, by_id, tick.states) if due else {}
         if self.on_frame is not None:
             rendered = {vid: vf.images for vid, vf in tick.vehicles.items() if vf.images is not None}
             self.on_frame(tick.time_s, tick.states, rendered, verdicts)
         return True
+
+    def _seen(self, vid: str, frame: int, images: dict[str, np.ndarray]) -> np.ndarray:
+        """The model's K,3,H,W stack of a vehicle's pictures, after any --image-fault (its noise drawn
+        from the run's seed, the vehicle and the frame: the same whatever order frames are fetched in)."""
+        if self._fault.active:
+            rng = np.random.default_rng([self.cfg.seed, zlib.crc32(vid.encode()), frame, 17])
+            images = self._fault.apply(images, rng)
+        return np.stack([images[c].transpose(2, 0, 1) for c in self.cameras])
+
+    def _collect_images(self, frame_now: int) -> None:
+        """Put into the tracks' windows the pictures the render worker has drawn, oldest first, up to
+        the ones this frame's prediction needs (the due vehicles' of ``frame_now``, sent first); the
+        rest of this frame stays in flight, drawn while SUMO steps on."""
+        while self._inflight:
+            ticket, frame, urgent = self._inflight[0]
+            if frame == frame_now and not urgent:
+                break
+            self._inflight.pop(0)
+            for vid, images in self.frames.collect(ticket).items():
+                stacked = self._seen(vid, frame, images)
+                track = self.tracks.get(vid)
+                window = track.frames if track is not None else ()
+                for i, entry in enumerate(window):
+                    if entry[0] == frame:
+                        window[i] = (frame, stacked, *entry[2:])
 
     def _note_collision(self, vid: str, contact: Any) -> None:
         if contact is not None and contact.events:
@@ -241,6 +280,7 @@ class RiskPlugin(StepListener):
 
         from risk_plugin.model.dpm import mc_predict
 
+        self._collect_images(frame)
         ready = [v for v in present if len(self.tracks[v].frames) == self.seq_len
                  and self.tracks[v].frames[-1][0] == frame
                  and self.tracks[v].frames[0][0] == frame - self.seq_len + 1]

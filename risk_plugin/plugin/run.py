@@ -48,6 +48,12 @@ class RunConfig:
     # torch threads while the run lasts. One: the model's batches are small, a second thread buys
     # nothing alone and halves the speed as soon as anything else runs (a second run, a sweep worker)
     torch_threads: int = 1
+    # draw the cameras in a second process (render/worker.py: the same pixels) while this one steps SUMO,
+    # reads the sensors and runs the model; False: in this process. None: a worker when predictions
+    # are not every frame (PluginConfig.every > 1, as the traffic model serves): then the windows'
+    # frames are drawn while SUMO steps on (bench step: 1.8x with 16 equipped); at every frame each
+    # picture is needed at once and a worker only costs its messages
+    render_worker: bool | None = None
 
     def __post_init__(self) -> None:
         if (self.sumocfg is None) == (self.scenario is None):
@@ -60,6 +66,8 @@ class RunConfig:
         if self.scenario is not None and self.scale != 1.0:  # SUMO scales loaded demand, not TraCI's vehicles
             raise FieldError("RunConfig", "scale", "scales a .sumocfg's demand; {scenario} adds its vehicles itself",
                              also=("scenario",))
+        if self.render_worker not in (None, True, False):
+            raise FieldError("RunConfig", "render_worker", f"must be True, False or None (auto), got {self.render_worker!r}")
         if not (isinstance(self.torch_threads, int) and self.torch_threads >= 1):
             raise FieldError("RunConfig", "torch_threads", f"must be an integer >= 1, got {self.torch_threads!r}")
         if self.log is not None and Path(self.log).suffix not in (".parquet", ".csv"):
@@ -199,7 +207,8 @@ def _run(config: RunConfig, *, model: Any, model_meta: dict[str, Any] | None, br
         rec = RecordConfig(cameras=tuple(model.config.cameras), image_size=int(model.config.image_size))
         own_bridge = bridge is None
         if own_bridge:
-            bridge = open_bridge(net, rec)
+            worker = config.render_worker if config.render_worker is not None else config.plugin.every > 1
+            bridge = open_bridge(net, rec, worker=worker)
     except BaseException:
         log.abandon()  # refused before SUMO started: no log written, an older one stays
         raise

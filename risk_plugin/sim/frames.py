@@ -93,11 +93,17 @@ def record_state_columns(record: RecordConfig) -> tuple[str, ...]:
     return state_columns(record.cameras, radar=record.radar is not None, road=record.road, conflict=record.conflict)
 
 
-def open_bridge(net_file: str | Path, config: RecordConfig) -> Bridge:
+def open_bridge(net_file: str | Path, config: RecordConfig, *, worker: bool = False) -> Bridge:
+    """The bridge of a net; ``worker``: in its own process (:mod:`render.worker`: the same pixels,
+    drawn while the frame loop reads the sensors)."""
     from risk_plugin.sim.net import read_net_layout
 
     layout = read_net_layout(net_file)
     try:
+        if worker:
+            from render.worker import BridgeWorker
+
+            return BridgeWorker(layout, config.bridge_config())  # type: ignore[return-value]
         return Bridge(layout, config.bridge_config())
     except RenderError as exc:
         raise UserError(str(exc)) from None
@@ -189,6 +195,9 @@ class Tick:
     states: list[VehicleState]  # every vehicle, tracked ones in the colour they are rendered in
     frame: int | None  # 20 Hz frame index (t / 0.05) when this step is a frame, else None
     vehicles: dict[str, VehicleFrame] = field(default_factory=dict)  # tracked and present, on frames
+    # tick(defer_images=True) with a render worker: (ticket, vehicles, urgent) of what is still being
+    # drawn (FrameLoop.collect), the urgent vehicles' first; their VehicleFrame.images stay None
+    pending: tuple[tuple[int, tuple[str, ...], bool], ...] = ()
 
 
 @dataclass
@@ -247,9 +256,13 @@ class FrameLoop:
         return self._tracked[vehicle_id].contact
 
     # -- one SUMO step -------------------------------------------------------------------------
-    def tick(self, *, observe: bool | Iterable[str] = True) -> Tick | None:
+    def tick(self, *, observe: bool | Iterable[str] = True, defer_images: bool = False,
+             urgent: Iterable[str] = ()) -> Tick | None:
         """Call after every SUMO step. ``observe``: render and compute the action on this frame
-        for all tracked vehicles (True), none (False) or the listed ones. None when nothing is tracked."""
+        for all tracked vehicles (True), none (False) or the listed ones. None when nothing is tracked.
+        ``defer_images`` with a render worker (:mod:`render.worker`): return without waiting for the
+        pictures (``Tick.pending``, fetched by :meth:`collect`), so they are drawn while SUMO steps on;
+        the ``urgent`` vehicles' are drawn first, in a ticket of their own."""
         if not self._tracked:
             return None
         sim = self.sim
@@ -280,15 +293,36 @@ class FrameLoop:
         if tick.frame is None or not present or self.record is None:
             return tick
         watch = set(present) if observe is True else (set() if observe is False else set(observe) & set(present))
+        ticket = None  # a frame a render worker draws while the sensors below are read
         if watch and self.bridge is not None:  # persons are drawn too: the cameras could see them
-            self.bridge.sync([*states, *snapshot_persons(self.sim)], [v for v in present if v in watch])
+            everyone, egos = [*states, *snapshot_persons(self.sim)], [v for v in present if v in watch]
+            if hasattr(self.bridge, "submit_groups"):  # a render worker: one sync, the urgent drawn first
+                first = set(urgent) if defer_images else set()
+                groups = [(g, u) for g, u in (([v for v in egos if v in first], True),
+                                              ([v for v in egos if v not in first], False)) if g]
+                tickets = self.bridge.submit_groups(everyone, [g for g, _ in groups])
+                ticket = [(t, g, u) for t, (g, u) in zip(tickets, groups, strict=True)]
+            else:
+                self.bridge.sync(everyone, egos)
         radar = None
         if self.record.radar is not None:  # every vehicle's kinematics once a frame, for every radar
             index = {s.vehicle_id: i for i, s in enumerate(states)}
             radar = (index, *kinematics(states))
         for vid in present:
-            tick.vehicles[vid] = self._sense(vid, by_id[vid], t, observe=vid in watch, radar=radar)
+            tick.vehicles[vid] = self._sense(vid, by_id[vid], t, observe=vid in watch, radar=radar,
+                                             render=ticket is None)
+        if ticket is not None and defer_images:
+            tick.pending = tuple((t, tuple(g), u) for t, g, u in ticket)
+        elif ticket is not None:
+            for t, _, _ in ticket:
+                for vid, images in self.collect(t).items():
+                    tick.vehicles[vid] = replace(tick.vehicles[vid], images=images)
         return tick
+
+    def collect(self, ticket: int) -> dict[str, dict[str, np.ndarray]]:
+        """{vehicle: {camera: image}} of a frame a render worker drew (``Tick.pending``)."""
+        assert self.bridge is not None and hasattr(self.bridge, "collect")
+        return self.bridge.collect(ticket)
 
     def _update_contacts(self, t: float, states: list[VehicleState], present: list[str],
                          by_id: dict[str, VehicleState]) -> None:
@@ -324,7 +358,8 @@ class FrameLoop:
             other_vclass=str(v.getVehicleClass(other)), lane=str(v.getLaneID(vid)), other_lane=str(v.getLaneID(other)),
             sumo_type=sumo_type))
 
-    def _sense(self, vid: str, s: VehicleState, t: float, *, observe: bool, radar: tuple | None) -> VehicleFrame:
+    def _sense(self, vid: str, s: VehicleState, t: float, *, observe: bool, radar: tuple | None,
+               render: bool = True) -> VehicleFrame:
         tr = self._tracked[vid]
         assert tr.sensors is not None and self._camera_config is not None
         # Frames are 20 Hz by construction: the filter advances whole frame periods (more than one
@@ -345,7 +380,7 @@ class FrameLoop:
         conflict = self._conflicts.read(vid) if self._conflicts is not None else None
         images = action = None
         if observe:
-            if self.bridge is not None:
+            if self.bridge is not None and render:  # else a render worker draws it (tick collects)
                 images = self.bridge.render(vid)
             action = self.action_fn(self.sim, vid, s, t)
         return VehicleFrame(vehicle_id=vid, time_s=t, state=s, estimate=estimate, truth=truth, mounts=tr.mounts,

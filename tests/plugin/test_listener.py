@@ -71,6 +71,35 @@ def test_plugin_on_a_net_it_has_never_seen(tmp_path, tiny_model_dir):
     assert res.simulated_s == pytest.approx(25.0)
 
 
+def test_a_render_worker_serves_what_the_run_draws_itself_and_each_vehicle_keeps_its_phase(tmp_path, tiny_model_dir):
+    """Drawn in a second process (the default) or in the run's own, every row is the same; with
+    --every 10 each vehicle is predicted every 0.5 s on frames its id sets (crc32 % 10), so the
+    vehicles' predictions spread over the frames."""
+    import zlib
+    from dataclasses import replace
+
+    cfg = build_tiny_net(tmp_path / "net", step_length_s=0.05)
+    logs = {}
+    for worker in (True, False):
+        for every in (1, 10):
+            log = tmp_path / f"{worker}-{every}.parquet"
+            run(RunConfig(sumocfg=str(cfg), model=str(tiny_model_dir), end_s=20.0, log=str(log), render_worker=worker,
+                          plugin=replace(FAST, every=every), equip=EquipPolicy(probability=0.5, seed=3)))
+            logs[worker, every] = [{k: "nan" if isinstance(v, float) and math.isnan(v) else v for k, v in r.items()
+                                    if k != "latency_ms"} for r in _rows(log)]
+    for every in (1, 10):
+        assert logs[True, every] == logs[False, every] and len(logs[True, every]) > 20
+    dpm = [r for r in logs[True, 10] if r["method"] == "dpm"]
+    phases = {}
+    for vid in {r["vehicle_id"] for r in dpm}:
+        frames = np.array(sorted(round(r["time_s"] / 0.05) for r in dpm if r["vehicle_id"] == vid))
+        assert np.all(np.diff(frames) == 10)
+        phases[vid] = int(frames[0] % 10)
+        # the plugin counts frames from its first (t = 0.05 s is frame 0 here): due when (f + phase) % 10 == 9
+        assert (frames[0] - 1 + zlib.crc32(vid.encode()) % 10) % 10 == 9
+    assert len(set(phases.values())) >= 2  # not all on one frame
+
+
 def test_vehicle_leaving_mid_window_does_not_break_the_batch(tmp_path, tiny_model_dir):
     # 'short' leaves the net after ~4 s while 'long' drives on; both are equipped.
     flows = ('<route id="r1" edges="aj jb"/><route id="r2" edges="bj ja"/>'
