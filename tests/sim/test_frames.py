@@ -275,3 +275,38 @@ def test_without_persons_the_pictures_are_the_vehicles_alone(tmp_path):
     # and with a person, v itself moves exactly as it does without one (SUMO lets it pass on the lane)
     with_person = _walker_run(tmp_path / "with", person=True)
     assert [fr["state"] for fr in with_person[:len(frames)]] == [fr["state"] for fr in frames]
+
+
+def test_a_render_worker_draws_the_urgent_vehicles_first_and_the_loop_gets_the_same_pictures(tmp_path):
+    """tick(defer_images=True, urgent=...) with a render worker: the frame comes back at once, its
+    pictures in two tickets (the urgent vehicles' first); fetched, they are the in-process loop's."""
+    from tests.helpers import build_tiny_net
+
+    cfg = build_tiny_net(tmp_path)
+    record = RecordConfig(cameras=("left", "dash"), image_size=32)
+    seen: dict[str, list] = {"worker": [], "local": []}
+    for kind in seen:
+        with SumoSession(SessionConfig(sumocfg=str(cfg), seed=0)) as s, \
+                open_bridge(cfg.with_name("t.net.xml"), record, worker=kind == "worker") as bridge:
+            loop = FrameLoop(s.sim, record=record, step_length_s=0.05, bridge=bridge)
+            for _ in range(160):
+                s.step()
+                for vid in s.sim.simulation.getDepartedIDList():
+                    loop.spawn(vid, sensor_seed=1)
+                tracked = sorted(loop.tracked)
+                tick = loop.tick(defer_images=True, urgent=tracked[:1])
+                if tick is None or tick.frame is None or len(tick.vehicles) < 2:
+                    continue
+                if kind == "worker":
+                    (t0, first, u0), (t1, rest, u1) = tick.pending
+                    assert (first, u0, u1) == ((tracked[0],), True, False) and set(rest) == set(tracked[1:])
+                    assert all(tick.vehicles[v].images is None for v in tracked)
+                    drawn = {**loop.collect(t0), **loop.collect(t1)}
+                else:
+                    assert tick.pending == ()  # drawn in place: nothing to fetch
+                    drawn = {v: f.images for v, f in tick.vehicles.items()}
+                seen[kind].append({v: drawn[v] for v in tracked})
+    assert len(seen["worker"]) == len(seen["local"]) > 20
+    for a, b in zip(seen["worker"], seen["local"], strict=True):
+        assert a.keys() == b.keys()
+        assert all(np.array_equal(a[v][c], b[v][c]) for v in a for c in ("left", "dash"))
