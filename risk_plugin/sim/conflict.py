@@ -153,6 +153,11 @@ class ConflictMap:
         self._priority: dict[tuple[str, str], frozenset[str]] = {}
         self._tick: float | None = None
         self._on_lane: dict[str, tuple[str, ...]] = {}
+        # per step (cleared when read sees a new time): each vehicle's next edge, lane position, speed
+        # and length, asked once however many equipped vehicles see it as a foe
+        self._next_edge: dict[str, str | None] = {}
+        self._kinematics: dict[str, tuple[float, float, float]] = {}
+        self._lane_length: dict[str, float] = {}  # the map's: never changes
 
     # -- the map (static) ------------------------------------------------------------------------
     def _junction(self, junction_id: str) -> dict[tuple[str, str], Connection]:
@@ -248,15 +253,32 @@ class ConflictMap:
         return None
 
     def _takes(self, vehicle_id: str, c: Connection) -> bool:
-        route, at = self.sim.vehicle.getRoute(vehicle_id), int(self.sim.vehicle.getRouteIndex(vehicle_id))
-        return 0 <= at < len(route) - 1 and str(route[at + 1]) == c.to_lane.rsplit("_", 1)[0]
+        nxt = self._next_edge.get(vehicle_id, "")
+        if nxt == "":  # not asked yet this step ("" is never an edge id)
+            route, at = self.sim.vehicle.getRoute(vehicle_id), int(self.sim.vehicle.getRouteIndex(vehicle_id))
+            nxt = self._next_edge[vehicle_id] = str(route[at + 1]) if 0 <= at < len(route) - 1 else None
+        return nxt is not None and nxt == c.to_lane.rsplit("_", 1)[0]
+
+    def _position_speed_length(self, vehicle_id: str) -> tuple[float, float, float]:
+        got = self._kinematics.get(vehicle_id)
+        if got is None:
+            v = self.sim.vehicle
+            got = self._kinematics[vehicle_id] = (float(v.getLanePosition(vehicle_id)), float(v.getSpeed(vehicle_id)),
+                                                  float(v.getLength(vehicle_id)))
+        return got
+
+    def _length_of(self, lane: str) -> float:
+        got = self._lane_length.get(lane)
+        if got is None:
+            got = self._lane_length[lane] = float(self.sim.lane.getLength(lane))
+        return got
 
     def read(self, vehicle_id: str) -> np.ndarray:
         """One frame's :data:`CONFLICT_COLUMNS` for ``vehicle_id``."""
         cfg, sim = self.config, self.sim
         t = float(sim.simulation.getTime())
-        if t != self._tick:  # a new step: the vehicles on each lane are read afresh
-            self._tick, self._on_lane = t, {}
+        if t != self._tick:  # a new step: the vehicles on each lane (and their routes, speeds) are read afresh
+            self._tick, self._on_lane, self._next_edge, self._kinematics = t, {}, {}, {}
         ahead = self._next_connection(vehicle_id)
         if ahead is None:
             return conflict_row(0.0, 0.0, 0.0, [], cfg)
@@ -273,19 +295,19 @@ class ConflictMap:
                     if f == vehicle_id or f in seen:
                         continue
                     seen.add(f)
-                    pos = float(sim.vehicle.getLanePosition(f))
+                    pos, foe_speed, foe_length = self._position_speed_length(f)
                     if start is None:
                         if not self._takes(f, other):
                             continue
-                        foe_d = float(sim.lane.getLength(lane)) - pos + x.other_at_m
+                        foe_d = self._length_of(lane) - pos + x.other_at_m
                     else:
                         foe_d = x.other_at_m - (start + pos)
-                    foe_exit = foe_d + _HALF_WIDTH_M + float(sim.vehicle.getLength(f))  # its rear leaves
+                    foe_exit = foe_d + _HALF_WIDTH_M + foe_length  # its rear leaves
                     if foe_exit <= 0:
                         continue  # already through the conflict area
                     ego_d.append(to_start + x.at_m - _HALF_WIDTH_M)
                     ego_x.append(to_start + x.at_m + _HALF_WIDTH_M + length)
-                    foes.append((foe_d - _HALF_WIDTH_M, foe_exit, float(sim.vehicle.getSpeed(f)), *yields))
+                    foes.append((foe_d - _HALF_WIDTH_M, foe_exit, foe_speed, *yields))
         keep = [k for k in range(len(foes)) if ego_x[k] > 0]  # the ego has not passed that point yet
         return conflict_row(np.array(ego_d)[keep], np.array(ego_x)[keep], float(sim.vehicle.getSpeed(vehicle_id)),
                             [foes[k] for k in keep], cfg)

@@ -11,7 +11,9 @@ Sensors (independent Gaussian noise, standard deviations in :class:`SensorConfig
 - wheel odometry: speed along the heading (m/s)
 - IMU accelerometer: longitudinal and lateral acceleration in the vehicle frame (m/s²)
 
-Fusion, both with :class:`filterpy.kalman.KalmanFilter`:
+Fusion, both with filterpy's standard Kalman filter (:class:`filterpy.kalman.KalmanFilter`'s
+``predict`` / ``update``, the same numpy operations in the same order, so the same numbers, in
+:class:`LinearKalman` without its bookkeeping: ``tests/sim/test_sensors.py`` checks them equal):
 
 - heading filter, state ``[psi, psi_dot]`` (constant yaw rate, white yaw acceleration); compass
   readings are unwrapped to the estimate before each update so the angle never jumps by 2π;
@@ -34,7 +36,6 @@ from dataclasses import dataclass
 
 import numpy as np
 from filterpy.common import Q_discrete_white_noise
-from filterpy.kalman import KalmanFilter
 
 from render.poses import VehicleState
 from risk_plugin.sim.config_checks import require_numbers
@@ -68,14 +69,47 @@ def true_state(state: VehicleState) -> np.ndarray:
     return np.array([x, y, state.yaw_rad, state.speed_mps, state.accel_mps2], dtype=np.float64)
 
 
+class LinearKalman:
+    """filterpy's ``KalmanFilter.predict`` (no control input) and ``update`` (``y = z - Hx``; Joseph-form
+    covariance), operation for operation, on a 1-D state. What it leaves out is bookkeeping: copies
+    of every prior and posterior, a deep copy of each reading and the reshaping of ``z``, which at
+    2- and 6-dimensional states cost more than the maths (a third of a frame's sensing)."""
+
+    __slots__ = ("x", "P", "F", "Q", "H", "R", "_I")
+
+    def __init__(self, dim_x: int) -> None:
+        self.x = np.zeros(dim_x)
+        self.P = np.eye(dim_x)
+        self.F = np.eye(dim_x)
+        self.Q = np.eye(dim_x)
+        self.H = np.eye(dim_x)
+        self.R = np.eye(dim_x)
+        self._I = np.eye(dim_x)
+
+    def predict(self) -> None:
+        self.x = np.dot(self.F, self.x)
+        self.P = 1.0 * np.dot(np.dot(self.F, self.P), self.F.T) + self.Q  # filterpy's alpha² = 1
+
+    def update(self, z: np.ndarray, R: np.ndarray | None = None) -> None:
+        R = self.R if R is None else R
+        H = self.H
+        y = z - np.dot(H, self.x)
+        PHT = np.dot(self.P, H.T)
+        S = np.dot(H, PHT) + R
+        K = np.dot(PHT, np.linalg.inv(S))
+        self.x = self.x + np.dot(K, y)
+        I_KH = self._I - np.dot(K, H)
+        self.P = np.dot(np.dot(I_KH, self.P), I_KH.T) + np.dot(np.dot(K, R), K.T)
+
+
 class Sensors:
     """Noisy sensors + Kalman fusion for one vehicle; one instance per episode, seeded."""
 
     def __init__(self, config: SensorConfig | None = None, *, seed: int) -> None:
         self.config = config or SensorConfig()
         self._rng = np.random.default_rng(seed)
-        self._kf: KalmanFilter | None = None
-        self._hf: KalmanFilter | None = None
+        self._kf: LinearKalman | None = None
+        self._hf: LinearKalman | None = None
         self._last_yaw: float | None = None
         self.last_measurement: np.ndarray | None = None  # raw sensor row, STATE_COLUMNS order
 
@@ -86,14 +120,14 @@ class Sensors:
         z = self._measure(state, dt_s=None)
         psi, speed, a_lon, a_lat = z[2], z[3], z[4], z[5]
 
-        hf = KalmanFilter(dim_x=2, dim_z=1)
+        hf = LinearKalman(2)
         hf.x = np.array([psi, 0.0])
         hf.H = np.array([[1.0, 0.0]])
         hf.R = np.array([[cfg.heading_std_rad**2]])
         hf.P = np.diag([cfg.heading_std_rad**2, 0.5**2])
         self._hf = hf
 
-        kf = KalmanFilter(dim_x=6, dim_z=6)
+        kf = LinearKalman(6)
         vel, r_vel = self._velocity_measurement(speed, psi, cfg.heading_std_rad**2)
         acc = self._world_accel(a_lon, a_lat, psi)
         kf.x = np.concatenate([z[:2], vel, acc])

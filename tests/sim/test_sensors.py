@@ -103,3 +103,33 @@ def test_first_read_resets_and_bad_dt() -> None:
 def test_bad_config(field: str) -> None:
     with pytest.raises(ValueError, match=field):
         SensorConfig(**{field: 0.0})
+
+
+@pytest.mark.parametrize("dim", [2, 6])
+def test_the_filter_is_filterpys_to_the_bit(dim):
+    """LinearKalman's predict/update give filterpy's KalmanFilter's numbers exactly (the same
+    operations), over a random walk of transitions, noises and readings, with and without a per-call R."""
+    from filterpy.kalman import KalmanFilter
+
+    from risk_plugin.sim.sensors import LinearKalman
+
+    rng = np.random.default_rng(dim)
+    ours, theirs = LinearKalman(dim), KalmanFilter(dim_x=dim, dim_z=dim)
+    a = rng.normal(size=(dim, dim))
+    for f in (ours, theirs):
+        f.x = rng.normal(size=dim) if f is ours else ours.x.copy()
+        f.P = a @ a.T + np.eye(dim)
+        f.H = np.eye(dim)
+        f.R = np.diag(rng.uniform(0.1, 1.0, dim)) if f is ours else ours.R.copy()
+    for step in range(50):
+        F = np.eye(dim) + 0.05 * rng.normal(size=(dim, dim))
+        q = rng.normal(size=(dim, dim))
+        ours.F = theirs.F = F
+        ours.Q = theirs.Q = 0.01 * q @ q.T
+        ours.predict()
+        theirs.predict()
+        z = rng.normal(size=dim)
+        r = np.diag(rng.uniform(0.1, 1.0, dim)) if step % 2 else None
+        ours.update(z, R=r)
+        theirs.update(z.copy(), R=r)
+        assert np.array_equal(ours.x, theirs.x) and np.array_equal(ours.P, theirs.P)
