@@ -71,8 +71,13 @@ def run_soak(config: SoakConfig, *, emit: Callable[[dict[str, Any]], None] | Non
     max_batch = [0]
 
     def sample(now: float, vehicles: int, equipped_with_images: int) -> None:
+        try:  # the render worker's (a child process) memory is the run's too
+            children_mb = sum(c.memory_info().rss for c in proc.children(recursive=True)) / 2**20
+        except psutil.Error:  # a child that ended between the listing and the reading
+            children_mb = float("nan")
         row = {"sim_s": round(now, 2), "wall_s": round(time.perf_counter() - t_wall, 1),
-               "rss_mb": round(proc.memory_info().rss / 2**20, 1), "vehicles": vehicles,
+               "rss_mb": round(proc.memory_info().rss / 2**20, 1), "children_rss_mb": round(children_mb, 1),
+               "vehicles": vehicles,
                "equipped_with_images": equipped_with_images, "max_batch": max_batch[0],
                "py_blocks": sys.getallocatedblocks(), "py_objects": len(gc.get_objects()),
                "modules": len(sys.modules)}  # a one-off jump here is a lazy import, not a leak
@@ -85,6 +90,8 @@ def run_soak(config: SoakConfig, *, emit: Callable[[dict[str, Any]], None] | Non
         if now + 1e-9 >= next_sample[0]:
             next_sample[0] += config.every_s
             sample(now, len(states), len(images))
+
+    on_frame.needs_images = False  # type: ignore[attr-defined]  # it counts who was drawn: the run need not wait
 
     res = run(config.run_config(), on_frame=on_frame)
     if not samples:

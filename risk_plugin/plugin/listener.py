@@ -69,8 +69,14 @@ class _Track:
     phase: int = 0
 
 
-# (time, all vehicle states, {equipped id: camera images}, {equipped id: RiskEstimate}) per frame
-FrameHook = Callable[[float, list[VehicleState], dict[str, dict[str, np.ndarray]], dict[str, Any]], None]
+# (time, all vehicle states, {equipped id: camera images}, {equipped id: RiskEstimate}) per frame. A hook
+# with an attribute ``needs_images = False`` gets None for the pictures a render worker is still
+# drawing (the keys still say who was drawn), so the run need not wait for them (hook_needs_images)
+FrameHook = Callable[[float, list[VehicleState], dict[str, dict[str, np.ndarray] | None], dict[str, Any]], None]
+
+
+def hook_needs_images(hook: FrameHook | None) -> bool:
+    return hook is not None and bool(getattr(hook, "needs_images", True))
 # (time, vehicle ids, {"fused": [B, D], "hidden": [B, H]} numpy) per prediction: traffic-eval --features
 FeatureSink = Callable[[float, list[str], dict[str, np.ndarray]], None]
 
@@ -218,7 +224,7 @@ class RiskPlugin(StepListener):
         # steps on, the due vehicles' first, and fetched when a prediction needs them (a frame hook
         # wants them at once)
         observe = True if every <= self.seq_len else [vid for vid, k in until_due.items() if k < self.seq_len]
-        tick = self.frames.tick(observe=observe, defer_images=self.on_frame is None, urgent=due_ids)
+        tick = self.frames.tick(observe=observe, defer_images=not hook_needs_images(self.on_frame), urgent=due_ids)
         assert tick is not None
         for vid in self.tracks:
             self._note_collision(vid, self.frames.contact(vid))
@@ -237,7 +243,7 @@ class RiskPlugin(StepListener):
         by_id = {s.vehicle_id: s for s in tick.states}
         verdicts = self._predict(tick.time_s, due, frame, by_id, tick.states) if due else {}
         if self.on_frame is not None:
-            rendered = {vid: vf.images for vid, vf in tick.vehicles.items() if vf.images is not None}
+            rendered = {vid: vf.images for vid, vf in tick.vehicles.items() if vf.images is not None or vid in drawn}
             self.on_frame(tick.time_s, tick.states, rendered, verdicts)
         return True
 

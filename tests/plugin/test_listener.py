@@ -87,6 +87,20 @@ def test_a_render_worker_serves_what_the_run_draws_itself_and_each_vehicle_keeps
                           plugin=replace(FAST, every=every), equip=EquipPolicy(probability=0.5, seed=3)))
             logs[worker, every] = [{k: "nan" if isinstance(v, float) and math.isnan(v) else v for k, v in r.items()
                                     if k != "latency_ms"} for r in _rows(log)]
+    seen = []
+
+    def hook(t, states, rendered, verdicts):  # counts who was drawn, needs no pictures: the run need not wait
+        seen.append(rendered)
+
+    hook.needs_images = False
+    log = tmp_path / "hooked.parquet"
+    run(RunConfig(sumocfg=str(cfg), model=str(tiny_model_dir), end_s=20.0, log=str(log), render_worker=True,
+                  plugin=replace(FAST, every=10), equip=EquipPolicy(probability=0.5, seed=3)), on_frame=hook)
+    hooked = [{k: "nan" if isinstance(v, float) and math.isnan(v) else v for k, v in r.items() if k != "latency_ms"}
+              for r in _rows(log)]
+    assert hooked == logs[True, 10]
+    drawn = [r for r in seen if r]
+    assert drawn and all(v is None for r in drawn for v in r.values())  # drawn, still with the worker
     for every in (1, 10):
         assert logs[True, every] == logs[False, every] and len(logs[True, every]) > 20
     dpm = [r for r in logs[True, 10] if r["method"] == "dpm"]
