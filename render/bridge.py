@@ -75,6 +75,14 @@ def visible_circles(centres: np.ndarray, radii: np.ndarray, eye_xy: tuple[float,
     return keep
 
 
+def distance_to_nearest(states: list[VehicleState], equipped: list[VehicleState]) -> np.ndarray:
+    """Each state's centre distance to the nearest of ``equipped`` (non-empty): what
+    :meth:`Bridge.sync` mirrors by (``<= range_m``), and what a render worker's caller filters by."""
+    xy = np.array([s.centre_xy for s in states], dtype=np.float64).reshape(-1, 2)
+    exy = np.array([s.centre_xy for s in equipped], dtype=np.float64).reshape(-1, 2)
+    return np.min(np.linalg.norm(xy[:, None, :] - exy[None, :, :], axis=2), axis=1)
+
+
 def camera_wedge(camera: CameraConfig) -> tuple[float, float]:
     """(half-angle on the ground, reach) of one camera's frustum, projected onto the ground plane.
 
@@ -214,9 +222,7 @@ class Bridge:
         equipped = [by_id[e] for e in dict.fromkeys(equipped_ids) if e in by_id]
         keep: list[VehicleState] = []
         if equipped and states:
-            xy = np.array([s.centre_xy for s in states], dtype=np.float64)
-            exy = np.array([s.centre_xy for s in equipped], dtype=np.float64)
-            dist = np.min(np.linalg.norm(xy[:, None, :] - exy[None, :, :], axis=2), axis=1)
+            dist = distance_to_nearest(states, equipped)
             order = np.argsort(dist, kind="stable")
             keep = [states[i] for i in order if dist[i] <= self.config.range_m]
         # The pool holds at most max_bodies: vehicles past that rank would only keep bodies that

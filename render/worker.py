@@ -19,9 +19,11 @@ goes away (the caller died).
 from __future__ import annotations
 
 import os
+import queue
 import socket
 import subprocess
 import sys
+import threading
 import traceback
 from collections.abc import Iterable
 from multiprocessing.connection import Connection
@@ -30,12 +32,13 @@ from typing import Any
 
 import numpy as np
 
-from render.bridge import Bridge, BridgeConfig
+from render.bridge import Bridge, BridgeConfig, distance_to_nearest
 from render.errors import RenderError
 from render.poses import VehicleState
 from render.scene import NetLayout
 
 _START_TIMEOUT_S = 120.0  # building a big OSM net's scene takes seconds; a dead child must not hang us
+_SOCKET_BUFFER_BYTES = 8 << 20  # a frame's states and pictures fit in the kernel's buffers: sends return at once
 
 
 def _serve(conn: Any, layout: NetLayout, config: BridgeConfig) -> None:
@@ -93,16 +96,21 @@ class BridgeWorker:
                 stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, env=env)  # pybullet prints to stdout
         finally:
             theirs.close()
+        for sock in (mine,):
+            _grow_buffers(sock)
         self._conn = Connection(mine.detach())
+        # Replies are read as they come by a thread of their own: a worker never waits to send
+        # pictures while this process waits to send it the next frame (a deadlock once both
+        # messages outgrow the socket's buffers, as a frame of a 1,000-vehicle net does)
+        self._replies: queue.Queue = queue.Queue()
+        self._reader = threading.Thread(target=self._read_replies, name="risk-plugin-render-replies", daemon=True)
+        self._reader.start()
         self._send((net, self.config))
         self._pending: list[int] = []  # tickets submitted and not yet collected, oldest first
         self._done: dict[int, dict[str, dict[str, np.ndarray]]] = {}
         self._next = 0
-        if not self._conn.poll(_START_TIMEOUT_S):
-            self._kill()
-            raise RenderError("the render worker did not start")
         try:
-            reply = self._recv()
+            reply = self._recv(timeout=_START_TIMEOUT_S)
         except RenderError:
             self._kill()
             raise
@@ -129,9 +137,17 @@ class BridgeWorker:
 
     def submit_groups(self, states: Iterable[VehicleState], groups: list[list[str]]) -> list[int]:
         """One frame, one sync for every group's vehicles, then each group drawn in turn (a ticket
-        each, in order): the first group's pictures can be fetched before the others are drawn."""
+        each, in order): the first group's pictures can be fetched before the others are drawn.
+        Only the states the bridge would mirror (within ``range_m`` of a vehicle drawn, in their
+        order) are sent: the same sync, a fraction of the message on a big net."""
         groups = [list(dict.fromkeys(g)) for g in groups]
-        self._send(("frame", list(states), groups))
+        states = list(states)
+        wanted = {e for g in groups for e in g}
+        egos = [st for st in states if st.vehicle_id in wanted]
+        if egos:
+            near = distance_to_nearest(states, egos) <= self.config.range_m
+            states = [st for st, keep in zip(states, near, strict=True) if keep]
+        self._send(("frame", states, groups))
         tickets = list(range(self._next, self._next + len(groups)))
         self._next += len(groups)
         self._pending.extend(tickets)
@@ -181,12 +197,25 @@ class BridgeWorker:
         except (OSError, ValueError) as exc:
             raise RenderError(f"the render worker is gone ({exc})") from None
 
-    def _recv(self) -> tuple:
+    def _read_replies(self) -> None:
+        """The reader thread: every reply into the queue, then the reason it stopped."""
+        conn = self._conn
+        while True:
+            try:
+                self._replies.put(conn.recv())
+            except (EOFError, OSError) as exc:
+                self._replies.put(("gone", type(exc).__name__))
+                return
+
+    def _recv(self, timeout: float | None = None) -> tuple:
         try:
-            reply = self._conn.recv()
-        except (EOFError, OSError) as exc:
+            reply = self._replies.get(timeout=timeout)
+        except queue.Empty:
+            raise RenderError("the render worker did not start") from None
+        if reply[0] == "gone":
+            self._replies.put(reply)  # every later call says so too
             code = self._proc.poll() if self._proc is not None else None
-            raise RenderError(f"the render worker died (exit code {code}; {type(exc).__name__})") from None
+            raise RenderError(f"the render worker died (exit code {code}; {reply[1]})")
         if reply[0] == "error":
             raise RenderError(reply[2])
         return reply
@@ -200,9 +229,19 @@ class BridgeWorker:
         self._conn.close()
 
 
+def _grow_buffers(sock: socket.socket) -> None:
+    for option in (socket.SO_SNDBUF, socket.SO_RCVBUF):
+        try:
+            sock.setsockopt(socket.SOL_SOCKET, option, _SOCKET_BUFFER_BYTES)
+        except OSError:  # the system's limit is lower: the reader thread keeps it correct anyway
+            pass
+
+
 def main(argv: list[str] | None = None) -> None:
     """The worker process: ``python -m render.worker FD`` (FD: its end of the socket pair)."""
-    conn = Connection(int((argv or sys.argv[1:])[0]))
+    fd = int((argv or sys.argv[1:])[0])
+    _grow_buffers(socket.socket(fileno=os.dup(fd)))  # the same socket: its options are the pair end's
+    conn = Connection(fd)
     try:
         net, config = conn.recv()
     except (EOFError, OSError):

@@ -77,3 +77,38 @@ def test_a_closed_worker_refuses_and_a_net_it_cannot_draw_is_one_error(net_path,
 
     with pytest.raises(RenderError, match="has no lane geometry"):
         BridgeWorker(NetLayout(path=str(tmp_path / "empty.net.xml"), lanes=(), junctions=()), SMALL)
+
+
+def test_many_big_frames_in_flight_do_not_deadlock_and_only_the_states_in_range_are_sent(worker, make_vehicle) -> None:
+    """Fifty frames of 600 vehicles submitted before any is fetched: the requests and the pictures
+    (20 vehicles x 3 cameras a frame) outgrow the socket's buffers; the replies are read as they come,
+    so neither side waits for the other. Vehicles beyond range_m of every drawn one are not sent."""
+    import threading
+
+    cars = [make_vehicle(f"v{i}", 100.0 + 2.5 * (i % 40), 140.0 + 2.5 * (i // 40), 90.0) for i in range(600)]
+    far = [make_vehicle(f"far{i}", 5000.0 + i, 5000.0, 0.0) for i in range(200)]
+    egos = [f"v{i}" for i in range(0, 600, 30)]
+    sent: list[int] = []
+    original = worker._send
+
+    def counting(request):
+        if request[0] == "frame":
+            sent.append(len(request[1]))
+        original(request)
+
+    worker._send = counting
+    got: dict = {}
+
+    def go() -> None:
+        tickets = [worker.submit(cars + far, egos) for _ in range(50)]
+        got.update({t: worker.collect(t) for t in tickets})
+
+    try:
+        t = threading.Thread(target=go, daemon=True)
+        t.start()
+        t.join(timeout=120)
+        assert not t.is_alive(), "the worker and its caller waited for each other"
+    finally:
+        worker._send = original
+    assert len(got) == 50 and all(set(frame) == set(egos) for frame in got.values())
+    assert sent == [600] * 50  # the 200 far away stay home
