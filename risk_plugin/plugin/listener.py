@@ -242,6 +242,8 @@ class RiskPlugin(StepListener):
         due = [vid for vid in tick.vehicles if until_due.get(vid) == 0]
         by_id = {s.vehicle_id: s for s in tick.states}
         verdicts = self._predict(tick.time_s, due, frame, by_id, tick.states) if due else {}
+        if self._inflight and self._inflight[0][1] < frame - every:  # no prediction fetched them for a cycle
+            self._collect_images(frame)  # (every equipped vehicle left or restarted): do not let them pile up
         if self.on_frame is not None:
             rendered = {vid: vf.images for vid, vf in tick.vehicles.items() if vf.images is not None or vid in drawn}
             self.on_frame(tick.time_s, tick.states, rendered, verdicts)
