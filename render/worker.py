@@ -96,8 +96,7 @@ class BridgeWorker:
                 stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, env=env)  # pybullet prints to stdout
         finally:
             theirs.close()
-        for sock in (mine,):
-            _grow_buffers(sock)
+        _grow_buffers(mine)
         self._conn = Connection(mine.detach())
         # Replies are read as they come by a thread of their own: a worker never waits to send
         # pictures while this process waits to send it the next frame (a deadlock once both
@@ -158,8 +157,7 @@ class BridgeWorker:
         while ticket not in self._done:
             if not self._pending:
                 raise RenderError(f"render ticket {ticket} was never submitted or was already collected")
-            first = self._pending.pop(0)
-            self._done[first] = self._recv()[1]
+            self._take_oldest()
         return self._done.pop(ticket)
 
     def close(self) -> None:
@@ -186,8 +184,11 @@ class BridgeWorker:
     def _drain(self) -> None:
         """Collect every frame still in flight, so a direct request's reply is its own."""
         while self._pending:
-            first = self._pending.pop(0)
-            self._done[first] = self._recv()[1]
+            self._take_oldest()
+
+    def _take_oldest(self) -> None:
+        """The reply of the oldest frame in flight (replies come in the order frames were sent)."""
+        self._done[self._pending.pop(0)] = self._recv()[1]
 
     def _send(self, request: tuple) -> None:
         if self._proc is None:

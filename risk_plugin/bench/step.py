@@ -112,15 +112,16 @@ def traffic_rtf(*, model_dir: str | None, sumocfg: str | None, sim_s: float, equ
 
     cfg_path = str(sumocfg or sumo_crossing_example())
     with tempfile.TemporaryDirectory(prefix="risk-plugin-bench-") as tmp:
-        res = run(RunConfig(sumocfg=cfg_path, end_s=sim_s, model=model_dir, log=str(Path(tmp) / "risk.parquet"),
-                            plugin=PluginConfig(samples=samples, every=every, seed=seed),
-                            equip=EquipPolicy(probability=equip_probability, seed=seed), torch_threads=threads,
-                            render_worker=render_worker))
+        config = RunConfig(sumocfg=cfg_path, end_s=sim_s, model=model_dir, log=str(Path(tmp) / "risk.parquet"),
+                           plugin=PluginConfig(samples=samples, every=every, seed=seed),
+                           equip=EquipPolicy(probability=equip_probability, seed=seed), torch_threads=threads,
+                           render_worker=render_worker)
+        res = run(config)
     return {"bench": "step", "figure": "realtime_factor_traffic", "unit": "sim_s/wall_s",
             "value": round(res.simulated_s / res.wall_s, 3), "sumocfg": cfg_path, "sim_s": res.simulated_s,
             "wall_s": round(res.wall_s, 1), "equip_probability": equip_probability, "equipped": res.equipped,
             "evaluations": res.evaluations, "n_samples": samples, "every": every,
-            "render": "worker" if (render_worker if render_worker is not None else every > 1) else "in_process"}
+            "render": "worker" if config.uses_render_worker else "in_process"}
 
 
 def bench_step(*, repeats: int = 3, model_dir: str | None = None, sim_s: float = 10.0,

@@ -123,7 +123,8 @@ def fit_warning_head(evals: Sequence[str | Path], *, truth: str = "rule", lead_s
     head = WarningHead(weights["mean"], weights["std"], weights["w1"], weights["b1"], weights["w2"], float(weights["b2"][0]),
                        threshold=1.0, block={})
     scores = [head.score(xi) for xi in xs]
-    point = choose_threshold(scored, scores, lead_s=lead_s, budget_per_hour=budget_per_hour)
+    point = choose_threshold(scored, scores, lead_s=lead_s, budget_per_hour=budget_per_hour,
+                             eval_interval_s=intervals[0])
     head.threshold = point["threshold"]
     head.block = {"eval_interval_s": intervals[0], "truth": truth, "lead_s": lead_s, "target_horizon_s": target_horizon_s, "budget_per_hour": budget_per_hour,
                   "hidden": hidden, "epochs": epochs, "seed": seed, "rows": int(len(x)), "nets": len(scored),

@@ -77,6 +77,8 @@ FrameHook = Callable[[float, list[VehicleState], dict[str, dict[str, np.ndarray]
 
 def hook_needs_images(hook: FrameHook | None) -> bool:
     return hook is not None and bool(getattr(hook, "needs_images", True))
+
+
 # (time, vehicle ids, {"fused": [B, D], "hidden": [B, H]} numpy) per prediction: traffic-eval --features
 FeatureSink = Callable[[float, list[str], dict[str, np.ndarray]], None]
 

@@ -55,6 +55,11 @@ class RunConfig:
     # picture is needed at once and a worker only costs its messages
     render_worker: bool | None = None
 
+    @property
+    def uses_render_worker(self) -> bool:
+        """Whether the run draws in a render worker (``render_worker``, or its default)."""
+        return self.render_worker if self.render_worker is not None else self.plugin.every > 1
+
     def __post_init__(self) -> None:
         if (self.sumocfg is None) == (self.scenario is None):
             raise FieldError("RunConfig", "sumocfg", "give a .sumocfg ({sumocfg}) or {scenario}, not both and not neither",
@@ -207,8 +212,7 @@ def _run(config: RunConfig, *, model: Any, model_meta: dict[str, Any] | None, br
         rec = RecordConfig(cameras=tuple(model.config.cameras), image_size=int(model.config.image_size))
         own_bridge = bridge is None
         if own_bridge:
-            worker = config.render_worker if config.render_worker is not None else config.plugin.every > 1
-            bridge = open_bridge(net, rec, worker=worker)
+            bridge = open_bridge(net, rec, worker=config.uses_render_worker)
     except BaseException:
         log.abandon()  # refused before SUMO started: no log written, an older one stays
         raise

@@ -236,13 +236,13 @@ class ConflictMap:
                 return None
             return str(sim.edge.getToJunction(c.from_lane.rsplit("_", 1)[0])), c, \
                 -(c.via_start_m[c.via.index(lane)] + pos)
-        left = float(sim.lane.getLength(lane)) - pos
+        left = self._length_of(lane) - pos
         if left > self.config.range_m:
             return None
-        route, at = v.getRoute(vehicle_id), int(v.getRouteIndex(vehicle_id))
-        if not (0 <= at < len(route) - 1):
+        nxt = self._next_edge_of(vehicle_id)
+        if nxt is None:
             return None
-        edge, nxt = lane.rsplit("_", 1)[0], str(route[at + 1])
+        edge = lane.rsplit("_", 1)[0]
         junction = str(sim.edge.getToJunction(edge))
         self._junction(junction)
         own = int(lane.rsplit("_", 1)[1])
@@ -252,11 +252,16 @@ class ConflictMap:
                     return junction, c, left  # from another lane of the edge: it changes lanes first
         return None
 
-    def _takes(self, vehicle_id: str, c: Connection) -> bool:
+    def _next_edge_of(self, vehicle_id: str) -> str | None:
+        """The edge after the vehicle's current one on its route (None at its last), asked once a step."""
         nxt = self._next_edge.get(vehicle_id, "")
         if nxt == "":  # not asked yet this step ("" is never an edge id)
             route, at = self.sim.vehicle.getRoute(vehicle_id), int(self.sim.vehicle.getRouteIndex(vehicle_id))
             nxt = self._next_edge[vehicle_id] = str(route[at + 1]) if 0 <= at < len(route) - 1 else None
+        return nxt
+
+    def _takes(self, vehicle_id: str, c: Connection) -> bool:
+        nxt = self._next_edge_of(vehicle_id)
         return nxt is not None and nxt == c.to_lane.rsplit("_", 1)[0]
 
     def _position_speed_length(self, vehicle_id: str) -> tuple[float, float, float]:

@@ -293,15 +293,16 @@ class FrameLoop:
         if tick.frame is None or not present or self.record is None:
             return tick
         watch = set(present) if observe is True else (set() if observe is False else set(observe) & set(present))
-        ticket = None  # a frame a render worker draws while the sensors below are read
+        # (ticket, vehicles, urgent) a render worker draws while the sensors below are read
+        drawing: tuple[tuple[int, tuple[str, ...], bool], ...] = ()
         if watch and self.bridge is not None:  # persons are drawn too: the cameras could see them
             everyone, egos = [*states, *snapshot_persons(self.sim)], [v for v in present if v in watch]
             if hasattr(self.bridge, "submit_groups"):  # a render worker: one sync, the urgent drawn first
                 first = set(urgent) if defer_images else set()
-                groups = [(g, u) for g, u in (([v for v in egos if v in first], True),
-                                              ([v for v in egos if v not in first], False)) if g]
-                tickets = self.bridge.submit_groups(everyone, [g for g, _ in groups])
-                ticket = [(t, g, u) for t, (g, u) in zip(tickets, groups, strict=True)]
+                groups = [(g, u) for g, u in ((tuple(v for v in egos if v in first), True),
+                                              (tuple(v for v in egos if v not in first), False)) if g]
+                tickets = self.bridge.submit_groups(everyone, [list(g) for g, _ in groups])
+                drawing = tuple((t, g, u) for t, (g, u) in zip(tickets, groups, strict=True))
             else:
                 self.bridge.sync(everyone, egos)
         radar = None
@@ -310,12 +311,12 @@ class FrameLoop:
             radar = (index, *kinematics(states))
         for vid in present:
             tick.vehicles[vid] = self._sense(vid, by_id[vid], t, observe=vid in watch, radar=radar,
-                                             render=ticket is None)
-        if ticket is not None and defer_images:
-            tick.pending = tuple((t, tuple(g), u) for t, g, u in ticket)
-        elif ticket is not None:
-            for t, _, _ in ticket:
-                for vid, images in self.collect(t).items():
+                                             render=not drawing)
+        if defer_images:
+            tick.pending = drawing
+        else:
+            for ticket, _, _ in drawing:
+                for vid, images in self.collect(ticket).items():
                     tick.vehicles[vid] = replace(tick.vehicles[vid], images=images)
         return tick
 
