@@ -179,8 +179,16 @@ class RiskPlugin(StepListener):
                             "risk-plugin familiarity fits one)")
         # the log's uncertainty columns, named before the first row (RiskLog.add_columns)
         self.uncertainty_columns = (("ood",) if self._familiarity is not None else ()) + tuple(self.cfg.signals)
-        if self.uncertainty_columns and hasattr(log, "add_columns"):
-            log.add_columns(self.uncertainty_columns)
+        # the model's sensor readings (radar, road, conflicts) at each prediction, as served, on its dpm
+        # row: what a warning head fitted offline reads (model/warning.py), and what a user looks at
+        # when asking why a vehicle was flagged
+        from risk_plugin.sim.frames import record_state_columns, sensor_state_columns
+
+        served = record_state_columns(record)
+        self.sensor_columns = sensor_state_columns(served)
+        self._sensor_index = np.asarray([served.index(c) for c in self.sensor_columns], dtype=np.int64)
+        if (self.uncertainty_columns or self.sensor_columns) and hasattr(log, "add_columns"):
+            log.add_columns(self.uncertainty_columns + self.sensor_columns)
         if summarize is None:  # the log keeps the modes, not the mixture: fit it only where it decides one
             import functools
 
@@ -350,10 +358,12 @@ class RiskPlugin(StepListener):
             sim.vehicle.setParameter(vid, "risk.flag", "1" if flagged else "0")
             if self.cfg.color_by_risk:
                 sim.vehicle.setColor(vid, risk_color(est.p_mean))
+            sensed = track.frames[-1][2][self._sensor_index]  # the prediction frame's readings
             self.log.append(time_s=now, vehicle_id=vid, method="dpm", p_mean=est.p_mean, p_std=est.p_std,
                             p_q05=est.p_q05, p_q95=est.p_q95, mode=est.mode, flagged=dpm_flagged,
                             n_samples=self.cfg.samples, latency_ms=latency_ms,
-                            **{k: float(v[i]) for k, v in extra.items()})
+                            **{k: float(v[i]) for k, v in extra.items()},
+                            **dict(zip(self.sensor_columns, sensed.tolist(), strict=True)))
             ttc_flag = self._log_baselines(now, vid, readings) if self.cfg.ttc_baseline else False
             if warning is not None:
                 self.log.append(time_s=now, vehicle_id=vid, method="warning", p_mean=warning, p_std=0.0, p_q05=warning,

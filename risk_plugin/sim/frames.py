@@ -88,6 +88,13 @@ def state_columns(cameras: tuple[str, ...], *, radar: bool = False, road: bool =
             *(ROAD_COLUMNS if road else ()), *(CONFLICT_COLUMNS if conflict else ()))
 
 
+def sensor_state_columns(columns: tuple[str, ...]) -> tuple[str, ...]:
+    """The sensors' columns (radar, road, conflicts) of a state row's ``columns``: the rest is the
+    Kalman estimate and the camera mounts."""
+    sensed = {*RADAR_COLUMNS, *ROAD_COLUMNS, *CONFLICT_COLUMNS}
+    return tuple(c for c in columns if c in sensed)
+
+
 def record_state_columns(record: RecordConfig) -> tuple[str, ...]:
     """:func:`state_columns` of what ``record`` senses."""
     return state_columns(record.cameras, radar=record.radar is not None, road=record.road, conflict=record.conflict)
