@@ -358,6 +358,9 @@ def add_warning_fit(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--budget", type=float, default=DEFAULT_BUDGET_PER_HOUR,
                    help=f"false warning onsets per equipped hour the threshold may cost (default: {DEFAULT_BUDGET_PER_HOUR:g})")
     p.add_argument("--seed", type=int, default=0, help="the head's initialisation and batch order (default: 0)")
+    p.add_argument("--sensors", type=csv_list, default=(),
+                   help="comma list of the model's sensors the head reads as well, from the runs' dpm rows: "
+                        "conflict, radar, road (default: none)")
     p.add_argument("--json", action="store_true", help="print the result as one JSON object")
     p.set_defaults(func=_cmd_warning_fit)
 
@@ -370,9 +373,11 @@ def _cmd_warning_fit(args: argparse.Namespace) -> int:
     from risk_plugin.cli.model import command_line
     from risk_plugin.files import atomic_write_text, check_output_dir
     from risk_plugin.judge.warning_fit import judge_head, judge_markdown, write_warning_model
+    from risk_plugin.model.warning import sensor_columns
     from risk_plugin.sim.contacts import check_truth
 
     check_truth(args.truth)
+    sensor_columns(args.sensors)  # an unknown sensor group: one line before anything is read
     out = check_output_dir(args.out, what="--out")
     for d in args.judge:  # before the fit: a judge set that is not there fails now, not after it
         if not (Path(d) / "traffic_eval.json").is_file():
@@ -382,7 +387,7 @@ def _cmd_warning_fit(args: argparse.Namespace) -> int:
     command = command_line(args, ["risk-plugin", "warning-fit"])
     head = write_warning_model(args.model, args.evals, out, command=command, truth=args.truth, lead_s=args.lead,
                                target_horizon_s=args.target_horizon, budget_per_hour=args.budget, seed=args.seed,
-                               log=lambda m: print(m, file=sys.stderr, flush=True))
+                               sensors=args.sensors, log=lambda m: print(m, file=sys.stderr, flush=True))
     point = head.block["in_sample"]
     res: dict = {"command": command, "threshold": head.threshold, "in_sample": point}
     text = (f"`{command}`\n\nThe warning head: fitted on {head.block['nets']} nets ({head.block['rows']} predictions); "

@@ -24,6 +24,8 @@ from risk_plugin.model.warning import (
     base_row,
     event_targets,
     features_in_time,
+    head_width,
+    sensor_columns,
     train_head,
 )
 
@@ -32,11 +34,17 @@ DEFAULT_LEAD_S = 1.0
 DEFAULT_TARGET_HORIZON_S = 3.0
 
 
-def log_features(log: Any) -> tuple[Any, np.ndarray]:
+def log_features(log: Any, sensors: Sequence[str] = ()) -> tuple[Any, np.ndarray]:
     """The DPM rows of one risk log and each row's warning-head features (their order), from the
-    DPM's risk and the baselines' measures of the same vehicle and time (no reading: no encounter)."""
+    DPM's risk, the baselines' measures of the same vehicle and time (no reading: no encounter) and
+    the sensor groups ``sensors`` the DPM row carries (model/warning.py ``SENSOR_GROUPS``)."""
     import pyarrow.compute as pc
 
+    columns = sensor_columns(sensors)
+    missing = [c for c in columns if c not in log.column_names]
+    if missing:
+        raise UserError(f"the risk log has no {missing[0]} column: a warning head reading the {', '.join(sensors)} "
+                        f"sensor(s) is fitted on runs of a model that senses them, logged by this version")
     dpm = log.filter(pc.equal(log.column("method"), "dpm"))
     vids = dpm.column("vehicle_id").to_pylist()
     times = dpm.column("time_s").to_numpy(zero_copy_only=False).astype(np.float64)
@@ -53,8 +61,13 @@ def log_features(log: Any) -> tuple[Any, np.ndarray]:
             if i is not None:
                 measures[i, j] = m
     col = {c: dpm.column(c).to_numpy(zero_copy_only=False).astype(np.float64) for c in ("p_mean", "p_q05", "p_q95", "p_std")}
-    base = np.stack([base_row(col["p_mean"][i], col["p_q05"][i], col["p_q95"][i], col["p_std"][i], measures[i])
-                     for i in range(len(vids))]) if vids else np.zeros((0, 4 + 2 * len(MEASURES)), np.float32)
+    sensed = np.stack([dpm.column(c).to_numpy(zero_copy_only=False).astype(np.float64) for c in columns], axis=1) \
+        if columns else np.zeros((len(vids), 0))
+    if not np.isfinite(sensed).all():
+        raise UserError(f"the risk log's dpm rows lack {', '.join(sensors)} readings (NaN): logged by another model?")
+    base = np.stack([base_row(col["p_mean"][i], col["p_q05"][i], col["p_q95"][i], col["p_std"][i], measures[i],
+                              sensed[i], columns)
+                     for i in range(len(vids))]) if vids else np.zeros((0, head_width(sensors) // 3), np.float32)
     return dpm, features_in_time(vids, times, base)
 
 
@@ -71,13 +84,13 @@ def eval_logs(evals: Sequence[str | Path]) -> list[tuple[str, Any]]:
     return out
 
 
-def _truth_dpm(log: Any, truth: str) -> tuple[Any, np.ndarray, np.ndarray]:
+def _truth_dpm(log: Any, truth: str, sensors: Sequence[str] = ()) -> tuple[Any, np.ndarray, np.ndarray]:
     """The DPM rows scored by ``truth`` (judge.decision.truth_rows), their features, and a keep mask."""
     import pyarrow.compute as pc
 
     from risk_plugin.judge.decision import truth_rows
 
-    dpm, x = log_features(log)
+    dpm, x = log_features(log, sensors)
     kept = truth_rows(log, truth)
     kept = kept.filter(pc.equal(kept.column("method"), "dpm"))
     keep_ids = set(kept.column("vehicle_id").to_pylist())
@@ -87,7 +100,7 @@ def _truth_dpm(log: Any, truth: str) -> tuple[Any, np.ndarray, np.ndarray]:
 
 def fit_warning_head(evals: Sequence[str | Path], *, truth: str = "rule", lead_s: float = DEFAULT_LEAD_S,
                      target_horizon_s: float = DEFAULT_TARGET_HORIZON_S, budget_per_hour: float = DEFAULT_BUDGET_PER_HOUR,
-                     hidden: int = 32, epochs: int = 8, seed: int = 0,
+                     hidden: int = 32, epochs: int = 8, seed: int = 0, sensors: Sequence[str] = (),
                      log: Callable[[str], None] = lambda m: None) -> tuple[WarningHead, dict[str, Any]]:
     """The head fitted on every net of ``evals`` and its threshold (module docstring); with the
     in-sample operating point."""
@@ -99,9 +112,11 @@ def fit_warning_head(evals: Sequence[str | Path], *, truth: str = "rule", lead_s
         raise UserError(f"need 0 <= --lead ({lead_s}) < --target-horizon ({target_horizon_s}) <= the horizon ({HORIZON_S} s)")
     if not budget_per_hour > 0:
         raise UserError(f"--budget must be > 0 false onsets per hour, got {budget_per_hour}")
+    sensors = tuple(sensors)
+    sensor_columns(sensors)  # an unknown group: one line, before any log is read
     xs, ys, ws, scored = [], [], [], []
     for name, table in eval_logs(evals):
-        kept, x, _ = _truth_dpm(table, truth)
+        kept, x, _ = _truth_dpm(table, truth, sensors)
         y, w = event_targets(kept.column("time_to_collision_s").to_numpy(zero_copy_only=False), lead_s=lead_s,
                              horizon_s=target_horizon_s)
         xs.append(x)
@@ -121,13 +136,13 @@ def fit_warning_head(evals: Sequence[str | Path], *, truth: str = "rule", lead_s
         f"before a {truth} collision")
     weights = train_head(x, y, w, hidden=hidden, epochs=epochs, seed=seed)
     head = WarningHead(weights["mean"], weights["std"], weights["w1"], weights["b1"], weights["w2"], float(weights["b2"][0]),
-                       threshold=1.0, block={})
+                       threshold=1.0, block={"sensors": list(sensors)})
     scores = [head.score(xi) for xi in xs]
     point = choose_threshold(scored, scores, lead_s=lead_s, budget_per_hour=budget_per_hour,
                              eval_interval_s=intervals[0])
     head.threshold = point["threshold"]
     head.block = {"eval_interval_s": intervals[0], "truth": truth, "lead_s": lead_s, "target_horizon_s": target_horizon_s, "budget_per_hour": budget_per_hour,
-                  "hidden": hidden, "epochs": epochs, "seed": seed, "rows": int(len(x)), "nets": len(scored),
+                  "sensors": list(sensors), "hidden": hidden, "epochs": epochs, "seed": seed, "rows": int(len(x)), "nets": len(scored),
                   "fitted_on": [str(e) for e in evals], "in_sample": point}
     return head, point
 
@@ -192,7 +207,7 @@ def score_with_head(log: Any, head: WarningHead) -> Any:
 
     # a run that served the head logged its rows already: they are replaced, not doubled
     log = log.filter(pc.not_equal(log.column("method"), "warning"))
-    dpm, x = log_features(log)
+    dpm, x = log_features(log, head.sensors)
     score = head.score(x).astype(np.float32)
     cols = {}
     for name in log.column_names:

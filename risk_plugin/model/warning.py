@@ -10,6 +10,11 @@ wants. The warning head is a small net over, per prediction of a vehicle:
   PET and the 2-D TTC, whether it reads an encounter and how critical it is (``1 / (1 + t)`` for a
   time, ``min(d, 20) / 5`` for a deceleration);
 
+* optionally (``sensors``, :data:`SENSOR_GROUPS`) the DPM's own sensor readings of the prediction
+  frame: the conflicts (who reaches the crossing ahead when), the radar, the road, each column
+  signed so that larger is more pressing (:data:`LOW_IS_PRESSING`). The DPM reads them too, but over
+  five frames (0.2 s) and through a net trained per frame; the head sees how they move over seconds;
+
 each with its change since the vehicle's previous prediction and its maximum over the last
 :data:`HISTORY` predictions (a warning is an event in time: what rises matters). It is trained
 (``risk-plugin warning-fit``) on risk logs of runs without reaction, with a loss on the *event*:
@@ -33,13 +38,37 @@ from typing import Any
 import numpy as np
 
 from risk_plugin.errors import UserError
+from risk_plugin.sim.conflict import CONFLICT_COLUMNS
+from risk_plugin.sim.radar import RADAR_COLUMNS
+from risk_plugin.sim.road import ROAD_COLUMNS
 
 FILE = "warning.safetensors"
 MEASURES = (("ttc", "low"), ("drac", "high"), ("pet", "low"), ("ttc2d", "low"))  # SUMO's readings, critical way
 HISTORY = 4  # predictions the running maximum looks back over (the current included): 1.5 s at one per 0.5 s
 BASE_WIDTH = 4 + 2 * len(MEASURES)
-WIDTH = 3 * BASE_WIDTH
+WIDTH = 3 * BASE_WIDTH  # a head without sensor inputs (head_width)
 _P_FLOOR = 1e-6
+# the model's sensors a head may read (the risk log's columns of the same names, as served)
+SENSOR_GROUPS: dict[str, tuple[str, ...]] = {"conflict": CONFLICT_COLUMNS, "radar": RADAR_COLUMNS, "road": ROAD_COLUMNS}
+# columns where a smaller value is the more pressing one (a time, a distance): negated in the head's
+# rows, so that the running maximum keeps the most pressing reading of the last few predictions
+LOW_IS_PRESSING = frozenset({"conflict_gap_s", "conflict_ego_time_s", "conflict_foe_time_s", "conflict_ego_dist_m",
+                             "conflict_foe_dist_m", "radar_range_m", "cpa_time_s", "cpa_miss_m", "junction_dist_m",
+                             "signal_dist_m"})
+
+
+def sensor_columns(sensors: Sequence[str]) -> tuple[str, ...]:
+    """The state columns a head reading the sensor groups ``sensors`` takes (their order); an unknown
+    group is one UserError."""
+    unknown = [g for g in sensors if g not in SENSOR_GROUPS]
+    if unknown:
+        raise UserError(f"unknown sensor group {unknown[0]!r} for the warning head: one of {', '.join(SENSOR_GROUPS)}")
+    return tuple(c for g in sensors for c in SENSOR_GROUPS[g])
+
+
+def head_width(sensors: Sequence[str] = ()) -> int:
+    """The features of a head reading ``sensors`` besides the risk and SUMO's readings."""
+    return 3 * (BASE_WIDTH + len(sensor_columns(sensors)))
 
 
 def _logit(p: float) -> float:
@@ -47,9 +76,11 @@ def _logit(p: float) -> float:
     return math.log(p / (1.0 - p))
 
 
-def base_row(p_mean: float, p_q05: float, p_q95: float, p_std: float, measures: Sequence[float]) -> np.ndarray:
-    """One prediction's base features (:data:`BASE_WIDTH`): the DPM's risk and SUMO's readings
-    (``measures`` in :data:`MEASURES` order; NaN or inf: no encounter)."""
+def base_row(p_mean: float, p_q05: float, p_q95: float, p_std: float, measures: Sequence[float],
+             sensed: Sequence[float] = (), columns: Sequence[str] = ()) -> np.ndarray:
+    """One prediction's base features (:data:`BASE_WIDTH` + one per sensor column): the DPM's risk,
+    SUMO's readings (``measures`` in :data:`MEASURES` order; NaN or inf: no encounter) and the sensor
+    readings ``sensed`` of ``columns`` (:func:`sensor_columns`; NaN is refused: a sensor always reads)."""
     row = [_logit(p_mean), _logit(p_q05), _logit(p_q95), 10.0 * float(p_std)]
     for (_, critical), v in zip(MEASURES, measures, strict=True):
         v = float(v)
@@ -59,6 +90,11 @@ def base_row(p_mean: float, p_q05: float, p_q95: float, p_std: float, measures: 
             row += [1.0, min(max(v, 0.0), 20.0) / 5.0]
         else:
             row += [1.0, 1.0 / (1.0 + min(max(v, 0.0), 30.0))]
+    for c, v in zip(columns, sensed, strict=True):
+        v = float(v)
+        if not math.isfinite(v):
+            raise UserError(f"the warning head's sensor column {c} reads {v}")
+        row.append(-v if c in LOW_IS_PRESSING else v)
     return np.asarray(row, dtype=np.float32)
 
 
@@ -76,7 +112,7 @@ def features_in_time(vehicle_ids: Sequence[Any], times: np.ndarray, base: np.nda
     earlier rows by time: what the plugin computes as it goes."""
     vids = np.asarray(vehicle_ids, dtype=object)
     order = np.lexsort((np.asarray(times, dtype=np.float64), vids.astype(str)))
-    out = np.empty((len(order), WIDTH), dtype=np.float32)
+    out = np.empty((len(order), 3 * base.shape[1]), dtype=np.float32)
     history: list[np.ndarray] = []
     last = None
     for i in order:
@@ -99,6 +135,16 @@ class WarningHead:
     b2: float
     threshold: float  # risk.flag = score >= threshold
     block: dict[str, Any]  # the model.json "warning" block (how it was fitted, on what)
+
+    @property
+    def sensors(self) -> tuple[str, ...]:
+        """The sensor groups it reads besides the risk and SUMO's readings (block ``sensors``; none
+        in a head fitted before it could read them)."""
+        return tuple(self.block.get("sensors") or ())
+
+    @property
+    def columns(self) -> tuple[str, ...]:
+        return sensor_columns(self.sensors)
 
     def score(self, x: np.ndarray) -> np.ndarray:
         """The warning score in (0, 1) of each row of ``x`` [N, WIDTH]."""
@@ -169,7 +215,8 @@ def save_warning(directory: str | Path, head: WarningHead) -> dict[str, Any]:
     tensors["b2"] = torch.tensor([head.b2], dtype=torch.float64)
     data = st_save(tensors, metadata={"format": "risk-plugin-warning"})
     atomic_write_bytes(Path(directory) / FILE, data)
-    return {**head.block, "file": FILE, "threshold": head.threshold, "width": WIDTH, "hidden": int(head.w1.shape[0]),
+    return {**head.block, "file": FILE, "threshold": head.threshold, "width": head_width(head.sensors),
+            "sensors": list(head.sensors), "hidden": int(head.w1.shape[0]),
             "sha256": hashlib.sha256(data).hexdigest()}
 
 
@@ -183,6 +230,10 @@ def load_warning(directory: str | Path, block: Any) -> WarningHead:
     threshold = block.get("threshold")
     if isinstance(threshold, bool) or not isinstance(threshold, int | float) or not 0.0 <= threshold <= 1.0:
         raise UserError(f"model.json: warning.threshold must be a number in [0, 1], got {threshold!r}")
+    sensors = block.get("sensors") or []
+    if not isinstance(sensors, list) or not all(isinstance(g, str) for g in sensors):
+        raise UserError(f"model.json: warning.sensors must be a list of sensor groups, got {sensors!r}")
+    width = head_width(sensors)  # an unknown group: one line
     from risk_plugin.files import read_sidecar
 
     path = Path(directory) / FILE
@@ -195,9 +246,9 @@ def load_warning(directory: str | Path, block: Any) -> WarningHead:
     except (SafetensorError, OSError, ValueError, RuntimeError, KeyError, IndexError, TypeError) as exc:
         raise UserError(f"checkpoint {path} is corrupt or not a warning head: {exc}") from None
     h = head.w1.shape[0] if head.w1.ndim == 2 else -1
-    if head.w1.shape != (h, WIDTH) or head.mean.shape != (WIDTH,) or head.std.shape != (WIDTH,) \
+    if head.w1.shape != (h, width) or head.mean.shape != (width,) or head.std.shape != (width,) \
             or head.b1.shape != (h,) or head.w2.shape != (h,):
-        raise UserError(f"checkpoint {path}: the warning head is not {WIDTH} features wide (another version?)")
+        raise UserError(f"checkpoint {path}: the warning head is not {width} features wide (another version?)")
     if not all(np.isfinite(a).all() for a in (head.mean, head.std, head.w1, head.b1, head.w2)) \
             or not math.isfinite(head.b2) or (head.std <= 0).any():
         raise UserError(f"checkpoint {path}: the warning head holds NaN/inf or a std <= 0")

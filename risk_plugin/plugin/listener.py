@@ -148,6 +148,14 @@ class RiskPlugin(StepListener):
         from risk_plugin.plugin.ablation import build_ablation
 
         self._ablation = build_ablation(self.cfg.ablate, model, model_meta)  # inputs withheld (--ablate)
+        # the model's sensor readings (radar, road, conflicts) at each prediction, as served, on its dpm
+        # row: what a warning head fitted offline reads (model/warning.py), and what a user looks at
+        # when asking why a vehicle was flagged
+        from risk_plugin.sim.frames import record_state_columns, sensor_state_columns
+
+        served = record_state_columns(record)
+        self.sensor_columns = sensor_state_columns(served)
+        self._sensor_index = np.asarray([served.index(c) for c in self.sensor_columns], dtype=np.int64)
         self._warning = getattr(model, "warning", None)  # the warning head: risk.flag is its (model/warning.py)
         self.warnings: list[str] = []  # what the run's result says besides its figures
         if self._warning is not None:
@@ -159,11 +167,18 @@ class RiskPlugin(StepListener):
                 self.warnings.append(f"the model's warning head reads SUMO's {', '.join(m for m, _ in MEASURES)}; "
                                      f"without {', '.join(missing)} (--baselines, --no-ttc) risk.flag is the DPM's own "
                                      f"(p >= {self.cfg.flag_threshold:g})")
+            elif any(c not in self.sensor_columns for c in self._warning.columns):
+                from risk_plugin.errors import UserError
+
+                raise UserError(f"the model's warning head reads the {', '.join(self._warning.sensors)} sensor(s), which "
+                                f"the model does not sense (model.json warning.sensors)")
             elif config.flag_threshold is not None and config.flag_threshold != resolve_for_model(
                     PluginConfig(), model_meta).flag_threshold:
                 self.warnings.append(f"risk.flag is the model's warning head's (risk.warn >= {self._warning.threshold:.4g}): "
                                      f"--flag-threshold {config.flag_threshold:g} sets only the DPM's own flag "
                                      f"(the log's dpm rows)")
+        if self._warning is not None:  # where the head's sensor columns sit in the served row
+            self._warn_sensor_index = np.asarray([served.index(c) for c in self._warning.columns], dtype=np.int64)
         fitted_s = (self._warning.block.get("eval_interval_s") if self._warning is not None else None)
         if isinstance(fitted_s, int | float) and abs(self.cfg.every * FRAME_PERIOD_S - fitted_s) > 1e-6:
             # its features are per prediction (the change since the last one, the maximum over the last
@@ -179,14 +194,6 @@ class RiskPlugin(StepListener):
                             "risk-plugin familiarity fits one)")
         # the log's uncertainty columns, named before the first row (RiskLog.add_columns)
         self.uncertainty_columns = (("ood",) if self._familiarity is not None else ()) + tuple(self.cfg.signals)
-        # the model's sensor readings (radar, road, conflicts) at each prediction, as served, on its dpm
-        # row: what a warning head fitted offline reads (model/warning.py), and what a user looks at
-        # when asking why a vehicle was flagged
-        from risk_plugin.sim.frames import record_state_columns, sensor_state_columns
-
-        served = record_state_columns(record)
-        self.sensor_columns = sensor_state_columns(served)
-        self._sensor_index = np.asarray([served.index(c) for c in self.sensor_columns], dtype=np.int64)
         if (self.uncertainty_columns or self.sensor_columns) and hasattr(log, "add_columns"):
             log.add_columns(self.uncertainty_columns + self.sensor_columns)
         if summarize is None:  # the log keeps the modes, not the mixture: fit it only where it decides one
@@ -442,7 +449,9 @@ class RiskPlugin(StepListener):
         for vid, est in zip(ready, estimates, strict=True):
             track = self.tracks[vid]
             readings = readings_of[vid]
-            base = base_row(est.p_mean, est.p_q05, est.p_q95, est.p_std, [readings[m] for m, _ in MEASURES])
+            sensed = track.frames[-1][2][self._warn_sensor_index]
+            base = base_row(est.p_mean, est.p_q05, est.p_q95, est.p_std, [readings[m] for m, _ in MEASURES],
+                            sensed, self._warning.columns)
             rows.append(row_features(track.warn_history, base))
             track.warn_history = [*track.warn_history[-(HISTORY - 2):], base] if HISTORY > 1 else []
         return self._warning.score(np.stack(rows))

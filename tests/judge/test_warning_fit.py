@@ -113,6 +113,45 @@ def test_a_log_without_one_of_the_readings_is_refused_in_one_line():
 COPIED = ("time_s", "vehicle_id", "mode", "n_samples", "latency_ms", "collided_later", *TRUTH_TIME)
 
 
+def _with_gap(table: pa.Table, gaps: dict) -> pa.Table:
+    """``table`` with a conflict_gap_s column (``gaps`` on the DPM rows by (vehicle, time), NaN elsewhere)."""
+    keys = zip(table.column("vehicle_id").to_pylist(), table.column("time_s").to_pylist(),
+               table.column("method").to_pylist(), strict=True)
+    return table.append_column("conflict_gap_s", pa.array(
+        [gaps[v, t] if m == "dpm" else NAN for v, t, m in keys], pa.float32()))
+
+
+def test_log_features_reads_the_sensor_columns_of_the_dpm_rows_and_refuses_a_log_without_them():
+    from risk_plugin.judge.warning_fit import log_features as features
+    from risk_plugin.model.warning import SENSOR_GROUPS
+
+    # a one-column "group" for the hand log: the conflict gap alone (the rest of the group is refused below)
+    gaps = {("c", 0.0): 4.0, ("c", 0.5): 2.0, ("c", 1.0): -0.5, ("a", 0.5): 10.0, ("a", 1.0): 10.0}
+    table = _with_gap(_hand_log(), gaps)
+    with pytest.raises(UserError, match="the risk log has no conflict_ego_time_s column: a warning head reading the "
+                                        "conflict sensor") as exc:
+        features(table, ["conflict"])
+    assert "\n" not in str(exc.value)
+    saved = SENSOR_GROUPS["conflict"]
+    SENSOR_GROUPS["conflict"] = ("conflict_gap_s",)
+    try:
+        dpm, x = features(table, ["conflict"])
+        keys = list(zip(dpm.column("vehicle_id").to_pylist(), dpm.column("time_s").to_pylist(), strict=True))
+        w = BASE_WIDTH + 1
+        assert x.shape == (5, 3 * w)
+        at = {k: x[i] for i, k in enumerate(keys)}
+        # c at 1 s: the gap -0.5 is read as +0.5 (negated), its change +2.5, its maximum over 4, 2, -0.5 the -(-0.5)
+        assert (at["c", 1.0][BASE_WIDTH], at["c", 1.0][w + BASE_WIDTH], at["c", 1.0][2 * w + BASE_WIDTH]) == (0.5, 2.5, 0.5)
+        # the other columns are the head's without sensors
+        _, plain = log_features(_hand_log())
+        np.testing.assert_array_equal(np.delete(x, [BASE_WIDTH, w + BASE_WIDTH, 2 * w + BASE_WIDTH], axis=1), plain)
+        gaps[("a", 0.5)] = NAN  # a DPM row without the reading: logged by a model without the sensor
+        with pytest.raises(UserError, match="the risk log's dpm rows lack conflict readings"):
+            features(_with_gap(_hand_log(), gaps), ["conflict"])
+    finally:
+        SENSOR_GROUPS["conflict"] = saved
+
+
 def _same(a: pa.Table, b: pa.Table) -> None:
     """The same columns and values, NaN equal to NaN."""
     assert a.schema == b.schema and a.num_rows == b.num_rows
@@ -311,7 +350,7 @@ def test_the_fit_learns_to_warn_the_collisions_the_ttc_sees_coming(synthetic, fi
     assert point["mean_lead_s"] == 3.0 and point["median_lead_s"] == 3.0
     assert head.threshold == point["threshold"] and 0.0 < head.threshold < 1.0
     assert head.block == {"eval_interval_s": DT, "truth": "rule", "lead_s": 1.0, "target_horizon_s": 3.0, "budget_per_hour": 10.0,
-                          "hidden": 16, "epochs": 30, "seed": 0, "rows": 1128, "nets": 2,
+                          "sensors": [], "hidden": 16, "epochs": 30, "seed": 0, "rows": 1128, "nets": 2,
                           "fitted_on": [str(synthetic)], "in_sample": point}
     # the head ranks every row 1-3 s before a collision above every calm vehicle's row (the DPM's spikes
     # and the harmless TTC readings included): what it learned, not the threshold's luck
@@ -473,6 +512,74 @@ def test_the_shipped_head_served_in_sumo_equals_its_offline_score(tmp_path):
     s, o = (np.asarray(t.column("p_mean")) for t in (served, offline))
     assert np.abs(s - o).max() < 1e-5
     assert np.array_equal(np.asarray(served.column("flagged")), o >= head.threshold)
+
+
+def test_a_head_reading_the_sensors_served_in_sumo_equals_its_offline_score(tmp_path):
+    """A head that reads the conflict and road sensors besides (random weights, saved into a copy of the
+    shipped model): served in SUMO, its rows are what score_with_head computes from the run's log, whose
+    dpm rows carry every sensor column of the prediction frame."""
+    import pyarrow.compute as pc
+
+    from risk_plugin.model.checkpoint import RESERVED, load, save
+    from risk_plugin.model.shipped import shipped_model_dir
+    from risk_plugin.model.warning import head_width
+    from risk_plugin.plugin.config import PluginConfig
+    from risk_plugin.plugin.risklog import read_log
+    from risk_plugin.plugin.run import RunConfig, run
+    from risk_plugin.sim.conflict import CONFLICT_COLUMNS
+    from risk_plugin.sim.equip import EquipPolicy
+    from risk_plugin.sim.radar import RADAR_COLUMNS
+    from risk_plugin.sim.road import ROAD_COLUMNS
+    from tests.helpers import build_tiny_net
+
+    model, meta = load(shipped_model_dir())
+    width = head_width(["conflict", "road"])
+    rng = np.random.default_rng(0)
+    # fitted-looking standardisation: the sensors' own scales, so the score moves with them
+    head = WarningHead(mean=np.zeros(width), std=np.full(width, 3.0), w1=rng.normal(size=(8, width)),
+                       b1=rng.normal(size=8), w2=rng.normal(size=8), b2=-1.0, threshold=0.5,
+                       block={**model.warning.block, "sensors": ["conflict", "road"]})
+    copy = save(tmp_path / "model", model, {k: v for k, v in meta.items() if k not in RESERVED}, warning=head)
+    cfg = build_tiny_net(tmp_path / "net")
+    log = tmp_path / "risk.parquet"
+    run(RunConfig(sumocfg=str(cfg), model=str(copy), end_s=20.0, log=str(log),
+                  plugin=PluginConfig(samples=4, every=10), equip=EquipPolicy(probability=1.0, seed=0)))
+    table = read_log(log)
+    for c in (*RADAR_COLUMNS, *ROAD_COLUMNS, *CONFLICT_COLUMNS):  # the model's sensors, on its dpm rows only
+        assert c in table.column_names, c
+    dpm = table.filter(pc.equal(table.column("method"), "dpm"))
+    assert not np.isnan(np.asarray(dpm.column("conflict_gap_s"))).any()
+    assert np.isnan(np.asarray(table.filter(pc.equal(table.column("method"), "ttc")).column("conflict_gap_s"))).all()
+    assert len(set(np.asarray(dpm.column("junction_dist_m")).round(1))) > 5  # read as the vehicles drive
+    served = table.filter(pc.equal(table.column("method"), "warning"))
+    assert served.num_rows == dpm.num_rows > 10
+    offline = score_with_head(table, load(copy)[0].warning)
+    offline = offline.filter(pc.equal(offline.column("method"), "warning"))
+    s, o = (np.asarray(t.column("p_mean")) for t in (served, offline))
+    assert s.std() > 1e-3  # the score moves
+    assert np.abs(s - o).max() < 1e-5
+    assert np.array_equal(np.asarray(served.column("flagged")), o >= 0.5)
+
+
+def test_a_head_reading_a_sensor_the_model_lacks_is_refused_in_one_line(tmp_path, tiny_model_dir):
+    from risk_plugin.model.checkpoint import RESERVED, load, save
+    from risk_plugin.model.warning import head_width
+    from risk_plugin.plugin.config import PluginConfig
+    from risk_plugin.plugin.run import RunConfig, run
+    from risk_plugin.sim.equip import EquipPolicy
+    from tests.helpers import build_tiny_net
+
+    model, meta = load(tiny_model_dir)  # senses no radar, road or conflicts
+    width = head_width(["conflict"])
+    head = WarningHead(mean=np.zeros(width), std=np.ones(width), w1=np.zeros((2, width)), b1=np.zeros(2),
+                       w2=np.zeros(2), b2=0.0, threshold=0.5, block={"truth": "rule", "sensors": ["conflict"]})
+    copy = save(tmp_path / "model", model, {k: v for k, v in meta.items() if k not in RESERVED}, warning=head)
+    cfg = build_tiny_net(tmp_path / "net")
+    with pytest.raises(UserError, match="the model's warning head reads the conflict sensor.s., which the model does "
+                                        "not sense") as exc:
+        run(RunConfig(sumocfg=str(cfg), model=str(copy), end_s=4.0, log=str(tmp_path / "r.parquet"),
+                      plugin=PluginConfig(samples=2, every=10), equip=EquipPolicy(probability=1.0, seed=0)))
+    assert "\n" not in str(exc.value)
 
 
 def test_without_sumos_readings_or_with_another_flag_threshold_the_run_says_what_risk_flag_is(tmp_path):
