@@ -361,6 +361,9 @@ def add_warning_fit(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--sensors", type=csv_list, default=(),
                    help="comma list of the model's sensors the head reads as well, from the runs' dpm rows: "
                         "conflict, radar, road (default: none)")
+    p.add_argument("--cv", action="store_true",
+                   help="also judge the fit out of sample: each of --evals by a head fitted on the others, pooled "
+                        "(as many fits again as --evals)")
     p.add_argument("--json", action="store_true", help="print the result as one JSON object")
     p.set_defaults(func=_cmd_warning_fit)
 
@@ -384,16 +387,26 @@ def _cmd_warning_fit(args: argparse.Namespace) -> int:
             from risk_plugin.errors import UserError
 
             raise UserError(f"--judge {d}: no traffic_eval.json (not a traffic-eval directory, or unfinished)")
+    if args.cv and len(args.evals) < 2:
+        from risk_plugin.errors import UserError
+
+        raise UserError("--cv needs at least two --evals: each is judged by a head fitted on the others")
     command = command_line(args, ["risk-plugin", "warning-fit"])
-    head = write_warning_model(args.model, args.evals, out, command=command, truth=args.truth, lead_s=args.lead,
-                               target_horizon_s=args.target_horizon, budget_per_hour=args.budget, seed=args.seed,
-                               sensors=args.sensors, log=lambda m: print(m, file=sys.stderr, flush=True))
+    say = lambda m: print(m, file=sys.stderr, flush=True)  # noqa: E731
+    fit = {"truth": args.truth, "lead_s": args.lead, "target_horizon_s": args.target_horizon,
+           "budget_per_hour": args.budget, "seed": args.seed, "sensors": args.sensors}
+    head = write_warning_model(args.model, args.evals, out, command=command, log=say, **fit)
     point = head.block["in_sample"]
     res: dict = {"command": command, "threshold": head.threshold, "in_sample": point}
     text = (f"`{command}`\n\nThe warning head: fitted on {head.block['nets']} nets ({head.block['rows']} predictions); "
             f"risk.flag = warning >= {head.threshold:.4g}, chosen there: {point['warned']} of {point['collisions']} "
             f"collisions warned, {point['warned_in_time']} at least {args.lead:g} s ahead, "
             f"{point['false_onsets_per_hour']:.1f} false onsets per equipped hour (in sample).\n\n")
+    if args.cv:
+        from risk_plugin.judge.warning_fit import cross_validate
+
+        res["cv"] = cross_validate(args.evals, log=say, **fit)
+        text += judge_markdown(res["cv"]) + "\n"
     if args.judge:
         res["judged"] = judge_head(args.judge, head)
         text += judge_markdown(res["judged"])

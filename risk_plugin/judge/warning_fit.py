@@ -229,18 +229,41 @@ def score_with_head(log: Any, head: WarningHead) -> Any:
 def judge_head(evals: Sequence[str | Path], head: WarningHead, *, truths: Sequence[str] = ("rule", "sumo")) -> dict[str, Any]:
     """The decision (:func:`risk_plugin.judge.decision.decision_table`) of the DPM, SUMO's TTC and the
     head on every net of ``evals`` (runs the head never saw), scored offline exactly as served."""
+    tables = [_judged_rows(name, score_with_head(log, head)) for name, log in eval_logs(evals)]
+    if not tables:
+        raise UserError("no nets to judge the warning head on")
+    return _judged(tables, evals, truths)
+
+
+def cross_validate(evals: Sequence[str | Path], *, truths: Sequence[str] = ("rule", "sumo"),
+                   log: Callable[[str], None] = lambda m: None, **fit: Any) -> dict[str, Any]:
+    """Each evaluation of ``evals`` judged by a head fitted (with ``fit``, threshold and all) on the
+    others, the folds pooled into one decision: the head's out-of-sample figures, as served, from the
+    runs the fit has (which sensors to read, how long a horizon, is chosen here, not on the nets that judge)."""
+    if len(evals) < 2:
+        raise UserError("--cv needs at least two --evals: each is judged by a head fitted on the others")
+    tables = []
+    for held in evals:
+        head, _ = fit_warning_head([e for e in evals if e != held], **fit)
+        tables += [_judged_rows(name, score_with_head(t, head)) for name, t in eval_logs([held])]
+        log(f"warning-fit --cv: {held} judged by the head of the other {len(evals) - 1} (threshold {head.threshold:.4g})")
+    return {**_judged(tables, evals, truths), "folds": len(evals)}
+
+
+def _judged_rows(name: str, table: Any) -> Any:
+    """A net's log with the head's rows, its vehicles named by the net (they are pooled with others')."""
+    import pyarrow as pa
+
+    table = table.set_column(table.column_names.index("vehicle_id"), "vehicle_id",
+                             pa.array([f"{name}:{v}" for v in table.column("vehicle_id").to_pylist()], pa.string()))
+    return table.select([c for c in table.column_names if c in _JUDGED_COLUMNS])
+
+
+def _judged(tables: list[Any], evals: Sequence[str | Path], truths: Sequence[str]) -> dict[str, Any]:
     import pyarrow as pa
 
     from risk_plugin.judge.decision import decision_table, strip_curves
 
-    tables = []
-    for name, log in eval_logs(evals):
-        t = score_with_head(log, head)
-        t = t.set_column(t.column_names.index("vehicle_id"), "vehicle_id",
-                         pa.array([f"{name}:{v}" for v in t.column("vehicle_id").to_pylist()], pa.string()))
-        tables.append(t.select([c for c in t.column_names if c in _JUDGED_COLUMNS]))
-    if not tables:
-        raise UserError("no nets to judge the warning head on")
     table = pa.concat_tables(tables, promote_options="default")
     interval = _interval([("all", table.filter(pa.compute.equal(table.column("method"), "dpm")))])
     out = {"evals": [str(e) for e in evals], "nets": len(tables), "eval_interval_s": interval, "decisions": {}}
@@ -278,8 +301,14 @@ def _calm_shares(table: Any, truth: str) -> dict[str, float]:
 def judge_markdown(res: dict[str, Any]) -> str:
     from risk_plugin.judge.decision import decision_markdown
 
-    parts = [f"The warning head judged on {res['nets']} nets it was not fitted on ({', '.join(res['evals'])}); "
-             f"scored offline from their risk logs exactly as the plugin serves it.", ""]
+    if "folds" in res:
+        lead = (f"Cross-validated on the {res['nets']} nets of the fit's {res['folds']} evaluations: each judged by a "
+                f"head fitted (threshold and all) on the other {res['folds'] - 1}, the folds pooled; scored offline "
+                f"from their risk logs exactly as the plugin serves it.")
+    else:
+        lead = (f"The warning head judged on {res['nets']} nets it was not fitted on ({', '.join(res['evals'])}); "
+                f"scored offline from their risk logs exactly as the plugin serves it.")
+    parts = [lead, ""]
     for truth, d in res["decisions"].items():
         calm = ", ".join(f"{m} {100 * v:.2f} %" for m, v in d["calm_flagged_share"].items())
         parts += [decision_markdown(d), f"Calm frames flagged as served ({truth}): {calm}.", ""]

@@ -441,6 +441,54 @@ def test_the_command_with_a_missing_judge_dir_fails_before_the_fit(tmp_path, tin
     assert not (tmp_path / "out").exists()
 
 
+@pytest.mark.parametrize("sensors", [[], ["lidar"]])
+def test_cv_with_one_evaluation_or_an_unknown_sensor_fails_before_the_fit(tmp_path, tiny_model_dir, synthetic, sensors):
+    extra = ["--sensors", ",".join(sensors)] if sensors else ["--cv"]
+    rc, out, err = run_cli(["warning-fit", "--model", str(tiny_model_dir), "--evals", str(synthetic),
+                            "--out", str(tmp_path / "out"), *extra])
+    line = one_line_error(rc, err)
+    assert ("unknown sensor group 'lidar'" if sensors else "--cv needs at least two --evals") in line
+    assert not (tmp_path / "out").exists()
+
+
+def test_cross_validate_pools_each_evaluation_judged_by_the_head_of_the_others(tmp_path):
+    from risk_plugin.judge.warning_fit import cross_validate, judge_head
+
+    a = _eval_dir(tmp_path / "a", seed=1, nets=("n0",))
+    b = _eval_dir(tmp_path / "b", seed=2, nets=("n0", "n1"))
+    fit = {"hidden": 8, "epochs": 10, "seed": 0}
+    cv = cross_validate([a, b], **fit)
+    assert (cv["folds"], cv["nets"]) == (2, 3)
+    # the same as judging a by the head fitted on b and b by the head fitted on a: served counts add up
+    head_b, _ = fit_warning_head([b], **fit)
+    head_a, _ = fit_warning_head([a], **fit)
+    parts = [judge_head([a], head_b), judge_head([b], head_a)]
+    for truth in ("rule", "sumo"):
+        pooled = cv["decisions"][truth]["methods"]["warning"]["as_logged"]
+        each = [p["decisions"][truth]["methods"]["warning"]["as_logged"] for p in parts]
+        for k in ("collisions", "warned", "warned_1s", "warned_2s"):
+            assert pooled[k] == sum(e[k] for e in each), (truth, k)
+        assert pooled["collisions"] == 12  # four colliders a net
+    assert cross_validate([a, b], **fit) == cv  # deterministic
+    with pytest.raises(UserError, match="--cv needs at least two --evals"):
+        cross_validate([a], **fit)
+
+
+def test_the_command_with_cv_writes_the_out_of_sample_judgement(tmp_path, tiny_model_dir):
+    sha = checkpoint.weights_sha256(tiny_model_dir)
+    a = _eval_dir(tmp_path / "a", sha=sha, seed=1, nets=("n0",))
+    b = _eval_dir(tmp_path / "b", sha=sha, seed=2, nets=("n0",))
+    rc, stdout, err = run_cli(["warning-fit", "--model", str(tiny_model_dir), "--evals", f"{a},{b}",
+                               "--out", str(tmp_path / "fitted"), "--cv", "--json"])
+    assert rc == 0, err
+    res = json.loads(stdout)
+    assert (res["cv"]["folds"], res["cv"]["nets"]) == (2, 2)
+    assert res["cv"]["decisions"]["rule"]["methods"]["warning"]["as_logged"]["collisions"] == 8
+    assert "warning-fit --cv: " in err and "judged by the head of the other 1" in err
+    text = (tmp_path / "fitted" / "warning_fit.md").read_text()
+    assert "Cross-validated on the 2 nets of the fit's 2 evaluations" in text
+
+
 def test_the_command_refuses_out_onto_the_model(tmp_path, tiny_model_dir, synthetic):
     before = sorted(p.name for p in tiny_model_dir.iterdir())
     rc, _, err = run_cli(["warning-fit", "--model", str(tiny_model_dir), "--evals", str(synthetic),
@@ -462,6 +510,7 @@ def test_the_command_writes_the_model_with_its_head_and_judges_it(tmp_path, tiny
     assert err.startswith("warning-fit: 564 predictions of 1 nets, 20 of them 1-3 s before a rule collision")
     res = json.loads(stdout)
     assert json.loads((out / "warning_fit.json").read_text()) == res
+    assert "cv" not in res
     model, meta = checkpoint.load(out)
     assert model.warning is not None and model.warning.threshold == res["threshold"] == meta["warning"]["threshold"]
     assert meta["warning"]["calibration"] == {"scale": 1.0, "bias": 0.0} and meta["warning"]["rows"] == 564
