@@ -9,7 +9,8 @@ STAMP := $(VENV)/.installed
 # (traffic-eval-N and traffic-calibration-eval-N are pattern targets: make skips pattern rules for .PHONY)
 .PHONY: venv demo test test-all lint clean traffic-data traffic-train traffic-calibrate traffic-eval traffic-pool \
 	traffic-recalibrate traffic-model traffic-brake-rule traffic-closed-loop traffic-decision \
-	traffic-familiarity traffic-uncertainty traffic-warning traffic-ablation traffic-closed-loop-31
+	traffic-familiarity traffic-uncertainty traffic-warning traffic-ablation traffic-closed-loop-31 \
+	traffic-closed-loop-33
 
 $(STAMP): pyproject.toml Makefile
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -221,15 +222,31 @@ traffic-uncertainty: traffic-familiarity
 	  --unfamiliar allway_stop=$(TRAFFIC)/unc/allway12,osm_town=$(TRAFFIC)/unc/osm,vehicle_classes=$(TRAFFIC)/unc/vclass12,tailgaters=$(TRAFFIC)/unc/tailgate12,dark=$(TRAFFIC)/unc/dark12,blur=$(TRAFFIC)/unc/blur12,dash_camera_dead=$(TRAFFIC)/unc/dropdash12 \
 	  --out $(TRAFFIC)/unc/judged
 
-# Issue 31: the warning head (risk_plugin/model/warning.py), fitted on the runs of the uncertainty evaluations above
-# (every net of them spent: factory seeds 20 and 12), judged on 12 nets of factory seed 30 that no model had run
-# (all four junction types); the ablation of the inputs on 4 of those nets; the closed loop on 6 nets of seed 31.
+# Issue 31: the warning head (risk_plugin/model/warning.py). Fitted on 64 nets: the uncertainty evaluations' nets
+# (factory seeds 20 and 12) run again as served now (each vehicle's own prediction phase; their logs carry the sensor
+# columns) and the 12 nets of seed 30 that judged the head before; judged on 12 nets of factory seed 32 that no model
+# had run (all four junction types); `warning-fit --cv` scores the fit out of sample and with the conflict sensor
+# besides. The ablation of the inputs on 4 nets of seed 30; the closed loop on 6 nets of seed 31 and 8 of seed 33.
 WARN_FLAGS = --insert-until 240 --end 300 --equip-probability 0.4 --samples 30 --every 10 --model $(or $(MODEL),traffic)
-WARN_EVALS = $(TRAFFIC)/unc/fit20,$(TRAFFIC)/unc/fam12,$(TRAFFIC)/unc/allway12,$(TRAFFIC)/unc/tailgate12,$(TRAFFIC)/unc/vclass12
+WARN_FIT_FLAGS = --end 200 --insert-until 180 --every 10 --samples 30 --model $(or $(MODEL),traffic)
+WARN_FIT = $(TRAFFIC)/warn/fit
+WARN_CV_EVALS = $(WARN_FIT)/fit20,$(WARN_FIT)/fam12,$(WARN_FIT)/allway12,$(WARN_FIT)/tailgate12,$(WARN_FIT)/vclass12
+WARN_EVALS = $(WARN_CV_EVALS),$(TRAFFIC)/warn/held30
 traffic-warning: $(STAMP)
+	$(VENV)/bin/risk-plugin traffic-eval --out $(WARN_FIT)/fit20 --nets 16 --factory-seed 20 --junction-types $(TRAINED_TYPES) $(WARN_FIT_FLAGS)
+	$(VENV)/bin/risk-plugin traffic-eval --out $(WARN_FIT)/fam12 --nets 12 --factory-seed 12 --junction-types $(TRAINED_TYPES) $(WARN_FIT_FLAGS)
+	$(VENV)/bin/risk-plugin traffic-eval --out $(WARN_FIT)/allway12 --nets 8 --factory-seed 12 --junction-types allway_stop $(WARN_FIT_FLAGS)
+	$(VENV)/bin/risk-plugin traffic-eval --out $(WARN_FIT)/tailgate12 --nets 8 --factory-seed 12 --junction-types $(TRAINED_TYPES) \
+	  --careless-style tailgate $(WARN_FIT_FLAGS)
+	$(VENV)/bin/risk-plugin traffic-eval --out $(WARN_FIT)/vclass12 --nets 8 --factory-seed 12 --junction-types $(TRAINED_TYPES) \
+	  --vehicle-mix bus:0.05,truck:0.1,bicycle:0.15,motorcycle:0.05 --equip-vclass all $(WARN_FIT_FLAGS)
 	$(VENV)/bin/risk-plugin traffic-eval --out $(TRAFFIC)/warn/held30 --nets 12 --factory-seed 30 $(WARN_FLAGS)
-	$(VENV)/bin/risk-plugin warning-fit --model $(or $(MODEL),traffic) --evals $(WARN_EVALS) --judge $(TRAFFIC)/warn/held30 \
+	$(VENV)/bin/risk-plugin traffic-eval --out $(TRAFFIC)/warn/held32 --nets 12 --factory-seed 32 $(WARN_FLAGS)
+	$(VENV)/bin/risk-plugin warning-fit --model $(or $(MODEL),traffic) --evals $(WARN_EVALS) --judge $(TRAFFIC)/warn/held32 \
 	  --out $(TRAFFIC)/model_warning
+	for s in none conflict; do \
+	  $(VENV)/bin/risk-plugin warning-fit --model $(or $(MODEL),traffic) --evals $(WARN_CV_EVALS) --cv \
+	    $$([ $$s = none ] || echo --sensors $$s) --out $(TRAFFIC)/warn/cv_$$s || exit 1; done
 ABLATIONS = none cameras conflict radar road ego
 traffic-ablation: $(STAMP)
 	for a in $(ABLATIONS); do \
@@ -244,6 +261,12 @@ traffic-closed-loop-31: $(STAMP)
 	$(VENV)/bin/risk-plugin sweep --out $(or $(LOOP_OUT),$(TRAFFIC)/closed_loop31) --sumocfg $(LOOP31) \
 	  --variants none,dpm,ttc --react brake $(subst --model $(or $(MODEL),traffic),--model $(or $(BRAKE_MODEL),$(MODEL),traffic),$(LOOP_FLAGS))
 	$(VENV)/bin/risk-plugin report $(or $(LOOP_OUT),$(TRAFFIC)/closed_loop31) --truth sumo > $(or $(LOOP_OUT),$(TRAFFIC)/closed_loop31)/summary_sumo.md
+# the same on all 8 nets of factory seed 33 (no model had run them; every junction type)
+traffic-closed-loop-33: $(STAMP)
+	$(VENV)/bin/risk-plugin factory $(TRAFFIC)/loop_nets33 --nets 8 --seed 33 --insert-until 240
+	$(VENV)/bin/risk-plugin sweep --out $(or $(LOOP_OUT),$(TRAFFIC)/closed_loop33) --sumocfg $(TRAFFIC)/loop_nets33/*/scenario.sumocfg \
+	  --variants none,dpm,ttc --react brake $(subst --model $(or $(MODEL),traffic),--model $(or $(BRAKE_MODEL),$(MODEL),traffic),$(LOOP_FLAGS))
+	$(VENV)/bin/risk-plugin report $(or $(LOOP_OUT),$(TRAFFIC)/closed_loop33) --truth sumo > $(or $(LOOP_OUT),$(TRAFFIC)/closed_loop33)/summary_sumo.md
 
 clean:
 	rm -rf $(VENV) demo_out .pytest_cache
