@@ -222,16 +222,15 @@ traffic-uncertainty: traffic-familiarity
 	  --unfamiliar allway_stop=$(TRAFFIC)/unc/allway12,osm_town=$(TRAFFIC)/unc/osm,vehicle_classes=$(TRAFFIC)/unc/vclass12,tailgaters=$(TRAFFIC)/unc/tailgate12,dark=$(TRAFFIC)/unc/dark12,blur=$(TRAFFIC)/unc/blur12,dash_camera_dead=$(TRAFFIC)/unc/dropdash12 \
 	  --out $(TRAFFIC)/unc/judged
 
-# Issue 31: the warning head (risk_plugin/model/warning.py). Fitted on 64 nets: the uncertainty evaluations' nets
-# (factory seeds 20 and 12) run again as served now (each vehicle's own prediction phase; their logs carry the sensor
-# columns) and the 12 nets of seed 30 that judged the head before; judged on 12 nets of factory seed 32 that no model
-# had run (all four junction types); `warning-fit --cv` scores the fit out of sample and with the conflict sensor
-# besides. The ablation of the inputs on 4 nets of seed 30; the closed loop on 6 nets of seed 31 and 8 of seed 33.
+# Issue 31: the warning head (risk_plugin/model/warning.py), reading the conflict sensor besides. Fitted on 52 nets:
+# the uncertainty evaluations' nets (factory seeds 20 and 12) run again as served now (each vehicle's own prediction
+# phase; their logs carry the sensor columns), cross-validated there (--cv; and without the sensor, cv_none); judged
+# on 12 nets of factory seed 32 that no model had run (all four junction types), and the head before on 12 nets of
+# seed 30. The ablation of the inputs on 4 nets of seed 30; the closed loop on 6 nets of seed 31 and 8 of seed 33.
 WARN_FLAGS = --insert-until 240 --end 300 --equip-probability 0.4 --samples 30 --every 10 --model $(or $(MODEL),traffic)
 WARN_FIT_FLAGS = --end 200 --insert-until 180 --every 10 --samples 30 --model $(or $(MODEL),traffic)
 WARN_FIT = $(TRAFFIC)/warn/fit
 WARN_CV_EVALS = $(WARN_FIT)/fit20,$(WARN_FIT)/fam12,$(WARN_FIT)/allway12,$(WARN_FIT)/tailgate12,$(WARN_FIT)/vclass12
-WARN_EVALS = $(WARN_CV_EVALS),$(TRAFFIC)/warn/held30
 traffic-warning: $(STAMP)
 	$(VENV)/bin/risk-plugin traffic-eval --out $(WARN_FIT)/fit20 --nets 16 --factory-seed 20 --junction-types $(TRAINED_TYPES) $(WARN_FIT_FLAGS)
 	$(VENV)/bin/risk-plugin traffic-eval --out $(WARN_FIT)/fam12 --nets 12 --factory-seed 12 --junction-types $(TRAINED_TYPES) $(WARN_FIT_FLAGS)
@@ -242,11 +241,10 @@ traffic-warning: $(STAMP)
 	  --vehicle-mix bus:0.05,truck:0.1,bicycle:0.15,motorcycle:0.05 --equip-vclass all $(WARN_FIT_FLAGS)
 	$(VENV)/bin/risk-plugin traffic-eval --out $(TRAFFIC)/warn/held30 --nets 12 --factory-seed 30 $(WARN_FLAGS)
 	$(VENV)/bin/risk-plugin traffic-eval --out $(TRAFFIC)/warn/held32 --nets 12 --factory-seed 32 $(WARN_FLAGS)
-	$(VENV)/bin/risk-plugin warning-fit --model $(or $(MODEL),traffic) --evals $(WARN_EVALS) --judge $(TRAFFIC)/warn/held32 \
-	  --out $(TRAFFIC)/model_warning
-	for s in none conflict; do \
-	  $(VENV)/bin/risk-plugin warning-fit --model $(or $(MODEL),traffic) --evals $(WARN_CV_EVALS) --cv \
-	    $$([ $$s = none ] || echo --sensors $$s) --out $(TRAFFIC)/warn/cv_$$s || exit 1; done
+	$(VENV)/bin/risk-plugin warning-fit --model $(or $(MODEL),traffic) --evals $(WARN_CV_EVALS) --sensors conflict --cv \
+	  --judge $(TRAFFIC)/warn/held32 --out $(TRAFFIC)/model_warning
+	$(VENV)/bin/risk-plugin warning-fit --model $(or $(MODEL),traffic) --evals $(WARN_CV_EVALS) --cv \
+	  --judge $(TRAFFIC)/warn/held32 --out $(TRAFFIC)/warn/cv_none
 ABLATIONS = none cameras conflict radar road ego
 traffic-ablation: $(STAMP)
 	for a in $(ABLATIONS); do \

@@ -398,7 +398,10 @@ def _cmd_warning_fit(args: argparse.Namespace) -> int:
     head = write_warning_model(args.model, args.evals, out, command=command, log=say, **fit)
     point = head.block["in_sample"]
     res: dict = {"command": command, "threshold": head.threshold, "in_sample": point}
-    text = (f"`{command}`\n\nThe warning head: fitted on {head.block['nets']} nets ({head.block['rows']} predictions); "
+    reads = "the DPM's risk, SUMO's TTC, DRAC, PET and 2-D TTC" + \
+        "".join(f" and the {g} sensor" for g in head.sensors)
+    text = (f"`{command}`\n\nThe warning head (it reads {reads}): fitted on {head.block['nets']} nets "
+            f"({head.block['rows']} predictions); "
             f"risk.flag = warning >= {head.threshold:.4g}, chosen there: {point['warned']} of {point['collisions']} "
             f"collisions warned, {point['warned_in_time']} at least {args.lead:g} s ahead, "
             f"{point['false_onsets_per_hour']:.1f} false onsets per equipped hour (in sample).\n\n")
