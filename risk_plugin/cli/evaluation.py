@@ -376,11 +376,11 @@ def _cmd_warning_fit(args: argparse.Namespace) -> int:
     from risk_plugin.cli.model import command_line
     from risk_plugin.files import atomic_write_text, check_output_dir
     from risk_plugin.judge.warning_fit import judge_head, judge_markdown, write_warning_model
-    from risk_plugin.model.warning import sensor_columns
     from risk_plugin.sim.contacts import check_truth
+    from risk_plugin.sim.frames import sensor_group_columns
 
     check_truth(args.truth)
-    sensor_columns(args.sensors)  # an unknown sensor group: one line before anything is read
+    sensor_group_columns(args.sensors)  # an unknown sensor group: one line before anything is read
     out = check_output_dir(args.out, what="--out")
     for d in args.judge:  # before the fit: a judge set that is not there fails now, not after it
         if not (Path(d) / "traffic_eval.json").is_file():

@@ -25,9 +25,9 @@ from risk_plugin.model.warning import (
     event_targets,
     features_in_time,
     head_width,
-    sensor_columns,
     train_head,
 )
+from risk_plugin.sim.frames import pressing, sensor_group_columns
 
 DEFAULT_BUDGET_PER_HOUR = 10.0
 DEFAULT_LEAD_S = 1.0
@@ -37,10 +37,10 @@ DEFAULT_TARGET_HORIZON_S = 3.0
 def log_features(log: Any, sensors: Sequence[str] = ()) -> tuple[Any, np.ndarray]:
     """The DPM rows of one risk log and each row's warning-head features (their order), from the
     DPM's risk, the baselines' measures of the same vehicle and time (no reading: no encounter) and
-    the sensor groups ``sensors`` the DPM row carries (model/warning.py ``SENSOR_GROUPS``)."""
+    the sensor groups ``sensors`` the DPM row carries (``risk_plugin.sim.frames.SENSOR_GROUPS``)."""
     import pyarrow.compute as pc
 
-    columns = sensor_columns(sensors)
+    columns = sensor_group_columns(sensors)
     missing = [c for c in columns if c not in log.column_names]
     if missing:
         raise UserError(f"the risk log has no {missing[0]} column: a warning head reading the {', '.join(sensors)} "
@@ -65,9 +65,10 @@ def log_features(log: Any, sensors: Sequence[str] = ()) -> tuple[Any, np.ndarray
         if columns else np.zeros((len(vids), 0))
     if not np.isfinite(sensed).all():
         raise UserError(f"the risk log's dpm rows lack {', '.join(sensors)} readings (NaN): logged by another model?")
+    sensed = pressing(columns, sensed)
     base = np.stack([base_row(col["p_mean"][i], col["p_q05"][i], col["p_q95"][i], col["p_std"][i], measures[i],
-                              sensed[i], columns)
-                     for i in range(len(vids))]) if vids else np.zeros((0, head_width(sensors) // 3), np.float32)
+                              sensed[i])
+                     for i in range(len(vids))]) if vids else np.zeros((0, head_width(len(columns)) // 3), np.float32)
     return dpm, features_in_time(vids, times, base)
 
 
@@ -113,7 +114,7 @@ def fit_warning_head(evals: Sequence[str | Path], *, truth: str = "rule", lead_s
     if not budget_per_hour > 0:
         raise UserError(f"--budget must be > 0 false onsets per hour, got {budget_per_hour}")
     sensors = tuple(sensors)
-    sensor_columns(sensors)  # an unknown group: one line, before any log is read
+    columns = sensor_group_columns(sensors)  # an unknown group: one line, before any log is read
     xs, ys, ws, scored = [], [], [], []
     for name, table in eval_logs(evals):
         kept, x, _ = _truth_dpm(table, truth, sensors)
@@ -136,13 +137,13 @@ def fit_warning_head(evals: Sequence[str | Path], *, truth: str = "rule", lead_s
         f"before a {truth} collision")
     weights = train_head(x, y, w, hidden=hidden, epochs=epochs, seed=seed)
     head = WarningHead(weights["mean"], weights["std"], weights["w1"], weights["b1"], weights["w2"], float(weights["b2"][0]),
-                       threshold=1.0, block={"sensors": list(sensors)})
+                       threshold=1.0, block={"sensors": list(sensors), "sensor_columns": list(columns)})
     scores = [head.score(xi) for xi in xs]
     point = choose_threshold(scored, scores, lead_s=lead_s, budget_per_hour=budget_per_hour,
                              eval_interval_s=intervals[0])
     head.threshold = point["threshold"]
     head.block = {"eval_interval_s": intervals[0], "truth": truth, "lead_s": lead_s, "target_horizon_s": target_horizon_s, "budget_per_hour": budget_per_hour,
-                  "sensors": list(sensors), "hidden": hidden, "epochs": epochs, "seed": seed, "rows": int(len(x)), "nets": len(scored),
+                  "sensors": list(sensors), "sensor_columns": list(columns), "hidden": hidden, "epochs": epochs, "seed": seed, "rows": int(len(x)), "nets": len(scored),
                   "fitted_on": [str(e) for e in evals], "in_sample": point}
     return head, point
 

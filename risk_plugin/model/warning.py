@@ -10,9 +10,10 @@ wants. The warning head is a small net over, per prediction of a vehicle:
   PET and the 2-D TTC, whether it reads an encounter and how critical it is (``1 / (1 + t)`` for a
   time, ``min(d, 20) / 5`` for a deceleration);
 
-* optionally (``sensors``, :data:`SENSOR_GROUPS`) the DPM's own sensor readings of the prediction
-  frame: the conflicts (who reaches the crossing ahead when), the radar, the road, each column
-  signed so that larger is more pressing (:data:`LOW_IS_PRESSING`). The DPM reads them too, but over
+* optionally (block ``sensors`` and ``sensor_columns``) the DPM's own sensor readings of the
+  prediction frame: the conflicts (who reaches the crossing ahead when), the radar, the road, each
+  column signed so that larger is more pressing (``risk_plugin.sim.frames.pressing``; the model layer
+  knows no simulator, so its callers sign them). The DPM reads them too, but over
   five frames (0.2 s) and through a net trained per frame; the head sees how they move over seconds;
 
 each with its change since the vehicle's previous prediction and its maximum over the last
@@ -38,9 +39,6 @@ from typing import Any
 import numpy as np
 
 from risk_plugin.errors import UserError
-from risk_plugin.sim.conflict import CONFLICT_COLUMNS
-from risk_plugin.sim.radar import RADAR_COLUMNS
-from risk_plugin.sim.road import ROAD_COLUMNS
 
 FILE = "warning.safetensors"
 MEASURES = (("ttc", "low"), ("drac", "high"), ("pet", "low"), ("ttc2d", "low"))  # SUMO's readings, critical way
@@ -48,27 +46,11 @@ HISTORY = 4  # predictions the running maximum looks back over (the current incl
 BASE_WIDTH = 4 + 2 * len(MEASURES)
 WIDTH = 3 * BASE_WIDTH  # a head without sensor inputs (head_width)
 _P_FLOOR = 1e-6
-# the model's sensors a head may read (the risk log's columns of the same names, as served)
-SENSOR_GROUPS: dict[str, tuple[str, ...]] = {"conflict": CONFLICT_COLUMNS, "radar": RADAR_COLUMNS, "road": ROAD_COLUMNS}
-# columns where a smaller value is the more pressing one (a time, a distance): negated in the head's
-# rows, so that the running maximum keeps the most pressing reading of the last few predictions
-LOW_IS_PRESSING = frozenset({"conflict_gap_s", "conflict_ego_time_s", "conflict_foe_time_s", "conflict_ego_dist_m",
-                             "conflict_foe_dist_m", "radar_range_m", "cpa_time_s", "cpa_miss_m", "junction_dist_m",
-                             "signal_dist_m"})
 
 
-def sensor_columns(sensors: Sequence[str]) -> tuple[str, ...]:
-    """The state columns a head reading the sensor groups ``sensors`` takes (their order); an unknown
-    group is one UserError."""
-    unknown = [g for g in sensors if g not in SENSOR_GROUPS]
-    if unknown:
-        raise UserError(f"unknown sensor group {unknown[0]!r} for the warning head: one of {', '.join(SENSOR_GROUPS)}")
-    return tuple(c for g in sensors for c in SENSOR_GROUPS[g])
-
-
-def head_width(sensors: Sequence[str] = ()) -> int:
-    """The features of a head reading ``sensors`` besides the risk and SUMO's readings."""
-    return 3 * (BASE_WIDTH + len(sensor_columns(sensors)))
+def head_width(n_sensor_columns: int = 0) -> int:
+    """The features of a head reading ``n_sensor_columns`` sensor columns besides the risk and SUMO's readings."""
+    return 3 * (BASE_WIDTH + int(n_sensor_columns))
 
 
 def _logit(p: float) -> float:
@@ -77,10 +59,10 @@ def _logit(p: float) -> float:
 
 
 def base_row(p_mean: float, p_q05: float, p_q95: float, p_std: float, measures: Sequence[float],
-             sensed: Sequence[float] = (), columns: Sequence[str] = ()) -> np.ndarray:
+             sensed: Sequence[float] = ()) -> np.ndarray:
     """One prediction's base features (:data:`BASE_WIDTH` + one per sensor column): the DPM's risk,
     SUMO's readings (``measures`` in :data:`MEASURES` order; NaN or inf: no encounter) and the sensor
-    readings ``sensed`` of ``columns`` (:func:`sensor_columns`; NaN is refused: a sensor always reads)."""
+    readings ``sensed``, already signed (``risk_plugin.sim.frames.pressing``; NaN is refused)."""
     row = [_logit(p_mean), _logit(p_q05), _logit(p_q95), 10.0 * float(p_std)]
     for (_, critical), v in zip(MEASURES, measures, strict=True):
         v = float(v)
@@ -90,11 +72,11 @@ def base_row(p_mean: float, p_q05: float, p_q95: float, p_std: float, measures: 
             row += [1.0, min(max(v, 0.0), 20.0) / 5.0]
         else:
             row += [1.0, 1.0 / (1.0 + min(max(v, 0.0), 30.0))]
-    for c, v in zip(columns, sensed, strict=True):
+    for v in sensed:
         v = float(v)
         if not math.isfinite(v):
-            raise UserError(f"the warning head's sensor column {c} reads {v}")
-        row.append(-v if c in LOW_IS_PRESSING else v)
+            raise UserError(f"a sensor reading of the warning head is {v}")
+        row.append(v)
     return np.asarray(row, dtype=np.float32)
 
 
@@ -144,7 +126,8 @@ class WarningHead:
 
     @property
     def columns(self) -> tuple[str, ...]:
-        return sensor_columns(self.sensors)
+        """Their state columns, in the order of its features (block ``sensor_columns``)."""
+        return tuple(self.block.get("sensor_columns") or ())
 
     def score(self, x: np.ndarray) -> np.ndarray:
         """The warning score in (0, 1) of each row of ``x`` [N, WIDTH]."""
@@ -215,8 +198,8 @@ def save_warning(directory: str | Path, head: WarningHead) -> dict[str, Any]:
     tensors["b2"] = torch.tensor([head.b2], dtype=torch.float64)
     data = st_save(tensors, metadata={"format": "risk-plugin-warning"})
     atomic_write_bytes(Path(directory) / FILE, data)
-    return {**head.block, "file": FILE, "threshold": head.threshold, "width": head_width(head.sensors),
-            "sensors": list(head.sensors), "hidden": int(head.w1.shape[0]),
+    return {**head.block, "file": FILE, "threshold": head.threshold, "width": head_width(len(head.columns)),
+            "sensors": list(head.sensors), "sensor_columns": list(head.columns), "hidden": int(head.w1.shape[0]),
             "sha256": hashlib.sha256(data).hexdigest()}
 
 
@@ -230,10 +213,13 @@ def load_warning(directory: str | Path, block: Any) -> WarningHead:
     threshold = block.get("threshold")
     if isinstance(threshold, bool) or not isinstance(threshold, int | float) or not 0.0 <= threshold <= 1.0:
         raise UserError(f"model.json: warning.threshold must be a number in [0, 1], got {threshold!r}")
-    sensors = block.get("sensors") or []
-    if not isinstance(sensors, list) or not all(isinstance(g, str) for g in sensors):
-        raise UserError(f"model.json: warning.sensors must be a list of sensor groups, got {sensors!r}")
-    width = head_width(sensors)  # an unknown group: one line
+    for key in ("sensors", "sensor_columns"):
+        names = block.get(key) or []
+        if not isinstance(names, list) or not all(isinstance(g, str) for g in names):
+            raise UserError(f"model.json: warning.{key} must be a list of names, got {names!r}")
+    if bool(block.get("sensors")) != bool(block.get("sensor_columns")):
+        raise UserError("model.json: warning.sensors and warning.sensor_columns must both name the sensors or neither")
+    width = head_width(len(block.get("sensor_columns") or []))
     from risk_plugin.files import read_sidecar
 
     path = Path(directory) / FILE

@@ -151,7 +151,7 @@ class RiskPlugin(StepListener):
         # the model's sensor readings (radar, road, conflicts) at each prediction, as served, on its dpm
         # row: what a warning head fitted offline reads (model/warning.py), and what a user looks at
         # when asking why a vehicle was flagged
-        from risk_plugin.sim.frames import record_state_columns, sensor_state_columns
+        from risk_plugin.sim.frames import record_state_columns, sensor_group_columns, sensor_state_columns
 
         served = record_state_columns(record)
         self.sensor_columns = sensor_state_columns(served)
@@ -167,7 +167,8 @@ class RiskPlugin(StepListener):
                 self.warnings.append(f"the model's warning head reads SUMO's {', '.join(m for m, _ in MEASURES)}; "
                                      f"without {', '.join(missing)} (--baselines, --no-ttc) risk.flag is the DPM's own "
                                      f"(p >= {self.cfg.flag_threshold:g})")
-            elif any(c not in self.sensor_columns for c in self._warning.columns):
+            elif any(c not in self.sensor_columns for c in self._warning.columns) \
+                    or self._warning.columns != sensor_group_columns(self._warning.sensors):
                 from risk_plugin.errors import UserError
 
                 raise UserError(f"the model's warning head reads the {', '.join(self._warning.sensors)} sensor(s), which "
@@ -444,14 +445,14 @@ class RiskPlugin(StepListener):
         """The warning head's score of this prediction of each vehicle, each from its earlier ones
         (model/warning.py), scored in one batch."""
         from risk_plugin.model.warning import HISTORY, MEASURES, base_row, row_features
+        from risk_plugin.sim.frames import pressing
 
         rows = []
         for vid, est in zip(ready, estimates, strict=True):
             track = self.tracks[vid]
             readings = readings_of[vid]
-            sensed = track.frames[-1][2][self._warn_sensor_index]
-            base = base_row(est.p_mean, est.p_q05, est.p_q95, est.p_std, [readings[m] for m, _ in MEASURES],
-                            sensed, self._warning.columns)
+            sensed = pressing(self._warning.columns, track.frames[-1][2][self._warn_sensor_index])
+            base = base_row(est.p_mean, est.p_q05, est.p_q95, est.p_std, [readings[m] for m, _ in MEASURES], sensed)
             rows.append(row_features(track.warn_history, base))
             track.warn_history = [*track.warn_history[-(HISTORY - 2):], base] if HISTORY > 1 else []
         return self._warning.score(np.stack(rows))

@@ -88,6 +88,37 @@ def state_columns(cameras: tuple[str, ...], *, radar: bool = False, road: bool =
             *(ROAD_COLUMNS if road else ()), *(CONFLICT_COLUMNS if conflict else ()))
 
 
+# the sensors a warning head may read besides the risk (model/warning.py), by group
+SENSOR_GROUPS: dict[str, tuple[str, ...]] = {"conflict": CONFLICT_COLUMNS, "radar": RADAR_COLUMNS, "road": ROAD_COLUMNS}
+# columns where a smaller value is the more pressing one (a time, a distance): negated for the warning
+# head (pressing), so that its running maximum keeps the most pressing reading of the last few predictions
+LOW_IS_PRESSING = frozenset({"conflict_gap_s", "conflict_ego_time_s", "conflict_foe_time_s", "conflict_ego_dist_m",
+                             "conflict_foe_dist_m", "radar_range_m", "cpa_time_s", "cpa_miss_m", "junction_dist_m",
+                             "signal_dist_m"})
+
+
+def sensor_group_columns(groups: Iterable[str]) -> tuple[str, ...]:
+    """The state columns of the sensor groups ``groups`` (:data:`SENSOR_GROUPS`), in the order asked;
+    an unknown group is one UserError."""
+    groups = tuple(groups)
+    unknown = [g for g in groups if g not in SENSOR_GROUPS]
+    if unknown:
+        raise UserError(f"unknown sensor group {unknown[0]!r} for the warning head: one of {', '.join(SENSOR_GROUPS)}")
+    return tuple(c for g in groups for c in SENSOR_GROUPS[g])
+
+
+def pressing(columns: tuple[str, ...], values: Any) -> np.ndarray:
+    """Sensor readings ``values`` (one per column, or rows of them) signed so that larger is more
+    pressing (:data:`LOW_IS_PRESSING` negated); a NaN or inf reading is one UserError (a sensor always reads)."""
+    v = np.asarray(values, dtype=np.float64)
+    if v.shape[-1:] != (len(columns),):
+        raise ValueError(f"{v.shape[-1:]} readings for {len(columns)} columns")
+    if not np.isfinite(v).all():
+        at = tuple(np.argwhere(~np.isfinite(v))[0])
+        raise UserError(f"the warning head's sensor column {columns[at[-1]]} reads {v[at]}")
+    return v * np.where([c in LOW_IS_PRESSING for c in columns], -1.0, 1.0)
+
+
 def sensor_state_columns(columns: tuple[str, ...]) -> tuple[str, ...]:
     """The sensors' columns (radar, road, conflicts) of a state row's ``columns``: the rest is the
     Kalman estimate and the camera mounts."""

@@ -123,7 +123,7 @@ def _with_gap(table: pa.Table, gaps: dict) -> pa.Table:
 
 def test_log_features_reads_the_sensor_columns_of_the_dpm_rows_and_refuses_a_log_without_them():
     from risk_plugin.judge.warning_fit import log_features as features
-    from risk_plugin.model.warning import SENSOR_GROUPS
+    from risk_plugin.sim.frames import SENSOR_GROUPS
 
     # a one-column "group" for the hand log: the conflict gap alone (the rest of the group is refused below)
     gaps = {("c", 0.0): 4.0, ("c", 0.5): 2.0, ("c", 1.0): -0.5, ("a", 0.5): 10.0, ("a", 1.0): 10.0}
@@ -350,7 +350,7 @@ def test_the_fit_learns_to_warn_the_collisions_the_ttc_sees_coming(synthetic, fi
     assert point["mean_lead_s"] == 3.0 and point["median_lead_s"] == 3.0
     assert head.threshold == point["threshold"] and 0.0 < head.threshold < 1.0
     assert head.block == {"eval_interval_s": DT, "truth": "rule", "lead_s": 1.0, "target_horizon_s": 3.0, "budget_per_hour": 10.0,
-                          "sensors": [], "hidden": 16, "epochs": 30, "seed": 0, "rows": 1128, "nets": 2,
+                          "sensors": [], "sensor_columns": [], "hidden": 16, "epochs": 30, "seed": 0, "rows": 1128, "nets": 2,
                           "fitted_on": [str(synthetic)], "in_sample": point}
     # the head ranks every row 1-3 s before a collision above every calm vehicle's row (the DPM's spikes
     # and the harmless TTC readings included): what it learned, not the threshold's luck
@@ -582,12 +582,15 @@ def test_a_head_reading_the_sensors_served_in_sumo_equals_its_offline_score(tmp_
     from tests.helpers import build_tiny_net
 
     model, meta = load(shipped_model_dir())
-    width = head_width(["conflict", "road"])
+    from risk_plugin.sim.frames import sensor_group_columns
+
+    columns = sensor_group_columns(["conflict", "road"])
+    width = head_width(len(columns))
     rng = np.random.default_rng(0)
     # fitted-looking standardisation: the sensors' own scales, so the score moves with them
     head = WarningHead(mean=np.zeros(width), std=np.full(width, 3.0), w1=rng.normal(size=(8, width)),
                        b1=rng.normal(size=8), w2=rng.normal(size=8), b2=-1.0, threshold=0.5,
-                       block={**model.warning.block, "sensors": ["conflict", "road"]})
+                       block={**model.warning.block, "sensors": ["conflict", "road"], "sensor_columns": list(columns)})
     copy = save(tmp_path / "model", model, {k: v for k, v in meta.items() if k not in RESERVED}, warning=head)
     cfg = build_tiny_net(tmp_path / "net")
     log = tmp_path / "risk.parquet"
@@ -619,9 +622,12 @@ def test_a_head_reading_a_sensor_the_model_lacks_is_refused_in_one_line(tmp_path
     from tests.helpers import build_tiny_net
 
     model, meta = load(tiny_model_dir)  # senses no radar, road or conflicts
-    width = head_width(["conflict"])
+    from risk_plugin.sim.conflict import CONFLICT_COLUMNS
+
+    width = head_width(len(CONFLICT_COLUMNS))
     head = WarningHead(mean=np.zeros(width), std=np.ones(width), w1=np.zeros((2, width)), b1=np.zeros(2),
-                       w2=np.zeros(2), b2=0.0, threshold=0.5, block={"truth": "rule", "sensors": ["conflict"]})
+                       w2=np.zeros(2), b2=0.0, threshold=0.5,
+                       block={"truth": "rule", "sensors": ["conflict"], "sensor_columns": list(CONFLICT_COLUMNS)})
     copy = save(tmp_path / "model", model, {k: v for k, v in meta.items() if k not in RESERVED}, warning=head)
     cfg = build_tiny_net(tmp_path / "net")
     with pytest.raises(UserError, match="the model's warning head reads the conflict sensor.s., which the model does "

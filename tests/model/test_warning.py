@@ -28,10 +28,11 @@ from risk_plugin.model.warning import (
     load_warning,
     row_features,
     save_warning,
-    sensor_columns,
     train_head,
 )
 from risk_plugin.sim.conflict import CONFLICT_COLUMNS
+from risk_plugin.sim.frames import pressing
+from risk_plugin.sim.frames import sensor_group_columns as sensor_columns
 from risk_plugin.sim.radar import RADAR_COLUMNS
 
 NAN, INF = math.nan, math.inf
@@ -73,17 +74,18 @@ def test_sensor_groups_and_the_widths_they_make():
     assert sensor_columns(["conflict"]) == CONFLICT_COLUMNS
     assert sensor_columns(("radar", "conflict")) == (*RADAR_COLUMNS, *CONFLICT_COLUMNS)  # in the order asked
     # 3 x (12 + 9 conflict columns), 3 x (12 + 9 + 8 radar columns)
-    assert (head_width(), head_width(["conflict"]), head_width(["conflict", "radar"])) == (36, 63, 87)
+    assert (head_width(), head_width(9), head_width(17)) == (36, 63, 87)
     with pytest.raises(UserError, match="unknown sensor group 'lidar' for the warning head: one of conflict, radar, road"):
         sensor_columns(["conflict", "lidar"])
 
 
 def test_base_row_with_sensors_negates_times_and_distances_so_the_maximum_keeps_the_most_pressing():
     cols = ("conflict_gap_s", "conflict_foe_dist_m", "conflict_foe_speed_mps", "conflict_count")
-    now = base_row(0.5, 0.5, 0.5, 0.0, [NAN] * 4, [0.75, 20.0, 12.0, 2.0], cols)
+    np.testing.assert_array_equal(pressing(cols, [[0.75, 20.0, 12.0, 2.0]]), [[-0.75, -20.0, 12.0, 2.0]])
+    now = base_row(0.5, 0.5, 0.5, 0.0, [NAN] * 4, pressing(cols, [0.75, 20.0, 12.0, 2.0]))
     assert now.shape == (BASE_WIDTH + 4,) and now.dtype == np.float32
     np.testing.assert_allclose(now[BASE_WIDTH:], [-0.75, -20.0, 12.0, 2.0])
-    before = base_row(0.5, 0.5, 0.5, 0.0, [NAN] * 4, [2.0, 10.0, 15.0, 0.0], cols)
+    before = base_row(0.5, 0.5, 0.5, 0.0, [NAN] * 4, pressing(cols, [2.0, 10.0, 15.0, 0.0]))
     x = row_features([before], now)
     w = BASE_WIDTH + 4
     assert x.shape == (3 * w,)
@@ -92,26 +94,28 @@ def test_base_row_with_sensors_negates_times_and_distances_so_the_maximum_keeps_
     # the maximum: the smaller gap (now), the nearer foe (before), the faster foe (before), more foes (now)
     np.testing.assert_allclose(x[2 * w + BASE_WIDTH:], [-0.75, -10.0, 15.0, 2.0])
     with pytest.raises(UserError, match="sensor column conflict_count reads nan"):
-        base_row(0.5, 0.5, 0.5, 0.0, [NAN] * 4, [0.75, 20.0, 12.0, NAN], cols)
-    with pytest.raises(ValueError):  # one value per column
-        base_row(0.5, 0.5, 0.5, 0.0, [NAN] * 4, [0.75], cols)
+        pressing(cols, [[0.75, 20.0, 12.0, 1.0], [0.75, 20.0, 12.0, NAN]])
+    with pytest.raises(UserError, match="a sensor reading of the warning head is inf"):
+        base_row(0.5, 0.5, 0.5, 0.0, [NAN] * 4, [0.75, INF])
+    with pytest.raises(ValueError, match="readings for 4 columns"):  # one value per column
+        pressing(cols, [0.75])
 
 
 def test_a_head_reading_sensors_round_trips_and_a_block_that_disagrees_with_its_file_is_refused(tmp_path):
-    width = head_width(["conflict"])
-    head = _head(width=width, block={"truth": "rule", "sensors": ["conflict"]})
+    width = head_width(9)
+    head = _head(width=width, block={"truth": "rule", "sensors": ["conflict"], "sensor_columns": list(CONFLICT_COLUMNS)})
     assert head.sensors == ("conflict",) and head.columns == CONFLICT_COLUMNS
     block = save_warning(tmp_path, head)
-    assert (block["width"], block["sensors"]) == (63, ["conflict"])
+    assert (block["width"], block["sensors"], block["sensor_columns"]) == (63, ["conflict"], list(CONFLICT_COLUMNS))
     back = load_warning(tmp_path, json.loads(json.dumps(block)))
     x = np.random.default_rng(3).normal(size=(7, width))
     np.testing.assert_array_equal(back.score(x), head.score(x))
     assert back.columns == CONFLICT_COLUMNS
     with pytest.raises(UserError, match="the warning head is not 36 features wide"):  # the block says no sensors
-        load_warning(tmp_path, {**block, "sensors": []})
-    with pytest.raises(UserError, match="unknown sensor group 'sonar'"):
-        load_warning(tmp_path, {**block, "sensors": ["sonar"]})
-    with pytest.raises(UserError, match="warning.sensors must be a list of sensor groups"):
+        load_warning(tmp_path, {**block, "sensors": [], "sensor_columns": []})
+    with pytest.raises(UserError, match="must both name the sensors or neither"):
+        load_warning(tmp_path, {**block, "sensor_columns": []})
+    with pytest.raises(UserError, match="warning.sensors must be a list of names"):
         load_warning(tmp_path, {**block, "sensors": "conflict"})
 
 
@@ -280,7 +284,7 @@ def test_save_and_load_round_trip_gives_identical_scores(tmp_path):
     block = save_warning(tmp_path, head)
     data = (tmp_path / FILE).read_bytes()
     assert block == {"truth": "rule", "calibration": {"scale": 2.0, "bias": -1.0}, "file": FILE, "threshold": 0.25,
-                     "width": WIDTH, "sensors": [], "hidden": 3, "sha256": hashlib.sha256(data).hexdigest()}
+                     "width": WIDTH, "sensors": [], "sensor_columns": [], "hidden": 3, "sha256": hashlib.sha256(data).hexdigest()}
     back = load_warning(tmp_path, json.loads(json.dumps(block)))  # as model.json gives it back
     x = np.random.default_rng(1).normal(size=(20, WIDTH))
     np.testing.assert_array_equal(back.score(x), head.score(x))
