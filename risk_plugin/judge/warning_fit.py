@@ -27,7 +27,6 @@ from risk_plugin.model.warning import (
     head_width,
     train_head,
 )
-from risk_plugin.sim.frames import pressing, sensor_group_columns
 
 DEFAULT_BUDGET_PER_HOUR = 10.0
 DEFAULT_LEAD_S = 1.0
@@ -39,6 +38,9 @@ def log_features(log: Any, sensors: Sequence[str] = ()) -> tuple[Any, np.ndarray
     DPM's risk, the baselines' measures of the same vehicle and time (no reading: no encounter) and
     the sensor groups ``sensors`` the DPM row carries (``risk_plugin.sim.frames.SENSOR_GROUPS``)."""
     import pyarrow.compute as pc
+
+    # imported here: the CLI's parser reads this module's defaults without loading the simulator's
+    from risk_plugin.sim.frames import pressing, sensor_group_columns
 
     columns = sensor_group_columns(sensors)
     missing = [c for c in columns if c not in log.column_names]
@@ -114,6 +116,8 @@ def fit_warning_head(evals: Sequence[str | Path], *, truth: str = "rule", lead_s
     if not budget_per_hour > 0:
         raise UserError(f"--budget must be > 0 false onsets per hour, got {budget_per_hour}")
     sensors = tuple(sensors)
+    from risk_plugin.sim.frames import sensor_group_columns
+
     columns = sensor_group_columns(sensors)  # an unknown group: one line, before any log is read
     xs, ys, ws, scored = [], [], [], []
     for name, table in eval_logs(evals):
