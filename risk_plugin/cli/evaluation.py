@@ -387,10 +387,10 @@ def _cmd_warning_fit(args: argparse.Namespace) -> int:
             from risk_plugin.errors import UserError
 
             raise UserError(f"--judge {d}: no traffic_eval.json (not a traffic-eval directory, or unfinished)")
-    if args.cv and len(args.evals) < 2:
-        from risk_plugin.errors import UserError
+    if args.cv:  # before the fit, not after it
+        from risk_plugin.judge.warning_fit import require_folds
 
-        raise UserError("--cv needs at least two --evals: each is judged by a head fitted on the others")
+        require_folds(args.evals)
     command = command_line(args, ["risk-plugin", "warning-fit"])
     say = lambda m: print(m, file=sys.stderr, flush=True)  # noqa: E731
     fit = {"truth": args.truth, "lead_s": args.lead, "target_horizon_s": args.target_horizon,

@@ -240,13 +240,18 @@ def judge_head(evals: Sequence[str | Path], head: WarningHead, *, truths: Sequen
     return _judged(tables, evals, truths)
 
 
+def require_folds(evals: Sequence[str | Path]) -> None:
+    """Cross-validation needs two evaluations or more: one line otherwise."""
+    if len(evals) < 2:
+        raise UserError("--cv needs at least two --evals: each is judged by a head fitted on the others")
+
+
 def cross_validate(evals: Sequence[str | Path], *, truths: Sequence[str] = ("rule", "sumo"),
                    log: Callable[[str], None] = lambda m: None, **fit: Any) -> dict[str, Any]:
     """Each evaluation of ``evals`` judged by a head fitted (with ``fit``, threshold and all) on the
     others, the folds pooled into one decision: the head's out-of-sample figures, as served, from the
     runs the fit has (which sensors to read, how long a horizon, is chosen here, not on the nets that judge)."""
-    if len(evals) < 2:
-        raise UserError("--cv needs at least two --evals: each is judged by a head fitted on the others")
+    require_folds(evals)
     tables = []
     for held in evals:
         head, _ = fit_warning_head([e for e in evals if e != held], **fit)

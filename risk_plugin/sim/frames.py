@@ -122,7 +122,7 @@ def pressing(columns: tuple[str, ...], values: Any) -> np.ndarray:
 def sensor_state_columns(columns: tuple[str, ...]) -> tuple[str, ...]:
     """The sensors' columns (radar, road, conflicts) of a state row's ``columns``: the rest is the
     Kalman estimate and the camera mounts."""
-    sensed = {*RADAR_COLUMNS, *ROAD_COLUMNS, *CONFLICT_COLUMNS}
+    sensed = {c for group in SENSOR_GROUPS.values() for c in group}
     return tuple(c for c in columns if c in sensed)
 
 
