@@ -199,8 +199,9 @@ traffic-decision: $(STAMP)
 # Issue 33: the traffic model's familiarity (risk.ood) and the uncertainty evaluation (docs/traffic.md §8).
 # The fit: the fused features of 16 nets of factory seed 20 (the trained junction types; no model has run them);
 # judged on seed 12 (familiar: the trained types) against unfamiliar kinds of input.
-UNC_FLAGS = --end 200 --insert-until 180 --every 10 --samples 30 --features --signals gal_std --gal-samples 8 \
-	--model $(or $(MODEL),traffic)
+# (gal_std, the Gal-scope spread, is left out since it bought nothing as a detector at 5x a prediction's cost:
+# add UNC_SIGNALS="--signals gal_std --gal-samples 8" to log it again)
+UNC_FLAGS = --end 200 --insert-until 180 --every 10 --samples 30 --features $(UNC_SIGNALS) --model $(or $(MODEL),traffic)
 TRAINED_TYPES = priority,traffic_light,right_before_left
 traffic-familiarity: $(STAMP)
 	$(VENV)/bin/risk-plugin traffic-eval --out $(TRAFFIC)/unc/fit20 --nets 16 --factory-seed 20 \
@@ -215,12 +216,12 @@ traffic-uncertainty: traffic-familiarity
 	  --vehicle-mix bus:0.05,truck:0.1,bicycle:0.15,motorcycle:0.05 --equip-vclass all $(UNC_FLAGS)
 	$(VENV)/bin/risk-plugin traffic-eval --out $(TRAFFIC)/unc/tailgate12 --nets 8 --factory-seed 12 --junction-types $(TRAINED_TYPES) \
 	  --careless-style tailgate $(UNC_FLAGS)
-	for fault in dark blur drop:dash; do \
+	for fault in dark blur drop:dash noise; do \
 	  $(VENV)/bin/risk-plugin traffic-eval --out $(TRAFFIC)/unc/$$(echo $$fault | tr -d :)12 --nets 6 --factory-seed 12 \
 	    --junction-types $(TRAINED_TYPES) --image-fault $$fault $(UNC_FLAGS) || exit 1; done
 	$(VENV)/bin/risk-plugin uncertainty --model $(TRAFFIC)/model_familiar --familiar $(TRAFFIC)/unc/fam12 \
-	  --unfamiliar allway_stop=$(TRAFFIC)/unc/allway12,osm_town=$(TRAFFIC)/unc/osm,vehicle_classes=$(TRAFFIC)/unc/vclass12,tailgaters=$(TRAFFIC)/unc/tailgate12,dark=$(TRAFFIC)/unc/dark12,blur=$(TRAFFIC)/unc/blur12,dash_camera_dead=$(TRAFFIC)/unc/dropdash12 \
-	  --out $(TRAFFIC)/unc/judged
+	  --unfamiliar allway_stop=$(TRAFFIC)/unc/allway12,osm_town=$(TRAFFIC)/unc/osm,vehicle_classes=$(TRAFFIC)/unc/vclass12,tailgaters=$(TRAFFIC)/unc/tailgate12,dark=$(TRAFFIC)/unc/dark12,blur=$(TRAFFIC)/unc/blur12,dash_camera_dead=$(TRAFFIC)/unc/dropdash12,noise=$(TRAFFIC)/unc/noise12 \
+	  --signals p_std,mode,ood,ood_fused,ood_image,ood_hidden --out $(TRAFFIC)/unc/judged
 
 # Issue 31: the warning head (risk_plugin/model/warning.py), reading the conflict sensor besides. Fitted on 52 nets:
 # the uncertainty evaluations' nets (factory seeds 20 and 12) run again as served now (each vehicle's own prediction

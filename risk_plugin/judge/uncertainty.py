@@ -33,7 +33,7 @@ import numpy as np
 from risk_plugin.errors import UserError
 from risk_plugin.judge.calibrate import read_eval_report
 
-SIGNALS = ("p_std", "mode", "gal_std", "ood", "ood_hidden")
+SIGNALS = ("p_std", "mode", "gal_std", "ood", "ood_fused", "ood_image", "ood_hidden")
 FRAME_S = 0.05
 MIN_CLASS_ROWS = 20  # a class-conditional fit needs this many windows of a class
 SUMMARY_BUDGETS = (1, 2, 3, 5, 7, 10, 15, 20)  # per equipped hour: the part of the trade-off a user runs at
@@ -115,8 +115,9 @@ def eval_rows(eval_dir: str | Path, familiarity: Any = None, *, label: str | Non
         if familiarity is not None:
             feats = _load_features(eval_dir / "runs" / f"{net_id}.features.npz")
             check_rows_match(feats, vids, times, f"{eval_dir}: net {net_id}")
-            for name, kind in (("ood", "fused"), ("ood_hidden", "hidden")):
-                cols[name] = pa.array(familiarity.score(feats, kind) if familiarity.has(kind)
+            cols["ood"] = pa.array(familiarity.ood(feats))  # as served: the least familiar of fused and image
+            for name, kind in (("ood_fused", "fused"), ("ood_image", "image"), ("ood_hidden", "hidden")):
+                cols[name] = pa.array(familiarity.score(feats, kind) if familiarity.has(kind) and kind in feats
                                       else np.full(len(vids), np.nan))
         for name, col in cols.items():
             if name in dpm.column_names:
@@ -158,6 +159,7 @@ def fit_from_evals(model_dir: str | Path, evals: Sequence[str | Path], *, compon
         Familiarity,
         camera_columns,
         fit_familiarity,
+        image_columns,
     )
     from risk_plugin.plugin.risklog import HORIZON_S
 
@@ -182,6 +184,8 @@ def fit_from_evals(model_dir: str | Path, evals: Sequence[str | Path], *, compon
                                  f"{e}: net {net_id}")
             pos = ahead[on]
             for k in FEATURES:
+                if k not in feats:  # kept before this kind was (no image statistics): fit what there is
+                    continue
                 x = feats[k].astype(np.float64)
                 if not len(x):
                     continue
@@ -196,12 +200,14 @@ def fit_from_evals(model_dir: str | Path, evals: Sequence[str | Path], *, compon
     classes = ["calm", "collision"] if any(CLASS_SEP in k for k in rows) else ["calm"] if per_class else ["all"]
     indexes: dict[str, np.ndarray] = {}
     if per_camera:
-        columns = camera_columns(read_meta(model_dir)["model_config"])  # read_meta gives a ModelConfig
-        for key in [k for k in rows if k.split(CLASS_SEP, 1)[0] == "fused"]:
-            arrays = rows.pop(key)
-            for cam, ix in columns.items():
-                part = f"fused{PART_SEP}{cam}" + key[len("fused"):]
-                rows[part], indexes[part] = arrays, ix
+        model_config = read_meta(model_dir)["model_config"]  # read_meta gives a ModelConfig
+        columns = camera_columns(model_config)
+        for kind, cols_of in (("fused", columns), ("image", image_columns(model_config.cameras))):
+            for key in [k for k in rows if k.split(CLASS_SEP, 1)[0] == kind]:
+                arrays = rows.pop(key)
+                for cam, ix in cols_of.items():
+                    part = f"{kind}{PART_SEP}{cam}" + key[len(kind):]
+                    rows[part], indexes[part] = arrays, ix
     fam = fit_familiarity(rows, components=components, quantile=quantile, indexes=indexes,
                           provenance={"fitted_on": [str(Path(e)) for e in evals], "nets": nets, "classes": classes,
                                       "factories": [_factory_of(e) for e in evals],
@@ -356,7 +362,8 @@ def judge_uncertainty(familiar: str | Path, unfamiliar: dict[str, str | Path], *
     if familiarity is not None:
         q = familiarity.block.get("quantile")
         cutoffs.update(familiarity.block.get("signal_cutoffs") or {})
-        cutoffs["ood_hidden"] = 1.0 if familiarity.has("hidden") else math.nan
+        for name, kind in (("ood_fused", "fused"), ("ood_image", "image"), ("ood_hidden", "hidden")):
+            cutoffs[name] = 1.0 if familiarity.has(kind) else math.nan
     else:
         q = None
     say(f"uncertainty: familiar {familiar}")

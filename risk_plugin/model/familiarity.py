@@ -34,7 +34,8 @@ import numpy as np
 from risk_plugin.errors import UserError
 
 FILE = "familiarity.safetensors"
-FEATURES = ("fused", "hidden")  # which features a fit reads (DPM.forward features_out)
+FEATURES = ("fused", "hidden", "image")  # which features a fit reads (DPM.forward features_out; image_statistics)
+SERVED = ("fused", "image")  # the kinds whose least familiar score is the served ood
 CLASS_SEP = "|"  # "fused|collision": the fit of one class of windows
 PART_SEP = "@"  # "fused@dash": the fit of one part of the features (one camera's)
 
@@ -44,6 +45,48 @@ def base_kind(key: str) -> str:
     return key.split(CLASS_SEP, 1)[0].split(PART_SEP, 1)[0]
 DEFAULT_COMPONENTS = 64
 DEFAULT_QUANTILE = 0.99
+
+# Per camera, what a window's pictures look like, whatever they show: a camera that went dark, blurred,
+# froze, died or turned to noise moves these before the fused features notice (docs/traffic.md §8:
+# dark pictures lie *closer* to the familiar features than familiar ones). Luminance is Rec. 601's.
+IMAGE_STATISTICS = ("luminance", "contrast", "log_gradient", "log_sharpness", "log_motion", "red_minus_blue",
+                    "green_minus_luminance")
+_EPS = 1e-3  # of a 0..1 luminance: one part in a thousand, below one grey level (1/255)
+
+
+def image_statistics(images: Any) -> np.ndarray:
+    """``images`` [B, K, T, 3, H, W] (uint8, as the model reads them; a torch tensor or an array) ->
+    [B, K * S] float32, camera-major, S = len(IMAGE_STATISTICS), each a mean over the window's T frames:
+
+    * ``luminance``: the mean of Y = 0.299 R + 0.587 G + 0.114 B, in 0..1;
+    * ``contrast``: the standard deviation of Y over the picture;
+    * ``log_gradient``: log(eps + mean |Y(x+1) - Y(x)| + mean |Y(y+1) - Y(y)|), the edge energy;
+    * ``log_sharpness``: log_gradient - log(eps + contrast): edges per unit of contrast (blur lowers it,
+      darkness does not);
+    * ``log_motion``: log(eps + mean |Y_t - Y_(t-1)|) over consecutive frames (a frozen camera: low;
+      pixel noise: high);
+    * ``red_minus_blue``, ``green_minus_luminance``: the colour cast, mean R - B and G - Y in 0..1.
+    """
+    x = images.detach().cpu().numpy() if hasattr(images, "detach") else np.asarray(images)
+    if x.ndim != 6 or x.shape[3] != 3:
+        raise ValueError(f"images must be [B, K, T, 3, H, W], got {list(x.shape)}")
+    rgb = x.astype(np.float32) / 255.0
+    r, g, b = rgb[:, :, :, 0], rgb[:, :, :, 1], rgb[:, :, :, 2]  # [B, K, T, H, W]
+    y = 0.299 * r + 0.587 * g + 0.114 * b
+    contrast = y.std(axis=(3, 4))  # [B, K, T]
+    gradient = np.abs(np.diff(y, axis=4)).mean(axis=(3, 4)) + np.abs(np.diff(y, axis=3)).mean(axis=(3, 4))
+    motion = np.abs(np.diff(y, axis=2)).mean(axis=(3, 4)) if y.shape[2] > 1 else np.zeros(y.shape[:2] + (1,))
+    stats = np.stack([y.mean(axis=(3, 4)).mean(axis=2), contrast.mean(axis=2),
+                      np.log(_EPS + gradient).mean(axis=2), (np.log(_EPS + gradient) - np.log(_EPS + contrast)).mean(axis=2),
+                      np.log(_EPS + motion).mean(axis=2), (r - b).mean(axis=(2, 3, 4)), (g - y).mean(axis=(2, 3, 4))],
+                     axis=2)  # [B, K, S]
+    return stats.reshape(stats.shape[0], -1).astype(np.float32)
+
+
+def image_columns(cameras: Any) -> dict[str, np.ndarray]:
+    """Each camera's columns of :func:`image_statistics` (camera-major)."""
+    s = len(IMAGE_STATISTICS)
+    return {cam: np.arange(k * s, (k + 1) * s) for k, cam in enumerate(cameras)}
 
 
 @dataclass(frozen=True)
@@ -143,6 +186,17 @@ class Familiarity:
         for k in keys:
             parts.setdefault(k.split(CLASS_SEP, 1)[0], []).append(k)
         return np.max([np.min([self.fits[k].score(x) for k in ks], axis=0) for ks in parts.values()], axis=0)
+
+    def ood(self, features: dict[str, Any]) -> np.ndarray:
+        """The served ``risk.ood``: the least familiar of the :data:`SERVED` kinds the fit has (the fused
+        features' score, and the pictures' where the fit has an image part). Features lacking a kind the
+        fit scores are refused: a run kept before the fit had it is judged by another score."""
+        kinds = [k for k in SERVED if self.has(k)]
+        missing = [k for k in kinds if k not in features]
+        if missing:
+            raise UserError(f"the familiarity fit scores {', '.join(missing)} features that these features lack "
+                            f"(kept by an older traffic-eval --features: run it again)")
+        return np.max([self.score(features, k) for k in kinds], axis=0)
 
 
 def fit_familiarity(rows: dict[str, list[np.ndarray]], *, components: int = DEFAULT_COMPONENTS,
@@ -257,5 +311,7 @@ def camera_columns(model_config: Any) -> dict[str, np.ndarray]:
 
 
 def feature_dims(model: Any) -> dict[str, int]:
-    """The width of each feature kind ``model`` (a DPM) writes into ``features_out``."""
-    return {"fused": int(model.head_fc.in_features), "hidden": int(model.head_fc.out_features)}
+    """The width of each feature kind ``model`` (a DPM) gives: ``features_out``'s and its pictures'
+    :func:`image_statistics`."""
+    return {"fused": int(model.head_fc.in_features), "hidden": int(model.head_fc.out_features),
+            "image": len(IMAGE_STATISTICS) * len(tuple(model.config.cameras))}

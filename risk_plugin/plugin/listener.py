@@ -333,6 +333,10 @@ class RiskPlugin(StepListener):
                            masks=None if self._fresh_masks else self._mask_bank, features_out=features,
                            conv_fill=self._ablation.conv_fill)
         estimates = self._summarize(probs.numpy())
+        if features is not None:  # what the pictures look like (a dark, blurred or dead camera), as the model saw them
+            from risk_plugin.model.familiarity import image_statistics
+
+            features["image"] = torch.from_numpy(image_statistics(images))
         extra = self._uncertainty(batch, features, frame, len(ready))
         latency_ms = (time.perf_counter() - t0) * 1000.0
         if self.feature_sink is not None and features:
@@ -387,7 +391,7 @@ class RiskPlugin(StepListener):
         out: dict[str, np.ndarray] = {}
         fam = self._familiarity
         if fam is not None and features:
-            out["ood"] = fam.score(features, "fused")
+            out["ood"] = fam.ood(features)
         for name in self.cfg.signals:
             if name == "ood_hidden":
                 out[name] = fam.score(features, "hidden") if fam is not None and features and fam.has("hidden") \
