@@ -195,13 +195,15 @@ class FeatureKeeper:
         self.vehicle_id: list[str] = []
 
     def __call__(self, now: float, ids: list[str], features: dict[str, np.ndarray]) -> None:
-        for k in self.parts:
-            self.parts[k].append(features[k].astype(np.float16))
+        for k in self.parts:  # the wide features in half precision; the few image statistics in full (a colour
+            # cast of 1e-4 with a spread of 1e-4 is lost in float16's steps)
+            self.parts[k].append(features[k].astype(np.float32 if k == "image" else np.float16))
         self.time_s.append(np.full(len(ids), now))
         self.vehicle_id.extend(ids)
 
     def save(self, path: Path) -> None:
-        """``path`` (.npz): fused and hidden [N, D] float16, time_s, vehicle_id; written atomically."""
+        """``path`` (.npz): fused and hidden [N, D] float16, image [N, 7 x cameras] float32, time_s,
+        vehicle_id; written atomically."""
         import io
 
         from risk_plugin.files import atomic_write_bytes

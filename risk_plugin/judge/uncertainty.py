@@ -157,6 +157,7 @@ def fit_from_evals(model_dir: str | Path, evals: Sequence[str | Path], *, compon
         FEATURES,
         PART_SEP,
         Familiarity,
+        calibrate_served,
         camera_columns,
         fit_familiarity,
         image_columns,
@@ -212,6 +213,9 @@ def fit_from_evals(model_dir: str | Path, evals: Sequence[str | Path], *, compon
                           provenance={"fitted_on": [str(Path(e)) for e in evals], "nets": nets, "classes": classes,
                                       "factories": [_factory_of(e) for e in evals],
                                       "parts": sorted(columns) if per_camera else ["all"]})
+    # the served ood, the least familiar of its parts, cut where one part is: at the quantile of these windows
+    fam = calibrate_served(fam, (feats for e in evals for _, feats in eval_features(e, weights_sha256=sha)),
+                           quantile=quantile)
     block = {**fam.block, "signal_cutoffs": {s: float(np.quantile(np.concatenate(v), quantile))
                                              for s, v in logged.items() if sum(map(len, v))}}
     return Familiarity(fam.fits, block)

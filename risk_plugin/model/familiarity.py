@@ -230,6 +230,21 @@ def fit_familiarity(rows: dict[str, list[np.ndarray]], *, components: int = DEFA
     return Familiarity(fits, block)
 
 
+def calibrate_served(fam: Familiarity, windows: Any, *, quantile: float) -> Familiarity:
+    """The fit with every :data:`SERVED` part's threshold scaled by one factor, so that the served
+    :meth:`Familiarity.ood` (the least familiar of several parts, each cut at its own ``quantile``) is
+    at or above 1 on ``1 - quantile`` of the fitted ``windows`` (an iterable of feature dicts), as one
+    part's score is: ``ood >= 1`` keeps its meaning however many parts there are. The parts keep their
+    weights relative to each other; the factor goes into the block as ``served_scale``."""
+    scores = np.concatenate([fam.ood(w) for w in windows])
+    if not len(scores):
+        raise UserError("no windows to calibrate the served familiarity on")
+    scale = float(np.quantile(scores, quantile))
+    fits = {k: (GaussianFit(f.mean, f.components, f.variances, f.residual_variance, f.threshold_d2 * scale, f.index)
+                if base_kind(k) in SERVED else f) for k, f in fam.fits.items()}
+    return Familiarity(fits, {**fam.block, "served_scale": scale})
+
+
 def to_tensors(fam: Familiarity) -> dict[str, Any]:
     import torch
 

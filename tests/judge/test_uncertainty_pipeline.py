@@ -42,6 +42,7 @@ def test_features_fit_serve_and_judge(tmp_path, tiny_model_dir, one_torch_thread
         assert z["vehicle_id"].tolist() == dpm.column("vehicle_id").to_pylist()
         assert np.allclose(z["time_s"], dpm.column("time_s").to_numpy())
         assert z["fused"].shape[0] == dpm.num_rows > 20 and z["hidden"].shape == (dpm.num_rows, 8)
+        assert z["image"].shape == (dpm.num_rows, 7)  # the one camera's image statistics
     gal = dpm.column("gal_std").to_numpy()
     assert np.isfinite(gal).all() and (gal >= 0).all()  # a spread over 2 Gal-scope passes per row
     ttc = log.filter(pc.equal(log.column("method"), "ttc"))
@@ -77,7 +78,13 @@ def test_features_fit_serve_and_judge(tmp_path, tiny_model_dir, one_torch_thread
     _eval(tmp_path / "fitted", tmp_path / "dark", image_fault="dark")
     res = judge_uncertainty(tmp_path / "fit", {"dark": tmp_path / "dark"}, familiarity=model.familiarity)
     sig = res["kinds"]["dark"]["signals"]
-    assert set(sig) == {"p_std", "mode", "gal_std", "ood", "ood_hidden"}
+    assert set(sig) == {"p_std", "mode", "gal_std", "ood", "ood_fused", "ood_image", "ood_hidden"}
+    # the pictures' statistics see a dark camera at once (its luminance is 0.3 of the familiar)
+    assert sig["ood_image"]["auroc"] > 0.99 and sig["ood_image"]["unfamiliar_above_cutoff"] > 0.99
+    # the served ood is the least familiar of the two parts
+    d_rows, _ = eval_rows(tmp_path / "dark", model.familiarity)
+    both = np.maximum(d_rows.column("ood_fused").to_numpy(), d_rows.column("ood_image").to_numpy())
+    assert np.allclose(d_rows.column("ood").to_numpy(), both)
     assert sig["gal_std"]["auroc"] is None  # the dark run did not log gal_std
     assert 0.0 <= sig["ood"]["auroc"] <= 1.0 and sig["ood"]["familiar_above_cutoff"] == pytest.approx(
         np.mean(offline >= 1.0))

@@ -311,7 +311,8 @@ def _features(model: DPM, batch) -> dict[str, torch.Tensor]:
 def test_features_are_what_the_head_reads(tiny_model_dir):
     model, _ = checkpoint.load(tiny_model_dir)
     # 1 camera x 4 filters x (32/8)^2 grid + 8 LSTM units; head_hidden 8
-    assert feature_dims(model) == {"fused": 1 * 4 * 4 * 4 + 8, "hidden": 8}
+    # and 7 image statistics of its one camera
+    assert feature_dims(model) == {"fused": 1 * 4 * 4 * 4 + 8, "hidden": 8, "image": 7}
     batch = _batch(6)
     d = _features(model, batch)
     assert d["fused"].shape == (6, 72) and d["hidden"].shape == (6, 8)
@@ -469,3 +470,84 @@ def test_checkpoint_save_takes_model_none_or_a_fit_for_familiarity(tmp_path, tin
     model, _ = checkpoint.load(tiny_model_dir)
     with pytest.raises(ValueError, match="familiarity must be"):
         checkpoint.save(tmp_path / "m", model, familiarity="yes")
+
+
+# -- what the pictures look like: image statistics by hand ----------------------------------------------
+def _window(frames) -> np.ndarray:
+    """[1, 1, T, 3, H, W] uint8 from T greyscale H x W frames (0..255)."""
+    f = np.asarray(frames, dtype=np.uint8)
+    return np.repeat(f[:, None], 3, axis=1)[None, None]
+
+
+def test_image_statistics_by_hand():
+    from risk_plugin.model.familiarity import IMAGE_STATISTICS, image_statistics
+
+    # two 2x2 grey frames: [[0, 255], [0, 255]] then the same one step brighter everywhere (51 = 0.2)
+    a = np.array([[0, 255], [0, 255]])
+    s = dict(zip(IMAGE_STATISTICS, image_statistics(_window([a, np.minimum(a + 51, 255)]))[0].tolist(), strict=True))
+    # luminance: frame 1 mean 0.5; frame 2 (51, 255, 51, 255)/255 = 0.6 -> 0.55
+    assert s["luminance"] == pytest.approx(0.55, abs=1e-6)
+    # contrast: frame 1 std 0.5, frame 2 std 0.4 -> 0.45
+    assert s["contrast"] == pytest.approx(0.45, abs=1e-6)
+    # edges: |dx| 1.0 (frame 1), 0.8 (frame 2); |dy| 0 -> mean of log(eps + 1.0) and log(eps + 0.8)
+    g1, g2 = np.log(1e-3 + 1.0), np.log(1e-3 + 0.8)
+    assert s["log_gradient"] == pytest.approx((g1 + g2) / 2, abs=1e-6)
+    assert s["log_sharpness"] == pytest.approx((g1 - np.log(1e-3 + 0.5) + g2 - np.log(1e-3 + 0.4)) / 2, abs=1e-6)
+    # motion: two of the four pixels moved by 0.2 -> mean |dY| 0.1
+    assert s["log_motion"] == pytest.approx(np.log(1e-3 + 0.1), abs=1e-6)
+    assert s["red_minus_blue"] == pytest.approx(0.0, abs=1e-7)  # grey: no colour cast
+    assert s["green_minus_luminance"] == pytest.approx(0.0, abs=1e-6)
+
+
+def test_image_statistics_are_camera_major_and_see_colour_darkness_and_blur():
+    from risk_plugin.model.familiarity import IMAGE_STATISTICS, image_columns, image_statistics
+    from risk_plugin.sim.image_faults import box_blur
+
+    rng = np.random.default_rng(0)
+    scene = rng.integers(0, 256, size=(2, 3, 16, 16), dtype=np.uint8)  # T=2 colour frames
+    red = scene.copy()
+    red[:, 0] = 255  # the red channel saturated
+    dark = (scene.astype(np.float32) * 0.3).round().astype(np.uint8)
+    blurred = np.stack([box_blur(f.transpose(1, 2, 0), 5).transpose(2, 0, 1) for f in scene])
+    stats = image_statistics(np.stack([scene, red, dark, blurred])[None])  # one window, 4 cameras
+    s = len(IMAGE_STATISTICS)
+    assert stats.shape == (1, 4 * s) and stats.dtype == np.float32
+    cols = image_columns(["plain", "red", "dark", "blurred"])
+    assert cols["red"].tolist() == list(range(s, 2 * s))
+    per = {cam: dict(zip(IMAGE_STATISTICS, stats[0, ix].tolist(), strict=True)) for cam, ix in cols.items()}
+    assert per["red"]["red_minus_blue"] > per["plain"]["red_minus_blue"] + 0.3
+    assert per["dark"]["luminance"] == pytest.approx(0.3 * per["plain"]["luminance"], rel=0.01)
+    # darkness scales edges and contrast alike: sharpness stays; a blur lowers it
+    assert per["dark"]["log_sharpness"] == pytest.approx(per["plain"]["log_sharpness"], abs=0.05)
+    assert per["blurred"]["log_sharpness"] < per["plain"]["log_sharpness"] - 0.5
+
+
+def test_image_statistics_refuse_a_wrong_layout():
+    from risk_plugin.model.familiarity import image_statistics
+
+    with pytest.raises(ValueError, match=r"\[B, K, T, 3, H, W\]"):
+        image_statistics(np.zeros((1, 2, 3, 8, 8), np.uint8))
+
+
+def test_served_ood_is_the_least_familiar_of_the_fused_features_and_the_pictures():
+    from risk_plugin.model.familiarity import Familiarity
+
+    def unit(dim):  # identity covariance, mean 0: score = |x|^2
+        return GaussianFit(np.zeros(dim), np.eye(dim)[:1], np.ones(1), 1.0, 1.0)
+
+    fam = Familiarity({"fused": unit(2), "image": unit(1), "hidden": unit(1)}, {})
+    feats = {"fused": np.array([[1.0, 0.0], [0.0, 0.5]]), "image": np.array([[0.5], [2.0]]),
+             "hidden": np.array([[9.0], [9.0]])}  # hidden is not served
+    assert fam.ood(feats).tolist() == pytest.approx([1.0, 4.0])
+    # features kept before the pictures were scored: refused, not judged by another score
+    with pytest.raises(UserError, match="image features that these features lack"):
+        fam.ood({"fused": feats["fused"]})
+    # a fit without an image part serves the fused score alone
+    assert Familiarity({"fused": unit(2)}, {}).ood({"fused": feats["fused"]}).tolist() == pytest.approx([1.0, 0.25])
+
+
+def test_feature_dims_count_the_image_statistics_per_camera(tiny_model_dir):
+    from risk_plugin.model.familiarity import IMAGE_STATISTICS
+
+    model, _ = checkpoint.load(tiny_model_dir)
+    assert feature_dims(model)["image"] == len(IMAGE_STATISTICS) * len(model.config.cameras)
