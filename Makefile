@@ -210,14 +210,14 @@ traffic-familiarity: $(STAMP)
 	  --out $(TRAFFIC)/model_familiar
 traffic-uncertainty: traffic-familiarity
 	$(VENV)/bin/risk-plugin traffic-eval --out $(TRAFFIC)/unc/fam12 --nets 12 --factory-seed 12 --junction-types $(TRAINED_TYPES) $(UNC_FLAGS)
-	$(VENV)/bin/risk-plugin traffic-eval --out $(TRAFFIC)/unc/allway12 --nets 8 --factory-seed 12 --junction-types allway_stop $(UNC_FLAGS)
+	$(VENV)/bin/risk-plugin traffic-eval --out $(TRAFFIC)/unc/allway12 --nets 4 --factory-seed 12 --junction-types allway_stop $(UNC_FLAGS)
 	$(VENV)/bin/risk-plugin traffic-eval --out $(TRAFFIC)/unc/osm --nets 3 --osm sumo_nets/town.osm $(UNC_FLAGS)
-	$(VENV)/bin/risk-plugin traffic-eval --out $(TRAFFIC)/unc/vclass12 --nets 8 --factory-seed 12 --junction-types $(TRAINED_TYPES) \
+	$(VENV)/bin/risk-plugin traffic-eval --out $(TRAFFIC)/unc/vclass12 --nets 4 --factory-seed 12 --junction-types $(TRAINED_TYPES) \
 	  --vehicle-mix bus:0.05,truck:0.1,bicycle:0.15,motorcycle:0.05 --equip-vclass all $(UNC_FLAGS)
-	$(VENV)/bin/risk-plugin traffic-eval --out $(TRAFFIC)/unc/tailgate12 --nets 8 --factory-seed 12 --junction-types $(TRAINED_TYPES) \
+	$(VENV)/bin/risk-plugin traffic-eval --out $(TRAFFIC)/unc/tailgate12 --nets 4 --factory-seed 12 --junction-types $(TRAINED_TYPES) \
 	  --careless-style tailgate $(UNC_FLAGS)
 	for fault in dark blur drop:dash noise; do \
-	  $(VENV)/bin/risk-plugin traffic-eval --out $(TRAFFIC)/unc/$$(echo $$fault | tr -d :)12 --nets 6 --factory-seed 12 \
+	  $(VENV)/bin/risk-plugin traffic-eval --out $(TRAFFIC)/unc/$$(echo $$fault | tr -d :)12 --nets 4 --factory-seed 12 \
 	    --junction-types $(TRAINED_TYPES) --image-fault $$fault $(UNC_FLAGS) || exit 1; done
 	$(VENV)/bin/risk-plugin uncertainty --model $(TRAFFIC)/model_familiar --familiar $(TRAFFIC)/unc/fam12 \
 	  --unfamiliar allway_stop=$(TRAFFIC)/unc/allway12,osm_town=$(TRAFFIC)/unc/osm,vehicle_classes=$(TRAFFIC)/unc/vclass12,tailgaters=$(TRAFFIC)/unc/tailgate12,dark=$(TRAFFIC)/unc/dark12,blur=$(TRAFFIC)/unc/blur12,dash_camera_dead=$(TRAFFIC)/unc/dropdash12,noise=$(TRAFFIC)/unc/noise12 \

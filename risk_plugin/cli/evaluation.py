@@ -535,6 +535,10 @@ def add_uncertainty(sub: argparse._SubParsersAction) -> None:
                    help="the unfamiliar kinds, each a traffic-eval directory, e.g. allway=runs/a,osm=runs/o")
     p.add_argument("--signals", type=csv_list, default=",".join(SIGNALS), help="signals to score (default: all)")
     p.add_argument("--truth", default="rule", help="the collisions the trade-off counts: rule, sumo or any")
+    p.add_argument("--score", default="served",
+                   help="what the guard judges: served (the warning head's score where the model has one) or p_mean")
+    p.add_argument("--fallback-hold", type=float, default=None,
+                   help="s a vehicle stays on TTC after an uncertain window in the offline fallback (default: run's, 2)")
     p.add_argument("--out", required=True, help="where uncertainty.md and .json go")
     p.add_argument("--card", action="store_true", help="also put the tables into --model's MODEL_CARD.md")
     p.add_argument("--json", action="store_true", help="print the result as one JSON object")
@@ -548,7 +552,7 @@ def _cmd_uncertainty(args: argparse.Namespace) -> int:
 
     from risk_plugin.errors import UserError
     from risk_plugin.files import atomic_write_text, check_output_dir
-    from risk_plugin.judge.uncertainty import SIGNALS, judge_uncertainty, uncertainty_markdown
+    from risk_plugin.judge.uncertainty import SCORES, SIGNALS, judge_uncertainty, uncertainty_markdown
     from risk_plugin.model.checkpoint import load
     from risk_plugin.model.shipped import resolve_model_dir
     from risk_plugin.sim.contacts import check_truth
@@ -556,6 +560,10 @@ def _cmd_uncertainty(args: argparse.Namespace) -> int:
     unknown = [s for s in args.signals if s not in SIGNALS]
     if unknown:
         raise UserError(f"unknown signal(s) {', '.join(unknown)}: choose from {', '.join(SIGNALS)}")
+    if args.score not in SCORES:
+        raise UserError(f"unknown --score {args.score!r}: one of {', '.join(SCORES)}")
+    if args.fallback_hold is not None and not 0.0 <= args.fallback_hold <= 3600.0:
+        raise UserError(f"--fallback-hold must be seconds in [0, 3600], got {args.fallback_hold}")
     check_truth(args.truth)
     out = check_output_dir(args.out, what="--out")
     model_dir = resolve_model_dir(args.model)
@@ -563,7 +571,8 @@ def _cmd_uncertainty(args: argparse.Namespace) -> int:
     if model.familiarity is None and {"ood", "ood_hidden"} & set(args.signals):
         print(f"uncertainty: {model_dir} has no familiarity fit: ood and ood_hidden are not scored", file=sys.stderr)
     res = judge_uncertainty(args.familiar, args.unfamiliar, familiarity=model.familiarity, truth=args.truth,
-                            signals=args.signals, log=lambda m: print(m, file=sys.stderr, flush=True))
+                            signals=args.signals, log=lambda m: print(m, file=sys.stderr, flush=True),
+                            fallback_hold_s=args.fallback_hold, score=args.score)
     from risk_plugin.cli.model import command_line
 
     res["command"] = command_line(args, ["risk-plugin", "uncertainty"])

@@ -138,6 +138,8 @@ def _add_plugin_args(p: argparse.ArgumentParser, *, model_field: str) -> None:
     option(p, "--fallback", field="PluginConfig.fallback", choices=("none", "ttc"),
            help="ttc: a vehicle whose window the model calls unfamiliar (risk.ood >= 1; needs a model with a "
                 "familiarity fit) brakes on SUMO's TTC instead of the DPM")
+    option(p, "--fallback-hold", type=float, field="PluginConfig.fallback_hold_s",
+           help="s: with --fallback ttc, a vehicle stays on TTC this long after its last unfamiliar window")
     uncertainty_options(p)
     option(p, "--react-quantile", type=float, field="PluginConfig.react_quantile_threshold",
            default_text="the model's (model.json serving.react_quantile_threshold), else 0.5",
@@ -175,7 +177,8 @@ def _plugin_config(args: argparse.Namespace) -> Any:
                         brake_release_s=args.brake_release,
                         ttc_threshold_s=args.ttc_threshold, ttc_baseline=not args.no_ttc,
                         baselines=csv_list(args.baselines), color_by_risk=not args.no_color, seed=args.seed, bf16=args.bf16,
-                        fresh_masks=args.fresh_masks, fallback=args.fallback, **uncertainty_fields(args))
+                        fresh_masks=args.fresh_masks, fallback=args.fallback, fallback_hold_s=args.fallback_hold,
+                        **uncertainty_fields(args))
 
 
 def _add_run(sub: argparse._SubParsersAction) -> None:

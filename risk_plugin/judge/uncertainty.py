@@ -37,6 +37,9 @@ SIGNALS = ("p_std", "mode", "gal_std", "ood", "ood_fused", "ood_image", "ood_hid
 FRAME_S = 0.05
 MIN_CLASS_ROWS = 20  # a class-conditional fit needs this many windows of a class
 SUMMARY_BUDGETS = (1, 2, 3, 5, 7, 10, 15, 20)  # per equipped hour: the part of the trade-off a user runs at
+# what the guard judges: "served", the warning head's score where the model has one (what run flags and
+# brakes on), else p_mean; "p_mean", the DPM's own score always
+SCORES = ("served", "p_mean")
 
 
 # -- reading traffic-eval directories -------------------------------------------------------------
@@ -107,7 +110,14 @@ def eval_rows(eval_dir: str | Path, familiarity: Any = None, *, label: str | Non
         ttc_at = {(v, round(float(t), 3)): bool(f) for v, t, f in zip(
             ttc.column("vehicle_id").to_pylist(), ttc.column("time_s").to_pylist(), ttc.column("flagged").to_pylist(),
             strict=True)}
+        warn = log.filter(pc.equal(log.column("method"), "warning"))  # the warning head's rows, where it has one
+        warn_at = {(v, round(float(t), 3)): (float(p), bool(f)) for v, t, p, f in zip(
+            warn.column("vehicle_id").to_pylist(), warn.column("time_s").to_pylist(), warn.column("p_mean").to_pylist(),
+            warn.column("flagged").to_pylist(), strict=True)}
+        at = [warn_at.get((v, round(float(t), 3)), (math.nan, False)) for v, t in zip(vids, times, strict=True)]
         cols: dict[str, Any] = {
+            "warn_score": pa.array([a[0] for a in at], pa.float64()),
+            "warn_flagged": pa.array([a[1] for a in at], pa.bool_()),
             "ttc_flag": pa.array([ttc_at.get((v, round(float(t), 3)), False) for v, t in zip(vids, times, strict=True)]),
             "vclass": pa.array([vehicle_class(v) for v in vids]),
             "net": pa.array([net_id] * len(vids), pa.string()),
@@ -351,8 +361,26 @@ def _ttc_alone(rows: Any, *, every: int) -> dict[str, Any]:
                               "mean_lead_s")}
 
 
+def held_uncertain(rows: Any, uncertain: np.ndarray, hold_s: float) -> np.ndarray:
+    """Per row, is its vehicle on the fallback: an uncertain window now or within the last ``hold_s``
+    seconds of that vehicle's windows (``run --fallback ttc --fallback-hold``; the served rule,
+    :func:`~risk_plugin.plugin.listener.unfamiliar_until`, applied to the rows in time order)."""
+    from risk_plugin.plugin.listener import unfamiliar_until
+
+    vids = rows.column("vehicle_id").to_pylist()
+    times = rows.column("time_s").to_numpy(zero_copy_only=False).astype(np.float64)
+    out = np.zeros(len(vids), dtype=bool)
+    until: dict[str, float] = {}
+    for i in np.lexsort((times, np.asarray(vids, dtype=object).astype(str))):
+        v = vids[i]
+        out[i], until[v] = unfamiliar_until(until.get(v, -math.inf), float(times[i]),
+                                            1.0 if uncertain[i] else 0.0, hold_s)
+    return out
+
+
 def judge_uncertainty(familiar: str | Path, unfamiliar: dict[str, str | Path], *, familiarity: Any = None,
-                      truth: str = "rule", signals: Sequence[str] = SIGNALS, log: Any = None) -> dict[str, Any]:
+                      truth: str = "rule", signals: Sequence[str] = SIGNALS, log: Any = None,
+                      fallback_hold_s: float | None = None, score: str = "served") -> dict[str, Any]:
     """See the module docstring: per kind and signal the detector's AUROC (and the share of unfamiliar /
     familiar windows above the cutoff); pooled, the guard and the fallback."""
     import pyarrow as pa
@@ -362,6 +390,8 @@ def judge_uncertainty(familiar: str | Path, unfamiliar: dict[str, str | Path], *
     say = log or (lambda m: None)
     if not unfamiliar:
         raise UserError("--unfamiliar names no kind=DIR")
+    if score not in SCORES:
+        raise UserError(f"unknown --score {score!r}: one of {', '.join(SCORES)}")
     cutoffs: dict[str, float] = {"ood": 1.0, "mode": 0.5}
     if familiarity is not None:
         q = familiarity.block.get("quantile")
@@ -374,6 +404,9 @@ def judge_uncertainty(familiar: str | Path, unfamiliar: dict[str, str | Path], *
     fam_rows, fam_report = eval_rows(familiar, familiarity, label="familiar")
     every = int(fam_report["config"]["plugin"]["every"])
     tau = float(fam_report["config"]["plugin"].get("flag_time_constant_s") or 0.0)
+    from risk_plugin.plugin.config import PluginConfig
+
+    hold = PluginConfig().fallback_hold_s if fallback_hold_s is None else float(fallback_hold_s)
     kinds: dict[str, Any] = {}
     pooled = [fam_rows]
     for kind, d in unfamiliar.items():
@@ -397,6 +430,15 @@ def judge_uncertainty(familiar: str | Path, unfamiliar: dict[str, str | Path], *
                              if np.isfinite(c) and np.isfinite(a).any() else None}
         kinds[kind] = {"dir": str(d), "rows": odd.num_rows, "signals": per_signal}
     everything = truth_rows(pa.concat_tables(pooled, promote_options="default"), truth)
+    warned = everything.column("warn_score").to_numpy(zero_copy_only=False).astype(np.float64)
+    if score == "served" and np.isfinite(warned).all() and len(warned):
+        # the model's warning head decides what is served: judge its score and flag, not p_mean's
+        everything = everything.set_column(everything.column_names.index("p_mean"), "p_mean", pa.array(warned))
+        everything = everything.set_column(everything.column_names.index("flagged"), "flagged",
+                                           everything.column("warn_flagged"))
+        judged, tau = "warning", 0.0
+    else:
+        judged = "dpm"
     guard: dict[str, Any] = {"all": _tradeoff(everything, every=every, time_constant_s=tau),
                              "ttc_alone": _ttc_alone(everything, every=every)}
     for s in signals:
@@ -408,12 +450,14 @@ def judge_uncertainty(familiar: str | Path, unfamiliar: dict[str, str | Path], *
         entry = {"cutoff": c, "share_uncertain": float(1.0 - certain.mean()),
                  "certain": _tradeoff(everything.filter(pa.array(certain)), every=every, time_constant_s=tau)}
         ttc_flag = everything.column("ttc_flag").to_numpy(zero_copy_only=False).astype(bool)
+        on_ttc = held_uncertain(everything, ~certain, hold)
         entry["fallback_ttc"] = _tradeoff(everything, every=every, time_constant_s=tau,
-                                          flag_at=lambda score, t, certain=certain, ttc=ttc_flag:
-                                          np.where(certain, score >= t, ttc))
+                                          flag_at=lambda score, t, on_ttc=on_ttc, ttc=ttc_flag:
+                                          np.where(on_ttc, ttc, score >= t))
+        entry["fallback_hold_s"] = hold
         entry["ranking"] = {"certain": _ranking(everything, certain), "uncertain": _ranking(everything, ~certain)}
         guard[s] = entry
-    return {"familiar": str(familiar), "truth": truth, "quantile": q, "cutoffs": cutoffs, "every": every,
+    return {"familiar": str(familiar), "truth": truth, "score": judged, "quantile": q, "cutoffs": cutoffs, "every": every,
             "flag_time_constant_s": tau, "familiar_rows": fam_rows.num_rows, "kinds": kinds, "guard": guard,
             "targets": targets(kinds, guard)}
 
@@ -477,13 +521,14 @@ def uncertainty_markdown(res: dict[str, Any]) -> str:
                 + " | ".join(f"{_f(pts[b]['share_warned_1s'], '.2f')} ({pts[b]['warned_1s']})" for b in budgets)
                 + f" | {_f(t['mean_share_warned_1s'], '.3f')} |")
 
-    lines.append(row("all (DPM)", g["all"]))
+    lines.append(row("all (" + ("the warning head" if res.get("score") == "warning" else "DPM p_mean") + ")", g["all"]))
     for s in signals:
         if s in g:
             lines.append(row(f"{s} < {g[s]['cutoff']:.4g} ({g[s]['share_uncertain']:.1%} uncertain)", g[s]["certain"]))
     for s in signals:
         if s in g:
-            lines.append(row(f"DPM, TTC where {s} ≥ cutoff", g[s]["fallback_ttc"]))
+            lines.append(row(f"DPM, TTC where {s} ≥ cutoff (held {g[s].get('fallback_hold_s', 0):g} s)",
+                             g[s]["fallback_ttc"]))
     lines += ["", "Is the risk worse where the signal says uncertain? The DPM's AUROC (and Brier score; mean p "
               "against the share of windows a collision follows within 5 s) on the windows on either side of the cutoff:",
               "", "| signal | certain windows | AUROC | Brier | mean p / share | uncertain windows | AUROC | Brier | "

@@ -86,11 +86,16 @@ class PluginConfig:
     # "ttc": a vehicle whose window the model calls unfamiliar (ood >= 1) brakes on SUMO's TTC instead
     # of the DPM (--react brake with the DPM as its source); "none": the DPM whatever its familiarity
     fallback: str = "none"
+    # once a window is unfamiliar, the vehicle stays on TTC this long (s) after its last unfamiliar window:
+    # a score that flickers around 1 would otherwise switch the brake's rule every prediction, and each
+    # switch can release a held brake or raise a new one (docs/traffic.md §8)
+    fallback_hold_s: float = 2.0
     # inputs withheld from the model, each replaced by its training average (risk_plugin/plugin/ablation.py:
     # cameras or one camera's name, ego, radar, road, conflict): what each input adds, for the ablation
     # table of the model card. Checked against the model's inputs by resolve_for_model
     ablate: tuple[str, ...] = ()
-    ADDED_AT_DEFAULT: ClassVar[tuple[str, ...]] = ("signals", "gal_samples", "image_fault", "fallback", "ablate")
+    ADDED_AT_DEFAULT: ClassVar[tuple[str, ...]] = ("signals", "gal_samples", "image_fault", "fallback",
+                                                    "fallback_hold_s", "ablate")
 
     def __post_init__(self) -> None:
         def bad(name: str, problem: str) -> FieldError:
@@ -107,6 +112,9 @@ class PluginConfig:
             raise bad("gal_samples", f"must be an integer in [2, 1000], got {self.gal_samples!r}")
         if self.fallback not in FALLBACKS:
             raise bad("fallback", f"must be one of {', '.join(FALLBACKS)}, got {self.fallback!r}")
+        if isinstance(self.fallback_hold_s, bool) or not isinstance(self.fallback_hold_s, (int, float)) \
+                or not 0.0 <= self.fallback_hold_s <= 3600.0:
+            raise bad("fallback_hold_s", f"must be seconds in [0, 3600], got {self.fallback_hold_s!r}")
         if self.fallback == "ttc" and not (self.ttc_baseline and "ttc" in self.baselines):
             raise bad("fallback", "ttc needs the TTC baseline (SSM device)")
         from risk_plugin.sim.image_faults import parse_fault

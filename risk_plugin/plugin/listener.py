@@ -63,6 +63,7 @@ class _Track:
     clear_since: float | None = None  # when a held vehicle's warning last cleared
     smoothed: tuple[float, float] | None = None  # (flag_time_constant_s average of p_mean, at time)
     warn_history: list = field(default_factory=list)  # the warning head's base rows of the last predictions
+    unfamiliar_until: float = -math.inf  # --fallback ttc: on TTC until then (unfamiliar_until)
     # its phase of --every: predicted on the frames f with (f + phase) % every == every - 1. Drawn from
     # its id, so the vehicles' predictions (and the drawing of their windows) spread over the frames
     # instead of all falling on one: a render worker then draws at an even pace
@@ -83,10 +84,11 @@ def hook_needs_images(hook: FrameHook | None) -> bool:
 FeatureSink = Callable[[float, list[str], dict[str, np.ndarray]], None]
 
 
-def brake_signals(cfg: PluginConfig, est: Any, *, flagged: bool, ttc_flag: bool, ood: float) -> tuple[bool, bool]:
+def brake_signals(cfg: PluginConfig, est: Any, *, flagged: bool, ttc_flag: bool, unfamiliar: bool) -> tuple[bool, bool]:
     """(trigger, hold) of the brake for one vehicle's prediction: what ``--react-source`` says, and with
-    ``--fallback ttc`` SUMO's TTC flag where the model calls the window unfamiliar (``ood >= 1``)."""
-    if cfg.react_source == "dpm" and cfg.fallback == "ttc" and ood >= 1.0:
+    ``--fallback ttc`` SUMO's TTC flag where the model calls the vehicle's window unfamiliar (``ood >= 1``
+    now or within the last ``fallback_hold_s``: :func:`unfamiliar_until`)."""
+    if cfg.react_source == "dpm" and cfg.fallback == "ttc" and unfamiliar:
         return ttc_flag, ttc_flag  # the model does not know this window: SUMO's TTC decides
     if cfg.react_source == "dpm":
         # Hysteresis: brake on a confident flag, hold while the vehicle is still flagged.
@@ -97,6 +99,14 @@ def brake_signals(cfg: PluginConfig, est: Any, *, flagged: bool, ttc_flag: bool,
             (est.p_mean if on == "p_mean" else est.p_q05) >= cfg.react_quantile_threshold
         return bool(trigger), flagged
     return ttc_flag, ttc_flag
+
+
+def unfamiliar_until(until: float, now: float, ood: float, hold_s: float) -> tuple[bool, float]:
+    """(is the vehicle unfamiliar now, until when it stays so): a window with ``ood >= 1`` makes it
+    unfamiliar for ``hold_s`` more seconds; NaN (no fit) never does."""
+    if ood >= 1.0:
+        until = max(until, now + hold_s)
+    return bool(ood >= 1.0 or now < until), until
 
 
 class RiskPlugin(StepListener):
@@ -380,7 +390,9 @@ class RiskPlugin(StepListener):
             if warning is not None:
                 self.log.append(time_s=now, vehicle_id=vid, method="warning", p_mean=warning, p_std=0.0, p_q05=warning,
                                 p_q95=warning, mode="certain", flagged=flagged, n_samples=0, latency_ms=0.0)
-            trigger, hold = brake_signals(self.cfg, est, flagged=flagged, ttc_flag=ttc_flag, ood=ood)
+            unfamiliar, track.unfamiliar_until = unfamiliar_until(track.unfamiliar_until, now, ood,
+                                                                  self.cfg.fallback_hold_s)
+            trigger, hold = brake_signals(self.cfg, est, flagged=flagged, ttc_flag=ttc_flag, unfamiliar=unfamiliar)
             if self.cfg.react == "brake":
                 self._react(vid, trigger, hold, by_id[vid].speed_mps, now)
         return dict(zip(ready, estimates, strict=True))

@@ -95,3 +95,32 @@ def test_familiarity_bad_numbers_are_one_line_before_any_work(tmp_path, flags, n
     rc, _, err = run_cli(["familiarity", "--evals", str(tmp_path / "nothing"), "--out", str(tmp_path / "out"), *flags])
     line = one_line_error(rc, err)
     assert named in line and not (tmp_path / "out").exists()
+
+
+def test_the_offline_fallback_holds_each_vehicle_as_the_served_rule_does():
+    import pyarrow as pa
+
+    from risk_plugin.judge.uncertainty import held_uncertain
+
+    # two vehicles interleaved, out of time order; a holds from its uncertain 1.0 s window until 3.0 s
+    rows = pa.table({"vehicle_id": ["a", "b", "a", "a", "b", "a", "a"],
+                     "time_s": [2.0, 0.5, 1.0, 0.5, 1.0, 3.0, 2.5]})
+    uncertain = np.array([False, True, True, False, False, False, False])
+    held = held_uncertain(rows, uncertain, 2.0)
+    # a: 0.5 no, 1.0 yes, 2.0 yes (held), 2.5 yes, 3.0 no; b: 0.5 yes, 1.0 yes (held)
+    assert held.tolist() == [True, True, True, False, True, False, True]
+    assert held_uncertain(rows, uncertain, 0.0).tolist() == uncertain.tolist()
+
+
+def test_uncertainty_bad_fallback_hold_is_one_line(tmp_path):
+    rc, _, err = run_cli(["uncertainty", "--familiar", str(tmp_path / "fam"), "--unfamiliar", f"osm={tmp_path}",
+                          "--fallback-hold", "-2", "--out", str(tmp_path / "out")])
+    assert "--fallback-hold must be seconds in [0, 3600], got -2.0" in one_line_error(rc, err)
+    assert not (tmp_path / "out").exists()
+
+
+def test_uncertainty_unknown_score_is_one_line(tmp_path):
+    rc, _, err = run_cli(["uncertainty", "--familiar", str(tmp_path / "fam"), "--unfamiliar", f"osm={tmp_path}",
+                          "--score", "p_max", "--out", str(tmp_path / "out")])
+    assert "unknown --score 'p_max': one of served, p_mean" in one_line_error(rc, err)
+    assert not (tmp_path / "out").exists()

@@ -88,6 +88,7 @@ def test_features_fit_serve_and_judge(tmp_path, tiny_model_dir, one_torch_thread
     assert sig["gal_std"]["auroc"] is None  # the dark run did not log gal_std
     assert 0.0 <= sig["ood"]["auroc"] <= 1.0 and sig["ood"]["familiar_above_cutoff"] == pytest.approx(
         np.mean(offline >= 1.0))
+    assert res["score"] == "dpm"  # the tiny model has no warning head: the guard judges p_mean
     g = res["guard"]
     assert g["all"]["rows"] == 2 * dpm.num_rows  # both evaluations pooled (no vehicle left out: no contacts)
     assert g["ood"]["certain"]["rows"] == round(g["all"]["rows"] * (1 - g["ood"]["share_uncertain"]))
@@ -102,16 +103,29 @@ def test_fallback_hands_the_brake_to_ttc_only_where_the_model_does_not_know():
     fb = PluginConfig(react="brake", react_quantile_threshold=0.5, fallback="ttc")
     # familiar window: the DPM decides, with or without the fallback
     for cfg in (dpm, fb):
-        assert brake_signals(cfg, est, flagged=True, ttc_flag=False, ood=0.5) == (True, True)
+        assert brake_signals(cfg, est, flagged=True, ttc_flag=False, unfamiliar=False) == (True, True)
     # unfamiliar window: with the fallback TTC decides both the trigger and the hold
-    assert brake_signals(fb, est, flagged=True, ttc_flag=False, ood=1.0) == (False, False)
+    assert brake_signals(fb, est, flagged=True, ttc_flag=False, unfamiliar=True) == (False, False)
     assert brake_signals(fb, SimpleNamespace(p_mean=0.0, p_q05=0.0), flagged=False, ttc_flag=True,
-                         ood=3.0) == (True, True)
-    assert brake_signals(dpm, est, flagged=True, ttc_flag=False, ood=3.0) == (True, True)
-    # no familiarity score (NaN) never falls back; a TTC source ignores the DPM whatever ood says
-    assert brake_signals(fb, est, flagged=True, ttc_flag=False, ood=math.nan) == (True, True)
+                         unfamiliar=True) == (True, True)
+    assert brake_signals(dpm, est, flagged=True, ttc_flag=False, unfamiliar=True) == (True, True)
+    # a TTC source ignores the DPM whatever ood says
     ttc = PluginConfig(react="brake", react_source="ttc", fallback="ttc")
-    assert brake_signals(ttc, est, flagged=True, ttc_flag=False, ood=0.1) == (False, False)
+    assert brake_signals(ttc, est, flagged=True, ttc_flag=False, unfamiliar=False) == (False, False)
+
+
+def test_an_unfamiliar_window_keeps_the_vehicle_on_ttc_for_the_hold():
+    from risk_plugin.plugin.listener import unfamiliar_until
+
+    until = -math.inf
+    seen = []
+    for now, ood in ((0.0, 0.5), (0.5, 1.2), (1.0, 0.3), (2.0, 0.3), (2.5, 0.3), (3.0, 1.0), (5.5, 0.2)):
+        u, until = unfamiliar_until(until, now, ood, 2.0)
+        seen.append(u)
+    # unfamiliar at 0.5 s: on TTC until 2.5 s (1.0 and 2.0 s), off at 2.5 s; again at 3.0 s until 5.0 s
+    assert seen == [False, True, True, True, False, True, False]
+    # no hold: only the unfamiliar windows themselves; NaN (no fit) never
+    assert [unfamiliar_until(-math.inf, 1.0, o, 0.0)[0] for o in (0.99, 1.0, math.nan)] == [False, True, False]
 
 
 def test_fallback_without_a_fit_is_refused_before_sumo_starts(tmp_path, tiny_model_dir):

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 
 import pytest
 
@@ -11,7 +12,7 @@ from risk_plugin.config import from_mapping, to_dict
 from risk_plugin.errors import FieldError
 from risk_plugin.plugin.config import PluginConfig
 
-NEW = ("signals", "gal_samples", "image_fault", "fallback", "ablate")
+NEW = ("signals", "gal_samples", "image_fault", "fallback", "fallback_hold_s", "ablate")
 
 
 @pytest.mark.parametrize("kwargs, field, words", [
@@ -27,6 +28,9 @@ NEW = ("signals", "gal_samples", "image_fault", "fallback", "ablate")
     ({"fallback": "ttc", "ttc_baseline": False}, "fallback", "TTC baseline"),
     ({"fallback": "ttc", "baselines": ("drac",)}, "fallback", "TTC baseline"),
     ({"ablate": ("radar", "")}, "ablate", "input groups"),
+    ({"fallback_hold_s": -1.0}, "fallback_hold_s", "[0, 3600], got -1.0"),
+    ({"fallback_hold_s": True}, "fallback_hold_s", "got True"),
+    ({"fallback_hold_s": math.nan}, "fallback_hold_s", "got nan"),
 ])
 def test_bad_values_are_field_errors_naming_the_field(kwargs, field, words):
     with pytest.raises(FieldError) as info:
@@ -53,7 +57,8 @@ def test_saved_config_leaves_the_new_fields_out_at_their_defaults():
     # every older field is still written
     assert set(saved) == {f.name for f in dataclasses.fields(PluginConfig)} - set(NEW)
     # the defaults given explicitly are still the defaults: left out too
-    assert to_dict(PluginConfig(signals=(), gal_samples=10, image_fault="none", fallback="none", ablate=())) == saved
+    assert to_dict(PluginConfig(signals=(), gal_samples=10, image_fault="none", fallback="none", fallback_hold_s=2.0,
+                                ablate=())) == saved
     # and the old dict builds the same config
     assert from_mapping(PluginConfig, saved) == PluginConfig()
 
@@ -63,6 +68,7 @@ def test_saved_config_leaves_the_new_fields_out_at_their_defaults():
     ("gal_samples", 20, 20),
     ("image_fault", "dark", "dark"),
     ("fallback", "ttc", "ttc"),
+    ("fallback_hold_s", 0.5, 0.5),
 ])
 def test_saved_config_holds_a_new_field_once_set(field, value, written):
     cfg = PluginConfig(**{field: value})
