@@ -197,14 +197,14 @@ traffic-decision: $(STAMP)
 	$(VENV)/bin/risk-plugin contacts $(TRAFFIC)/eval12 --out $(TRAFFIC)/contacts --per-kind 6
 
 # Issue 33: the traffic model's familiarity (risk.ood) and the uncertainty evaluation (docs/traffic.md §8).
-# The fit: the fused features of 16 nets of factory seed 20 (the trained junction types; no model has run them);
+# The fit: the fused features and the pictures' statistics of 8 nets of factory seed 20 (the trained junction types; no model has run them);
 # judged on seed 12 (familiar: the trained types) against unfamiliar kinds of input.
 # (gal_std, the Gal-scope spread, is left out since it bought nothing as a detector at 5x a prediction's cost:
 # add UNC_SIGNALS="--signals gal_std --gal-samples 8" to log it again)
 UNC_FLAGS = --end 200 --insert-until 180 --every 10 --samples 30 --features $(UNC_SIGNALS) --model $(or $(MODEL),traffic)
 TRAINED_TYPES = priority,traffic_light,right_before_left
 traffic-familiarity: $(STAMP)
-	$(VENV)/bin/risk-plugin traffic-eval --out $(TRAFFIC)/unc/fit20 --nets 16 --factory-seed 20 \
+	$(VENV)/bin/risk-plugin traffic-eval --out $(TRAFFIC)/unc/fit20 --nets 8 --factory-seed 20 \
 	  --junction-types $(TRAINED_TYPES) $(UNC_FLAGS)
 	$(VENV)/bin/risk-plugin familiarity --model $(or $(MODEL),traffic) --evals $(TRAFFIC)/unc/fit20 --per-camera \
 	  --out $(TRAFFIC)/model_familiar

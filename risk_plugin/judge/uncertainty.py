@@ -529,8 +529,9 @@ def uncertainty_markdown(res: dict[str, Any]) -> str:
         if s in g:
             lines.append(row(f"DPM, TTC where {s} ≥ cutoff (held {g[s].get('fallback_hold_s', 0):g} s)",
                              g[s]["fallback_ttc"]))
-    lines += ["", "Is the risk worse where the signal says uncertain? The DPM's AUROC (and Brier score; mean p "
-              "against the share of windows a collision follows within 5 s) on the windows on either side of the cutoff:",
+    judged = "the warning head's score" if res.get("score") == "warning" else "the DPM's p_mean"
+    lines += ["", f"Is the risk worse where the signal says uncertain? The AUROC of {judged} (and its Brier score; "
+              "its mean against the share of windows a collision follows within 5 s) on the windows on either side of the cutoff:",
               "", "| signal | certain windows | AUROC | Brier | mean p / share | uncertain windows | AUROC | Brier | "
               "mean p / share |", "|---|---|---|---|---|---|---|---|---|"]
     for s in signals:
