@@ -188,9 +188,9 @@ class FeatureKeeper:
     """The fused features of every prediction of one run, kept for ``risk-plugin familiarity``."""
 
     def __init__(self) -> None:
-        from risk_plugin.model.familiarity import FEATURES
+        from risk_plugin.model.familiarity import KEPT
 
-        self.parts: dict[str, list[np.ndarray]] = {k: [] for k in FEATURES}
+        self.parts: dict[str, list[np.ndarray]] = {k: [] for k in KEPT}
         self.time_s: list[np.ndarray] = []
         self.vehicle_id: list[str] = []
 

@@ -33,7 +33,7 @@ import numpy as np
 from risk_plugin.errors import UserError
 from risk_plugin.judge.calibrate import read_eval_report
 
-SIGNALS = ("p_std", "mode", "gal_std", "ood", "ood_fused", "ood_image", "ood_hidden")
+SIGNALS = ("p_std", "mode", "gal_std", "ood", "ood_fused", "ood_image", "ood_sensors", "ood_hidden")
 FRAME_S = 0.05
 MIN_CLASS_ROWS = 20  # a class-conditional fit needs this many windows of a class
 SUMMARY_BUDGETS = (1, 2, 3, 5, 7, 10, 15, 20)  # per equipped hour: the part of the trade-off a user runs at
@@ -125,8 +125,15 @@ def eval_rows(eval_dir: str | Path, familiarity: Any = None, *, label: str | Non
         if familiarity is not None:
             feats = _load_features(eval_dir / "runs" / f"{net_id}.features.npz")
             check_rows_match(feats, vids, times, f"{eval_dir}: net {net_id}")
+            if familiarity.sensor_columns:  # the sensor readings the fit scores: the log's, as served
+                missing = [c for c in familiarity.sensor_columns if c not in dpm.column_names]
+                if missing:
+                    raise UserError(f"{eval_dir}: net {net_id}'s risk log has no {missing[0]} column, which the "
+                                    f"familiarity fit reads")
+                feats["sensors"] = _columns(dpm, familiarity.sensor_columns)
             cols["ood"] = pa.array(familiarity.ood(feats))  # as served: the least familiar of fused and image
-            for name, kind in (("ood_fused", "fused"), ("ood_image", "image"), ("ood_hidden", "hidden")):
+            for name, kind in (("ood_fused", "fused"), ("ood_image", "image"), ("ood_sensors", "sensors"),
+                               ("ood_hidden", "hidden")):
                 cols[name] = pa.array(familiarity.score(feats, kind) if familiarity.has(kind) and kind in feats
                                       else np.full(len(vids), np.nan))
         for name, col in cols.items():
@@ -140,6 +147,17 @@ def eval_rows(eval_dir: str | Path, familiarity: Any = None, *, label: str | Non
     if not tables:
         raise UserError(f"{eval_dir}: no nets")
     return pa.concat_tables(tables, promote_options="default"), report
+
+
+def log_sensor_columns(rows: Any) -> tuple[str, ...]:
+    """The model's sensor columns (radar, road, conflicts) a risk log's rows carry, in their order."""
+    from risk_plugin.sim.frames import sensor_state_columns
+
+    return sensor_state_columns(tuple(rows.column_names))
+
+
+def _columns(rows: Any, columns: Sequence[str]) -> np.ndarray:
+    return np.stack([rows.column(c).to_numpy(zero_copy_only=False).astype(np.float64) for c in columns], axis=1)
 
 
 def signal_values(rows: Any, signal: str) -> np.ndarray:
@@ -166,6 +184,7 @@ def fit_from_evals(model_dir: str | Path, evals: Sequence[str | Path], *, compon
         CLASS_SEP,
         FEATURES,
         PART_SEP,
+        SERVED,
         Familiarity,
         calibrate_served,
         camera_columns,
@@ -178,8 +197,14 @@ def fit_from_evals(model_dir: str | Path, evals: Sequence[str | Path], *, compon
     rows: dict[str, list[np.ndarray]] = {}
     logged: dict[str, list[np.ndarray]] = {"p_std": [], "gal_std": []}  # the logged signals' cutoffs
     nets = 0
+    windows: list[dict[str, np.ndarray]] = []  # every net's features, for the served calibration
+    sensor_columns: tuple[str, ...] | None = None
     for e in evals:
-        table, _ = eval_rows(e)  # read once: the class labels and the logged signals
+        table, _ = eval_rows(e)  # read once: the class labels, the logged signals and the sensor readings
+        cols = log_sensor_columns(table)
+        if sensor_columns is not None and cols != sensor_columns:
+            raise UserError(f"{e} logged other sensor columns than the evaluations before it")
+        sensor_columns = cols
         for s, parts in logged.items():
             v = signal_values(table, s)
             parts.append(v[np.isfinite(v)])
@@ -190,9 +215,12 @@ def fit_from_evals(model_dir: str | Path, evals: Sequence[str | Path], *, compon
         times = table.column("time_s").to_numpy(zero_copy_only=False).astype(np.float64)
         for net_id, feats in eval_features(e, weights_sha256=sha):
             on = net_of == net_id
-            if per_class:
+            if per_class or cols:
                 check_rows_match(feats, [v for v, o in zip(vids, on, strict=True) if o], times[on],
                                  f"{e}: net {net_id}")
+            if cols:
+                feats["sensors"] = _columns(table, cols)[on]
+            windows.append({k: v for k, v in feats.items() if k in SERVED})
             pos = ahead[on]
             for k in FEATURES:
                 if k not in feats:  # kept before this kind was (no image statistics): fit what there is
@@ -221,11 +249,11 @@ def fit_from_evals(model_dir: str | Path, evals: Sequence[str | Path], *, compon
                     rows[part], indexes[part] = arrays, ix
     fam = fit_familiarity(rows, components=components, quantile=quantile, indexes=indexes,
                           provenance={"fitted_on": [str(Path(e)) for e in evals], "nets": nets, "classes": classes,
+                                      **({"sensor_columns": list(sensor_columns)} if sensor_columns else {}),
                                       "factories": [_factory_of(e) for e in evals],
                                       "parts": sorted(columns) if per_camera else ["all"]})
     # the served ood, the least familiar of its parts, cut where one part is: at the quantile of these windows
-    fam = calibrate_served(fam, (feats for e in evals for _, feats in eval_features(e, weights_sha256=sha)),
-                           quantile=quantile)
+    fam = calibrate_served(fam, windows, quantile=quantile)
     block = {**fam.block, "signal_cutoffs": {s: float(np.quantile(np.concatenate(v), quantile))
                                              for s, v in logged.items() if sum(map(len, v))}}
     return Familiarity(fam.fits, block)
@@ -283,15 +311,19 @@ def fit_card_section(block: dict[str, Any]) -> str:
                                                           f", junction types {', '.join(f['junction_types'])}")
         for f in block.get("factories", [])) or ", ".join(block["fitted_on"])
     classes = block.get("classes", [])
+    pictures = (", one of the pictures' statistics (luminance, contrast, edges, sharpness, motion, colour cast)"
+                if any(k.startswith("image") for k in block["features"]) else "")
+    sensors = f", one of the {len(block['sensor_columns'])} sensor readings" if block.get("sensor_columns") else ""
     return (f"## Familiarity (risk.ood)\n\n`{block.get('command', '')}`\n\n"
             f"A probabilistic-PCA Gaussian ({block['components']} components"
             f"{', one per class: ' + ' and '.join(classes) if len(classes) > 1 else ''}"
             f"{', one per camera: ' + ', '.join(block['parts']) if len(block.get('parts', [])) > 1 else ''}"
-            f"{' scored by the least familiar' if len(block.get('parts', [])) > 1 else ''}) of the fused features of "
-            f"{block['rows']} windows ({nets}; traffic-eval --features runs of this model); `risk.ood` is each "
-            f"window's Mahalanobis distance over the {block['quantile']:g} quantile of those windows' own: "
-            f"`risk.ood >= 1` is a window less familiar than {block['quantile']:.0%} of them. What it detects and "
-            f"what it does not: `risk-plugin uncertainty`.\n")
+            f"{' scored by the least familiar' if len(block.get('parts', [])) > 1 else ''}) of the fused features"
+            f"{pictures}{sensors} of {block['rows']} windows ({nets}; traffic-eval --features runs of this model); "
+            f"`risk.ood` is each window's Mahalanobis distance under its least familiar part over that part's "
+            f"{block['quantile']:g} quantile of those windows' own, scaled so that `risk.ood >= 1` is a window less "
+            f"familiar than {block['quantile']:.0%} of them. What it detects and what it does not: "
+            f"`risk-plugin uncertainty`.\n")
 
 
 # -- judging ------------------------------------------------------------------------------------------
@@ -396,7 +428,8 @@ def judge_uncertainty(familiar: str | Path, unfamiliar: dict[str, str | Path], *
     if familiarity is not None:
         q = familiarity.block.get("quantile")
         cutoffs.update(familiarity.block.get("signal_cutoffs") or {})
-        for name, kind in (("ood_fused", "fused"), ("ood_image", "image"), ("ood_hidden", "hidden")):
+        for name, kind in (("ood_fused", "fused"), ("ood_image", "image"), ("ood_sensors", "sensors"),
+                           ("ood_hidden", "hidden")):
             cutoffs[name] = 1.0 if familiarity.has(kind) else math.nan
     else:
         q = None

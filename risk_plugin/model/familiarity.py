@@ -34,8 +34,11 @@ import numpy as np
 from risk_plugin.errors import UserError
 
 FILE = "familiarity.safetensors"
-FEATURES = ("fused", "hidden", "image")  # which features a fit reads (DPM.forward features_out; image_statistics)
-SERVED = ("fused", "image")  # the kinds whose least familiar score is the served ood
+# which features a fit reads: DPM.forward's features_out (fused, hidden), the pictures' image_statistics, and
+# the model's sensor readings at the prediction frame (radar, road, conflicts: the columns the block names)
+FEATURES = ("fused", "hidden", "image", "sensors")
+SERVED = ("fused", "image", "sensors")  # the kinds whose least familiar score is the served ood
+KEPT = ("fused", "hidden", "image")  # what traffic-eval --features keeps (the sensors are in the risk log)
 CLASS_SEP = "|"  # "fused|collision": the fit of one class of windows
 PART_SEP = "@"  # "fused@dash": the fit of one part of the features (one camera's)
 
@@ -170,6 +173,11 @@ class Familiarity:
     fits: dict[str, GaussianFit]
     block: dict[str, Any]  # the model.json "familiarity" block (provenance, quantile, components)
 
+    @property
+    def sensor_columns(self) -> tuple[str, ...]:
+        """The sensor columns a ``sensors`` fit reads, in its order (the block's ``sensor_columns``)."""
+        return tuple(self.block.get("sensor_columns") or ())
+
     def keys_of(self, kind: str) -> list[str]:
         return [k for k in self.fits if base_kind(k) == kind]
 
@@ -281,6 +289,11 @@ def load_familiarity(directory: str | Path, block: Any, *, feature_dims: dict[st
     from risk_plugin.files import read_sidecar
 
     path = Path(directory) / FILE
+    sensors = block.get("sensor_columns")
+    if sensors is not None and (not isinstance(sensors, list) or not sensors
+                                or not all(isinstance(c, str) and c for c in sensors) or len(set(sensors)) != len(sensors)):
+        raise UserError(f"model.json: familiarity.sensor_columns must be a list of distinct column names, got {sensors!r}")
+    feature_dims = {**feature_dims, "sensors": len(sensors or ())}
     data = read_sidecar(directory, FILE, block, "a familiarity fit")
     try:
         tensors = {k: v.numpy().astype(np.float64) for k, v in st_load(data).items()}

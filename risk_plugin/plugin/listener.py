@@ -188,6 +188,14 @@ class RiskPlugin(StepListener):
                 self.warnings.append(f"risk.flag is the model's warning head's (risk.warn >= {self._warning.threshold:.4g}): "
                                      f"--flag-threshold {config.flag_threshold:g} sets only the DPM's own flag "
                                      f"(the log's dpm rows)")
+        fam_sensors = self._familiarity.sensor_columns if self._familiarity is not None else ()
+        if any(c not in self.sensor_columns for c in fam_sensors):
+            from risk_plugin.errors import UserError
+
+            raise UserError(f"the model's familiarity fit reads sensor column "
+                            f"{next(c for c in fam_sensors if c not in self.sensor_columns)}, which the model does "
+                            f"not sense (model.json familiarity.sensor_columns)")
+        self._fam_sensor_index = np.asarray([served.index(c) for c in fam_sensors], dtype=np.int64)
         if self._warning is not None:  # where the head's sensor columns sit in the served row
             self._warn_sensor_index = np.asarray([served.index(c) for c in self._warning.columns], dtype=np.int64)
         fitted_s = (self._warning.block.get("eval_interval_s") if self._warning is not None else None)
@@ -347,6 +355,9 @@ class RiskPlugin(StepListener):
             from risk_plugin.model.familiarity import image_statistics
 
             features["image"] = torch.from_numpy(image_statistics(images))
+            if len(self._fam_sensor_index):  # the prediction frame's readings, as the log has them
+                features["sensors"] = torch.from_numpy(np.stack([self.tracks[v].frames[-1][2][self._fam_sensor_index]
+                                                                 for v in ready]))
         extra = self._uncertainty(batch, features, frame, len(ready))
         latency_ms = (time.perf_counter() - t0) * 1000.0
         if self.feature_sink is not None and features:

@@ -136,3 +136,21 @@ def test_fallback_without_a_fit_is_refused_before_sumo_starts(tmp_path, tiny_mod
         run(RunConfig(scenario="from_right", model=str(tiny_model_dir), log=str(log),
                       plugin=PluginConfig(samples=2, react="brake", fallback="ttc")))
     assert not log.exists()
+
+
+def test_a_fit_reading_a_sensor_the_model_lacks_is_refused_before_the_log(tmp_path, tiny_model_dir):
+    from risk_plugin.model import checkpoint
+    from risk_plugin.model.familiarity import feature_dims, fit_familiarity
+    from risk_plugin.plugin.run import RunConfig, run
+
+    model, meta = checkpoint.load(tiny_model_dir)
+    rng = np.random.default_rng(0)
+    fam = fit_familiarity({"fused": [rng.normal(size=(50, feature_dims(model)["fused"]))],
+                           "sensors": [rng.normal(size=(50, 1))]}, components=2, quantile=0.9,
+                          provenance={"sensor_columns": ["radar_range_m"]})  # the tiny model has no radar
+    fitted = checkpoint.save(tmp_path / "fitted", model, {k: v for k, v in meta.items() if k not in checkpoint.RESERVED},
+                             familiarity=fam)
+    log = tmp_path / "risk.parquet"
+    with pytest.raises(UserError, match="familiarity fit reads sensor column radar_range_m, which the model does not sense"):
+        run(RunConfig(scenario="from_right", model=str(fitted), log=str(log), plugin=PluginConfig(samples=2)))
+    assert not log.exists()

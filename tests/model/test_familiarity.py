@@ -551,3 +551,34 @@ def test_feature_dims_count_the_image_statistics_per_camera(tiny_model_dir):
 
     model, _ = checkpoint.load(tiny_model_dir)
     assert feature_dims(model)["image"] == len(IMAGE_STATISTICS) * len(model.config.cameras)
+
+
+def _sensor_fit(columns):
+    rng = np.random.default_rng(3)
+    return fit_familiarity({"fused": [rng.normal(size=(200, 72))], "sensors": [rng.normal(size=(200, len(columns)))]},
+                           components=4, quantile=0.9, provenance={"sensor_columns": list(columns)})
+
+
+def test_a_sensor_fit_names_its_columns_and_round_trips(tmp_path):
+    fam = _sensor_fit(["radar_range_m", "link_stop"])
+    assert fam.sensor_columns == ("radar_range_m", "link_stop")
+    block = save_familiarity(tmp_path, fam)
+    back = load_familiarity(tmp_path, block, feature_dims={"fused": 72})  # the width comes from the block
+    x = {"fused": np.zeros((3, 72)), "sensors": np.array([[0.0, 0.0], [0.0, 5.0], [0.0, 0.0]])}
+    assert np.allclose(back.score(x, "sensors"), fam.score(x, "sensors"), rtol=1e-5)
+    assert back.ood(x)[1] > back.ood(x)[0]  # the unusual sensor reading is the less familiar window
+    with pytest.raises(UserError, match="sensors features that these features lack"):
+        back.ood({"fused": x["fused"]})
+
+
+@pytest.mark.parametrize("columns", [[], "link_stop", ["a", "a"], ["a", ""], [1]])
+def test_bad_sensor_columns_are_refused_in_one_line(tmp_path, columns):
+    block = save_familiarity(tmp_path, _sensor_fit(["a", "b"]))
+    with pytest.raises(UserError, match="familiarity.sensor_columns must be a list of distinct column names"):
+        load_familiarity(tmp_path, {**block, "sensor_columns": columns}, feature_dims={"fused": 72})
+
+
+def test_a_sensor_fit_of_another_width_than_its_columns_is_refused(tmp_path):
+    block = save_familiarity(tmp_path, _sensor_fit(["a", "b"]))
+    with pytest.raises(UserError, match="'sensors' fit is for 2-wide features, the model's are 3"):
+        load_familiarity(tmp_path, {**block, "sensor_columns": ["a", "b", "c"]}, feature_dims={"fused": 72})
