@@ -10,7 +10,7 @@ STAMP := $(VENV)/.installed
 .PHONY: venv demo test test-all lint clean traffic-data traffic-train traffic-calibrate traffic-eval traffic-pool \
 	traffic-recalibrate traffic-model traffic-brake-rule traffic-closed-loop traffic-decision \
 	traffic-familiarity traffic-uncertainty traffic-warning traffic-ablation traffic-closed-loop-31 \
-	traffic-closed-loop-33
+	traffic-closed-loop-33 traffic-fallback-loop
 
 $(STAMP): pyproject.toml Makefile
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -221,7 +221,22 @@ traffic-uncertainty: traffic-familiarity
 	    --junction-types $(TRAINED_TYPES) --image-fault $$fault $(UNC_FLAGS) || exit 1; done
 	$(VENV)/bin/risk-plugin uncertainty --model $(TRAFFIC)/model_familiar --familiar $(TRAFFIC)/unc/fam12 \
 	  --unfamiliar allway_stop=$(TRAFFIC)/unc/allway12,osm_town=$(TRAFFIC)/unc/osm,vehicle_classes=$(TRAFFIC)/unc/vclass12,tailgaters=$(TRAFFIC)/unc/tailgate12,dark=$(TRAFFIC)/unc/dark12,blur=$(TRAFFIC)/unc/blur12,dash_camera_dead=$(TRAFFIC)/unc/dropdash12,noise=$(TRAFFIC)/unc/noise12 \
-	  --signals p_std,mode,ood,ood_fused,ood_image,ood_hidden --out $(TRAFFIC)/unc/judged
+	  --signals p_std,mode,ood,ood_fused,ood_image,ood_sensors,ood_hidden --card --out $(TRAFFIC)/unc/judged
+
+# The fallback in the closed loop: three familiar nets of fam12, their cameras as rendered and all dark; braking on
+# the model alone, on TTC alone, and on the model with --fallback ttc (docs/experiments/ood-pictures-2026-12-24)
+FB_NETS = $(foreach n,grid-0000 junction-0011 random-0010,$(TRAFFIC)/unc/fam12/nets/$(n)/scenario.sumocfg)
+FB_FLAGS = --seeds 0 --equip-probability 0.4 --end 200 --samples 30 --every 10 --no-progress --react brake
+traffic-fallback-loop: $(STAMP)
+	$(VENV)/bin/risk-plugin sweep --out $(TRAFFIC)/fb_loop/s1 --sumocfg $(FB_NETS) $(FB_FLAGS) --model $(or $(MODEL),traffic) \
+	  --variants none,dpm,ttc
+	$(VENV)/bin/risk-plugin sweep --out $(TRAFFIC)/fb_loop/s3_dark --sumocfg $(FB_NETS) $(FB_FLAGS) --model $(or $(MODEL),traffic) \
+	  --variants dpm --image-fault dark
+	$(VENV)/bin/risk-plugin sweep --out $(TRAFFIC)/fb_loop/s2_fb --sumocfg $(FB_NETS) $(FB_FLAGS) --model $(or $(MODEL),traffic) \
+	  --variants dpm --fallback ttc
+	$(VENV)/bin/risk-plugin sweep --out $(TRAFFIC)/fb_loop/s4_dark_fb --sumocfg $(FB_NETS) $(FB_FLAGS) --model $(or $(MODEL),traffic) \
+	  --variants dpm --fallback ttc --image-fault dark
+	$(VENV)/bin/python docs/experiments/ood-pictures-2026-12-24/closed_loop_table.py $(TRAFFIC)/fb_loop
 
 # Issue 31: the warning head (risk_plugin/model/warning.py), reading the conflict sensor besides. Fitted on 52 nets:
 # the uncertainty evaluations' nets (factory seeds 20 and 12) run again as served now (each vehicle's own prediction

@@ -154,3 +154,33 @@ def test_a_fit_reading_a_sensor_the_model_lacks_is_refused_before_the_log(tmp_pa
     with pytest.raises(UserError, match="familiarity fit reads sensor column radar_range_m, which the model does not sense"):
         run(RunConfig(scenario="from_right", model=str(fitted), log=str(log), plugin=PluginConfig(samples=2)))
     assert not log.exists()
+
+
+def test_the_shipped_fit_served_in_sumo_equals_its_offline_score(tmp_path):
+    """The shipped model's risk.ood (fused features, pictures and sensor readings) as served in SUMO is
+    the score the judge computes from the kept features and the log's sensor columns."""
+    from risk_plugin.judge.traffic_eval import FeatureKeeper
+    from risk_plugin.judge.uncertainty import _columns
+    from risk_plugin.model.checkpoint import load
+    from risk_plugin.model.shipped import shipped_model_dir
+    from risk_plugin.plugin.run import RunConfig, run
+    from risk_plugin.sim.equip import EquipPolicy
+    from tests.helpers import build_tiny_net
+
+    fam = load(shipped_model_dir())[0].familiarity
+    assert {k.split("@")[0] for k in fam.fits} >= {"fused", "image", "sensors"} and len(fam.sensor_columns) == 26
+    keeper = FeatureKeeper()
+    log = tmp_path / "risk.parquet"
+    run(RunConfig(sumocfg=str(build_tiny_net(tmp_path / "net")), model="traffic", end_s=20.0, log=str(log),
+                  plugin=PluginConfig(samples=4, every=10), equip=EquipPolicy(probability=1.0, seed=0)),
+        feature_sink=keeper)
+    keeper.save(tmp_path / "f.npz")
+    table = read_log(log)
+    dpm = table.filter(pc.equal(table.column("method"), "dpm"))
+    with np.load(tmp_path / "f.npz") as z:
+        feats = {k: z[k] for k in z.files}
+    assert feats["vehicle_id"].tolist() == dpm.column("vehicle_id").to_pylist() and dpm.num_rows > 10
+    feats["sensors"] = _columns(dpm, fam.sensor_columns)
+    served = dpm.column("ood").to_numpy()
+    # the kept fused features are float16: the scores agree to a few parts in a thousand
+    assert np.allclose(served, fam.ood(feats), rtol=5e-3, atol=1e-4)
