@@ -73,16 +73,18 @@ def image_statistics(images: Any) -> np.ndarray:
     x = images.detach().cpu().numpy() if hasattr(images, "detach") else np.asarray(images)
     if x.ndim != 6 or x.shape[3] != 3:
         raise ValueError(f"images must be [B, K, T, 3, H, W], got {list(x.shape)}")
-    rgb = x.astype(np.float32) / 255.0
-    r, g, b = rgb[:, :, :, 0], rgb[:, :, :, 1], rgb[:, :, :, 2]  # [B, K, T, H, W]
-    y = 0.299 * r + 0.587 * g + 0.114 * b
+    # luminance straight from the bytes, and the colour means from the channel means (mean(R - B) = mean R -
+    # mean B): no float copy of every channel (a third of a prediction's time, measured, for 16 vehicles)
+    y = np.einsum("bktchw,c->bkthw", x, np.asarray([0.299, 0.587, 0.114], np.float32) / np.float32(255.0),
+                  dtype=np.float32)  # [B, K, T, H, W]
+    channel = x.mean(axis=(2, 4, 5), dtype=np.float64) / 255.0  # [B, K, 3]
     contrast = y.std(axis=(3, 4))  # [B, K, T]
     gradient = np.abs(np.diff(y, axis=4)).mean(axis=(3, 4)) + np.abs(np.diff(y, axis=3)).mean(axis=(3, 4))
     motion = np.abs(np.diff(y, axis=2)).mean(axis=(3, 4)) if y.shape[2] > 1 else np.zeros(y.shape[:2] + (1,))
     stats = np.stack([y.mean(axis=(3, 4)).mean(axis=2), contrast.mean(axis=2),
                       np.log(_EPS + gradient).mean(axis=2), (np.log(_EPS + gradient) - np.log(_EPS + contrast)).mean(axis=2),
-                      np.log(_EPS + motion).mean(axis=2), (r - b).mean(axis=(2, 3, 4)), (g - y).mean(axis=(2, 3, 4))],
-                     axis=2)  # [B, K, S]
+                      np.log(_EPS + motion).mean(axis=2), channel[:, :, 0] - channel[:, :, 2],
+                      channel[:, :, 1] - y.mean(axis=(2, 3, 4))], axis=2)  # [B, K, S]
     return stats.reshape(stats.shape[0], -1).astype(np.float32)
 
 
