@@ -71,10 +71,17 @@ def _prediction_ms(model: Any, fam: Any, *, samples: int, gal_samples: int, repe
     def served() -> None:
         mc_predict(model, batch, samples, seed=0, masks=bank)
 
-    def with_ood() -> None:
+    sensed = np.zeros((VEHICLES, len(fam.sensor_columns)))  # a sensor part's readings (their values cost nothing)
+
+    def with_ood() -> None:  # what the listener does for risk.ood: the features, the pictures' statistics, the score
+        from risk_plugin.model.familiarity import image_statistics
+
         feats: dict[str, Any] = {}
         mc_predict(model, batch, samples, seed=0, masks=bank, features_out=feats)
-        fam.score(feats, "fused")
+        feats["image"] = image_statistics(batch["images"])
+        if len(fam.sensor_columns):
+            feats["sensors"] = sensed
+        fam.ood(feats)
 
     def gal_std() -> None:
         mc_predict(gal, batch, gal_samples, seed=1).std(dim=0)
@@ -89,7 +96,7 @@ def _prediction_ms(model: Any, fam: Any, *, samples: int, gal_samples: int, repe
         def warning_head() -> None:
             rows = []
             for v in range(VEHICLES):  # each vehicle's row from its own history, one batch: as the listener
-                base = base_row(0.01, 0.005, 0.02, 0.003, [1.2, 2.5, float("nan"), 3.0])
+                base = base_row(0.01, 0.005, 0.02, 0.003, [1.2, 2.5, float("nan"), 3.0], [0.0] * len(head.columns))
                 rows.append(row_features(histories[v], base))
                 histories[v] = [*histories[v][-(HISTORY - 2):], base]
             head.score(np.stack(rows))
