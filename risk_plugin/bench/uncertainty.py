@@ -45,7 +45,12 @@ def bench_uncertainty(*, repeats: int = 5, model_dir: str | None = None, threads
         machine = {"cpu": hardware_info()["cpu"], "torch_threads": threads, "n_samples": samples,
                    "vehicles": VEHICLES, "repeats": repeats}
         rows = _prediction_ms(model, fam, samples=samples, gal_samples=gal_samples, repeats=repeats, machine=machine)
-        rows.append(_rtf(model, meta, fam, samples=samples, sim_s=sim_s, repeats=repeats, machine=machine))
+        from risk_plugin.plugin.config import model_every
+
+        # at a prediction every frame (the most the familiarity can cost) and at the model's own interval (as served)
+        for every in dict.fromkeys((1, model_every(meta))):
+            rows.append(_rtf(model, meta, fam, samples=samples, sim_s=sim_s, repeats=repeats, machine=machine,
+                             every=every))
         return rows
     finally:
         torch.set_num_threads(old)
@@ -120,7 +125,7 @@ def _prediction_ms(model: Any, fam: Any, *, samples: int, gal_samples: int, repe
 
 
 def _rtf(model: Any, meta: dict[str, Any], fam: Any, *, samples: int, sim_s: float, repeats: int,
-         machine: dict[str, Any]) -> dict:
+         machine: dict[str, Any], every: int = 1) -> dict:
     from importlib import resources
     from pathlib import Path
 
@@ -137,7 +142,8 @@ def _rtf(model: Any, meta: dict[str, Any], fam: Any, *, samples: int, sim_s: flo
             order = ("without", "with") if r % 2 == 0 else ("with", "without")
             for kind in order:
                 model.familiarity = fam if kind == "with" else None
-                res = _timed(model, bridge, equipped=VEHICLES, samples=samples, sim_s=sim_s, seed=r, model_meta=meta)
+                res = _timed(model, bridge, equipped=VEHICLES, samples=samples, sim_s=sim_s, seed=r, model_meta=meta,
+                             every=every)
                 walls[kind].append(res["wall_s"])
                 runs[kind].append(res)
     model.familiarity = fam
@@ -146,4 +152,5 @@ def _rtf(model: Any, meta: dict[str, Any], fam: Any, *, samples: int, sim_s: flo
     return {"bench": "uncertainty", "figure": "realtime_factor_16", "unit": "sim_s/wall_s",
             "value": round(rtf["with"], 3), "without_familiarity": round(rtf["without"], 3),
             "wall_ratio_with_over_without": round(ratio, 4), "rtf_drop": round(1 - 1 / ratio, 4), "sim_s": sim_s,
+            "every": every,
             "mean_equipped_measured": round(statistics.mean(r["mean_equipped"] for r in runs["with"]), 2), **machine}

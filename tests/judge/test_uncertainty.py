@@ -53,7 +53,7 @@ def test_uncertainty_unknown_signal_is_one_line(tmp_path):
     rc, _, err = run_cli(["uncertainty", "--familiar", str(tmp_path / "fam"), "--unfamiliar", f"osm={tmp_path}",
                           "--signals", "p_std,nope", "--out", str(tmp_path / "out")])
     line = one_line_error(rc, err)
-    assert "nope" in line and "p_std, mode, gal_std, ood, ood_fused, ood_image, ood_hidden" in line
+    assert "nope" in line and "p_std, mode, gal_std, ood, ood_fused, ood_image, ood_sensors, ood_hidden" in line
     assert not (tmp_path / "out").exists()
 
 
