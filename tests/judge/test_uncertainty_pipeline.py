@@ -78,7 +78,8 @@ def test_features_fit_serve_and_judge(tmp_path, tiny_model_dir, one_torch_thread
     _eval(tmp_path / "fitted", tmp_path / "dark", image_fault="dark")
     res = judge_uncertainty(tmp_path / "fit", {"dark": tmp_path / "dark"}, familiarity=model.familiarity)
     sig = res["kinds"]["dark"]["signals"]
-    assert set(sig) == {"p_std", "mode", "gal_std", "ood", "ood_fused", "ood_image", "ood_hidden"}
+    assert set(sig) == {"p_std", "mode", "gal_std", "ood", "ood_fused", "ood_image", "ood_sensors", "ood_hidden"}
+    assert sig["ood_sensors"]["auroc"] is None  # the tiny model senses nothing: no sensor part
     # the pictures' statistics see a dark camera at once (its luminance is 0.3 of the familiar)
     assert sig["ood_image"]["auroc"] > 0.99 and sig["ood_image"]["unfamiliar_above_cutoff"] > 0.99
     # the served ood is the least familiar of the two parts
