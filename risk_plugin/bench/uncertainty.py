@@ -76,11 +76,11 @@ def _prediction_ms(model: Any, fam: Any, *, samples: int, gal_samples: int, repe
     def served() -> None:
         mc_predict(model, batch, samples, seed=0, masks=bank)
 
+    from risk_plugin.model.familiarity import image_statistics
+
     sensed = np.zeros((VEHICLES, len(fam.sensor_columns)))  # a sensor part's readings (their values cost nothing)
 
     def with_ood() -> None:  # what the listener does for risk.ood: the features, the pictures' statistics, the score
-        from risk_plugin.model.familiarity import image_statistics
-
         feats: dict[str, Any] = {}
         mc_predict(model, batch, samples, seed=0, masks=bank, features_out=feats)
         feats["image"] = image_statistics(batch["images"])

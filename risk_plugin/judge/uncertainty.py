@@ -87,6 +87,18 @@ def vehicle_class(vehicle_id: str) -> str:
     return head if head in MIX_VCLASSES else "passenger"
 
 
+def at_predictions(log: Any, method: str, column: str, vids: list[str], times: np.ndarray, missing: Any) -> list[Any]:
+    """``column`` of a risk log's ``method`` rows at each (vehicle, time) of ``vids``/``times`` (the DPM
+    rows' predictions); ``missing`` where that method has no row then."""
+    import pyarrow.compute as pc
+
+    rows = log.filter(pc.equal(log.column("method"), method))
+    by = {(v, round(float(t), 3)): x for v, t, x in zip(
+        rows.column("vehicle_id").to_pylist(), rows.column("time_s").to_pylist(), rows.column(column).to_pylist(),
+        strict=True)}
+    return [by.get((v, round(float(t), 3)), missing) for v, t in zip(vids, times, strict=True)]
+
+
 def eval_rows(eval_dir: str | Path, familiarity: Any = None, *, label: str | None = None) -> tuple[Any, dict[str, Any]]:
     """The DPM rows of a traffic-eval directory (vehicle ids prefixed ``<net>/``, and ``<label>/``
     before that when given: evaluations of one factory seed share net ids) with, per row,
@@ -106,19 +118,11 @@ def eval_rows(eval_dir: str | Path, familiarity: Any = None, *, label: str | Non
         dpm = log.filter(pc.equal(log.column("method"), "dpm"))
         vids = dpm.column("vehicle_id").to_pylist()
         times = dpm.column("time_s").to_numpy(zero_copy_only=False).astype(np.float64)
-        ttc = log.filter(pc.equal(log.column("method"), "ttc"))
-        ttc_at = {(v, round(float(t), 3)): bool(f) for v, t, f in zip(
-            ttc.column("vehicle_id").to_pylist(), ttc.column("time_s").to_pylist(), ttc.column("flagged").to_pylist(),
-            strict=True)}
-        warn = log.filter(pc.equal(log.column("method"), "warning"))  # the warning head's rows, where it has one
-        warn_at = {(v, round(float(t), 3)): (float(p), bool(f)) for v, t, p, f in zip(
-            warn.column("vehicle_id").to_pylist(), warn.column("time_s").to_pylist(), warn.column("p_mean").to_pylist(),
-            warn.column("flagged").to_pylist(), strict=True)}
-        at = [warn_at.get((v, round(float(t), 3)), (math.nan, False)) for v, t in zip(vids, times, strict=True)]
         cols: dict[str, Any] = {
-            "warn_score": pa.array([a[0] for a in at], pa.float64()),
-            "warn_flagged": pa.array([a[1] for a in at], pa.bool_()),
-            "ttc_flag": pa.array([ttc_at.get((v, round(float(t), 3)), False) for v, t in zip(vids, times, strict=True)]),
+            # the warning head's score and flag (a model with a head), SUMO's TTC flag, as served at each prediction
+            "warn_score": pa.array(at_predictions(log, "warning", "p_mean", vids, times, math.nan), pa.float64()),
+            "warn_flagged": pa.array(at_predictions(log, "warning", "flagged", vids, times, False), pa.bool_()),
+            "ttc_flag": pa.array(at_predictions(log, "ttc", "flagged", vids, times, False), pa.bool_()),
             "vclass": pa.array([vehicle_class(v) for v in vids]),
             "net": pa.array([net_id] * len(vids), pa.string()),
         }
@@ -131,7 +135,7 @@ def eval_rows(eval_dir: str | Path, familiarity: Any = None, *, label: str | Non
                     raise UserError(f"{eval_dir}: net {net_id}'s risk log has no {missing[0]} column, which the "
                                     f"familiarity fit reads")
                 feats["sensors"] = _columns(dpm, familiarity.sensor_columns)
-            cols["ood"] = pa.array(familiarity.ood(feats))  # as served: the least familiar of fused and image
+            cols["ood"] = pa.array(familiarity.ood(feats))  # as served: the least familiar of its parts
             for name, kind in (("ood_fused", "fused"), ("ood_image", "image"), ("ood_sensors", "sensors"),
                                ("ood_hidden", "hidden")):
                 cols[name] = pa.array(familiarity.score(feats, kind) if familiarity.has(kind) and kind in feats

@@ -199,8 +199,8 @@ class Familiarity:
 
     def ood(self, features: dict[str, Any]) -> np.ndarray:
         """The served ``risk.ood``: the least familiar of the :data:`SERVED` kinds the fit has (the fused
-        features' score, and the pictures' where the fit has an image part). Features lacking a kind the
-        fit scores are refused: a run kept before the fit had it is judged by another score."""
+        features' score, and the pictures' and the sensors' where the fit has those parts). Features
+        lacking a kind the fit scores are refused: a run kept before the fit had it is judged by another score."""
         kinds = [k for k in SERVED if self.has(k)]
         missing = [k for k in kinds if k not in features]
         if missing:

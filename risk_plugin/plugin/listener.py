@@ -189,11 +189,11 @@ class RiskPlugin(StepListener):
                                      f"--flag-threshold {config.flag_threshold:g} sets only the DPM's own flag "
                                      f"(the log's dpm rows)")
         fam_sensors = self._familiarity.sensor_columns if self._familiarity is not None else ()
-        if any(c not in self.sensor_columns for c in fam_sensors):
+        unsensed = [c for c in fam_sensors if c not in self.sensor_columns]
+        if unsensed:
             from risk_plugin.errors import UserError
 
-            raise UserError(f"the model's familiarity fit reads sensor column "
-                            f"{next(c for c in fam_sensors if c not in self.sensor_columns)}, which the model does "
+            raise UserError(f"the model's familiarity fit reads sensor column {unsensed[0]}, which the model does "
                             f"not sense (model.json familiarity.sensor_columns)")
         self._fam_sensor_index = np.asarray([served.index(c) for c in fam_sensors], dtype=np.int64)
         if self._warning is not None:  # where the head's sensor columns sit in the served row
@@ -351,13 +351,16 @@ class RiskPlugin(StepListener):
                            masks=None if self._fresh_masks else self._mask_bank, features_out=features,
                            conv_fill=self._ablation.conv_fill)
         estimates = self._summarize(probs.numpy())
-        if features is not None:  # what the pictures look like (a dark, blurred or dead camera), as the model saw them
+        fam = self._familiarity
+        if self.feature_sink is not None or (fam is not None and fam.has("image")):
+            # what the pictures look like (a dark, blurred or dead camera), as the model saw them: only where the
+            # fit scores them or a sink keeps them (a prediction pays a fifth more for them)
             from risk_plugin.model.familiarity import image_statistics
 
             features["image"] = torch.from_numpy(image_statistics(images))
-            if len(self._fam_sensor_index):  # the prediction frame's readings, as the log has them
-                features["sensors"] = torch.from_numpy(np.stack([self.tracks[v].frames[-1][2][self._fam_sensor_index]
-                                                                 for v in ready]))
+        if len(self._fam_sensor_index):  # the prediction frame's readings the fit scores, as the log has them
+            features["sensors"] = torch.from_numpy(np.stack([self.tracks[v].frames[-1][2][self._fam_sensor_index]
+                                                             for v in ready]))
         extra = self._uncertainty(batch, features, frame, len(ready))
         latency_ms = (time.perf_counter() - t0) * 1000.0
         if self.feature_sink is not None and features:
