@@ -484,6 +484,10 @@ def add_familiarity(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--per-camera", action="store_true",
                    help="one Gaussian per camera (its columns of the ConvLSTM output); a window scores by its least "
                         "familiar camera, so one dead or unlike camera is not averaged away")
+    p.add_argument("--no-domain", dest="domain", action="store_false",
+                   help="leave out the driving domain: the junction types, vehicle classes and driver parameters of "
+                        "the --evals nets (each replayed in SUMO), which risk.ood otherwise also checks around each "
+                        "vehicle")
     p.set_defaults(func=_cmd_familiarity)
 
 
@@ -500,7 +504,7 @@ def _cmd_familiarity(args: argparse.Namespace) -> int:
         raise UserError(f"--quantile must be in [0.5, 1), got {args.quantile}")
     block = write_fitted_model(args.model, args.evals, args.out, components=args.components, quantile=args.quantile,
                                command=command_line(args, ["risk-plugin", "familiarity"]), per_class=args.per_class,
-                               per_camera=args.per_camera,
+                               per_camera=args.per_camera, domain=args.domain,
                                log=lambda m: print(m, file=sys.stderr, flush=True))
     print(f"familiarity of {block['rows']} windows ({block['nets']} nets) written to {args.out}")
     return 0

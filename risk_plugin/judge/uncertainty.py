@@ -33,7 +33,7 @@ import numpy as np
 from risk_plugin.errors import UserError
 from risk_plugin.judge.calibrate import read_eval_report
 
-SIGNALS = ("p_std", "mode", "gal_std", "ood", "ood_fused", "ood_image", "ood_sensors", "ood_hidden")
+SIGNALS = ("p_std", "mode", "gal_std", "ood", "ood_fused", "ood_image", "ood_sensors", "ood_hidden", "ood_domain")
 FRAME_S = 0.05
 MIN_CLASS_ROWS = 20  # a class-conditional fit needs this many windows of a class
 SUMMARY_BUDGETS = (1, 2, 3, 5, 7, 10, 15, 20)  # per equipped hour: the part of the trade-off a user runs at
@@ -135,6 +135,11 @@ def eval_rows(eval_dir: str | Path, familiarity: Any = None, *, label: str | Non
                     raise UserError(f"{eval_dir}: net {net_id}'s risk log has no {missing[0]} column, which the "
                                     f"familiarity fit reads")
                 feats["sensors"] = _columns(dpm, familiarity.sensor_columns)
+            if familiarity.domain is not None:  # the driving domain's score: only the run could read it (the log's)
+                if "ood_domain" not in dpm.column_names:
+                    raise UserError(f"{eval_dir}: net {net_id}'s risk log has no ood_domain column, which the "
+                                    f"familiarity fit's driving domain scores (run traffic-eval again)")
+                feats["domain"] = _columns(dpm, ["ood_domain"])[:, 0]
             cols["ood"] = pa.array(familiarity.ood(feats))  # as served: the least familiar of its parts
             for name, kind in (("ood_fused", "fused"), ("ood_image", "image"), ("ood_sensors", "sensors"),
                                ("ood_hidden", "hidden")):
@@ -176,13 +181,15 @@ def signal_values(rows: Any, signal: str) -> np.ndarray:
 
 # -- fitting ----------------------------------------------------------------------------------------
 def fit_from_evals(model_dir: str | Path, evals: Sequence[str | Path], *, components: int, quantile: float,
-                   per_class: bool = False, per_camera: bool = False) -> Any:
+                   per_class: bool = False, per_camera: bool = False, domain: bool = True) -> Any:
     """A familiarity fit of the model in ``model_dir`` on the features of ``evals``, with the cutoffs of
     the logged signals (p_std, gal_std) at the same quantile of those windows. ``per_class``: one
     Gaussian for the windows a collision follows within the horizon (any contact) and one for the
     rest (DDU's class-conditional density), so a rare dangerous window is not unfamiliar for being rare.
     ``per_camera``: the fused features' Gaussian is one per camera (its columns of the ConvLSTM
-    output), a window scored by its least familiar camera."""
+    output), a window scored by its least familiar camera. ``domain``: the driving domain of the
+    evaluations' nets too (:mod:`risk_plugin.model.domain`; each net replayed in SUMO alone), served as a
+    part of ``ood``."""
     from risk_plugin.model.checkpoint import read_meta, weights_sha256
     from risk_plugin.model.familiarity import (
         CLASS_SEP,
@@ -260,7 +267,26 @@ def fit_from_evals(model_dir: str | Path, evals: Sequence[str | Path], *, compon
     fam = calibrate_served(fam, windows, quantile=quantile)
     block = {**fam.block, "signal_cutoffs": {s: float(np.quantile(np.concatenate(v), quantile))
                                              for s, v in logged.items() if sum(map(len, v))}}
+    if domain:
+        block["domain"] = evals_domain(evals).to_block()
     return Familiarity(fam.fits, block)
+
+
+def evals_domain(evals: Sequence[str | Path]) -> Any:
+    """The driving domain of the nets of traffic-eval directories, each replayed as its run was (its end
+    time and SUMO seed): :func:`risk_plugin.model.domain.fit_domain`."""
+    from risk_plugin.model.domain import fit_domain
+
+    scenarios = []
+    for e in evals:
+        report = read_eval_report(Path(e))
+        end_s, seed = float(report["config"]["end_s"]), int(report["config"].get("seed", 0))
+        for net_id in report["nets"]:
+            cfg = Path(e) / "nets" / net_id / "scenario.sumocfg"
+            if not cfg.is_file():
+                raise UserError(f"{e}: net {net_id} has no {cfg.name} to replay for the driving domain")
+            scenarios.append((cfg, end_s, seed))
+    return fit_domain(scenarios)
 
 
 def _factory_of(eval_dir: str | Path) -> dict[str, Any]:
@@ -272,7 +298,7 @@ def _factory_of(eval_dir: str | Path) -> dict[str, Any]:
 
 def write_fitted_model(model_dir: str | Path, evals: Sequence[str | Path], out: str | Path, *, components: int,
                        quantile: float, command: str, per_class: bool = False, per_camera: bool = False,
-                       log: Any = None) -> dict[str, Any]:
+                       log: Any = None, domain: bool = True) -> dict[str, Any]:
     """Copy the model to ``out`` with a familiarity fit on ``evals``; returns the model.json block."""
     from risk_plugin.files import atomic_write_text, check_output_dir
     from risk_plugin.model import checkpoint
@@ -284,7 +310,7 @@ def write_fitted_model(model_dir: str | Path, evals: Sequence[str | Path], out: 
     if out.resolve() == src.resolve():
         raise UserError(f"--out {out} is the model itself; write the fitted copy elsewhere")
     fam = fit_from_evals(src, evals, components=components, quantile=quantile, per_class=per_class,
-                         per_camera=per_camera)
+                         per_camera=per_camera, domain=domain)
     fam = type(fam)(fam.fits, {**fam.block, "command": command})
     model, meta = checkpoint.load(src)
     keep = {k: v for k, v in meta.items() if k not in checkpoint.RESERVED}
@@ -435,6 +461,7 @@ def judge_uncertainty(familiar: str | Path, unfamiliar: dict[str, str | Path], *
         for name, kind in (("ood_fused", "fused"), ("ood_image", "image"), ("ood_sensors", "sensors"),
                            ("ood_hidden", "hidden")):
             cutoffs[name] = 1.0 if familiarity.has(kind) else math.nan
+        cutoffs["ood_domain"] = 1.0 if familiarity.domain is not None else math.nan
     else:
         q = None
     say(f"uncertainty: familiar {familiar}")

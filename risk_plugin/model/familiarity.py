@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import hashlib
 from dataclasses import dataclass
+from functools import cached_property
 from pathlib import Path
 from typing import Any
 
@@ -180,6 +181,14 @@ class Familiarity:
         """The sensor columns a ``sensors`` fit reads, in its order (the block's ``sensor_columns``)."""
         return tuple(self.block.get("sensor_columns") or ())
 
+    @cached_property
+    def domain(self) -> Any:
+        """The driving domain the block names (:class:`~risk_plugin.model.domain.DrivingDomain`), or None."""
+        from risk_plugin.model.domain import DrivingDomain
+
+        block = self.block.get("domain")
+        return None if block is None else DrivingDomain.from_block(block)
+
     def keys_of(self, kind: str) -> list[str]:
         return [k for k in self.fits if base_kind(k) == kind]
 
@@ -199,14 +208,21 @@ class Familiarity:
 
     def ood(self, features: dict[str, Any]) -> np.ndarray:
         """The served ``risk.ood``: the least familiar of the :data:`SERVED` kinds the fit has (the fused
-        features' score, and the pictures' and the sensors' where the fit has those parts). Features
-        lacking a kind the fit scores are refused: a run kept before the fit had it is judged by another score."""
+        features' score, and the pictures' and the sensors' where the fit has those parts), and of the
+        driving domain's score (``features["domain"]``, :mod:`risk_plugin.model.domain`) where the fit has
+        one. Features lacking a kind the fit scores are refused: a run kept before the fit had it is judged
+        by another score."""
         kinds = [k for k in SERVED if self.has(k)]
-        missing = [k for k in kinds if k not in features]
+        missing = [k for k in kinds if k not in features] + (["domain"] if self.domain is not None
+                                                             and "domain" not in features else [])
         if missing:
             raise UserError(f"the familiarity fit scores {', '.join(missing)} features that these features lack "
                             f"(kept by an older traffic-eval --features: run it again)")
-        return np.max([self.score(features, k) for k in kinds], axis=0)
+        scores = [self.score(features, k) for k in kinds]
+        if self.domain is not None:
+            d = features["domain"]
+            scores.append(np.asarray(d.detach().cpu().numpy() if hasattr(d, "detach") else d, dtype=np.float64))
+        return np.max(scores, axis=0)
 
 
 def fit_familiarity(rows: dict[str, list[np.ndarray]], *, components: int = DEFAULT_COMPONENTS,
@@ -245,8 +261,10 @@ def calibrate_served(fam: Familiarity, windows: Any, *, quantile: float) -> Fami
     :meth:`Familiarity.ood` (the least familiar of several parts, each cut at its own ``quantile``) is
     at or above 1 on ``1 - quantile`` of the fitted ``windows`` (an iterable of feature dicts), as one
     part's score is: ``ood >= 1`` keeps its meaning however many parts there are. The parts keep their
-    weights relative to each other; the factor goes into the block as ``served_scale``."""
-    scores = np.concatenate([fam.ood(w) for w in windows])
+    weights relative to each other; the factor goes into the block as ``served_scale``. A driving domain
+    is not scaled (its 1 is its own tolerance) and not scored here."""
+    density = Familiarity(fam.fits, {k: v for k, v in fam.block.items() if k != "domain"})
+    scores = np.concatenate([density.ood(w) for w in windows])
     if not len(scores):
         raise UserError("no windows to calibrate the served familiarity on")
     scale = float(np.quantile(scores, quantile))
@@ -328,7 +346,9 @@ def load_familiarity(directory: str | Path, block: Any, *, feature_dims: dict[st
         fits[kind] = GaussianFit(mean, comps, variances, float(s2), float(thr), index)
     if not any(base_kind(k) == "fused" for k in fits):
         raise UserError(f"checkpoint {path}: the familiarity fit has no 'fused' features")
-    return Familiarity(fits, dict(block))
+    fam = Familiarity(fits, dict(block))
+    _ = fam.domain  # a malformed domain block is refused at load, not at the first prediction
+    return fam
 
 
 def camera_columns(model_config: Any) -> dict[str, np.ndarray]:

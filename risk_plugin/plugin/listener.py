@@ -115,7 +115,8 @@ class RiskPlugin(StepListener):
     def __init__(self, sim: Any, *, model: Any, model_meta: dict[str, Any], bridge: Any,
                  config: PluginConfig, equip: EquipPolicy, log: Any, step_length_s: float,
                  action_fn: ActionFn = sumo_action, summarize: Callable | None = None,
-                 on_frame: FrameHook | None = None, feature_sink: FeatureSink | None = None) -> None:
+                 on_frame: FrameHook | None = None, feature_sink: FeatureSink | None = None,
+                 net_file: str | None = None) -> None:
         self.sim = sim
         self.model = model
         self.meta = model_meta
@@ -196,6 +197,13 @@ class RiskPlugin(StepListener):
             raise UserError(f"the model's familiarity fit reads sensor column {unsensed[0]}, which the model does "
                             f"not sense (model.json familiarity.sensor_columns)")
         self._fam_sensor_index = np.asarray([served.index(c) for c in fam_sensors], dtype=np.int64)
+        self._domain: Any = None  # the driving-domain check (model/domain.py), where the fit has a domain
+        if self._familiarity is not None and self._familiarity.domain is not None:
+            from risk_plugin.model.domain import DomainMonitor, junction_types
+
+            # without the net file (a bench's bare session) the junction types go unchecked
+            self._domain = DomainMonitor(self._familiarity.domain, sim,
+                                         junction_types(net_file) if net_file is not None else {})
         if self._warning is not None:  # where the head's sensor columns sit in the served row
             self._warn_sensor_index = np.asarray([served.index(c) for c in self._warning.columns], dtype=np.int64)
         fitted_s = (self._warning.block.get("eval_interval_s") if self._warning is not None else None)
@@ -212,7 +220,8 @@ class RiskPlugin(StepListener):
             raise UserError("--fallback ttc needs a model with a familiarity fit (model.json familiarity; "
                             "risk-plugin familiarity fits one)")
         # the log's uncertainty columns, named before the first row (RiskLog.add_columns)
-        self.uncertainty_columns = (("ood",) if self._familiarity is not None else ()) + tuple(self.cfg.signals)
+        self.uncertainty_columns = (("ood",) if self._familiarity is not None else ()) \
+            + (("ood_domain",) if self._domain is not None else ()) + tuple(self.cfg.signals)
         if (self.uncertainty_columns or self.sensor_columns) and hasattr(log, "add_columns"):
             log.add_columns(self.uncertainty_columns + self.sensor_columns)
         if summarize is None:  # the log keeps the modes, not the mixture: fit it only where it decides one
@@ -361,6 +370,8 @@ class RiskPlugin(StepListener):
         if len(self._fam_sensor_index):  # the prediction frame's readings the fit scores, as the log has them
             features["sensors"] = torch.from_numpy(np.stack([self.tracks[v].frames[-1][2][self._fam_sensor_index]
                                                              for v in ready]))
+        if self._domain is not None:  # who drives around each vehicle, and the junction ahead
+            features["domain"] = torch.from_numpy(self._domain.scores(ready, states))
         extra = self._uncertainty(batch, features, frame, len(ready))
         latency_ms = (time.perf_counter() - t0) * 1000.0
         if self.feature_sink is not None and features:
@@ -418,6 +429,8 @@ class RiskPlugin(StepListener):
         fam = self._familiarity
         if fam is not None and features:
             out["ood"] = fam.ood(features)
+            if "domain" in features:
+                out["ood_domain"] = features["domain"].numpy()
         for name in self.cfg.signals:
             if name == "ood_hidden":
                 out[name] = fam.score(features, "hidden") if fam is not None and features and fam.has("hidden") \

@@ -235,7 +235,7 @@ def _run(config: RunConfig, *, model: Any, model_meta: dict[str, Any] | None, br
                 kwargs["feature_sink"] = feature_sink
             plugin = RiskPlugin(sim, model=model, model_meta=model_meta, bridge=bridge, config=pc,
                                 equip=watch,  # type: ignore[arg-type]  # an EquipPolicy that counts
-                                log=log, step_length_s=dt, **kwargs)
+                                log=log, step_length_s=dt, net_file=str(net), **kwargs)
             # libsumo keeps listeners across simulations in one process: always remove ours.
             listener_id = sim.addStepListener(plugin)
             bar = RunProgress(end_s, watch) if progress else None

@@ -60,7 +60,13 @@ def test_features_fit_serve_and_judge(tmp_path, tiny_model_dir, one_torch_thread
     assert block["signal_cutoffs"]["gal_std"] == pytest.approx(np.quantile(gal, 0.9))
     model, meta = load(tmp_path / "fitted")
     assert model.familiarity is not None and read_meta(tmp_path / "fitted")["familiarity"]["sha256"] == block["sha256"]
-    rows, _ = eval_rows(tmp_path / "fit", model.familiarity)
+    fam = model.familiarity
+    assert fam.domain is not None and fam.domain.vclasses == ("passenger",)
+    # the fit's own runs were made before it had a domain: their logs lack its column, and are refused
+    with pytest.raises(UserError, match="no ood_domain column"):
+        eval_rows(tmp_path / "fit", fam)
+    density = type(fam)(fam.fits, {k: v for k, v in fam.block.items() if k != "domain"})
+    rows, _ = eval_rows(tmp_path / "fit", density)
     offline = rows.column("ood").to_numpy()
     # the threshold is the fit's own 0.9 quantile: a tenth of the fitted windows at or above 1
     assert np.mean(offline >= 1.0) == pytest.approx(0.1, abs=1.5 / len(offline) + 0.01)
@@ -70,15 +76,21 @@ def test_features_fit_serve_and_judge(tmp_path, tiny_model_dir, one_torch_thread
     served = read_log(tmp_path / "served" / "runs" / f"{net}.parquet")
     s_dpm = served.filter(pc.equal(served.column("method"), "dpm"))
     assert s_dpm.column("vehicle_id").to_pylist() == dpm.column("vehicle_id").to_pylist()
+    # the same drivers and net the domain was fitted on: inside it everywhere, so ood is the density's
+    assert (s_dpm.column("ood_domain").to_numpy() == 0.0).all()
     # (the kept features are float16, the served ones float32: up to about 1 % apart on this tiny fit)
     assert np.allclose(s_dpm.column("ood").to_numpy(), offline, rtol=2e-2, atol=2e-3)
+    assert np.allclose(eval_rows(tmp_path / "served", fam)[0].column("ood").to_numpy(), offline, rtol=2e-2, atol=2e-3)
     assert "gal_std" not in served.column_names  # only the signals asked for
 
     # a dark camera: another evaluation, judged against the familiar one
     _eval(tmp_path / "fitted", tmp_path / "dark", image_fault="dark")
-    res = judge_uncertainty(tmp_path / "fit", {"dark": tmp_path / "dark"}, familiarity=model.familiarity)
+    res = judge_uncertainty(tmp_path / "served", {"dark": tmp_path / "dark"}, familiarity=model.familiarity)
     sig = res["kinds"]["dark"]["signals"]
-    assert set(sig) == {"p_std", "mode", "gal_std", "ood", "ood_fused", "ood_image", "ood_sensors", "ood_hidden"}
+    assert set(sig) == {"p_std", "mode", "gal_std", "ood", "ood_fused", "ood_image", "ood_sensors", "ood_hidden",
+                        "ood_domain"}
+    # the same net and drivers as the fit's: inside the driving domain everywhere
+    assert sig["ood_domain"]["mean_familiar"] == 0.0 and sig["ood_domain"]["mean_unfamiliar"] == 0.0
     assert sig["ood_sensors"]["auroc"] is None  # the tiny model senses nothing: no sensor part
     # the pictures' statistics see a dark camera at once (its luminance is 0.3 of the familiar)
     assert sig["ood_image"]["auroc"] > 0.99 and sig["ood_image"]["unfamiliar_above_cutoff"] > 0.99
@@ -88,7 +100,7 @@ def test_features_fit_serve_and_judge(tmp_path, tiny_model_dir, one_torch_thread
     assert np.allclose(d_rows.column("ood").to_numpy(), both)
     assert sig["gal_std"]["auroc"] is None  # the dark run did not log gal_std
     assert 0.0 <= sig["ood"]["auroc"] <= 1.0 and sig["ood"]["familiar_above_cutoff"] == pytest.approx(
-        np.mean(offline >= 1.0))
+        np.mean(offline >= 1.0), abs=0.05)  # (the served run's features are the fit's to float16)
     assert res["score"] == "dpm"  # the tiny model has no warning head: the guard judges p_mean
     g = res["guard"]
     assert g["all"]["rows"] == 2 * dpm.num_rows  # both evaluations pooled (no vehicle left out: no contacts)
@@ -182,6 +194,10 @@ def test_the_shipped_fit_served_in_sumo_equals_its_offline_score(tmp_path):
         feats = {k: z[k] for k in z.files}
     assert feats["vehicle_id"].tolist() == dpm.column("vehicle_id").to_pylist() and dpm.num_rows > 10
     feats["sensors"] = _columns(dpm, fam.sensor_columns)
+    # the driving domain only the run could read: build_tiny_net's default drivers at a priority junction, all
+    # in the domain of the factory's nets (its passenger cars are 5 m long, SUMO's default type is too)
+    feats["domain"] = dpm.column("ood_domain").to_numpy()
+    assert fam.domain is not None and (feats["domain"] == 0.0).all()
     served = dpm.column("ood").to_numpy()
     # the kept fused features are float16: the scores agree to a few parts in a thousand
     assert np.allclose(served, fam.ood(feats), rtol=5e-3, atol=1e-4)
