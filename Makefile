@@ -221,7 +221,7 @@ traffic-uncertainty: traffic-familiarity
 	    --junction-types $(TRAINED_TYPES) --image-fault $$fault $(UNC_FLAGS) || exit 1; done
 	$(VENV)/bin/risk-plugin uncertainty --model $(TRAFFIC)/model_familiar --familiar $(TRAFFIC)/unc/fam12 \
 	  --unfamiliar allway_stop=$(TRAFFIC)/unc/allway12,osm_town=$(TRAFFIC)/unc/osm,vehicle_classes=$(TRAFFIC)/unc/vclass12,tailgaters=$(TRAFFIC)/unc/tailgate12,dark=$(TRAFFIC)/unc/dark12,blur=$(TRAFFIC)/unc/blur12,dash_camera_dead=$(TRAFFIC)/unc/dropdash12,noise=$(TRAFFIC)/unc/noise12 \
-	  --signals p_std,mode,ood,ood_fused,ood_image,ood_sensors,ood_hidden --card --out $(TRAFFIC)/unc/judged
+	  --signals p_std,mode,ood,ood_fused,ood_image,ood_sensors,ood_hidden,ood_domain --card --out $(TRAFFIC)/unc/judged
 
 # The fallback in the closed loop: three familiar nets of fam12, their cameras as rendered and all dark; braking on
 # the model alone, on TTC alone, and on the model with --fallback ttc (docs/experiments/ood-pictures-2026-12-24)

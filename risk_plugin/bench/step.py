@@ -66,9 +66,11 @@ def _timed(model: Any, bridge: Any, *, equipped: int | None, samples: int, sim_s
         lid = None
         if equipped is not None:
             equip = equip or EquipPolicy(probability=1.0 if equipped else 0.0, seed=seed, max_equipped=equipped)
+            from risk_plugin.sim.sumocfg import read_sumocfg
+
             plugin = RiskPlugin(s.sim, model=model, model_meta=model_meta or {}, bridge=bridge, equip=equip, log=_NullLog(),
                                 config=PluginConfig(samples=samples, every=every, ttc_baseline=False, seed=seed),
-                                step_length_s=0.05)
+                                step_length_s=0.05, net_file=str(read_sumocfg(_traffic_cfg()).net_file))
             lid = s.sim.addStepListener(plugin)
         n = int(round(sim_s / 0.05))
         counts = []

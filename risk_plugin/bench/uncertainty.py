@@ -86,6 +86,8 @@ def _prediction_ms(model: Any, fam: Any, *, samples: int, gal_samples: int, repe
         feats["image"] = image_statistics(batch["images"])
         if len(fam.sensor_columns):
             feats["sensors"] = sensed
+        if fam.domain is not None:  # its TraCI reads are timed in SUMO, by realtime_factor_16
+            feats["domain"] = np.zeros(VEHICLES)
         fam.ood(feats)
 
     def gal_std() -> None:

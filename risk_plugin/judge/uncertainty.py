@@ -181,7 +181,8 @@ def signal_values(rows: Any, signal: str) -> np.ndarray:
 
 # -- fitting ----------------------------------------------------------------------------------------
 def fit_from_evals(model_dir: str | Path, evals: Sequence[str | Path], *, components: int, quantile: float,
-                   per_class: bool = False, per_camera: bool = False, domain: bool = True) -> Any:
+                   per_class: bool = False, per_camera: bool = False, domain: bool = True,
+                   domain_tolerance: float | None = None, domain_radius_m: float | None = None) -> Any:
     """A familiarity fit of the model in ``model_dir`` on the features of ``evals``, with the cutoffs of
     the logged signals (p_std, gal_std) at the same quantile of those windows. ``per_class``: one
     Gaussian for the windows a collision follows within the horizon (any contact) and one for the
@@ -268,14 +269,18 @@ def fit_from_evals(model_dir: str | Path, evals: Sequence[str | Path], *, compon
     block = {**fam.block, "signal_cutoffs": {s: float(np.quantile(np.concatenate(v), quantile))
                                              for s, v in logged.items() if sum(map(len, v))}}
     if domain:
-        block["domain"] = evals_domain(evals).to_block()
+        block["domain"] = evals_domain(evals, tolerance=domain_tolerance, radius_m=domain_radius_m).to_block()
     return Familiarity(fam.fits, block)
 
 
-def evals_domain(evals: Sequence[str | Path]) -> Any:
+def evals_domain(evals: Sequence[str | Path], *, tolerance: float | None = None, radius_m: float | None = None) -> Any:
     """The driving domain of the nets of traffic-eval directories, each replayed as its run was (its end
-    time and SUMO seed): :func:`risk_plugin.model.domain.fit_domain`."""
-    from risk_plugin.model.domain import fit_domain
+    time and SUMO seed): :func:`risk_plugin.model.domain.fit_domain` (None: its default tolerance, radius)."""
+    from risk_plugin.model.domain import DEFAULT_RADIUS_M, DEFAULT_TOLERANCE, DrivingDomain, fit_domain
+
+    tolerance = DEFAULT_TOLERANCE if tolerance is None else float(tolerance)
+    radius_m = DEFAULT_RADIUS_M if radius_m is None else float(radius_m)
+    DrivingDomain((), (), {}, tolerance, radius_m)  # an impossible value is refused before any replay
 
     scenarios = []
     for e in evals:
@@ -286,7 +291,7 @@ def evals_domain(evals: Sequence[str | Path]) -> Any:
             if not cfg.is_file():
                 raise UserError(f"{e}: net {net_id} has no {cfg.name} to replay for the driving domain")
             scenarios.append((cfg, end_s, seed))
-    return fit_domain(scenarios)
+    return fit_domain(scenarios, tolerance=tolerance, radius_m=radius_m)
 
 
 def _factory_of(eval_dir: str | Path) -> dict[str, Any]:
@@ -298,7 +303,8 @@ def _factory_of(eval_dir: str | Path) -> dict[str, Any]:
 
 def write_fitted_model(model_dir: str | Path, evals: Sequence[str | Path], out: str | Path, *, components: int,
                        quantile: float, command: str, per_class: bool = False, per_camera: bool = False,
-                       log: Any = None, domain: bool = True) -> dict[str, Any]:
+                       log: Any = None, domain: bool = True, domain_tolerance: float | None = None,
+                       domain_radius_m: float | None = None) -> dict[str, Any]:
     """Copy the model to ``out`` with a familiarity fit on ``evals``; returns the model.json block."""
     from risk_plugin.files import atomic_write_text, check_output_dir
     from risk_plugin.model import checkpoint
@@ -310,7 +316,8 @@ def write_fitted_model(model_dir: str | Path, evals: Sequence[str | Path], out: 
     if out.resolve() == src.resolve():
         raise UserError(f"--out {out} is the model itself; write the fitted copy elsewhere")
     fam = fit_from_evals(src, evals, components=components, quantile=quantile, per_class=per_class,
-                         per_camera=per_camera, domain=domain)
+                         per_camera=per_camera, domain=domain, domain_tolerance=domain_tolerance,
+                         domain_radius_m=domain_radius_m)
     fam = type(fam)(fam.fits, {**fam.block, "command": command})
     model, meta = checkpoint.load(src)
     keep = {k: v for k, v in meta.items() if k not in checkpoint.RESERVED}
@@ -352,8 +359,18 @@ def fit_card_section(block: dict[str, Any]) -> str:
             f"{pictures}{sensors} of {block['rows']} windows ({nets}; traffic-eval --features runs of this model); "
             f"`risk.ood` is each window's Mahalanobis distance under its least familiar part over that part's "
             f"{block['quantile']:g} quantile of those windows' own, scaled so that `risk.ood >= 1` is a window less "
-            f"familiar than {block['quantile']:.0%} of them. What it detects and what it does not: "
-            f"`risk-plugin uncertainty`.\n")
+            f"familiar than {block['quantile']:.0%} of them.{_domain_sentence(block.get('domain'))} What it detects and "
+            f"what it does not: `risk-plugin uncertainty`.\n")
+
+
+def _domain_sentence(domain: Any) -> str:
+    if not domain:
+        return ""
+    return (f" `risk.ood` is also at least the driving domain's score: the fitted nets' junction types "
+            f"({', '.join(domain['junction_types'])}), vehicle classes ({', '.join(domain['vclasses'])}) and the range of "
+            f"each of {len(domain['ranges'])} driver parameters (car following, size, junction and lane-change models), "
+            f"checked for the junction ahead and every vehicle within {domain['radius_m']:g} m; 1 is "
+            f"{domain['tolerance']:.0%} of a range's magnitude outside it, 2 an unseen junction type or class.")
 
 
 # -- judging ------------------------------------------------------------------------------------------

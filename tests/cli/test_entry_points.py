@@ -168,6 +168,8 @@ def test_library_errors_name_the_config_field():
     (["plugin-eval", "--scenarios", "sideways"], "--scenarios must name scenarios"),
     (["bench", "sim", "--repeats", "0"], "--repeats must be >= 1"),
     (["bench", "render-soak", "--steps", "0"], "--steps"),
+    (["familiarity", "--evals", "OUT", "--out", "OUT", "--domain-tolerance", "0"], "--domain-tolerance must be > 0"),
+    (["familiarity", "--evals", "OUT", "--out", "OUT", "--domain-radius", "-5"], "--domain-radius must be >= 0 m"),
 ])
 def test_cli_error_names_the_flag(argv, line, tmp_path):
     rc, out, err = run_cli([str(tmp_path / "o") if a == "OUT" else a for a in argv])

@@ -54,7 +54,8 @@ def test_features_fit_serve_and_judge(tmp_path, tiny_model_dir, one_torch_thread
     assert (tmp_path / "fit" / "runs" / f"{net}.features.npz").is_file()
 
     block = write_fitted_model(tiny_model_dir, [tmp_path / "fit"], tmp_path / "fitted", components=4, quantile=0.9,
-                               command="test")
+                               command="test", domain_tolerance=0.25)
+    assert block["domain"]["tolerance"] == 0.25 and block["domain"]["radius_m"] == 60.0
     assert block["rows"] == dpm.num_rows and block["nets"] == 1 and block["quantile"] == 0.9
     assert set(block["signal_cutoffs"]) == {"p_std", "gal_std"}
     assert block["signal_cutoffs"]["gal_std"] == pytest.approx(np.quantile(gal, 0.9))
@@ -201,3 +202,40 @@ def test_the_shipped_fit_served_in_sumo_equals_its_offline_score(tmp_path):
     served = dpm.column("ood").to_numpy()
     # the kept fused features are float16: the scores agree to a few parts in a thousand
     assert np.allclose(served, fam.ood(feats), rtol=5e-3, atol=1e-4)
+
+
+def test_the_served_domain_sees_an_unseen_junction_type_and_an_unseen_driver_nearby(tmp_path, tiny_model_dir):
+    """In SUMO: a domain fitted without priority junctions and with tau = 1 only scores 2 for the windows
+    driving into build_tiny_net's priority junction, and (0.75 / (0.1 * 1)) = 7.5 for those within 60 m of
+    a driver with tau 0.25; ``ood`` is at least that part."""
+    from risk_plugin.model import checkpoint
+    from risk_plugin.model.domain import DrivingDomain
+    from risk_plugin.model.familiarity import Familiarity, GaussianFit, feature_dims
+    from risk_plugin.plugin.run import RunConfig, run
+    from risk_plugin.sim.equip import EquipPolicy
+    from tests.helpers import build_tiny_net
+
+    model, meta = checkpoint.load(tiny_model_dir)
+    dim = feature_dims(model)["fused"]
+    fit = GaussianFit(np.zeros(dim), np.eye(dim)[:1], np.ones(1), 1e6, 1e9)  # the density: never unfamiliar here
+    domain = DrivingDomain(("dead_end",), ("passenger",), {"tau": (1.0, 1.0)})
+    fam = Familiarity({"fused": fit}, {"file": "familiarity.safetensors", "quantile": 0.99, "components": 1, "rows": 1,
+                                       "features": ["fused"], "domain": domain.to_block()})
+    keep = {k: v for k, v in meta.items() if k not in checkpoint.RESERVED}
+    fitted = checkpoint.save(tmp_path / "fitted", model, keep, familiarity=fam)
+    flows = ('<vType id="tg" tau="0.25"/>'
+             '<flow id="ab" begin="0" end="60" period="4" from="aj" to="jb"/>'
+             '<flow id="cb" begin="20" end="60" period="30" from="cj" to="jb" type="tg"/>')
+    cfg = build_tiny_net(tmp_path / "net", flows=flows)
+    log = tmp_path / "risk.parquet"
+    run(RunConfig(sumocfg=str(cfg), model=str(fitted), end_s=40.0, log=str(log),
+                  plugin=PluginConfig(samples=2, every=4, baselines=("ttc",)),
+                  equip=EquipPolicy(probability=1.0, seed=0)))
+    table = read_log(log)
+    dpm = table.filter(pc.equal(table.column("method"), "dpm"))
+    dom, ood = dpm.column("ood_domain").to_numpy(), dpm.column("ood").to_numpy()
+    assert set(np.round(dom, 6).tolist()) <= {0.0, 2.0, 7.5}
+    assert (dom == 2.0).any() and (dom == 7.5).any() and (dom == 0.0).any()  # ahead of j, near tg, and past j
+    assert (ood >= dom).all() and np.allclose(ood[dom > 0], dom[dom > 0])
+    early = dpm.column("time_s").to_numpy() < 20.0  # before the first tailgater departs, none scores 7.5
+    assert not (dom[early] == 7.5).any()
