@@ -10,7 +10,7 @@ STAMP := $(VENV)/.installed
 .PHONY: venv demo test test-all lint clean traffic-data traffic-train traffic-calibrate traffic-eval traffic-pool \
 	traffic-recalibrate traffic-model traffic-brake-rule traffic-closed-loop traffic-decision \
 	traffic-familiarity traffic-uncertainty traffic-warning traffic-ablation traffic-closed-loop-31 \
-	traffic-closed-loop-33 traffic-fallback-loop
+	traffic-closed-loop-33 traffic-fallback-loop traffic-domain-loop
 
 $(STAMP): pyproject.toml Makefile
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -237,6 +237,22 @@ traffic-fallback-loop: $(STAMP)
 	$(VENV)/bin/risk-plugin sweep --out $(TRAFFIC)/fb_loop/s4_dark_fb --sumocfg $(FB_NETS) $(FB_FLAGS) --model $(or $(MODEL),traffic) \
 	  --variants dpm --fallback ttc --image-fault dark
 	$(VENV)/bin/python docs/experiments/ood-pictures-2026-12-24/closed_loop_table.py $(TRAFFIC)/fb_loop
+
+# The fallback in the closed loop on unfamiliar nets (docs/experiments/ood-domain-2026-12-24): two nets of each of the
+# all-way stop, tailgater and vehicle-mix evaluations of traffic-uncertainty, braking on the model alone, on TTC alone
+# and on the model with --fallback ttc; tabled with the familiar nets of traffic-fallback-loop
+DOM_KINDS = allway12 tailgate12 vclass12
+traffic-domain-loop: $(STAMP)
+	for k in $(DOM_KINDS); do \
+	  $(VENV)/bin/risk-plugin sweep --out $(TRAFFIC)/dom_loop/$${k}_base --sumocfg $(foreach n,junction-0003 spider-0001,$(TRAFFIC)/unc/$$k/nets/$(n)/scenario.sumocfg) \
+	    $(FB_FLAGS) --model $(or $(MODEL),traffic) --variants none,dpm,ttc || exit 1; \
+	  $(VENV)/bin/risk-plugin sweep --out $(TRAFFIC)/dom_loop/$${k}_fb --sumocfg $(foreach n,junction-0003 spider-0001,$(TRAFFIC)/unc/$$k/nets/$(n)/scenario.sumocfg) \
+	    $(FB_FLAGS) --model $(or $(MODEL),traffic) --variants dpm --fallback ttc || exit 1; done
+	$(VENV)/bin/python docs/experiments/ood-domain-2026-12-24/closed_loop_table.py \
+	  "all-way stops=$(TRAFFIC)/dom_loop/allway12_base,$(TRAFFIC)/dom_loop/allway12_fb" \
+	  "tailgaters=$(TRAFFIC)/dom_loop/tailgate12_base,$(TRAFFIC)/dom_loop/tailgate12_fb" \
+	  "other classes=$(TRAFFIC)/dom_loop/vclass12_base,$(TRAFFIC)/dom_loop/vclass12_fb" \
+	  "familiar=$(TRAFFIC)/fb_loop/s1,$(TRAFFIC)/fb_loop/s2_fb"
 
 # Issue 31: the warning head (risk_plugin/model/warning.py), reading the conflict sensor besides. Fitted on 52 nets:
 # the uncertainty evaluations' nets (factory seeds 20 and 12) run again as served now (each vehicle's own prediction

@@ -56,6 +56,7 @@ DEFAULT_QUANTILE = 0.99
 IMAGE_STATISTICS = ("luminance", "contrast", "log_gradient", "log_sharpness", "log_motion", "red_minus_blue",
                     "green_minus_luminance")
 _EPS = 1e-3  # of a 0..1 luminance: one part in a thousand, below one grey level (1/255)
+_CHUNK = 4  # vehicles whose pictures image_statistics reads at once
 
 
 def image_statistics(images: Any) -> np.ndarray:
@@ -74,6 +75,10 @@ def image_statistics(images: Any) -> np.ndarray:
     x = images.detach().cpu().numpy() if hasattr(images, "detach") else np.asarray(images)
     if x.ndim != 6 or x.shape[3] != 3:
         raise ValueError(f"images must be [B, K, T, 3, H, W], got {list(x.shape)}")
+    # a few vehicles at a time: their float luminance stays in the CPU's cache (16 vehicles' at once took
+    # 5.8 ms, 4 at a time 0.56 ms each, measured); each vehicle's numbers are its own either way
+    if x.shape[0] > _CHUNK:
+        return np.concatenate([image_statistics(x[i:i + _CHUNK]) for i in range(0, x.shape[0], _CHUNK)])
     # luminance straight from the bytes, and the colour means from the channel means (mean(R - B) = mean R -
     # mean B): no float copy of every channel (a third of a prediction's time, measured, for 16 vehicles)
     y = np.einsum("bktchw,c->bkthw", x, np.asarray([0.299, 0.587, 0.114], np.float32) / np.float32(255.0),

@@ -582,3 +582,12 @@ def test_a_sensor_fit_of_another_width_than_its_columns_is_refused(tmp_path):
     block = save_familiarity(tmp_path, _sensor_fit(["a", "b"]))
     with pytest.raises(UserError, match="'sensors' fit is for 2-wide features, the model's are 3"):
         load_familiarity(tmp_path, {**block, "sensor_columns": ["a", "b", "c"]}, feature_dims={"fused": 72})
+
+
+def test_image_statistics_of_many_vehicles_are_each_vehicles_own():
+    """Read a few vehicles at a time (for the cache), the numbers are those of each vehicle alone."""
+    from risk_plugin.model.familiarity import image_statistics
+
+    x = np.random.default_rng(3).integers(0, 256, (9, 2, 5, 3, 8, 8), dtype=np.uint8)
+    alone = np.concatenate([image_statistics(x[i:i + 1]) for i in range(9)])
+    np.testing.assert_array_equal(image_statistics(x), alone)
