@@ -275,8 +275,9 @@ def fit_from_evals(model_dir: str | Path, evals: Sequence[str | Path], *, compon
 
 def evals_domain(evals: Sequence[str | Path], *, tolerance: float | None = None, radius_m: float | None = None) -> Any:
     """The driving domain of the nets of traffic-eval directories, each replayed as its run was (its end
-    time and SUMO seed): :func:`risk_plugin.model.domain.fit_domain` (None: its default tolerance, radius)."""
-    from risk_plugin.model.domain import DEFAULT_RADIUS_M, DEFAULT_TOLERANCE, DrivingDomain, fit_domain
+    time and SUMO seed): :func:`risk_plugin.plugin.domain.fit_domain` (None: its default tolerance, radius)."""
+    from risk_plugin.model.domain import DEFAULT_RADIUS_M, DEFAULT_TOLERANCE, DrivingDomain
+    from risk_plugin.plugin.domain import fit_domain
 
     tolerance = DEFAULT_TOLERANCE if tolerance is None else float(tolerance)
     radius_m = DEFAULT_RADIUS_M if radius_m is None else float(radius_m)

@@ -18,7 +18,8 @@ What is checked, per prediction window of an equipped vehicle:
   model's ``lc*`` parameters, each as SUMO resolves it for the vehicle's type (defaults included).
 
 The fit is the set of junction types and classes, and the range of each parameter, over the vehicles
-that drove in the fitted nets (replayed in SUMO: :func:`fit_domain`). Which way is critical: **higher
+that drove in the fitted nets (replayed in SUMO: :func:`risk_plugin.plugin.domain.fit_domain`; the served
+check is :class:`risk_plugin.plugin.domain.DomainMonitor`). Which way is critical: **higher
 is less familiar**. A window's score is the largest over those checks: an unseen junction type or
 class scores :data:`UNSEEN`; a parameter scores its distance outside the fitted range in units of
 ``tolerance`` times the range's magnitude (``max(|lo|, |hi|, 0.1)``), so 1 is "a tenth outside".
@@ -29,13 +30,9 @@ junctions the model was never shown.
 from __future__ import annotations
 
 import math
-import xml.etree.ElementTree as ET
 from collections.abc import Iterable
-from dataclasses import dataclass, field
-from pathlib import Path
+from dataclasses import dataclass
 from typing import Any
-
-import numpy as np
 
 from risk_plugin.errors import UserError
 
@@ -55,43 +52,6 @@ MODEL_PARAMETERS = (("junctionModel.jmIgnoreFoeProb", 0.0), ("junctionModel.jmIg
                     ("laneChangeModel.lcCooperative", 1.0), ("laneChangeModel.lcSpeedGain", 1.0),
                     ("laneChangeModel.lcKeepRight", 1.0), ("laneChangeModel.lcAssertive", 1.0))
 PARAMETERS = tuple(n for n, _ in TYPE_PARAMETERS) + tuple(k.split(".", 1)[1] for k, _ in MODEL_PARAMETERS)
-
-
-def read_vehicle_type(sim: Any, vehicle_id: str, type_id: str) -> tuple[str, dict[str, float]]:
-    """(vehicle class, {parameter: value}) of a vehicle (or a person) of type ``type_id`` as SUMO resolves
-    it. A parameter its models do not have (another lane-change model's, a person's) is NaN: not compared."""
-    vt = sim.vehicletype
-    params = {name: float(getattr(vt, getter)(type_id)) for name, getter in TYPE_PARAMETERS}
-    for key, default in MODEL_PARAMETERS:
-        try:  # the junction model's are the type's; the lane-change model's are asked of the vehicle
-            raw = vt.getParameter(type_id, key) if key.startswith("junctionModel.") \
-                else sim.vehicle.getParameter(vehicle_id, key)
-        except Exception:  # noqa: BLE001 - traci's and libsumo's TraCIException differ; unsupported by its model
-            params[key.split(".", 1)[1]] = math.nan
-            continue
-        try:
-            params[key.split(".", 1)[1]] = float(raw) if raw != "" else default
-        except ValueError:
-            params[key.split(".", 1)[1]] = math.nan
-    return str(vt.getVehicleClass(type_id)), params
-
-
-def junction_types(net_file: str | Path) -> dict[str, str]:
-    """{junction id: type} of a SUMO net (plain or gzipped), internal junctions left out."""
-    import gzip
-
-    path = Path(net_file)
-    opener = gzip.open if path.suffix == ".gz" else open
-    out: dict[str, str] = {}
-    try:
-        with opener(path, "rb") as f:
-            for _, el in ET.iterparse(f, events=("end",)):
-                if el.tag == "junction" and el.get("type") != "internal":
-                    out[str(el.get("id"))] = str(el.get("type"))
-                el.clear()
-    except (OSError, ET.ParseError, EOFError) as exc:
-        raise UserError(f"cannot read the junctions of net {path}: {exc}") from None
-    return out
 
 
 @dataclass(frozen=True)
@@ -180,88 +140,3 @@ def domain_of(types: Iterable[tuple[str, dict[str, float]]], junctions: Iterable
             ranges[name] = (float(min(vals)), float(max(vals)))
     return DrivingDomain(tuple(sorted(set(junctions))), tuple(sorted({c for c, _ in types})), ranges,
                          tolerance, radius_m)
-
-
-def replay_types(sumocfg: str | Path, *, end_s: float, seed: int = 0) -> tuple[list[tuple[str, dict[str, float]]],
-                                                                              list[str]]:
-    """Run a scenario in SUMO alone (no plugin, no pictures; SUMO's ``seed``, as the run had) to ``end_s``:
-    the (class, parameters) of each vehicle type that drove, and the net's junction types."""
-    from risk_plugin.sim.session import SessionConfig, SumoSession
-    from risk_plugin.sim.sumocfg import read_sumocfg
-
-    net = read_sumocfg(sumocfg).net_file
-    seen: dict[str, tuple[str, dict[str, float]]] = {}
-    with SumoSession(SessionConfig(sumocfg=str(sumocfg), seed=seed)) as session:
-        sim = session.sim
-        while sim.simulation.getTime() < end_s - 1e-9:
-            sim.simulationStep()
-            for vid in sim.simulation.getDepartedIDList():
-                type_id = sim.vehicle.getTypeID(vid)
-                if type_id not in seen:
-                    seen[type_id] = read_vehicle_type(sim, vid, type_id)
-            if sim.simulation.getMinExpectedNumber() <= 0:
-                break
-    return list(seen.values()), sorted(set(junction_types(net).values()))
-
-
-def fit_domain(scenarios: Iterable[tuple[str | Path, float, int]], *, tolerance: float = DEFAULT_TOLERANCE,
-               radius_m: float = DEFAULT_RADIUS_M) -> DrivingDomain:
-    """The domain of ``scenarios`` ((sumocfg, end_s, SUMO seed) each), replayed (:func:`replay_types`)."""
-    types: list[tuple[str, dict[str, float]]] = []
-    junctions: list[str] = []
-    for cfg, end_s, seed in scenarios:
-        t, j = replay_types(cfg, end_s=end_s, seed=seed)
-        types += t
-        junctions += j
-    return domain_of(types, junctions, tolerance=tolerance, radius_m=radius_m)
-
-
-@dataclass
-class DomainMonitor:
-    """The served check (see the module doc): each vehicle type read once, each edge's junction once."""
-
-    domain: DrivingDomain
-    sim: Any
-    junction_type_of: dict[str, str] = field(default_factory=dict)  # {junction id: type}; empty: not checked
-    _type_score: dict[str, float] = field(default_factory=dict)
-    _vehicle_type: dict[str, str] = field(default_factory=dict)
-    _edge_junction: dict[str, str | None] = field(default_factory=dict)
-
-    def vehicle_score(self, vehicle_id: str, type_id: str) -> float:
-        score = self._type_score.get(type_id)
-        if score is None:
-            vclass, params = read_vehicle_type(self.sim, vehicle_id, type_id)
-            score = self._type_score[type_id] = self.domain.score_vehicle(vclass, params)
-        return score
-
-    def junction_ahead(self, vehicle_id: str) -> str | None:
-        """The junction a vehicle is in (an internal edge ``:J_i``) or drives towards (its edge's end)."""
-        road = self.sim.vehicle.getRoadID(vehicle_id)
-        if road.startswith(":"):
-            return road[1:].rsplit("_", 1)[0]
-        if road not in self._edge_junction:
-            try:
-                self._edge_junction[road] = self.sim.edge.getToJunction(road) if road else None
-            except Exception:  # noqa: BLE001 - an edge TraCI cannot place (traci's and libsumo's errors differ)
-                self._edge_junction[road] = None
-        return self._edge_junction[road]
-
-    def scores(self, vehicle_ids: list[str], states: list[Any]) -> np.ndarray:
-        """[B] float64: each vehicle's window score, from the vehicle states of the prediction frame."""
-        if not states:
-            return np.zeros(len(vehicle_ids))
-        xy = np.asarray([s.centre_xy for s in states], dtype=np.float64)
-        type_scores = np.asarray([self.vehicle_score(s.vehicle_id, s.type_id) for s in states])
-        where = {s.vehicle_id: i for i, s in enumerate(states)}
-        out = np.zeros(len(vehicle_ids))
-        r2 = self.domain.radius_m ** 2
-        for b, vid in enumerate(vehicle_ids):
-            i = where.get(vid)
-            score = 0.0
-            if i is not None:
-                near = ((xy - xy[i]) ** 2).sum(axis=1) <= r2  # itself included
-                score = float(type_scores[near].max())
-            if self.junction_type_of:
-                score = max(score, self.domain.score_junction(self.junction_type_of.get(self.junction_ahead(vid) or "")))
-            out[b] = score
-        return out

@@ -199,7 +199,8 @@ class RiskPlugin(StepListener):
         self._fam_sensor_index = np.asarray([served.index(c) for c in fam_sensors], dtype=np.int64)
         self._domain: Any = None  # the driving-domain check (model/domain.py), where the fit has a domain
         if self._familiarity is not None and self._familiarity.domain is not None:
-            from risk_plugin.model.domain import DomainMonitor, junction_types
+            from risk_plugin.plugin.domain import DomainMonitor
+            from risk_plugin.sim.net import junction_types
 
             # without the net file (a bench's bare session) the junction types go unchecked
             self._domain = DomainMonitor(self._familiarity.domain, sim,

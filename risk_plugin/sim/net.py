@@ -66,3 +66,22 @@ def read_net_layout(path: str | Path) -> NetLayout:
 def load_net_geometry(path: str | Path, style: SceneStyle | None = None) -> NetGeometry:
     """Read a SUMO net and compute its static scene meshes (net coordinates)."""
     return net_geometry(read_net_layout(path), style)
+
+
+def junction_types(net_file: str | Path) -> dict[str, str]:
+    """{junction id: type} of a SUMO net (plain or gzipped), internal junctions left out."""
+    import gzip
+    import xml.etree.ElementTree as ET
+
+    path = Path(net_file)
+    opener = gzip.open if path.suffix == ".gz" else open
+    out: dict[str, str] = {}
+    try:
+        with opener(path, "rb") as f:
+            for _, el in ET.iterparse(f, events=("end",)):
+                if el.tag == "junction" and el.get("type") != "internal":
+                    out[str(el.get("id"))] = str(el.get("type"))
+                el.clear()
+    except (OSError, ET.ParseError, EOFError) as exc:
+        raise UserError(f"cannot read the junctions of net {path}: {exc}") from None
+    return out
