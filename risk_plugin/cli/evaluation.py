@@ -462,6 +462,7 @@ def _cmd_ablation(args: argparse.Namespace) -> int:
 
 # -- familiarity / uncertainty -------------------------------------------------------------------
 def add_familiarity(sub: argparse._SubParsersAction) -> None:
+    from risk_plugin.model.domain import DEFAULT_RADIUS_M, DEFAULT_TOLERANCE
     from risk_plugin.model.familiarity import DEFAULT_COMPONENTS, DEFAULT_QUANTILE
 
     p = add_command(sub, "familiarity", help="fit a model's familiarity (risk.ood) on the features of traffic-eval runs",
@@ -488,11 +489,10 @@ def add_familiarity(sub: argparse._SubParsersAction) -> None:
                    help="leave out the driving domain: the junction types, vehicle classes and driver parameters of "
                         "the --evals nets (each replayed in SUMO), which risk.ood otherwise also checks around each "
                         "vehicle")
-    p.add_argument("--domain-tolerance", type=float, default=None,
-                   help="how far outside a fitted parameter range counts as 1, as a share of the range's magnitude "
-                        "(default: 0.1)")
-    p.add_argument("--domain-radius", type=float, default=None,
-                   help="m around a vehicle whose other vehicles the domain checks (default: 60, the radar's reach)")
+    p.add_argument("--domain-tolerance", type=float, default=DEFAULT_TOLERANCE,
+                   help="how far outside a fitted parameter range counts as 1, as a share of the range's magnitude")
+    p.add_argument("--domain-radius", type=float, default=DEFAULT_RADIUS_M,
+                   help="m around a vehicle whose other vehicles the domain checks (the radar's reach)")
     p.set_defaults(func=_cmd_familiarity)
 
 
@@ -509,9 +509,9 @@ def _cmd_familiarity(args: argparse.Namespace) -> int:
         raise UserError(f"--quantile must be in [0.5, 1), got {args.quantile}")
     import math
 
-    if args.domain_tolerance is not None and not (args.domain_tolerance > 0 and math.isfinite(args.domain_tolerance)):
+    if not (args.domain_tolerance > 0 and math.isfinite(args.domain_tolerance)):
         raise UserError(f"--domain-tolerance must be > 0, got {args.domain_tolerance}")
-    if args.domain_radius is not None and not (args.domain_radius >= 0 and math.isfinite(args.domain_radius)):
+    if not (args.domain_radius >= 0 and math.isfinite(args.domain_radius)):
         raise UserError(f"--domain-radius must be >= 0 m, got {args.domain_radius}")
     block = write_fitted_model(args.model, args.evals, args.out, components=args.components, quantile=args.quantile,
                                command=command_line(args, ["risk-plugin", "familiarity"]), per_class=args.per_class,

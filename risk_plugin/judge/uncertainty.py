@@ -32,6 +32,7 @@ import numpy as np
 
 from risk_plugin.errors import UserError
 from risk_plugin.judge.calibrate import read_eval_report
+from risk_plugin.model.domain import DEFAULT_RADIUS_M, DEFAULT_TOLERANCE
 
 SIGNALS = ("p_std", "mode", "gal_std", "ood", "ood_fused", "ood_image", "ood_sensors", "ood_hidden", "ood_domain")
 FRAME_S = 0.05
@@ -139,7 +140,7 @@ def eval_rows(eval_dir: str | Path, familiarity: Any = None, *, label: str | Non
                 if "ood_domain" not in dpm.column_names:
                     raise UserError(f"{eval_dir}: net {net_id}'s risk log has no ood_domain column, which the "
                                     f"familiarity fit's driving domain scores (run traffic-eval again)")
-                feats["domain"] = _columns(dpm, ["ood_domain"])[:, 0]
+                feats["domain"] = signal_values(dpm, "ood_domain")
             cols["ood"] = pa.array(familiarity.ood(feats))  # as served: the least familiar of its parts
             for name, kind in (("ood_fused", "fused"), ("ood_image", "image"), ("ood_sensors", "sensors"),
                                ("ood_hidden", "hidden")):
@@ -182,7 +183,7 @@ def signal_values(rows: Any, signal: str) -> np.ndarray:
 # -- fitting ----------------------------------------------------------------------------------------
 def fit_from_evals(model_dir: str | Path, evals: Sequence[str | Path], *, components: int, quantile: float,
                    per_class: bool = False, per_camera: bool = False, domain: bool = True,
-                   domain_tolerance: float | None = None, domain_radius_m: float | None = None) -> Any:
+                   domain_tolerance: float = DEFAULT_TOLERANCE, domain_radius_m: float = DEFAULT_RADIUS_M) -> Any:
     """A familiarity fit of the model in ``model_dir`` on the features of ``evals``, with the cutoffs of
     the logged signals (p_std, gal_std) at the same quantile of those windows. ``per_class``: one
     Gaussian for the windows a collision follows within the horizon (any contact) and one for the
@@ -205,6 +206,10 @@ def fit_from_evals(model_dir: str | Path, evals: Sequence[str | Path], *, compon
     )
     from risk_plugin.plugin.risklog import HORIZON_S
 
+    if domain:  # an impossible scale is refused before any features are read
+        from risk_plugin.model.domain import check_scale
+
+        check_scale(domain_tolerance, domain_radius_m)
     sha = weights_sha256(model_dir)
     rows: dict[str, list[np.ndarray]] = {}
     logged: dict[str, list[np.ndarray]] = {"p_std": [], "gal_std": []}  # the logged signals' cutoffs
@@ -273,15 +278,11 @@ def fit_from_evals(model_dir: str | Path, evals: Sequence[str | Path], *, compon
     return Familiarity(fam.fits, block)
 
 
-def evals_domain(evals: Sequence[str | Path], *, tolerance: float | None = None, radius_m: float | None = None) -> Any:
+def evals_domain(evals: Sequence[str | Path], *, tolerance: float = DEFAULT_TOLERANCE,
+                 radius_m: float = DEFAULT_RADIUS_M) -> Any:
     """The driving domain of the nets of traffic-eval directories, each replayed as its run was (its end
-    time and SUMO seed): :func:`risk_plugin.plugin.domain.fit_domain` (None: its default tolerance, radius)."""
-    from risk_plugin.model.domain import DEFAULT_RADIUS_M, DEFAULT_TOLERANCE, DrivingDomain
+    time and SUMO seed): :func:`risk_plugin.plugin.domain.fit_domain`."""
     from risk_plugin.plugin.domain import fit_domain
-
-    tolerance = DEFAULT_TOLERANCE if tolerance is None else float(tolerance)
-    radius_m = DEFAULT_RADIUS_M if radius_m is None else float(radius_m)
-    DrivingDomain((), (), {}, tolerance, radius_m)  # an impossible value is refused before any replay
 
     scenarios = []
     for e in evals:
@@ -304,8 +305,8 @@ def _factory_of(eval_dir: str | Path) -> dict[str, Any]:
 
 def write_fitted_model(model_dir: str | Path, evals: Sequence[str | Path], out: str | Path, *, components: int,
                        quantile: float, command: str, per_class: bool = False, per_camera: bool = False,
-                       log: Any = None, domain: bool = True, domain_tolerance: float | None = None,
-                       domain_radius_m: float | None = None) -> dict[str, Any]:
+                       log: Any = None, domain: bool = True, domain_tolerance: float = DEFAULT_TOLERANCE,
+                       domain_radius_m: float = DEFAULT_RADIUS_M) -> dict[str, Any]:
     """Copy the model to ``out`` with a familiarity fit on ``evals``; returns the model.json block."""
     from risk_plugin.files import atomic_write_text, check_output_dir
     from risk_plugin.model import checkpoint

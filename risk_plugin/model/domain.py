@@ -54,6 +54,14 @@ MODEL_PARAMETERS = (("junctionModel.jmIgnoreFoeProb", 0.0), ("junctionModel.jmIg
 PARAMETERS = tuple(n for n, _ in TYPE_PARAMETERS) + tuple(k.split(".", 1)[1] for k, _ in MODEL_PARAMETERS)
 
 
+def check_scale(tolerance: float, radius_m: float) -> None:
+    """A domain's tolerance (> 0) and radius (>= 0 m), finite; else one UserError."""
+    if not (tolerance > 0 and math.isfinite(tolerance)):
+        raise UserError(f"the driving domain's tolerance must be > 0, got {tolerance}")
+    if not (radius_m >= 0 and math.isfinite(radius_m)):
+        raise UserError(f"the driving domain's radius_m must be >= 0, got {radius_m}")
+
+
 @dataclass(frozen=True)
 class DrivingDomain:
     """The fitted domain (see the module doc); ``ranges``: {parameter: (lo, hi)}."""
@@ -65,10 +73,7 @@ class DrivingDomain:
     radius_m: float = DEFAULT_RADIUS_M
 
     def __post_init__(self) -> None:
-        if not (self.tolerance > 0 and math.isfinite(self.tolerance)):
-            raise UserError(f"the driving domain's tolerance must be > 0, got {self.tolerance}")
-        if not (self.radius_m >= 0 and math.isfinite(self.radius_m)):
-            raise UserError(f"the driving domain's radius_m must be >= 0, got {self.radius_m}")
+        check_scale(self.tolerance, self.radius_m)
         for name, (lo, hi) in self.ranges.items():
             if not (math.isfinite(lo) and math.isfinite(hi) and lo <= hi):
                 raise UserError(f"the driving domain's range of {name} must be finite with lo <= hi, got {[lo, hi]}")

@@ -83,7 +83,6 @@ class DomainMonitor:
     sim: Any
     junction_type_of: dict[str, str] = field(default_factory=dict)  # {junction id: type}; empty: not checked
     _type_score: dict[str, float] = field(default_factory=dict)
-    _vehicle_type: dict[str, str] = field(default_factory=dict)
     _edge_junction: dict[str, str | None] = field(default_factory=dict)
 
     def vehicle_score(self, vehicle_id: str, type_id: str) -> float:
