@@ -133,8 +133,8 @@ def user_net_options(g: Any, *, prefix: str = "") -> None:
            default_text="no pedestrians", help="a person trip (walking) departs every this many seconds")
     option(g, "--careless-style", default=None, field="FactoryConfig.careless_style",
            default_text=default_of("FactoryConfig.careless_style"),
-           help="how the careless drivers are careless: ignore_foes (the training factory's: ignore right of "
-                "way, run reds) or tailgate (held out: quarter-second headway, 30 %% over the limit)")
+           help="how the careless drivers are careless: ignore_foes (ignore right of way, run reds), tailgate "
+                "(quarter-second headway, 30 %% over the limit), or both comma-joined (the share split evenly)")
 
 
 def user_net_fields(args: argparse.Namespace) -> dict[str, Any]:

@@ -119,7 +119,7 @@ class FactoryConfig:
     speed_kmh: tuple[float, float] = (30.0, 70.0)
     lanes: tuple[int, int] = (1, 3)
     careless_share: float = 0.25  # share of drivers of the careless vType
-    careless_style: str = "ignore_foes"  # how they are careless (CARELESS_STYLES)
+    careless_style: str = "ignore_foes"  # how they are careless: one of CARELESS_STYLES, or several comma-joined
     net_file: str | None = None  # the user's .net.xml(.gz): demand over it instead of generated nets
     osm_file: str | None = None  # the user's OpenStreetMap extract, imported with netconvert
     vehicle_mix: tuple[tuple[str, float], ...] = ()  # (vClass, share of departures) beside passenger cars
@@ -162,8 +162,11 @@ class FactoryConfig:
             raise bad("insert_until_s", f"must be within [10, 86400] s, got {self.insert_until_s}")
         if not (isinstance(self.careless_share, int | float) and 0.0 <= self.careless_share <= 1.0):
             raise bad("careless_share", f"must be within [0, 1], got {self.careless_share}")
-        if self.careless_style not in CARELESS_STYLES:
-            raise bad("careless_style", f"must be one of {', '.join(CARELESS_STYLES)}, got {self.careless_style!r}")
+        styles = careless_styles(self.careless_style) if isinstance(self.careless_style, str) else ()
+        if not styles or any(s not in CARELESS_STYLES for s in styles) or len(set(styles)) != len(styles):
+            raise bad("careless_style", f"must be one or more of {', '.join(CARELESS_STYLES)} (comma-joined, "
+                                        f"each once), got {self.careless_style!r}")
+        object.__setattr__(self, "careless_style", ",".join(styles))
         if self.net_file and self.osm_file:
             raise bad("net_file", "and {osm_file} exclude each other: give one net", also=("osm_file",))
         for name in ("net_file", "osm_file"):
@@ -335,9 +338,10 @@ def _single_junction(spec: NetSpec, where: Path) -> None:
 
 # How the careless drivers are careless. ``ignore_foes`` (what the training factory makes): they ignore
 # foes with right of way at any speed, drive through red, are impatient and follow closely.
-# ``tailgate`` (never in training: a held-out behaviour for the uncertainty evaluation): they keep
-# every right of way but follow at a quarter-second headway and half a metre, speed 30 % over the
-# limit, dawdle hard (sigma 1) and change lanes assertively into small gaps.
+# ``tailgate``: they keep every right of way but follow at a quarter-second headway and half a metre,
+# speed 30 % over the limit, dawdle hard (sigma 1) and change lanes assertively into small gaps: the
+# rear-end and side-swipe contacts that the junction's foes do not make (the uncertainty evaluation
+# of the shipped model held it out; a corpus may mix both, ``ignore_foes,tailgate``).
 CARELESS_STYLES = {
     "ignore_foes": ('sigma="0.9" tau="0.4" impatience="1.0" speedFactor="1.15" speedDev="0.1" jmIgnoreFoeProb="0.8"'
                     ' jmIgnoreFoeSpeed="100" jmIgnoreJunctionFoeProb="0.8" jmDriveAfterRedTime="3"'
@@ -347,17 +351,30 @@ CARELESS_STYLES = {
 }
 
 
+def careless_styles(style: str) -> tuple[str, ...]:
+    """The styles a ``careless_style`` names (``"ignore_foes,tailgate"`` -> both), in its order."""
+    return tuple(s.strip() for s in style.split(",") if s.strip())
+
+
+def careless_vtype_id(style: str, styles: tuple[str, ...]) -> str:
+    """A careless vType's id: ``careless`` when one style is drawn (the id every older net and corpus
+    holds), ``careless_<style>`` when several share the careless drivers."""
+    return "careless" if len(styles) == 1 else f"careless_{style}"
+
+
 def vtypes_xml(careless_share: float, mix: tuple[tuple[str, float], ...] = (), style: str = "ignore_foes") -> str:
     """The drivers: ordinary Krauss drivers and a share of careless ones (see the module doc and
-    :data:`CARELESS_STYLES`); one vType per class of the mix (SUMO's default size and dynamics for that vClass)."""
-    normal = '<vType id="normal" vClass="passenger" sigma="0.5" tau="1.0" impatience="0.0"/>'
-    careless = f'<vType id="careless" vClass="passenger" {CARELESS_STYLES[style]} color="1,0.3,0"/>'
+    :data:`CARELESS_STYLES`; several styles split the share evenly); one vType per class of the mix
+    (SUMO's default size and dynamics for that vClass)."""
+    styles = careless_styles(style)
     share = round(float(careless_share), 6)
-    normal = normal.replace("/>", f' probability="{1 - share:g}"/>')
-    careless = careless.replace("/>", f' probability="{share:g}"/>')
+    each = round(share / len(styles), 6)
+    lines = [f'<vType id="normal" vClass="passenger" sigma="0.5" tau="1.0" impatience="0.0" probability="{1 - share:g}"/>']
+    lines += [f'<vType id="{careless_vtype_id(s, styles)}" vClass="passenger" {CARELESS_STYLES[s]} color="1,0.3,0"'
+              f' probability="{each:g}"/>' for s in styles]
     classes = "".join(f'  <vType id="{c}" vClass="{c}" sigma="0.5"/>\n' for c, _ in mix)
-    return ('<additional>\n  <vTypeDistribution id="traffic">\n'
-            f'    {normal}\n    {careless}\n  </vTypeDistribution>\n{classes}</additional>\n')
+    body = "".join(f"    {line}\n" for line in lines)
+    return f'<additional>\n  <vTypeDistribution id="traffic">\n{body}  </vTypeDistribution>\n{classes}</additional>\n'
 
 
 def sumocfg_xml(end_s: float, route_files: tuple[str, ...] = ("trips.rou.xml",)) -> str:

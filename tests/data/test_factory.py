@@ -727,3 +727,29 @@ def test_careless_styles_by_hand():
     assert "jmIgnore" not in tail and "jmDriveAfterRed" not in tail
     with pytest.raises(FieldError, match="careless_style"):
         FactoryConfig(careless_style="reckless")
+
+
+# -- several careless styles share the careless drivers -----------------------------------------
+def test_several_careless_styles_split_the_share_evenly():
+    from risk_plugin.data.factory import CARELESS_STYLES, vtypes_xml
+
+    config = FactoryConfig(careless_share=0.3, careless_style=" ignore_foes , tailgate")
+    assert config.careless_style == "ignore_foes,tailgate"  # normalised, so a saved config reads back the same
+    root = ET.fromstring(vtypes_xml(config.careless_share, (), config.careless_style))
+    types = {v.get("id"): v for v in root.find("vTypeDistribution").findall("vType")}
+    assert {k: float(v.get("probability")) for k, v in types.items()} == {
+        "normal": pytest.approx(0.7), "careless_ignore_foes": pytest.approx(0.15),
+        "careless_tailgate": pytest.approx(0.15)}
+    # each keeps its own style's parameters
+    assert types["careless_ignore_foes"].get("jmIgnoreFoeProb") == "0.8"
+    assert types["careless_tailgate"].get("tau") == "0.25" and "jmIgnoreFoeProb" not in types["careless_tailgate"].attrib
+    # one style keeps the id every older net holds
+    one = ET.fromstring(vtypes_xml(0.25, (), "tailgate")).find("vTypeDistribution")
+    assert [v.get("id") for v in one.findall("vType")] == ["normal", "careless"]
+    assert set(CARELESS_STYLES) == {"ignore_foes", "tailgate"}
+
+
+@pytest.mark.parametrize("style", ["", "foo", "tailgate,tailgate", "ignore_foes,,foo"])
+def test_a_bad_careless_style_is_named(style):
+    with pytest.raises(FieldError, match="careless_style"):
+        FactoryConfig(careless_style=style)
