@@ -135,6 +135,10 @@ def _add_model_train_args(p: argparse.ArgumentParser, *, mc_default: int) -> Non
     t.add_argument("--sample-weights", action="store_true", default=None,
                    help="weight each window by its episode's sample_weight (a calm traffic segment stands for the "
                         "calm driving not kept) instead of balancing classes: p calibrated to traffic's odds")
+    option(t, "--early-weight", default_text=default_of("risk_plugin.learn.train:TrainConfig.early_weight"),
+           type=float, default=None,
+           help="a positive window 1-3 s before its collision (TrainConfig.early_window_s: early enough to act on) "
+                "weighs this many times one just before it, so the loss pays for a risk that rises in time")
     option(t, "--threads", default_text=default_of("risk_plugin.learn.train:TrainConfig.threads"), type=int_at_least(0), default=None,
                    help="torch CPU threads (0: torch's default, all cores; 1 on a busy shared machine)")
     option(t, "--workers", default_text=default_of("risk_plugin.learn.train:TrainConfig.num_workers"), type=int_at_least(0), default=None, help="DataLoader worker processes")
@@ -195,7 +199,7 @@ def _resolve(args: argparse.Namespace, *, default_inputs: str, fixed_inputs: str
     model = from_mapping(ModelConfig, {**mfile, "cameras": list(cameras), "inputs": inputs}, where="model config")
     for dest, key in (("epochs", "epochs"), ("batch_size", "batch_size"), ("lr", "lr"), ("patience", "patience"),
                       ("val_fraction", "val_fraction"), ("bf16", "bf16"), ("threads", "threads"),
-                      ("sample_weights", "sample_weights"),
+                      ("sample_weights", "sample_weights"), ("early_weight", "early_weight"),
                       ("workers", "num_workers")):
         if getattr(args, dest) is not None:
             tfile[key] = getattr(args, dest)

@@ -28,7 +28,7 @@ import time
 from collections.abc import Iterator, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 import torch
@@ -65,6 +65,13 @@ class TrainConfig:
     # weight each window by its ``weight`` (a calm traffic segment stands for all the calm driving not
     # kept), no class balancing: the net then learns traffic's true odds, so p is calibrated there
     sample_weights: bool = False
+    # the event, not the frame: a positive window whose last frame lies early_window_s before the
+    # collision (early enough to act on) weighs early_weight times a positive just before it, so the
+    # loss pays most for a risk that rises in time (1: every window alike, as before)
+    early_weight: float = 1.0
+    early_window_s: tuple[float, float] = (1.0, 3.0)
+    # added after models were saved: left out of to_dict at their defaults
+    ADDED_AT_DEFAULT: ClassVar[tuple[str, ...]] = ("early_weight", "early_window_s")
 
     def __post_init__(self) -> None:
         for name in ("epochs", "batch_size"):
@@ -77,6 +84,14 @@ class TrainConfig:
             raise ValueError("lr must be > 0; weight_decay, grad_clip and min_delta >= 0")
         if not 0.0 <= self.val_fraction < 1.0:
             raise ValueError(f"val_fraction must be in [0, 1), got {self.val_fraction!r}")
+        if not (isinstance(self.early_weight, int | float) and math.isfinite(self.early_weight)
+                and self.early_weight >= 1.0):
+            raise ValueError(f"early_weight must be a number >= 1, got {self.early_weight!r}")
+        window = tuple(self.early_window_s)
+        object.__setattr__(self, "early_window_s", window)
+        if len(window) != 2 or not all(isinstance(v, int | float) and math.isfinite(v) for v in window) \
+                or not 0.0 <= window[0] < window[1]:
+            raise ValueError(f"early_window_s must be (low, high) s with 0 <= low < high, got {self.early_window_s!r}")
 
 
 @dataclass
@@ -228,16 +243,31 @@ def _autocast(enabled: bool) -> contextlib.AbstractContextManager:
 
 
 class _WeightedBCE(torch.nn.Module):
-    """BCE with logits, class-balanced by ``pos_weight``; ``weighted``: each window by its ``weight``."""
+    """BCE with logits, class-balanced by ``pos_weight``; ``weighted``: each window by its ``weight``;
+    ``early_weight``: a positive window ``early_window_s`` before its collision that many times."""
 
-    def __init__(self, pos_weight: float, *, weighted: bool) -> None:
+    def __init__(self, pos_weight: float, *, weighted: bool, early_weight: float = 1.0,
+                 early_window_s: tuple[float, float] = (1.0, 3.0)) -> None:
         super().__init__()
         self.register_buffer("pos_weight", torch.tensor(pos_weight))
         self.weighted = weighted
+        self.early_weight = float(early_weight)
+        self.early_window_s = (float(early_window_s[0]), float(early_window_s[1]))
+
+    def window_weights(self, batch: dict[str, Any], y: Tensor) -> Tensor | None:
+        """Each window's weight in the loss (None: all alike)."""
+        w = batch["weight"].float() if self.weighted and "weight" in batch else None
+        if self.early_weight != 1.0 and "time_to_event_s" in batch:
+            tte = batch["time_to_event_s"].float()
+            lo, hi = self.early_window_s
+            early = (y > 0.5) & (tte >= lo) & (tte <= hi)
+            e = torch.where(early, torch.tensor(self.early_weight), torch.tensor(1.0))
+            w = e if w is None else w * e
+        return w
 
     def forward(self, logits: Tensor, y: Tensor, weight: Tensor | None = None) -> Tensor:
         loss = F.binary_cross_entropy_with_logits(logits, y, pos_weight=self.pos_weight, reduction="none")
-        if self.weighted and weight is not None:
+        if weight is not None:
             w = weight.float()
             return (loss * w).sum() / w.sum().clamp_min(1e-12)
         return loss.mean()
@@ -248,7 +278,7 @@ def _inputs(batch: dict[str, Any], cfg: ModelConfig) -> tuple[Tensor, Tensor | N
             batch.get("action") if cfg.uses_action else None)
 
 
-def _evaluate_loss(model: DPM, loader: DataLoader, loss_fn: torch.nn.Module, bf16: bool) -> tuple[float, float]:
+def _evaluate_loss(model: DPM, loader: DataLoader, loss_fn: _WeightedBCE, bf16: bool) -> tuple[float, float]:
     """Mean loss and accuracy (threshold 0.5) of the deterministic net."""
     total, correct, n, wsum = 0.0, 0, 0, 0.0
     model.eval()
@@ -258,7 +288,7 @@ def _evaluate_loss(model: DPM, loader: DataLoader, loss_fn: torch.nn.Module, bf1
             with _autocast(bf16):
                 logits = model(*_inputs(batch, model.config), n_samples=0)[0].float()
             y = batch["label"].float()
-            w = batch.get("weight") if getattr(loss_fn, "weighted", False) else None
+            w = loss_fn.window_weights(batch, y)
             bw = float(w.sum()) if w is not None else float(len(y))
             total += float(loss_fn(logits, y, w)) * bw
             wsum += bw
@@ -280,7 +310,9 @@ def _resume_signature(model_config: ModelConfig, cfg: TrainConfig, seed: int, fp
             h.update(k.encode())
             h.update(init_state[k].detach().cpu().contiguous().numpy().tobytes())
         init = h.hexdigest()[:16]
-    return {"model_config": asdict(model_config), "train_config": asdict(cfg), "seed": seed, "fingerprint": fp,
+    from risk_plugin.config import to_dict  # a field added at its default leaves older signatures equal
+
+    return {"model_config": asdict(model_config), "train_config": to_dict(cfg), "seed": seed, "fingerprint": fp,
             "init_weights": init}
 
 
@@ -376,7 +408,8 @@ def train(model_config: ModelConfig, train_ds: Dataset, val_ds: Dataset | None =
                                                                     scan.frames)
             model.set_normalization(**norm)
 
-        loss_fn = _WeightedBCE(hist.pos_weight, weighted=cfg.sample_weights)
+        loss_fn = _WeightedBCE(hist.pos_weight, weighted=cfg.sample_weights, early_weight=cfg.early_weight,
+                               early_window_s=cfg.early_window_s)
         opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
         mask_gen = torch.Generator().manual_seed(seed + 1)
         train_loader = make_loader(fit_ds, cfg.batch_size, num_workers=cfg.num_workers, shuffle=True, seed=seed)
@@ -412,7 +445,8 @@ def train(model_config: ModelConfig, train_ds: Dataset, val_ds: Dataset | None =
                 y = batch["label"].float()
                 with _autocast(cfg.bf16):
                     logits = model(*_inputs(batch, model_config), n_samples=1, generator=mask_gen)[0].float()
-                loss = loss_fn(logits, y, batch.get("weight"))
+                w = loss_fn.window_weights(batch, y)
+                loss = loss_fn(logits, y, w)
                 if not torch.isfinite(loss.detach()):
                     raise UserError(f"training diverged at epoch {epoch} (loss {loss.item()}); lower lr")
                 opt.zero_grad(set_to_none=True)
@@ -420,7 +454,7 @@ def train(model_config: ModelConfig, train_ds: Dataset, val_ds: Dataset | None =
                 if cfg.grad_clip:
                     torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
                 opt.step()
-                bw = float(batch["weight"].sum()) if cfg.sample_weights and "weight" in batch else float(len(y))
+                bw = float(w.sum()) if w is not None else float(len(y))
                 total += loss.item() * bw
                 n += bw
                 bar.set_postfix(loss=f"{total / n:.4f}")

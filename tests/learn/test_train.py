@@ -97,3 +97,58 @@ def test_episode_hold_out_and_config() -> None:
         from_mapping(TrainConfig, {"epoch": 3})
     with pytest.raises(UserError, match="val_fraction"):
         from_mapping(TrainConfig, {"val_fraction": 1.5})
+
+
+# -- the early-warning weight: the loss pays most for a risk that rises in time --------------------
+def test_early_weight_weighs_positives_early_enough_to_act_on():
+    import math
+
+    from risk_plugin.learn.train import _WeightedBCE
+
+    loss_fn = _WeightedBCE(2.0, weighted=False, early_weight=3.0, early_window_s=(1.0, 3.0))
+    y = torch.tensor([1.0, 1.0, 1.0, 0.0, 1.0])
+    tte = torch.tensor([0.5, 2.0, 3.5, 2.0, 1.0])  # too late, early, outside the horizon's front, calm, the edge
+    w = loss_fn.window_weights({"time_to_event_s": tte}, y)
+    assert w.tolist() == [1.0, 3.0, 1.0, 1.0, 3.0]  # a negative 2 s ahead is not weighted: it has no event
+    logits = torch.tensor([0.0, 1.0, -1.0, 2.0, 0.5])
+    # by hand: positive: pos_weight * log(1 + e^-x); negative: log(1 + e^x)
+    per = [2 * math.log(2), 2 * math.log(1 + math.exp(-1)), 2 * math.log(1 + math.exp(1)),
+           math.log(1 + math.exp(2)), 2 * math.log(1 + math.exp(-0.5))]
+    expected = sum(a * b for a, b in zip(per, [1, 3, 1, 1, 3], strict=True)) / 9
+    assert float(loss_fn(logits, y, w)) == pytest.approx(expected, rel=1e-6)
+    # at 1 every window weighs alike: the plain mean, as before
+    plain = _WeightedBCE(2.0, weighted=False)
+    assert plain.window_weights({"time_to_event_s": tte}, y) is None
+    assert float(plain(logits, y, None)) == pytest.approx(sum(per) / 5, rel=1e-6)
+    # with sample weights both multiply
+    both = _WeightedBCE(1.0, weighted=True, early_weight=2.0)
+    w2 = both.window_weights({"time_to_event_s": tte, "weight": torch.tensor([1.0, 2.0, 1.0, 5.0, 1.0])}, y)
+    assert w2.tolist() == [1.0, 4.0, 1.0, 5.0, 2.0]
+
+
+@pytest.mark.parametrize("fields", [{"early_weight": 0.5}, {"early_weight": float("nan")},
+                                    {"early_window_s": (3.0, 1.0)}, {"early_window_s": (-1.0, 2.0)},
+                                    {"early_window_s": (1.0,)}])
+def test_a_bad_early_weight_is_refused(fields):
+    with pytest.raises(ValueError, match="early_w"):
+        TrainConfig(**fields)
+
+
+def test_the_early_weight_is_saved_only_when_set():
+    from risk_plugin.config import to_dict
+
+    assert "early_weight" not in to_dict(TrainConfig()) and "early_window_s" not in to_dict(TrainConfig())
+    d = to_dict(TrainConfig(early_weight=3.0))
+    assert d["early_weight"] == 3.0
+    assert from_mapping(TrainConfig, d, where="train config") == TrainConfig(early_weight=3.0)
+
+
+def test_training_with_an_early_weight_is_seeded_and_moves_the_weights(trained: tuple) -> None:
+    ds = trained[0]  # windows 0.05 s apart, counting down to the event at 0.25, 0.2, ... 0 s
+    base = TrainConfig(epochs=1, batch_size=16, lr=1e-2, threads=1)
+    early = TrainConfig(epochs=1, batch_size=16, lr=1e-2, threads=1, early_weight=4.0, early_window_s=(0.1, 0.2))
+    a, _ = train(MODEL, ds, None, early, seed=3, progress=False)
+    b, _ = train(MODEL, ds, None, early, seed=3, progress=False)
+    c, _ = train(MODEL, ds, None, base, seed=3, progress=False)
+    assert torch.equal(a.head_out.weight, b.head_out.weight)
+    assert not torch.equal(a.head_out.weight, c.head_out.weight)
