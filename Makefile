@@ -52,7 +52,8 @@ CARD_SEEDS = 1,7
 #
 # RECIPE picks how the model is made: `conflict` (the default: the shipped traffic model, the
 # weights of `traffic48` widened to the conflict sensor's columns and trained on 72 nets recorded
-# with it) or `traffic48` (those weights: the default model before it, 48 nets from scratch;
+# with it), `traffic48` (those weights: the default model before it, 48 nets from scratch) or
+# `mixed` (the shipped weights on a corpus with every road user and both careless styles;
 # docs/traffic.md "The training recipe"). Give each its own TRAFFIC.
 RECIPE ?= conflict
 TRAFFIC ?= traffic_out
@@ -70,9 +71,23 @@ DATA_FLAGS = --factory-nets 72 --conflict
 TRAIN_COLUMNS := $(TRAIN_COLUMNS),$(CONFLICT_COLUMNS)
 TRAIN_FLAGS = --init $(TRAFFIC48_MODEL) --split-from $(TRAFFIC48_MODEL) --epochs 1 --lr 0.0005
 CALIBRATION_TYPES =
+else ifeq ($(RECIPE),mixed)
+# the shipped model's weights trained on a corpus of its own seed with every kind of road user
+# and both careless styles, labelled by the truth rule, with the loss weighted to the warning's lead
+# (docs/traffic.md "The mixed corpus"); calibrated on nets of seeds no model had run
+SHIPPED_MODEL = risk_plugin/model/shipped_model
+CORPUS_SEED = 40
+CALIBRATION_SEEDS = 41,42
+LABEL_TRUTH = rule
+DATA_FLAGS = --factory-nets 48 --conflict --careless-style ignore_foes,tailgate --factory-careless-share 0.3 \
+	  --vehicle-mix bus:0.03,truck:0.05,motorcycle:0.04,bicycle:0.06
+TRAIN_COLUMNS := $(TRAIN_COLUMNS),$(CONFLICT_COLUMNS)
+TRAIN_FLAGS = --init $(SHIPPED_MODEL) --epochs 1 --lr 0.0005 --early-weight 3
+CALIBRATION_TYPES =
 else
-$(error RECIPE must be conflict or traffic48, got '$(RECIPE)')
+$(error RECIPE must be conflict, traffic48 or mixed, got '$(RECIPE)')
 endif
+LABEL_TRUTH ?= any
 
 comma := ,
 empty :=
@@ -101,9 +116,10 @@ endif
 traffic-data: $(STAMP)
 	$(VENV)/bin/risk-plugin generate --out $(TRAFFIC)/data --seed 0 $(DATA_FLAGS) --factory-seed $(CORPUS_SEED) \
 	  --junction-types priority,traffic_light,right_before_left --insert-until 240 --before 6 \
-	  --calm-probability 0.25 --image-size 32 --radar --road --episodes 160 --workers 2 --resume --label-truth any
+	  --calm-probability 0.25 --image-size 32 --radar --road --episodes 160 --workers 2 --resume --label-truth $(LABEL_TRUTH)
 
-# (--label-truth any: the shipped models' corpora were labelled by every contact, before the truth rule)
+# (--label-truth any: the shipped models' corpora were labelled by every contact, before the truth rule;
+# RECIPE=mixed's by the rule)
 # a file target: once the model is written, a rerun of a later step (calibrate, eval) does not
 # train again (train refuses an --out that holds a model); a killed training resumes (--resume)
 traffic-train: $(TRAFFIC)/model/model.json
