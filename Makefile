@@ -74,7 +74,7 @@ CALIBRATION_TYPES =
 else ifeq ($(RECIPE),mixed)
 # the shipped model's weights trained on a corpus of its own seed with every kind of road user
 # and both careless styles, labelled by the truth rule, with the loss weighted to the warning's lead
-# (docs/traffic.md "The mixed corpus"); calibrated on nets of seeds no model had run
+# (docs/traffic.md §3 "A corpus with every road user, and a loss on the lead"); calibrated on nets of seeds no model had run
 SHIPPED_MODEL = risk_plugin/model/shipped_model
 CORPUS_SEED = 40
 CALIBRATION_SEEDS = 41,42

@@ -71,8 +71,8 @@ def model_card_markdown(meta: Mapping[str, Any], *, n_params: int, weights_bytes
         + ("BCE weighted per window by its episode's sample_weight (a calm traffic segment stands for the calm "
            "driving not kept; no class balancing, so p is calibrated to the traffic's own odds)"
            if tc.get("sample_weights") else f"class-balanced BCE (pos_weight {fmt_number(hist.get('pos_weight'))})")
-        + (f"; a positive window {tc.get('early_window_s', [1.0, 3.0])[0]:g}-{tc.get('early_window_s', [1.0, 3.0])[1]:g} s "
-           f"before its collision weighs {tc['early_weight']:g} times one just before it (`--early-weight`)"
+        + ("; a positive window {:g}-{:g} s ".format(*tc.get("early_window_s", (1.0, 3.0)))
+           + f"before its collision weighs {tc.get('early_weight', 1.0):g} times one just before it (`--early-weight`)"
            if tc.get("early_weight", 1.0) != 1.0 else "")
         + f", up to {tc.get('epochs')} epochs with patience {tc.get('patience')}: "
         f"{len(hist.get('epochs', []))} run, best epoch {hist.get('best_epoch')}, {meta.get('trained_s')} s on "

@@ -36,6 +36,7 @@ from torch import Tensor
 from torch.nn import functional as F
 from torch.utils.data import DataLoader, Dataset, Subset
 
+from risk_plugin.config import to_dict
 from risk_plugin.errors import UserError
 from risk_plugin.learn.splits import hold_out_episodes
 from risk_plugin.model.dpm import DPM, ModelConfig
@@ -87,7 +88,7 @@ class TrainConfig:
         if not (isinstance(self.early_weight, int | float) and math.isfinite(self.early_weight)
                 and self.early_weight >= 1.0):
             raise ValueError(f"early_weight must be a number >= 1, got {self.early_weight!r}")
-        window = tuple(self.early_window_s)
+        window = tuple(self.early_window_s) if isinstance(self.early_window_s, list | tuple) else ()
         object.__setattr__(self, "early_window_s", window)
         if len(window) != 2 or not all(isinstance(v, int | float) and math.isfinite(v) for v in window) \
                 or not 0.0 <= window[0] < window[1]:
@@ -261,7 +262,7 @@ class _WeightedBCE(torch.nn.Module):
             tte = batch["time_to_event_s"].float()
             lo, hi = self.early_window_s
             early = (y > 0.5) & (tte >= lo) & (tte <= hi)
-            e = torch.where(early, torch.tensor(self.early_weight), torch.tensor(1.0))
+            e = torch.where(early, self.early_weight, 1.0)
             w = e if w is None else w * e
         return w
 
@@ -310,8 +311,7 @@ def _resume_signature(model_config: ModelConfig, cfg: TrainConfig, seed: int, fp
             h.update(k.encode())
             h.update(init_state[k].detach().cpu().contiguous().numpy().tobytes())
         init = h.hexdigest()[:16]
-    from risk_plugin.config import to_dict  # a field added at its default leaves older signatures equal
-
+    # to_dict: a field added at its default leaves older signatures equal
     return {"model_config": asdict(model_config), "train_config": to_dict(cfg), "seed": seed, "fingerprint": fp,
             "init_weights": init}
 

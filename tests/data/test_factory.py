@@ -17,6 +17,7 @@ import pytest
 from risk_plugin.config import from_mapping, to_dict
 from risk_plugin.data import factory as factory_mod
 from risk_plugin.data.factory import (
+    CARELESS_STYLES,
     FACTORY_JSON,
     JUNCTION_TYPES,
     MIX_VCLASSES,
@@ -26,6 +27,7 @@ from risk_plugin.data.factory import (
     parse_vehicle_mix,
     plan_nets,
     read_factory,
+    vtypes_xml,
 )
 from risk_plugin.errors import FieldError, UserError
 from risk_plugin.sim.equip import SUMO_VCLASSES
@@ -731,8 +733,6 @@ def test_careless_styles_by_hand():
 
 # -- several careless styles share the careless drivers -----------------------------------------
 def test_several_careless_styles_split_the_share_evenly():
-    from risk_plugin.data.factory import CARELESS_STYLES, vtypes_xml
-
     config = FactoryConfig(careless_share=0.3, careless_style=" ignore_foes , tailgate")
     assert config.careless_style == "ignore_foes,tailgate"  # normalised, so a saved config reads back the same
     root = ET.fromstring(vtypes_xml(config.careless_share, (), config.careless_style))
