@@ -10,7 +10,7 @@ STAMP := $(VENV)/.installed
 .PHONY: venv demo test test-all lint clean traffic-data traffic-train traffic-calibrate traffic-eval traffic-pool \
 	traffic-recalibrate traffic-model traffic-brake-rule traffic-closed-loop traffic-decision \
 	traffic-familiarity traffic-uncertainty traffic-warning traffic-ablation traffic-closed-loop-31 \
-	traffic-closed-loop-33 traffic-fallback-loop traffic-domain-loop
+	traffic-fallback-loop traffic-domain-loop traffic-mixed-head
 
 $(STAMP): pyproject.toml Makefile
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -84,10 +84,19 @@ DATA_FLAGS = --factory-nets 48 --conflict --careless-style ignore_foes,tailgate 
 TRAIN_COLUMNS := $(TRAIN_COLUMNS),$(CONFLICT_COLUMNS)
 TRAIN_FLAGS = --init $(SHIPPED_MODEL) --epochs 1 --lr 0.0005 --early-weight 3
 CALIBRATION_TYPES =
+# its warning head is fitted on the calibrated model's runs of HEAD_SEEDS (cross-validated between
+# them) and judged in the closed loop on nets of LOOP_SEED; no model had run any of them
+HEAD_SEEDS = 43,44
+# it brakes on its own flag (calibrate --react-on flag): p_q05 at the operating point came too late in the loop (§5)
+CALIBRATION_REACT = --react-on flag
+LOOP_SEED = 45
+JUDGED_MODEL = $(TRAFFIC)/calibrated
 else
 $(error RECIPE must be conflict, traffic48 or mixed, got '$(RECIPE)')
 endif
 LABEL_TRUTH ?= any
+# the model the held-out evaluations judge (traffic-eval-N without MODEL)
+JUDGED_MODEL ?= $(TRAFFIC)/recalibrated
 
 comma := ,
 empty :=
@@ -97,7 +106,7 @@ seeds = $(subst $(comma),$(space),$(1))
 eval_dirs = $(subst $(space),$(comma),$(strip $(foreach s,$(call seeds,$(2)),$(TRAFFIC)/$(1)$(s))))
 # the model a seed's evaluation judges unless MODEL says: the calibrated model on the seeds the
 # recalibration fits on, the recalibrated (shipped) model on every other
-judged_by = $(if $(filter $(1),$(call seeds,$(RECALIBRATION_SEEDS))),$(TRAFFIC)/calibrated,$(TRAFFIC)/recalibrated)
+judged_by = $(if $(filter $(1),$(call seeds,$(RECALIBRATION_SEEDS))),$(TRAFFIC)/calibrated,$(JUDGED_MODEL))
 # a missing SEED or SEEDS: one line naming the usage
 EVAL_USAGE = usage: make traffic-eval SEED=N [MODEL=DIR] [CARD=1|0] (one factory seed; out: $(TRAFFIC)/evalN)
 POOL_USAGE = usage: make traffic-pool SEEDS=N,M,... [MODEL=DIR] [CARD=0|DIR] (out: $(TRAFFIC)/pooledNM...)
@@ -142,7 +151,7 @@ traffic-calibration-eval-%: traffic-train
 traffic-calibrate: $(foreach s,$(call seeds,$(CALIBRATION_SEEDS)),traffic-calibration-eval-$(s))
 	$(VENV)/bin/risk-plugin calibrate --model $(TRAFFIC)/model \
 	  --evals $(call eval_dirs,calibration_eval,$(CALIBRATION_SEEDS)) --out $(TRAFFIC)/calibrated \
-	  $(CALIBRATION_BOUNDS)
+	  $(CALIBRATION_BOUNDS) $(CALIBRATION_REACT)
 
 # every held-out judgement runs the same nets' kind of traffic: only the model and the seed change.
 # `make traffic-eval SEED=N` -> $(TRAFFIC)/evalN; several at once: `make -j3 traffic-eval-7 traffic-eval-8`.
@@ -182,6 +191,17 @@ ifeq ($(RECIPE),conflict)
 	$(MAKE) -j3 $(foreach s,$(call seeds,$(HELD_OUT_SEEDS)),traffic-eval-$(s))
 	$(MAKE) traffic-pool SEEDS=$(HELD_OUT_SEEDS)
 endif
+ifeq ($(RECIPE),mixed)
+	$(MAKE) -j2 $(foreach s,$(call seeds,$(HEAD_SEEDS)),traffic-eval-$(s))
+	$(MAKE) traffic-mixed-head
+	$(MAKE) traffic-closed-loop-$(LOOP_SEED) MODEL=$(TRAFFIC)/model_warning LOOP_NET_COUNT=6
+endif
+
+# RECIPE=mixed: the warning head on the calibrated model's runs of HEAD_SEEDS (runs nothing; those
+# evaluations first), cross-validated between the seeds -> $(TRAFFIC)/model_warning
+traffic-mixed-head: $(STAMP)
+	$(VENV)/bin/risk-plugin warning-fit --model $(TRAFFIC)/calibrated --evals $(call eval_dirs,eval,$(HEAD_SEEDS)) \
+	  --sensors conflict --cv --out $(TRAFFIC)/model_warning
 
 # The decision in the loop (issue 31, docs/traffic.md "Warnings and brakes"): every run equips 40 %
 # of the vehicles for 240 s with the served model's MC passes and cadence.
@@ -307,12 +327,14 @@ traffic-closed-loop-31: $(STAMP)
 	$(VENV)/bin/risk-plugin sweep --out $(or $(LOOP_OUT),$(TRAFFIC)/closed_loop31) --sumocfg $(LOOP31) \
 	  --variants none,dpm,ttc --react brake $(subst --model $(or $(MODEL),traffic),--model $(or $(BRAKE_MODEL),$(MODEL),traffic),$(LOOP_FLAGS))
 	$(VENV)/bin/risk-plugin report $(or $(LOOP_OUT),$(TRAFFIC)/closed_loop31) --truth sumo > $(or $(LOOP_OUT),$(TRAFFIC)/closed_loop31)/summary_sumo.md
-# the same on all 8 nets of factory seed 33 (no model had run them; every junction type)
-traffic-closed-loop-33: $(STAMP)
-	$(VENV)/bin/risk-plugin factory $(TRAFFIC)/loop_nets33 --nets 8 --seed 33 --insert-until 240
-	$(VENV)/bin/risk-plugin sweep --out $(or $(LOOP_OUT),$(TRAFFIC)/closed_loop33) --sumocfg $(TRAFFIC)/loop_nets33/*/scenario.sumocfg \
+# the same on the first LOOP_NET_COUNT nets (default 8) of a factory seed: `make traffic-closed-loop-33` (all 8 nets of
+# seed 33; no model had run them; every junction type) -> $(TRAFFIC)/closed_loop33
+LOOP_NET_COUNT ?= 8
+traffic-closed-loop-%: $(STAMP)
+	$(VENV)/bin/risk-plugin factory $(TRAFFIC)/loop_nets$* --nets $(LOOP_NET_COUNT) --seed $* --insert-until 240
+	$(VENV)/bin/risk-plugin sweep --out $(or $(LOOP_OUT),$(TRAFFIC)/closed_loop$*) --sumocfg $(TRAFFIC)/loop_nets$*/*/scenario.sumocfg \
 	  --variants none,dpm,ttc --react brake $(subst --model $(or $(MODEL),traffic),--model $(or $(BRAKE_MODEL),$(MODEL),traffic),$(LOOP_FLAGS))
-	$(VENV)/bin/risk-plugin report $(or $(LOOP_OUT),$(TRAFFIC)/closed_loop33) --truth sumo > $(or $(LOOP_OUT),$(TRAFFIC)/closed_loop33)/summary_sumo.md
+	$(VENV)/bin/risk-plugin report $(or $(LOOP_OUT),$(TRAFFIC)/closed_loop$*) --truth sumo > $(or $(LOOP_OUT),$(TRAFFIC)/closed_loop$*)/summary_sumo.md
 
 clean:
 	rm -rf $(VENV) demo_out .pytest_cache

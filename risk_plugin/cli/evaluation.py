@@ -262,6 +262,10 @@ def add_calibrate(sub: argparse._SubParsersAction) -> None:
     option(p, "--bootstrap-resamples", type=int, field="CalibrateConfig.bootstrap_resamples",
            help="draws of the nets for --confidence")
     option(p, "--seed", type=int, field="CalibrateConfig.seed", help="the bootstrap's seed")
+    option(p, "--react-on", field="CalibrateConfig.react_on", choices=("p_q05", "p_mean", "flag"),
+           default_text="the model's serving.react_on, else p_q05",
+           help="what `run --react brake` with the calibrated model brakes on: p_q05 or p_mean at the chosen "
+                "threshold, or the flag itself (model.json serving.react_on)")
     p.add_argument("--json", action="store_true", help="print what was written as one JSON object")
     p.set_defaults(func=_cmd_calibrate)
 
@@ -275,7 +279,7 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
     cfg = CalibrateConfig(model=args.model, evals=tuple(args.evals),
                           max_false_flags_per_hour=args.max_false_flags_per_hour,
                           max_calm_flagged_share=args.max_calm_flagged_share, confidence=args.confidence,
-                          bootstrap_resamples=args.bootstrap_resamples, seed=args.seed)
+                          bootstrap_resamples=args.bootstrap_resamples, seed=args.seed, react_on=args.react_on)
     written = calibrate(cfg, out=args.out, command=command_line(args, ["risk-plugin", "calibrate"]),
                         log=lambda m: print(m, file=sys.stderr, flush=True))
     if args.json:

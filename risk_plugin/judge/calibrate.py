@@ -46,6 +46,9 @@ class CalibrateConfig:
     confidence: float = 0.9
     bootstrap_resamples: int = 2000
     seed: int = 0  # the bootstrap's draws
+    # what `run --react brake` brakes on, written into serving.react_on (None: the model's own, else the
+    # plugin's p_q05): the closed loop of issue 31 found p_q05 at the operating point too late
+    react_on: str | None = None
 
     def __post_init__(self) -> None:
         if isinstance(self.evals, str) or not self.evals:
@@ -65,6 +68,11 @@ class CalibrateConfig:
             raise FieldError("CalibrateConfig", "bootstrap_resamples", f"must be an integer >= 100, got {n!r}")
         if isinstance(self.seed, bool) or not isinstance(self.seed, int):
             raise FieldError("CalibrateConfig", "seed", f"must be an integer, got {self.seed!r}")
+        from risk_plugin.plugin.config import REACT_STATISTICS
+
+        if self.react_on is not None and self.react_on not in REACT_STATISTICS:
+            raise FieldError("CalibrateConfig", "react_on", f"must be one of {', '.join(REACT_STATISTICS)}, "
+                             f"got {self.react_on!r}")
 
 
 def read_eval_report(eval_dir: str | Path) -> dict[str, Any]:
@@ -252,6 +260,8 @@ def calibrate(config: CalibrateConfig, *, out: str | Path, command: str | None =
                        "flag_time_constant_s": choice["time_constant_s"],
                        "react_quantile_threshold": choice["threshold"],
                        "every": every}  # the operating point holds at the interval it was chosen at
+    if config.react_on is not None:
+        keep["serving"]["react_on"] = config.react_on
     keep["calibrated_from"] = {"dir": str(src), "command": meta.get("command")}
     if getattr(model, "warning", None) is not None:  # it reads the calibrated risk: fitted on the old one
         say("calibrate: the source's warning head read the risk of the old calibration and is left out; "
@@ -274,6 +284,11 @@ CARD_END = "<!-- calibrate: end -->"
 
 def _rule_name(time_constant_s: float) -> str:
     return f"the {time_constant_s:g}-s average" if time_constant_s else "each prediction"
+
+
+def _brake_name(serving: dict[str, Any]) -> str:
+    on = serving.get("react_on") or "p_q05"
+    return "the served flag" if on == "flag" else f"`{on} >= {serving['react_quantile_threshold']:g}`"
 
 
 def card_section(cal: dict[str, Any], serving: dict[str, Any]) -> str:
@@ -320,7 +335,7 @@ def card_section(cal: dict[str, Any], serving: dict[str, Any]) -> str:
             f"{c['false_flags_per_hour']:.1f} false flags per hour and {fmt_value(c['calm_flagged_share'], '.4f')} of calm "
             f"frames flagged, at one prediction every {cal['prediction_interval_s']:g} s (a flag on each of more "
             f"frequent predictions can rise more often). These are fitted figures; judge the model on other nets "
-            f"(`traffic-eval`).\n\n"
+            f"(`traffic-eval`). `run --react brake` brakes on {_brake_name(serving)}.\n\n"
             f"The validation metrics above are the uncalibrated model's (written by `train`, at 0.5), and the "
             f"serving that 'What it is' describes is the uncalibrated model's: this section replaces both "
             f"for what is served.\n")

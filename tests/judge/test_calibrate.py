@@ -263,3 +263,34 @@ def test_calibrate_leaves_out_a_warning_head_fitted_on_the_old_risk(tmp_path, ti
     again, meta2 = load(out)
     assert again.warning is None and "warning" not in meta2 and not (out / "warning.safetensors").exists()
     assert any("warning head" in m and "left out" in m for m in said)
+
+
+def test_calibrate_writes_what_the_brake_reacts_on(tmp_path, tiny_model_dir):
+    """--react-on goes into serving.react_on and the card; without it the model's own stays."""
+    from risk_plugin.errors import FieldError
+    from risk_plugin.plugin.config import PluginConfig, resolve_for_model
+
+    (tiny_model_dir / "MODEL_CARD.md").write_text("# Model card\n\nuntrained\n")
+    ev = _eval_dir(tmp_path / "eval", tiny_model_dir)
+    bounds = dict(max_false_flags_per_hour=30, max_calm_flagged_share=0.01, confidence=0)
+    calibrate(CalibrateConfig(model=str(tiny_model_dir), evals=(str(ev),), react_on="flag", **bounds), out=tmp_path / "flag")
+    meta = read_meta(tmp_path / "flag")
+    assert meta["serving"]["react_on"] == "flag"
+    assert "`run --react brake` brakes on the served flag." in (tmp_path / "flag" / "MODEL_CARD.md").read_text()
+    assert resolve_for_model(PluginConfig(), meta).react_on == "flag"
+    # calibrated again without --react-on: the source's choice is kept
+    ev2 = _eval_dir(tmp_path / "eval2", tmp_path / "flag", calibration={"scale": meta["calibration"]["scale"],
+                                                                        "bias": meta["calibration"]["bias"]}, seed=8)
+    calibrate(CalibrateConfig(model=str(tmp_path / "flag"), evals=(str(ev2),), **bounds), out=tmp_path / "kept")
+    assert read_meta(tmp_path / "kept")["serving"]["react_on"] == "flag"
+    # no choice anywhere: none written, and the plugin brakes on p_q05 at the operating point
+    calibrate(CalibrateConfig(model=str(tiny_model_dir), evals=(str(ev),), **bounds), out=tmp_path / "plain")
+    plain = read_meta(tmp_path / "plain")
+    assert "react_on" not in plain["serving"]
+    t = plain["serving"]["react_quantile_threshold"]
+    assert f"brakes on `p_q05 >= {t:g}`" in (tmp_path / "plain" / "MODEL_CARD.md").read_text()
+    with pytest.raises(FieldError, match="react_on must be one of p_q05, p_mean, flag"):
+        CalibrateConfig(evals=(str(ev),), react_on="brake")
+    rc, _, err = run_cli(["calibrate", "--model", str(tiny_model_dir), "--evals", str(ev), "--out",
+                          str(tmp_path / "bad"), "--react-on", "brake"])
+    assert rc == 2 and "--react-on" in err and not (tmp_path / "bad").exists()
