@@ -84,8 +84,8 @@ DATA_FLAGS = --factory-nets 48 --conflict --careless-style ignore_foes,tailgate 
 TRAIN_COLUMNS := $(TRAIN_COLUMNS),$(CONFLICT_COLUMNS)
 TRAIN_FLAGS = --init $(SHIPPED_MODEL) --epochs 1 --lr 0.0005 --early-weight 3
 CALIBRATION_TYPES =
-# its warning head is fitted on the calibrated model's runs of HEAD_SEEDS (cross-validated between
-# them) and judged in the closed loop on nets of LOOP_SEED; no model had run any of them
+# the calibrated model is judged on HEAD_SEEDS (a warning head fitted on those runs, cross-validated
+# between them) and in the closed loop on nets of LOOP_SEED; no model had run any of them
 HEAD_SEEDS = 43,44
 # it brakes on its own flag (calibrate --react-on flag): p_q05 at the operating point came too late in the loop (§5)
 CALIBRATION_REACT = --react-on flag
@@ -194,11 +194,12 @@ endif
 ifeq ($(RECIPE),mixed)
 	$(MAKE) -j2 $(foreach s,$(call seeds,$(HEAD_SEEDS)),traffic-eval-$(s))
 	$(MAKE) traffic-mixed-head
-	$(MAKE) traffic-closed-loop-$(LOOP_SEED) MODEL=$(TRAFFIC)/model_warning LOOP_NET_COUNT=6
+	$(MAKE) traffic-closed-loop-$(LOOP_SEED) MODEL=$(TRAFFIC)/calibrated LOOP_NET_COUNT=6
 endif
 
 # RECIPE=mixed: the warning head on the calibrated model's runs of HEAD_SEEDS (runs nothing; those
-# evaluations first), cross-validated between the seeds -> $(TRAFFIC)/model_warning
+# evaluations first), cross-validated between the seeds -> $(TRAFFIC)/model_warning (it did not beat the
+# calibrated DPM's own flag there, so the closed loop brakes on that: docs/traffic.md §3)
 traffic-mixed-head: $(STAMP)
 	$(VENV)/bin/risk-plugin warning-fit --model $(TRAFFIC)/calibrated --evals $(call eval_dirs,eval,$(HEAD_SEEDS)) \
 	  --sensors conflict --cv --out $(TRAFFIC)/model_warning
