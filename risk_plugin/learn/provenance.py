@@ -83,6 +83,8 @@ def data_command(data_dir: str | Path, info: Mapping[str, Any] | None = None) ->
             argv += ["--insert-until", f"{factory['insert_until_s']:g}"]
         if factory.get("careless_share") != d.careless_share:
             argv += ["--factory-careless-share", f"{factory['careless_share']:g}"]
+        if factory.get("careless_style", d.careless_style) != d.careless_style:
+            argv += ["--careless-style", str(factory["careless_style"])]
         for key, flag in (("net_file", "--factory-net"), ("osm_file", "--factory-osm")):
             if factory.get(key):
                 argv += [flag, str(factory[key])]
@@ -106,6 +108,8 @@ def data_command(data_dir: str | Path, info: Mapping[str, Any] | None = None) ->
         if traffic.get("select") == "events":
             argv += ["--before", f"{traffic.get('before_s'):g}", "--calm-probability",
                      f"{traffic.get('calm_probability'):g}", "--near-miss", f"{traffic.get('near_miss_m'):g}"]
+    if traffic:  # which contacts labelled it collided; a corpus recorded before the rule: every contact
+        argv += ["--label-truth", str(traffic.get("label_truth", "any"))]
     if factory or not traffic:
         from risk_plugin.sim.scenarios import SCENARIOS
 

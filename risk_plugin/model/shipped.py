@@ -7,6 +7,11 @@
   and how it scores by net);
 * ``traffic48``: the traffic model it was trained from, and the default before it (48 nets, no
   conflicts; ``traffic48_model/``): ``make traffic-train RECIPE=conflict`` starts from its weights;
+* ``mixed``: the shipped weights trained on a corpus with every road user (buses, trucks,
+  motorcycles, bicycles) and two careless styles, with the loss weighted to the warning's lead, and
+  braking on its own calibrated flag (``mixed_model/``; docs/traffic.md §3 "A corpus with every road
+  user, and a loss on the lead" judges it on fresh nets and in the closed loop): not the default, as
+  ``traffic`` braking on its warning head avoided more collisions in the closed loop;
 * ``paper``: the paper-faithful model, trained on the four two-car scenarios only
   (``paper_model/``; ``docs/results.md`` reproduces the paper with it).
 """
@@ -17,7 +22,8 @@ from pathlib import Path
 
 from risk_plugin.errors import UserError
 
-SHIPPED = {"traffic": "shipped_model", "traffic48": "traffic48_model", "paper": "paper_model"}
+SHIPPED = {"traffic": "shipped_model", "traffic48": "traffic48_model", "mixed": "mixed_model",
+           "paper": "paper_model"}
 DEFAULT_MODEL = "traffic"
 
 

@@ -151,3 +151,38 @@ def test_the_default_model_is_the_traffic_model_and_the_paper_model_is_reachable
     # the paper model: uncalibrated, 0.5, the raw flag (the demo's braking hold was tuned on it)
     assert from_meta(paper) == IDENTITY and model_flag_threshold(paper) == 0.5
     assert model_flag_time_constant(paper) == 0.0
+
+
+def test_the_mixed_model_is_bundled_by_name_and_calibrated_on_nets_no_other_step_used():
+    """`--model mixed` (docs/traffic.md §3, "A corpus with every road user"): the shipped model's inputs
+    and weights trained further on every road user and both careless styles, the loss weighted to the
+    lead, calibrated on factory seeds 41 and 42 and braking on its own flag."""
+    from risk_plugin.judge.traffic_eval import calibration_nets
+    from risk_plugin.model.calibration import from_meta
+    from risk_plugin.model.checkpoint import read_meta
+    from risk_plugin.model.shipped import resolve_model_dir
+    from risk_plugin.plugin.config import model_flag_threshold
+
+    mixed, traffic = read_meta(resolve_model_dir("mixed")), read_meta(resolve_model_dir("traffic"))
+    assert resolve_model_dir("mixed") == shipped_model_dir("mixed") != shipped_model_dir()
+    assert (shipped_model_dir("mixed") / "model.safetensors").stat().st_size < 5 * 2**20
+    assert mixed["state_columns"] == traffic["state_columns"]
+    assert mixed["model_config"].state_used == traffic["model_config"].state_used
+    assert mixed["init_from"]["dir"] == "risk_plugin/model/shipped_model"
+    assert mixed["train_config"]["early_weight"] == 3.0
+    data = mixed["data_command"].split()
+    assert data[data.index("--factory-seed") + 1] == "40" and data[data.index("--label-truth") + 1] == "rule"
+    assert "bicycle:0.06" in data[data.index("--vehicle-mix") + 1]
+    assert data[data.index("--careless-style") + 1] == "ignore_foes,tailgate"
+    # calibrated on seeds 41 and 42: neither its corpus (40) nor the nets it was judged on (43-46)
+    cal = mixed["calibration"]
+    assert [f["seed"] for f in cal["fitted_on"]] == [41, 42]
+    assert {f["seed"] for f in calibration_nets(mixed)}.isdisjoint({40, 43, 44, 45, 46})
+    assert from_meta(mixed).bias < 0 and cal["mean_p_after"] == pytest.approx(cal["positive_share"], abs=1e-4)
+    choice = cal["flag_threshold_choice"]
+    assert model_flag_threshold(mixed) == choice["threshold"] < 0.5
+    assert choice["false_flags_per_hour_bound"] <= choice["max_false_flags_per_hour"] == 20
+    assert choice["calm_flagged_share_bound"] <= choice["max_calm_flagged_share"] == 0.005
+    # it brakes on its flag: braking on p_q05 at the operating point came too late in the loop
+    assert mixed["serving"]["react_on"] == "flag"
+    assert "## Calibration to traffic" in (shipped_model_dir("mixed") / "MODEL_CARD.md").read_text()
