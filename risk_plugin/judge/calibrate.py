@@ -287,7 +287,9 @@ def _rule_name(time_constant_s: float) -> str:
 
 
 def _brake_name(serving: dict[str, Any]) -> str:
-    on = serving.get("react_on") or "p_q05"
+    from risk_plugin.plugin.config import DEFAULT_REACT_ON
+
+    on = serving.get("react_on") or DEFAULT_REACT_ON
     return "the served flag" if on == "flag" else f"`{on} >= {serving['react_quantile_threshold']:g}`"
 
 

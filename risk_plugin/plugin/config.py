@@ -25,6 +25,7 @@ REACTIONS = ("none", "brake")
 # ("flagged with confidence", the paper model's rule), p_mean >= it, or the served flag itself
 # (p_mean, or its exponential average, >= flag_threshold): the flag comes seconds earlier
 REACT_STATISTICS = ("p_q05", "p_mean", "flag")
+DEFAULT_REACT_ON = "p_q05"  # a model whose model.json names no serving.react_on
 DEFAULT_FLAG_THRESHOLD = 0.5  # a model that names no operating point of its own
 MAX_SAMPLES = 10_000  # see the module docstring: memory per vehicle grows with it, accuracy does not need more
 SOURCES = ("dpm", "ttc")
@@ -272,7 +273,7 @@ def resolve_for_model(config: PluginConfig, meta: dict) -> PluginConfig:
         if getattr(config, key) is None:
             config = replace(config, **{key: model_flag_threshold(meta, key)})
     if config.react_on is None:
-        react_on = _serving(meta).get("react_on", "p_q05")
+        react_on = _serving(meta).get("react_on", DEFAULT_REACT_ON)
         if react_on not in REACT_STATISTICS:
             raise UserError(f"model.json: serving.react_on must be one of {', '.join(REACT_STATISTICS)}, got {react_on!r}")
         config = replace(config, react_on=react_on)

@@ -4,18 +4,17 @@ The closed loop of issue 31 on one set of nets: BASE a sweep with ``--variants n
 reaction, braking on its model, braking on SUMO's TTC), each SWEEP a sweep of the same nets with
 ``--variants dpm`` and another model (LABEL names it). Every braking variant is judged against BASE's
 runs without reaction (the same traffic: nothing reacts there). Prints one Markdown table, by truth."""
-import json
 import sys
 from pathlib import Path
 
-from risk_plugin.judge.report import _log_path, closed_loop_table
+from risk_plugin.judge.report import _log_path, closed_loop_table, read_sweep
 
 
 def rows_of(folder):
+    """The sweep's finished runs (``read_sweep``), each with its log's path resolved, so that runs of
+    several sweeps can be judged together against BASE."""
     folder = Path(folder)
-    return [dict(r, log=str(_log_path(folder, r))) for r in
-            (json.loads(x) for x in (folder / "runs.jsonl").read_text().splitlines() if x.strip())
-            if _log_path(folder, r) is not None]
+    return [dict(r, log=str(_log_path(folder, r))) for r in read_sweep(folder)[1] if _log_path(folder, r) is not None]
 
 
 base = Path(sys.argv[1])
