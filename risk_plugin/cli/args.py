@@ -276,3 +276,16 @@ def vclasses_text(vclasses: tuple[str, ...] | None) -> str:
 def vclasses_of(text: str) -> tuple[str, ...] | None:
     """``--equip-vclass``'s value as EquipPolicy.vclasses: ``all`` is None (every class)."""
     return None if text.strip() == "all" else tuple(csv_list(text))
+
+
+MODEL_VCLASSES_TEXT = "the classes the model was trained on (model.json trained_vclasses; passenger without it)"
+
+
+def equip_vclasses(text: str | None, model: str | None) -> tuple[str, ...] | None:
+    """``--equip-vclass`` as EquipPolicy.vclasses; not given (None): the classes ``model`` was trained
+    on, so that a model of every road user equips every road user and one of cars equips cars."""
+    if text is not None:
+        return vclasses_of(text)
+    from risk_plugin.plugin.config import served_vclasses
+
+    return served_vclasses(model)

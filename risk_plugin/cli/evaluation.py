@@ -6,15 +6,15 @@ import argparse
 from typing import Any
 
 from risk_plugin.cli.args import (
+    MODEL_VCLASSES_TEXT,
     add_command,
     csv_list,
     default_of,
+    equip_vclasses,
     float_list,
     int_range,
     option,
     print_json,
-    vclasses_of,
-    vclasses_text,
 )
 
 
@@ -123,8 +123,8 @@ def add_traffic_eval(sub: argparse._SubParsersAction) -> None:
     option(p, "--end", type=float, field="TrafficEvalConfig.end_s", help="each run ends here, s")
     option(p, "--equip-probability", type=float, field="TrafficEvalConfig.equip_probability",
            help="share of vehicles equipped (seeded per vehicle)")
-    option(p, "--equip-vclass", field="TrafficEvalConfig.equip_vclasses", convert=vclasses_text,
-           help="the vClasses --equip-probability draws from, or all")
+    option(p, "--equip-vclass", field="TrafficEvalConfig.equip_vclasses", default=None,
+           default_text=MODEL_VCLASSES_TEXT, help="the vClasses --equip-probability draws from, or all")
     option(p, "--samples", type=int, default=plugin_default("samples"), help="MC passes per prediction")
     option(p, "--every", type=int, default=None,
            default_text="the model's (model.json serving.every: the interval it was judged at), else 1",
@@ -162,7 +162,7 @@ def _cmd_traffic_eval(args: argparse.Namespace) -> int:
                                                 junction_types=csv_list(args.junction_types), kinds=csv_list(args.kinds),
                                                 insert_until_s=args.insert_until, **user_net_fields(args)),
         trained_junction_types=csv_list(args.trained_junction_types), equip_probability=args.equip_probability,
-        equip_vclasses=vclasses_of(args.equip_vclass),
+        equip_vclasses=equip_vclasses(args.equip_vclass, args.model),
         end_s=args.end, seed=args.seed, plugin=PluginConfig(samples=args.samples, every=every,
                                                             flag_time_constant_s=args.flag_time_constant,
                                                             baselines=csv_list(args.baselines),

@@ -8,18 +8,18 @@ from typing import Any
 
 from risk_plugin.cli.args import (
     EXIT_USAGE,
+    MODEL_VCLASSES_TEXT,
     Parser,
     add_command,
     csv_list,
     default_of,
+    equip_vclasses,
     field_namer,
     float_list,
     int_range,
     nonneg_float,
     option,
     print_json,
-    vclasses_of,
-    vclasses_text,
 )
 from risk_plugin.errors import FieldError, UserError
 
@@ -113,7 +113,7 @@ def _add_equip_args(p: argparse.ArgumentParser) -> None:
     option(p, "--equip-vtype", field="EquipPolicy.vtype", help="equip every vehicle of this vType")
     option(p, "--equip-probability", type=float, field="EquipPolicy.probability",
            help="equip each departing vehicle with P")
-    option(p, "--equip-vclass", field="EquipPolicy.vclasses", convert=vclasses_text,
+    option(p, "--equip-vclass", field="EquipPolicy.vclasses", default=None, default_text=MODEL_VCLASSES_TEXT,
            help="comma list of the SUMO vClasses --equip-probability draws from, or all (--equip-ids and "
                 "--equip-vtype equip whatever the class)")
 
@@ -225,7 +225,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
         validate_scenario(args.scenario)
     equip = EquipPolicy(ids=csv_list(args.equip_ids), vtype=args.equip_vtype,
                         probability=args.equip_probability, seed=args.seed,
-                        vclasses=vclasses_of(args.equip_vclass))
+                        vclasses=equip_vclasses(args.equip_vclass, args.model))
     cameras = csv_list(args.cameras) if args.cameras else None
     cfg = RunConfig(sumocfg=args.sumocfg, scenario=args.scenario, delay_s=args.delay, seed=args.seed,
                     model=args.model, cameras=cameras, end_s=args.end,
@@ -292,8 +292,8 @@ def _add_sweep(sub: argparse._SubParsersAction) -> None:
     option(p, "--equip-probability", action=_Given, type=float_list, field="TrafficSweepConfig.equip_probabilities",
            default=default_of(f"{TRAFFIC_SWEEP}.equip_probabilities"),
            help="with --sumocfg: shares of departing vehicles that carry the plugin, e.g. 0.25,1")
-    option(p, "--equip-vclass", action=_Given, field="TrafficSweepConfig.equip_vclasses", convert=vclasses_text,
-           help="with --sumocfg: the vClasses --equip-probability draws from, or all")
+    option(p, "--equip-vclass", action=_Given, field="TrafficSweepConfig.equip_vclasses", default=None,
+           default_text=MODEL_VCLASSES_TEXT, help="with --sumocfg: the vClasses --equip-probability draws from, or all")
     option(p, "--end", action=_Given, type=float, field="TrafficSweepConfig.end_s",
            default=default_of(f"{TRAFFIC_SWEEP}.end_s"), default_text="when the sumocfg's traffic is over",
            help="with --sumocfg: simulated seconds per run")
@@ -328,7 +328,7 @@ def _sweep_config(args: argparse.Namespace) -> Any:
                             "give one or the other")
         return TrafficSweepConfig(sumocfgs=tuple(args.sumocfg), seeds=args.seeds, scales=args.scale,
                                   equip_probabilities=args.equip_probability,
-                                  equip_vclasses=vclasses_of(args.equip_vclass),
+                                  equip_vclasses=equip_vclasses(args.equip_vclass, args.model),
                                   flag_thresholds=None if args.flag_thresholds is None else tuple(args.flag_thresholds),
                                   variants=csv_list(args.variants), end_s=args.end, model=args.model, plugin=plugin)
     only = [f for f in ("--scale", "--equip-probability", "--equip-vclass", "--end") if f in given]

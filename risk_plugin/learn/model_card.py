@@ -105,6 +105,9 @@ def model_card_markdown(meta: Mapping[str, Any], *, n_params: int, weights_bytes
            "collision)" if ds.get("per_scenario") and set(ds["per_scenario"]) <= {"from_right", "from_left",
                                                                                  "headon_miss", "headon_collision"}
            else "") + "; other geometries, more vehicles, pedestrians or other speeds are extrapolation.",
+        *([f"- Road users: its windows are those of {', '.join(meta['trained_vclasses'])} (`trained_vclasses` in "
+           "model.json); `run`, `sweep` and `traffic-eval` equip these classes by default (`--equip-vclass`)."]
+          if meta.get("trained_vclasses") else []),
         f"- Inputs must match: cameras {','.join(cfg.cameras)} in this order at {cfg.image_size}x{cfg.image_size}, "
         f"{cfg.seq_len} frames at 20 Hz"
         + (f", state columns {','.join(meta.get('state_columns') or [])}" if cfg.uses_state else "")

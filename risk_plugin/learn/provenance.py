@@ -50,7 +50,19 @@ def dataset_facts(ds: Any, data_dir: str | Path, *, stride: int, horizon_s: floa
         "radar": info.get("config", {}).get("record", {}).get("radar"),  # the RadarConfig it was recorded with
         "road": bool(info.get("config", {}).get("record", {}).get("road")),  # ROAD_COLUMNS recorded
         "conflict": bool(info.get("config", {}).get("record", {}).get("conflict")),  # CONFLICT_COLUMNS recorded
+        "vclasses": dataset_vclasses(info),
     }
+
+
+def dataset_vclasses(info: Mapping[str, Any]) -> list[str] | None:
+    """The vClasses of the dataset's ego vehicles, from its ``dataset.json``: the paper's scenarios and a
+    factory's nets record every road user the factory drove (passenger cars and its ``vehicle_mix``);
+    None where the dataset cannot say (traffic recorded from a user's own sumocfg, of any class)."""
+    cfg = info.get("config", {})
+    factory, traffic = cfg.get("factory"), cfg.get("traffic")
+    if traffic and not factory:
+        return None
+    return ["passenger", *[str(c) for c, _ in (factory or {}).get("vehicle_mix") or ()]]
 
 
 def data_command(data_dir: str | Path, info: Mapping[str, Any] | None = None) -> str:

@@ -291,6 +291,8 @@ def train_model(req: TrainRequest, *, progress: bool = True) -> TrainResult:
         **({"radar": facts["radar"]} if facts.get("radar") else {}),  # what the plugin must sense to serve it
         **({"road": True} if facts.get("road") else {}),
         **({"conflict": True} if facts.get("conflict") else {}),
+        # the classes the plugin equips by default (--equip-vclass): those whose windows it learned from
+        **({"trained_vclasses": facts["vclasses"]} if facts.get("vclasses") else {}),
         "action_columns": facts["action_columns"], "train_config": to_dict(req.train), "seed": req.seed,
         "command": req.command, "data_command": facts["data_command"],
         "metrics": {"validation": metrics, "mc_samples": req.mc_samples,

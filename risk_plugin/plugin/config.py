@@ -208,6 +208,30 @@ def served_every(model: str | None) -> int:
     return model_every(read_meta(resolve_model_dir(model)))
 
 
+def model_vclasses(meta: dict) -> tuple[str, ...]:
+    """The vClasses a model was trained on (``model.json`` ``trained_vclasses``, written by ``train`` from
+    its dataset); a model without the key (trained before it, or on a user's sumocfg) was trained on
+    passenger cars (:data:`~risk_plugin.sim.equip.TRAINED_VCLASSES`). A bad list is one UserError."""
+    from risk_plugin.sim.equip import SUMO_VCLASSES, TRAINED_VCLASSES
+
+    block = meta.get("trained_vclasses")
+    if block is None:
+        return TRAINED_VCLASSES
+    if (not isinstance(block, list) or not block or not all(isinstance(c, str) for c in block)
+            or any(c not in SUMO_VCLASSES for c in block)):
+        raise UserError(f"model.json: trained_vclasses must be a non-empty list of SUMO vClasses, got {block!r}")
+    return tuple(dict.fromkeys(block))
+
+
+def served_vclasses(model: str | None) -> tuple[str, ...]:
+    """:func:`model_vclasses` of a model directory or shipped name (None: the default model): the
+    classes ``--equip-probability`` draws from when no ``--equip-vclass`` is given."""
+    from risk_plugin.model.checkpoint import read_meta
+    from risk_plugin.model.shipped import resolve_model_dir
+
+    return model_vclasses(read_meta(resolve_model_dir(model)))
+
+
 def model_radar(meta: dict) -> RadarConfig | None:
     """The radar a model must be served with: its ``model.json`` ``radar`` block (the dataset's
     :class:`RadarConfig`), the default one for a model that reads radar columns without a block,

@@ -421,8 +421,8 @@ class EquipWatch:
                        f"that departed{capped}")
         if p.probability > 0 and self.other_class:
             left = ", ".join(f"{n} {c}" for c, n in sorted(self.other_class.items(), key=lambda kv: -kv[1]))
-            out.append(f"--equip-probability left {left} unequipped: the model was trained on "
-                       f"{', '.join(p.vclasses or ())} only (--equip-vclass all equips every class)")
+            out.append(f"--equip-probability left {left} unequipped: it draws from {', '.join(p.vclasses or ())} "
+                       "only (--equip-vclass; by default the classes the model was trained on; all equips every class)")
         if not out and evaluated == 0:
             out.append(f"no vehicle got a risk: the {self.equipped} equipped vehicles all left before the "
                        "model had 5 frames of them" if self.equipped else "no vehicle was equipped")

@@ -56,6 +56,9 @@ def test_train_writes_checkpoint_and_model_card(trained, data):
     assert meta["dataset_dir"] == str(data)  # as given, like the command
     assert meta["command"].startswith("risk-plugin train --data")
     assert "risk-plugin generate" in meta["data_command"] and "--episodes 8" in meta["data_command"]
+    # the paper's scenarios are two passenger cars: what the plugin equips by default with this model
+    assert meta["trained_vclasses"] == meta["dataset"]["vclasses"] == ["passenger"]
+    assert "Road users: its windows are those of passenger" in (out / "MODEL_CARD.md").read_text()
     val = meta["metrics"]["validation"]
     # the validation split is by episode and holds both classes (stratified)
     assert summary["val_episodes"] == 2 and summary["train_episodes"] == 6

@@ -47,3 +47,16 @@ def test_a_corpus_recorded_before_the_truth_rule_was_labelled_by_every_contact()
     recorded = _config(["generate", "--out", "DATA", "--seed", "0", "--factory-nets", "2"])
     del recorded["traffic"]["label_truth"]  # dataset.json of a corpus recorded before the rule
     assert shlex.split(data_command("DATA", {"config": recorded}))[-2:] == ["--label-truth", "any"]
+
+
+@pytest.mark.parametrize(("flags", "vclasses"), [
+    (["--factory-nets", "2", "--vehicle-mix", "bus:0.03,bicycle:0.06"], ["passenger", "bus", "bicycle"]),
+    (["--factory-nets", "2"], ["passenger"]),
+    (["--episodes", "12", "--scenarios", "from_left,headon_miss"], ["passenger"]),
+    # a user's traffic: its egos may be any class, and dataset.json does not say which
+    (["--sumocfg", REPO_SUMOCFG, "--equip-probability", "0.5"], None),
+])
+def test_the_classes_a_corpus_trains_are_read_from_its_dataset_json(flags, vclasses):
+    from risk_plugin.learn.provenance import dataset_vclasses
+
+    assert dataset_vclasses({"config": _config(["generate", "--out", "DATA", "--seed", "0", *flags])}) == vclasses

@@ -186,3 +186,9 @@ def test_the_mixed_model_is_bundled_by_name_and_calibrated_on_nets_no_other_step
     # it brakes on its flag: braking on p_q05 at the operating point came too late in the loop
     assert mixed["serving"]["react_on"] == "flag"
     assert "## Calibration to traffic" in (shipped_model_dir("mixed") / "MODEL_CARD.md").read_text()
+    # it equips every road user it was trained on; the default model, cars
+    from risk_plugin.plugin.config import served_vclasses
+
+    assert served_vclasses("mixed") == ("passenger", "bus", "truck", "motorcycle", "bicycle")
+    assert served_vclasses("mixed") == tuple(mixed["dataset"]["vclasses"])
+    assert served_vclasses(None) == served_vclasses("traffic48") == served_vclasses("paper") == ("passenger",)
