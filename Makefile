@@ -90,6 +90,9 @@ HEAD_SEEDS = 43,44
 # it brakes on its own flag (calibrate --react-on flag): p_q05 at the operating point came too late in the loop (§5)
 CALIBRATION_REACT = --react-on flag
 LOOP_SEED = 45
+# its judged runs equipped passenger cars only (the CLI's default before a model named the classes it
+# was trained on; with none given, traffic-eval and sweep now equip all five of its classes)
+JUDGED_CLASSES = --equip-vclass passenger
 JUDGED_MODEL = $(TRAFFIC)/calibrated
 else
 $(error RECIPE must be conflict, traffic48 or mixed, got '$(RECIPE)')
@@ -144,7 +147,7 @@ $(TRAFFIC)/model/model.json: | $(STAMP)
 # the calibration's evaluations run side by side under -j
 CALIBRATION_EVAL = $(VENV)/bin/risk-plugin traffic-eval --model $(TRAFFIC)/model --nets 8 \
 	  $(CALIBRATION_TYPES) --insert-until 240 --end 300 \
-	  --equip-probability 0.4 --samples 30 --every 10
+	  --equip-probability 0.4 --samples 30 --every 10 $(JUDGED_CLASSES)
 CALIBRATION_BOUNDS = --max-false-flags-per-hour 20 --max-calm-flagged-share 0.005 --confidence 0.9
 traffic-calibration-eval-%: traffic-train
 	$(CALIBRATION_EVAL) --out $(TRAFFIC)/calibration_eval$* --factory-seed $*
@@ -157,7 +160,7 @@ traffic-calibrate: $(foreach s,$(call seeds,$(CALIBRATION_SEEDS)),traffic-calibr
 # `make traffic-eval SEED=N` -> $(TRAFFIC)/evalN; several at once: `make -j3 traffic-eval-7 traffic-eval-8`.
 # MODEL: the judged model (default: judged_by above); CARD=1 writes the by-net table into its card
 # (the default for CARD_SEEDS), CARD=0 leaves the card alone.
-HELD_OUT_FLAGS = --nets 8 --insert-until 240 --end 300 --equip-probability 0.4 --samples 30 --every 10
+HELD_OUT_FLAGS = --nets 8 --insert-until 240 --end 300 --equip-probability 0.4 --samples 30 --every 10 $(JUDGED_CLASSES)
 card_flag = $(if $(filter 1,$(or $(CARD),$(if $(filter $(1),$(call seeds,$(CARD_SEEDS))),1,0))), --card)
 traffic-eval: traffic-eval-$(SEED)
 traffic-eval-%: $(STAMP)
@@ -206,7 +209,7 @@ traffic-mixed-head: $(STAMP)
 
 # The decision in the loop (issue 31, docs/traffic.md "Warnings and brakes"): every run equips 40 %
 # of the vehicles for 240 s with the served model's MC passes and cadence.
-LOOP_FLAGS = --seeds 0 --equip-probability 0.4 --end 240 --samples 30 --every 10 --model $(or $(MODEL),traffic) --no-progress
+LOOP_FLAGS = --seeds 0 --equip-probability 0.4 --end 240 --samples 30 --every 10 --model $(or $(MODEL),traffic) --no-progress $(JUDGED_CLASSES)
 # the brake rule, from runs without reaction on 4 calibration nets (factory seed 2: no model was judged on them)
 traffic-brake-rule: $(STAMP)
 	$(VENV)/bin/risk-plugin factory $(TRAFFIC)/brake_nets --nets 4 --seed 2 --insert-until 240
