@@ -19,6 +19,11 @@ least 1 s ahead within the budget), the point as logged (the served flags), and 
 at the false-onset rate of SUMO's TTC as served, how many collisions the DPM warns and how much
 earlier. The collisions are those of one truth (:mod:`risk_plugin.sim.contacts`); vehicles whose
 only contacts that truth does not count are left out (neither collisions nor calm).
+
+Where the log holds both the DPM and SUMO's TTC, a further method, ``dpm_or_ttc``, warns on either:
+the DPM's flag score at a threshold, or TTC at or below one of :data:`UNION_TTC_S` (each operating
+point is such a pair, chosen on the judged runs as every method's points are; the pair has one more
+degree of freedom than a single method's threshold), with its own headline (``headline_union``).
 """
 from __future__ import annotations
 
@@ -144,10 +149,72 @@ def decision_table(table: Any, *, eval_interval_s: float, truth: str = "rule", t
         out["methods"][method] = method_tradeoff(rows, method, eval_interval_s=eval_interval_s,
                                                  time_constant_s=time_constant_s if method == "dpm" else 0.0,
                                                  horizon_s=horizon_s)
+    if "dpm" in out["methods"] and "ttc" in out["methods"] and (methods is None or UNION in methods):
+        out["methods"][UNION] = union_tradeoff(scored.filter(pc.equal(scored.column("method"), "dpm")),
+                                               scored.filter(pc.equal(scored.column("method"), "ttc")),
+                                               eval_interval_s=eval_interval_s, time_constant_s=time_constant_s,
+                                               horizon_s=horizon_s)
+        out["headline_union"] = headline(out["methods"], method=UNION)
     out["headline"] = headline(out["methods"])
     if "warning" in out["methods"]:  # the served warning of a model with a warning head (model/warning.py)
         out["headline_warning"] = headline(out["methods"], method="warning")
     return out
+
+
+# The DPM's flag or SUMO's TTC warning: the two see different collisions coming (the DPM crossings
+# seconds ahead, TTC the conflicts SUMO's own model knows, rear-ends among them), so a warning on either
+# can warn more of them than each alone at the same false-onset rate. Its curve sweeps the DPM's
+# threshold at each of these TTC thresholds (and at infinity: the DPM alone); each point is a pair.
+UNION = "dpm_or_ttc"
+UNION_TTC_S = (0.5, 0.75, 1.0, 1.25, 1.5, 2.0, 2.5, 3.0)
+
+
+def union_rows(dpm: Any, ttc: Any) -> tuple[Any, np.ndarray, np.ndarray]:
+    """The DPM's rows with ``flagged`` the union of both methods' logged flags; TTC's measure (s, inf:
+    no encounter) and flag per DPM row (the TTC row of the same vehicle and time; none: no encounter).
+    Both methods are logged at every prediction."""
+    import pyarrow as pa
+
+    def keys(rows: Any) -> list[tuple[str, float]]:
+        times = np.round(rows.column("time_s").to_numpy(zero_copy_only=False).astype(np.float64), 6)
+        return list(zip(rows.column("vehicle_id").to_pylist(), times.tolist(), strict=True))
+
+    measure = (ttc.column("measure").to_numpy(zero_copy_only=False).astype(np.float64)
+               if "measure" in ttc.column_names else np.full(ttc.num_rows, np.inf))
+    at = {k: i for i, k in enumerate(keys(ttc))}
+    index = np.array([at.get(k, -1) for k in keys(dpm)], dtype=np.int64)
+    found = index >= 0
+    ttc_s = np.where(found, measure[np.maximum(index, 0)], np.inf)
+    ttc_s = np.where(np.isnan(ttc_s), np.inf, ttc_s)
+    ttc_flag = found & ttc.column("flagged").to_numpy(zero_copy_only=False).astype(bool)[np.maximum(index, 0)]
+    own = dpm.column("flagged").to_numpy(zero_copy_only=False).astype(bool)
+    union = dpm.set_column(dpm.schema.get_field_index("flagged"), "flagged", pa.array(own | ttc_flag))
+    return union, ttc_s, ttc_flag
+
+
+def union_tradeoff(dpm: Any, ttc: Any, *, eval_interval_s: float, time_constant_s: float = 0.0,
+                   horizon_s: float = HORIZON_S, ttc_thresholds_s: Sequence[float] = UNION_TTC_S,
+                   budgets: Sequence[float] = BUDGETS_PER_HOUR) -> dict[str, Any]:
+    """:func:`method_tradeoff` of the DPM's flag or ``TTC <= s``, over the DPM's thresholds at each
+    ``s`` of ``ttc_thresholds_s`` (each curve point carries its ``ttc_s``; None: the DPM alone), and
+    the union of both flags as logged."""
+    union, ttc_s, _ = union_rows(dpm, ttc)
+    curves = []
+    for s in (*ttc_thresholds_s, math.inf):
+        warn = ttc_s <= s
+        part = method_tradeoff(union, "dpm", eval_interval_s=eval_interval_s, time_constant_s=time_constant_s,
+                               horizon_s=horizon_s, budgets=(), flag_at=lambda sc, t, w=warn: (sc >= t) | w)
+        curves += [{**c, "ttc_s": None if math.isinf(s) else float(s)} for c in part["curve"]]
+    none = {"threshold": None, "ttc_s": None,  # no point within a budget: nothing warned
+            **warning_outcome(FlagTimeline.of(union, horizon_s=horizon_s), np.zeros(union.num_rows, bool),
+                              part["hours"])}
+    points = []
+    for budget in budgets:
+        within = [c for c in curves if c["false_onsets_per_hour"] <= budget + 1e-9]
+        best = max(within, key=lambda c: (c["warned_1s"], c["warned"], c["mean_lead_s"] or 0.0,
+                                          -c["false_onsets_per_hour"]), default=None)
+        points.append({"budget_per_hour": float(budget), **(best or none)})
+    return {**part, "method": UNION, "curve": curves, "operating_points": points}
 
 
 def headline(methods: dict[str, Any], *, reference: str = "ttc", method: str = "dpm") -> dict[str, Any] | None:
@@ -172,12 +239,16 @@ def headline(methods: dict[str, Any], *, reference: str = "ttc", method: str = "
     return out
 
 
-def threshold_text(method: str, threshold: float | None) -> str:
+def threshold_text(method: str, threshold: float | None, ttc_s: float | None = None) -> str:
     """A method's threshold in its own terms: ``p ≥ 0.087`` for the DPM, ``≤ 2.9 s`` for a time."""
+    if method == UNION and ttc_s is not None and (threshold is None or not math.isfinite(threshold)):
+        return f"TTC ≤ {ttc_s:g} s"
     if threshold is None or not math.isfinite(threshold):
         return "–"
     if method == "dpm":
         return f"p ≥ {threshold:.4g}"
+    if method == UNION:
+        return f"p ≥ {threshold:.4g}" + (f" or TTC ≤ {ttc_s:g} s" if ttc_s is not None else "")
     from risk_plugin.plugin.baselines import BASELINES
 
     b = BASELINES.get(method)
@@ -195,7 +266,7 @@ def headline_sentence(decision: dict[str, Any], key: str = "headline") -> str:
     if not h:
         return "no headline: the DPM or SUMO's TTC is not in the log"
     d = h["dpm"]
-    who = "the warning head" if h.get("method") == "warning" else "the DPM"
+    who = {"warning": "the warning head", UNION: "the DPM's flag or TTC's warning"}.get(h.get("method"), "the DPM")
     if d is None:
         return (f"at TTC's {h['false_onsets_per_hour']:.1f} false onsets per equipped hour {who} has no "
                 f"threshold that stays within it ({decision['truth']} collisions)")
@@ -209,7 +280,8 @@ def headline_sentence(decision: dict[str, Any], key: str = "headline") -> str:
 
 def decision_markdown(decision: dict[str, Any], *, budgets: Sequence[float] = (1, 2, 5, 10, 20, 50, 100)) -> str:
     """The operating points as a table: one row per method and false-onset budget, then as logged."""
-    warning = f" And {headline_sentence(decision, 'headline_warning')}." if decision.get("headline_warning") else ""
+    warning = "".join(f" And {headline_sentence(decision, key)}." for key in ("headline_warning", "headline_union")
+                      if decision.get(key))
     lines = [f"Warnings against {decision['truth']} collisions (horizon {decision['horizon_s']:g} s): "
              + headline_sentence(decision) + "." + warning, "",
              "| method | false onsets / h (budget) | threshold | warned | ≥ 1 s | ≥ 2 s | mean lead s | median lead s |",
@@ -220,7 +292,7 @@ def decision_markdown(decision: dict[str, Any], *, budgets: Sequence[float] = (1
         for label, p in rows:
             n = p["collisions"]
             lines.append(f"| {method} | {_f(p['false_onsets_per_hour'], '.1f')} ({label}) | "
-                         f"{threshold_text(method, p['threshold'])} | {p['warned']} / {n} | {p['warned_1s']} | {p['warned_2s']} | "
+                         f"{threshold_text(method, p['threshold'], p.get('ttc_s'))} | {p['warned']} / {n} | {p['warned_1s']} | {p['warned_2s']} | "
                          f"{_f(p['mean_lead_s'], '.2f')} | {_f(p['median_lead_s'], '.2f')} |")
     return "\n".join(lines) + "\n"
 

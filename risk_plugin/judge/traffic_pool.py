@@ -6,8 +6,9 @@ seed to another (docs/traffic.md §4). ``pool_traffic_evals`` reads the risk log
 the same served model (weights, calibration and flag rule) on nets of other factory seeds and scores
 them as one set, exactly as ``traffic-eval`` scores one (:func:`~risk_plugin.judge.traffic_eval.score_rows`
 on the concatenated rows, vehicles qualified by evaluation and net): per evaluation, pooled over all
-nets, on nets of junction types seen and unseen in training, the net-bootstrap interval of the
-false flags and calm share, the collisions SUMO reported apart from those only the boxes' contact saw
+nets, on nets of junction types seen and unseen in training, the warning trade-off of all of them
+(per truth, the DPM beside every baseline and the DPM's flag or TTC's warning), the net-bootstrap
+interval of the false flags and calm share, the collisions SUMO reported apart from those only the boxes' contact saw
 (when every evaluation recorded it), the calibration table and the DPM at other thresholds. It runs
 nothing.
 
@@ -59,6 +60,7 @@ def pool_traffic_evals(config: TrafficPoolConfig, *, out: str | Path) -> dict[st
     from risk_plugin.judge.traffic_eval import (
         _by_threshold,
         collision_sources,
+        judged_decisions,
         net_bootstrap_interval,
         score_by_source,
         score_rows,
@@ -117,6 +119,9 @@ def pool_traffic_evals(config: TrafficPoolConfig, *, out: str | Path) -> dict[st
             every=every),
         "config": {"evals": list(config.evals), "seed": config.seed,
                    "plugin": {"flag_time_constant_s": served["flag_time_constant_s"]}},
+        # the warning trade-off of every net as one set, per truth (as traffic-eval scores one evaluation)
+        "decision": judged_decisions(everything, {}, every=every,
+                                     time_constant_s=served["flag_time_constant_s"] or 0.0)["decision"],
     }
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_text(out / "traffic_pool.json", json.dumps(report, indent=2, default=str) + "\n")

@@ -337,3 +337,51 @@ def test_brake_candidates_by_hand():
     assert "| p_mean >= 0.3 (chosen) | 1 | 1 | 1 | 5.0 | 1 |" in md and len(md.splitlines()) == 4 + 1 + 6
     with pytest.raises(UserError, match="no DPM rows"):
         brake_candidates(tb.filter(pc.equal(tb.column("method"), "ttc")), eval_interval_s=DT)
+
+
+# -- the DPM's flag or TTC's warning ----------------------------------------------------------------
+
+def union_log() -> pa.Table:
+    """Two collisions at 10 s, each seen by one method. ``c``: the DPM 0.8 from 7 s (3 s ahead), TTC
+    nothing; ``d``: the DPM 0.2 throughout, TTC 1.0 s from 9 s (1 s ahead, flagged as served). Calm:
+    ``a`` DPM 0.3 and one TTC reading of 1.2 s at 12 s (flagged: a false onset); ``b`` DPM 0.25.
+    122 rows per method: one false onset is 59.0 per hour."""
+    calm, crash = times(19.5), times(10.0)
+    ttc_a = lambda t: 1.2 if t == 12.0 else math.inf  # noqa: E731
+    ttc_d = lambda t: 1.0 if t >= 9.0 else math.inf  # noqa: E731
+    return table(
+        vehicle("a", "dpm", calm, 0.3), vehicle("b", "dpm", calm, 0.25),
+        vehicle("c", "dpm", crash, lambda t: 0.8 if t >= 7.0 else 0.1, collision=EVERY_TRUTH_AT_10),
+        vehicle("d", "dpm", crash, 0.2, collision=EVERY_TRUTH_AT_10),
+        vehicle("a", "ttc", calm, 0.0, measure=ttc_a, flagged=lambda t: ttc_a(t) <= 1.5),
+        vehicle("b", "ttc", calm, 0.0, measure=NAN, flagged=lambda t: False),
+        vehicle("c", "ttc", crash, 0.0, measure=math.inf, flagged=lambda t: False, collision=EVERY_TRUTH_AT_10),
+        vehicle("d", "ttc", crash, 0.0, measure=ttc_d, flagged=lambda t: t >= 9.0, collision=EVERY_TRUTH_AT_10))
+
+
+def test_the_dpm_or_ttc_warns_what_each_sees_alone():
+    from risk_plugin.judge.decision import UNION, decision_markdown
+
+    d = decision_table(union_log(), eval_interval_s=DT, truth="rule")
+    one = 1.0 / (122 * DT / 3600.0)
+    # alone, each warns one of the two within one false onset: TTC d (1 s ahead, a's reading false),
+    # the DPM c at 0.8 (3 s ahead, none false); the DPM needs two false onsets (a, b) to reach d
+    assert d["headline"]["reference_warned"] == 1 and d["headline"]["false_onsets_per_hour"] == pytest.approx(one)
+    assert d["headline"]["dpm"]["warned"] == 1
+    assert point(d["methods"]["dpm"], 1)["warned"] == 1
+    # together: p >= 0.8 or TTC <= 1 s (a's 1.2 s is not) warns both with no false onset, leads 3 and 1 s
+    p = point(d["methods"][UNION], 1)
+    assert (p["threshold"], p["ttc_s"], p["warned"], p["warned_1s"]) == (f32(0.8), 1.0, 2, 2)
+    assert p["false_onsets_per_hour"] == 0.0 and p["mean_lead_s"] == pytest.approx(2.0)
+    h = d["headline_union"]
+    assert h["method"] == UNION and h["dpm"]["warned"] == 2 and h["warned_ratio"] == 2.0
+    assert h["lead_gain_s"] == pytest.approx(1.0)
+    # as logged: the DPM's flag (p >= 0.5: c) or TTC's (d, and a's false reading)
+    logged = d["methods"][UNION]["as_logged"]
+    assert (logged["warned"], logged["false_onsets_per_hour"]) == (2, pytest.approx(one))
+    md = decision_markdown(d)
+    assert "| dpm_or_ttc | 0.0 (≤ 1) | p ≥ 0.8 or TTC ≤ 1 s | 2 / 2 | 2 |" in md
+    assert "the DPM's flag or TTC's warning warns 2 of 2" in md
+    # without TTC in the log (or not asked for) there is no union
+    assert UNION not in decision_table(table(*dpm_rows()), eval_interval_s=DT)["methods"]
+    assert list(decision_table(union_log(), eval_interval_s=DT, methods=["dpm", "ttc"])["methods"]) == ["dpm", "ttc"]

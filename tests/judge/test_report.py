@@ -135,7 +135,7 @@ def test_report_on_a_traffic_sweep_folder(tmp_path, tiny_model_dir, tiny_traffic
     assert rep["table"] == results_table(rows) and md.startswith(results_markdown(rep["table"]).strip())
     # then the warning trade-off of the run without reaction, against the truth rule
     assert rep["decision"]["truth"] == "rule" and "Runs without reaction, pooled." in md
-    assert set(rep["decision"]["methods"]) == {"dpm", "ttc", "drac", "pet", "ttc2d"}
+    assert set(rep["decision"]["methods"]) == {"dpm", "ttc", "drac", "pet", "ttc2d", "dpm_or_ttc"}
     # none at 0 and 1, dpm at 0 and 1: the none run is one run, its DPM flags rescored at each threshold
     assert [(t["variant"], t["flag_threshold"], t["runs"]) for t in rep["table"]] == [
         ("none", 0.0, 1), ("dpm", 0.0, 1), ("none", 1.0, 1), ("dpm", 1.0, 1)]

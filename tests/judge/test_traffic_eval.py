@@ -217,10 +217,11 @@ def test_run_traffic_eval_pools_resumes_and_refuses_another_config(tmp_path, tin
     assert md == format_report(report) and len(md.splitlines()) == (2 + 4 + 2 + 2 + 2 + 5 + 5 + 4 + 3 + 2 + 3 + 5
                                                                      + len(THRESHOLDS)
                                                                      + len("\n".join(decision_lines(report)).splitlines()))
-    # the decision by each truth, the rule's first, for the DPM and the one baseline logged
+    # the decision by each truth, the rule's first, for the DPM, the one baseline logged and either of them
     assert list(report["decision"]) == ["rule", "sumo", "any"]
     for truth, d in report["decision"].items():
-        assert d["truth"] == truth and set(d["methods"]) == {"dpm", "ttc"}
+        assert d["truth"] == truth and set(d["methods"]) == {"dpm", "ttc", "dpm_or_ttc"}
+        assert d["headline_union"]["reference_warned"] == d["headline"]["reference_warned"]
     # every run recorded SUMO's own collisions: the two sources split the pooled collisions
     assert all("sumo_collisions" in report["nets"][n] for n in nets)
     by_source = report["by_collision_source"]

@@ -84,6 +84,12 @@ def test_pooled_figures_are_those_worked_out_by_hand(tmp_path, tiny_model_dir):
     assert json.loads((tmp_path / "pooled" / "traffic_pool.json").read_text())["nets"] == 2
     md = (tmp_path / "pooled" / "traffic_pool.md").read_text()
     assert "| factory seed 1 | 1 nets |" in md and "**all 2 nets**" in md
+    # the warning trade-off of both evaluations as one set (these logs carry every contact's truth only)
+    (truth,) = report["decision"]
+    logged = report["decision"][truth]["methods"]["dpm"]["as_logged"]
+    assert truth == "any" and (logged["collisions"], logged["warned"]) == (2, 1)
+    assert logged["false_onsets_per_hour"] == pytest.approx(2 * 3600 / 101) and logged["mean_lead_s"] == pytest.approx(3.0)
+    assert "Warnings against any collisions" in md
 
 
 def test_collisions_split_by_who_saw_them(tmp_path, tiny_model_dir):
