@@ -140,6 +140,10 @@ def _add_plugin_args(p: argparse.ArgumentParser, *, model_field: str) -> None:
                 "familiarity fit) brakes on SUMO's TTC instead of the DPM")
     option(p, "--fallback-hold", type=float, field="PluginConfig.fallback_hold_s",
            help="s: with --fallback ttc, a vehicle stays on TTC this long after its last unfamiliar window")
+    option(p, "--brake-or-ttc", type=float, field="PluginConfig.brake_or_ttc_s", metavar="S",
+           default_text="none: the DPM alone",
+           help="with --react brake on the DPM: brake also when SUMO's TTC is at or below S seconds, and hold "
+                "while either warns (the decision tables' dpm_or_ttc)")
     uncertainty_options(p)
     option(p, "--react-quantile", type=float, field="PluginConfig.react_quantile_threshold",
            default_text="the model's (model.json serving.react_quantile_threshold), else 0.5",
@@ -178,7 +182,7 @@ def _plugin_config(args: argparse.Namespace) -> Any:
                         ttc_threshold_s=args.ttc_threshold, ttc_baseline=not args.no_ttc,
                         baselines=csv_list(args.baselines), color_by_risk=not args.no_color, seed=args.seed, bf16=args.bf16,
                         fresh_masks=args.fresh_masks, fallback=args.fallback, fallback_hold_s=args.fallback_hold,
-                        **uncertainty_fields(args))
+                        brake_or_ttc_s=args.brake_or_ttc, **uncertainty_fields(args))
 
 
 def _add_run(sub: argparse._SubParsersAction) -> None:

@@ -91,12 +91,16 @@ class PluginConfig:
     # a score that flickers around 1 would otherwise switch the brake's rule every prediction, and each
     # switch can release a held brake or raise a new one (docs/traffic.md §8)
     fallback_hold_s: float = 2.0
+    # with --react brake on the DPM: brake also when SUMO's TTC of the vehicle is at or below this (s),
+    # whatever the DPM says, and hold while either warns: the DPM sees crossings seconds ahead, TTC the
+    # conflicts SUMO's own model knows (the decision tables' dpm_or_ttc). None: the DPM alone
+    brake_or_ttc_s: float | None = None
     # inputs withheld from the model, each replaced by its training average (risk_plugin/plugin/ablation.py:
     # cameras or one camera's name, ego, radar, road, conflict): what each input adds, for the ablation
     # table of the model card. Checked against the model's inputs by resolve_for_model
     ablate: tuple[str, ...] = ()
     ADDED_AT_DEFAULT: ClassVar[tuple[str, ...]] = ("signals", "gal_samples", "image_fault", "fallback",
-                                                    "fallback_hold_s", "ablate")
+                                                    "fallback_hold_s", "ablate", "brake_or_ttc_s")
 
     def __post_init__(self) -> None:
         def bad(name: str, problem: str) -> FieldError:
@@ -118,6 +122,12 @@ class PluginConfig:
             raise bad("fallback_hold_s", f"must be seconds in [0, 3600], got {self.fallback_hold_s!r}")
         if self.fallback == "ttc" and not (self.ttc_baseline and "ttc" in self.baselines):
             raise bad("fallback", "ttc needs the TTC baseline (SSM device)")
+        if self.brake_or_ttc_s is not None:
+            v = self.brake_or_ttc_s
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and v > 0):
+                raise bad("brake_or_ttc_s", f"must be a finite number of seconds > 0, got {v!r}")
+            if not (self.ttc_baseline and "ttc" in self.baselines):
+                raise bad("brake_or_ttc_s", "needs the TTC baseline (SSM device)")
         from risk_plugin.sim.image_faults import parse_fault
 
         try:

@@ -84,12 +84,15 @@ def hook_needs_images(hook: FrameHook | None) -> bool:
 FeatureSink = Callable[[float, list[str], dict[str, np.ndarray]], None]
 
 
-def brake_signals(cfg: PluginConfig, est: Any, *, flagged: bool, ttc_flag: bool, unfamiliar: bool) -> tuple[bool, bool]:
+def brake_signals(cfg: PluginConfig, est: Any, *, flagged: bool, ttc_flag: bool, unfamiliar: bool,
+                  ttc_s: float = math.inf) -> tuple[bool, bool]:
     """(trigger, hold) of the brake for one vehicle's prediction: what ``--react-source`` says, and with
     ``--fallback ttc`` SUMO's TTC flag where the model calls the vehicle's window unfamiliar (``ood >= 1``
-    now or within the last ``fallback_hold_s``: :func:`unfamiliar_until`)."""
+    now or within the last ``fallback_hold_s``: :func:`unfamiliar_until`); with ``--brake-or-ttc S``
+    also SUMO's TTC (``ttc_s``, the vehicle's reading; NaN or inf: no encounter) at or below S."""
+    also = cfg.brake_or_ttc_s is not None and ttc_s <= cfg.brake_or_ttc_s  # NaN compares False
     if cfg.react_source == "dpm" and cfg.fallback == "ttc" and unfamiliar:
-        return ttc_flag, ttc_flag  # the model does not know this window: SUMO's TTC decides
+        return ttc_flag or also, ttc_flag or also  # the model does not know this window: SUMO's TTC decides
     if cfg.react_source == "dpm":
         # Hysteresis: brake on a confident flag, hold while the vehicle is still flagged.
         # Releasing as soon as p_q05 dips (it flickers while a crossing car is in front)
@@ -97,7 +100,7 @@ def brake_signals(cfg: PluginConfig, est: Any, *, flagged: bool, ttc_flag: bool,
         on = cfg.react_on
         trigger = flagged if on == "flag" else \
             (est.p_mean if on == "p_mean" else est.p_q05) >= cfg.react_quantile_threshold
-        return bool(trigger), flagged
+        return bool(trigger) or also, flagged or also
     return ttc_flag, ttc_flag
 
 
@@ -418,7 +421,8 @@ class RiskPlugin(StepListener):
                                 p_q95=warning, mode="certain", flagged=flagged, n_samples=0, latency_ms=0.0)
             unfamiliar, track.unfamiliar_until = unfamiliar_until(track.unfamiliar_until, now, ood,
                                                                   self.cfg.fallback_hold_s)
-            trigger, hold = brake_signals(self.cfg, est, flagged=flagged, ttc_flag=ttc_flag, unfamiliar=unfamiliar)
+            trigger, hold = brake_signals(self.cfg, est, flagged=flagged, ttc_flag=ttc_flag, unfamiliar=unfamiliar,
+                                          ttc_s=readings.get("ttc", math.inf))
             if self.cfg.react == "brake":
                 self._react(vid, trigger, hold, by_id[vid].speed_mps, now)
         return dict(zip(ready, estimates, strict=True))
