@@ -192,3 +192,15 @@ def test_the_mixed_model_is_bundled_by_name_and_calibrated_on_nets_no_other_step
     assert served_vclasses("mixed") == ("passenger", "bus", "truck", "motorcycle", "bicycle")
     assert served_vclasses("mixed") == tuple(mixed["dataset"]["vclasses"])
     assert served_vclasses(None) == served_vclasses("traffic48") == served_vclasses("paper") == ("passenger",)
+    # its familiarity (risk.ood) is fitted on its own kind of traffic, on nets of seed 46 that nothing else used
+    from risk_plugin.model.checkpoint import load
+    from risk_plugin.model.familiarity import feature_dims, load_familiarity
+
+    fam = mixed["familiarity"]
+    assert [f["seed"] for f in fam["factories"]] == [46] and fam["rows"] > 30_000
+    assert fam["factories"][0]["careless_style"] == "ignore_foes,tailgate"
+    assert fam["domain"]["vclasses"] == sorted(served_vclasses("mixed"))
+    assert "allway_stop" not in fam["domain"]["junction_types"]  # never in its corpus: unfamiliar
+    model, _ = load(shipped_model_dir("mixed"))
+    loaded = load_familiarity(shipped_model_dir("mixed"), fam, feature_dims=feature_dims(model))
+    assert loaded.domain is not None and set(loaded.domain.vclasses) == set(served_vclasses("mixed"))
