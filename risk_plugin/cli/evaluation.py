@@ -202,6 +202,9 @@ def add_traffic_pool(sub: argparse._SubParsersAction) -> None:
            help="comma list of traffic-eval directories of one model")
     p.add_argument("--out", required=True, help="the pooled report's directory")
     option(p, "--seed", type=int, field="TrafficPoolConfig.seed", help="the net bootstrap's seed")
+    option(p, "--union-ttc", type=float, field="TrafficPoolConfig.union_ttc_s", metavar="S",
+           default_text="none: TTC's own warning",
+           help="score dpm_or_ttc as served as the DPM's flag or TTC <= S s (what run --brake-or-ttc S brakes on)")
     p.add_argument("--card", default=None, metavar="MODEL_DIR",
                    help="also write the pooled table into MODEL_DIR's MODEL_CARD.md (replacing an earlier one); "
                         "MODEL_DIR must hold the weights and calibration the evaluations judged")
@@ -221,7 +224,7 @@ def _cmd_traffic_pool(args: argparse.Namespace) -> int:
         from risk_plugin.model.shipped import resolve_model_dir
 
         resolve_model_dir(args.card)
-    report = pool_traffic_evals(TrafficPoolConfig(evals=tuple(args.evals), seed=args.seed), out=args.out)
+    report = pool_traffic_evals(TrafficPoolConfig(evals=tuple(args.evals), seed=args.seed, union_ttc_s=args.union_ttc), out=args.out)
     if args.card is not None:
         from risk_plugin.cli.model import command_line
 

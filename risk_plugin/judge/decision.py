@@ -137,7 +137,8 @@ def method_tradeoff(rows: Any, method: str, *, eval_interval_s: float, time_cons
 
 
 def decision_table(table: Any, *, eval_interval_s: float, truth: str = "rule", time_constant_s: float = 0.0,
-                   horizon_s: float = HORIZON_S, methods: Sequence[str] | None = None) -> dict[str, Any]:
+                   horizon_s: float = HORIZON_S, methods: Sequence[str] | None = None,
+                   union_ttc_s: float | None = None) -> dict[str, Any]:
     """Every method's :func:`method_tradeoff` against ``truth``, and the headline (module docstring)."""
     import pyarrow.compute as pc
 
@@ -153,7 +154,7 @@ def decision_table(table: Any, *, eval_interval_s: float, truth: str = "rule", t
         out["methods"][UNION] = union_tradeoff(scored.filter(pc.equal(scored.column("method"), "dpm")),
                                                scored.filter(pc.equal(scored.column("method"), "ttc")),
                                                eval_interval_s=eval_interval_s, time_constant_s=time_constant_s,
-                                               horizon_s=horizon_s)
+                                               horizon_s=horizon_s, served_ttc_s=union_ttc_s)
         out["headline_union"] = headline(out["methods"], method=UNION)
     out["headline"] = headline(out["methods"])
     if "warning" in out["methods"]:  # the served warning of a model with a warning head (model/warning.py)
@@ -194,11 +195,18 @@ def union_rows(dpm: Any, ttc: Any) -> tuple[Any, np.ndarray, np.ndarray]:
 
 def union_tradeoff(dpm: Any, ttc: Any, *, eval_interval_s: float, time_constant_s: float = 0.0,
                    horizon_s: float = HORIZON_S, ttc_thresholds_s: Sequence[float] = UNION_TTC_S,
-                   budgets: Sequence[float] = BUDGETS_PER_HOUR) -> dict[str, Any]:
+                   budgets: Sequence[float] = BUDGETS_PER_HOUR, served_ttc_s: float | None = None) -> dict[str, Any]:
     """:func:`method_tradeoff` of the DPM's flag or ``TTC <= s``, over the DPM's thresholds at each
     ``s`` of ``ttc_thresholds_s`` (each curve point carries its ``ttc_s``; None: the DPM alone), and
-    the union of both flags as logged."""
+    as logged the DPM's flag or TTC's (``served_ttc_s``: or TTC at or below it, what ``run
+    --brake-or-ttc`` brakes on)."""
     union, ttc_s, _ = union_rows(dpm, ttc)
+    if served_ttc_s is not None:
+        import pyarrow as pa
+
+        own = dpm.column("flagged").to_numpy(zero_copy_only=False).astype(bool)
+        union = union.set_column(union.schema.get_field_index("flagged"), "flagged",
+                                 pa.array(own | (ttc_s <= served_ttc_s)))
     curves = []
     for s in (*ttc_thresholds_s, math.inf):
         warn = ttc_s <= s
@@ -214,7 +222,7 @@ def union_tradeoff(dpm: Any, ttc: Any, *, eval_interval_s: float, time_constant_
         best = max(within, key=lambda c: (c["warned_1s"], c["warned"], c["mean_lead_s"] or 0.0,
                                           -c["false_onsets_per_hour"]), default=None)
         points.append({"budget_per_hour": float(budget), **(best or none)})
-    return {**part, "method": UNION, "curve": curves, "operating_points": points}
+    return {**part, "method": UNION, "curve": curves, "operating_points": points, "served_ttc_s": served_ttc_s}
 
 
 def headline(methods: dict[str, Any], *, reference: str = "ttc", method: str = "dpm") -> dict[str, Any] | None:
@@ -287,7 +295,8 @@ def decision_markdown(decision: dict[str, Any], *, budgets: Sequence[float] = (1
              "| method | false onsets / h (budget) | threshold | warned | ≥ 1 s | ≥ 2 s | mean lead s | median lead s |",
              "|---|---|---|---|---|---|---|---|"]
     for method, m in decision["methods"].items():
-        rows = [("as logged", {**m["as_logged"], "threshold": None})]
+        served = m.get("served_ttc_s")
+        rows = [("as logged" if served is None else f"as served, TTC ≤ {served:g} s", {**m["as_logged"], "threshold": None})]
         rows += [(f"≤ {p['budget_per_hour']:g}", p) for p in m["operating_points"] if p["budget_per_hour"] in budgets]
         for label, p in rows:
             n = p["collisions"]

@@ -293,7 +293,7 @@ def _refuse_calibration_nets(meta: dict[str, Any], factory: Any) -> None:
 
 
 def judged_decisions(table: Any, nets: dict[str, dict[str, Any]], *, every: int, time_constant_s: float,
-                     truth: str = "rule") -> dict[str, Any]:
+                     truth: str = "rule", union_ttc_s: float | None = None) -> dict[str, Any]:
     """The warning trade-off of every method against every truth the logs carry
     (:func:`~risk_plugin.judge.decision.decision_table`, without its curves), ``truth`` first (the
     headline's), and the nets' contacts by kind (:mod:`risk_plugin.sim.contacts`)."""
@@ -304,7 +304,7 @@ def judged_decisions(table: Any, nets: dict[str, dict[str, Any]], *, every: int,
     for t in [check_truth(truth), *(t for t in TRUTHS if t != truth)]:
         try:
             decisions[t] = strip_curves(decision_table(table, eval_interval_s=every * FRAME_S, truth=t,
-                                                       time_constant_s=time_constant_s))
+                                                       time_constant_s=time_constant_s, union_ttc_s=union_ttc_s))
         except UserError:  # logs written before the truth columns: that truth is not there to score
             continue
     contacts = None

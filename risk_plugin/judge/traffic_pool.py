@@ -19,6 +19,7 @@ or flag rule, predicting at another interval, or on a factory seed another evalu
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -33,6 +34,9 @@ SERVED_KEYS = ("flag_threshold", "flag_time_constant_s", "samples", "every", "tt
 class TrafficPoolConfig:
     evals: tuple[str, ...]  # traffic-eval output directories of one model
     seed: int = 0  # the net bootstrap's draws
+    # the DPM's flag or SUMO's TTC at or below this (s) as served, what `run --brake-or-ttc` brakes on
+    # (the decision's dpm_or_ttc as logged); None: TTC's own warning
+    union_ttc_s: float | None = None
 
     def __post_init__(self) -> None:
         if isinstance(self.evals, str) or not self.evals:
@@ -43,6 +47,9 @@ class TrafficPoolConfig:
             raise FieldError("TrafficPoolConfig", "evals", f"names {dup[0]} twice")
         if isinstance(self.seed, bool) or not isinstance(self.seed, int):
             raise FieldError("TrafficPoolConfig", "seed", f"must be an integer, got {self.seed!r}")
+        v = self.union_ttc_s
+        if v is not None and (isinstance(v, bool) or not isinstance(v, int | float) or not (math.isfinite(v) and v > 0)):
+            raise FieldError("TrafficPoolConfig", "union_ttc_s", f"must be a finite number of seconds > 0, got {v!r}")
 
 
 def _served(report: dict[str, Any]) -> dict[str, Any]:
@@ -117,11 +124,12 @@ def pool_traffic_evals(config: TrafficPoolConfig, *, out: str | Path) -> dict[st
         "by_collision_source": score_by_source(  # vehicles qualified as eval_log_rows does: evaluation/net/id
             everything, collision_sources({f"{i}/{n}": s for i, r in enumerate(reports) for n, s in r["nets"].items()}),
             every=every),
-        "config": {"evals": list(config.evals), "seed": config.seed,
+        "config": {"evals": list(config.evals), "seed": config.seed, "union_ttc_s": config.union_ttc_s,
                    "plugin": {"flag_time_constant_s": served["flag_time_constant_s"]}},
         # the warning trade-off of every net as one set, per truth (as traffic-eval scores one evaluation)
         "decision": judged_decisions(everything, {}, every=every,
-                                     time_constant_s=served["flag_time_constant_s"] or 0.0)["decision"],
+                                     time_constant_s=served["flag_time_constant_s"] or 0.0,
+                                     union_ttc_s=config.union_ttc_s)["decision"],
     }
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_text(out / "traffic_pool.json", json.dumps(report, indent=2, default=str) + "\n")

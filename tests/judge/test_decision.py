@@ -382,6 +382,11 @@ def test_the_dpm_or_ttc_warns_what_each_sees_alone():
     md = decision_markdown(d)
     assert "| dpm_or_ttc | 0.0 (≤ 1) | p ≥ 0.8 or TTC ≤ 1 s | 2 / 2 | 2 |" in md
     assert "the DPM's flag or TTC's warning warns 2 of 2" in md
+    # served as the DPM's flag or TTC <= 1 s (run --brake-or-ttc 1): a's 1.2 s is no longer a false onset
+    served = decision_table(union_log(), eval_interval_s=DT, truth="rule", union_ttc_s=1.0)["methods"][UNION]
+    assert (served["as_logged"]["warned"], served["as_logged"]["false_onsets_per_hour"]) == (2, 0.0)
+    assert "| dpm_or_ttc | 0.0 (as served, TTC ≤ 1 s) | – | 2 / 2 |" in decision_markdown(
+        decision_table(union_log(), eval_interval_s=DT, truth="rule", union_ttc_s=1.0))
     # without TTC in the log (or not asked for) there is no union
     assert UNION not in decision_table(table(*dpm_rows()), eval_interval_s=DT)["methods"]
     assert list(decision_table(union_log(), eval_interval_s=DT, methods=["dpm", "ttc"])["methods"]) == ["dpm", "ttc"]

@@ -90,6 +90,11 @@ def test_pooled_figures_are_those_worked_out_by_hand(tmp_path, tiny_model_dir):
     assert truth == "any" and (logged["collisions"], logged["warned"]) == (2, 1)
     assert logged["false_onsets_per_hour"] == pytest.approx(2 * 3600 / 101) and logged["mean_lead_s"] == pytest.approx(3.0)
     assert "Warnings against any collisions" in md
+    # an impossible bound for the union as served is one line
+    with pytest.raises(FieldError, match="union_ttc_s must be a finite number of seconds > 0"):
+        TrafficPoolConfig(evals=(str(a),), union_ttc_s=0.0)
+    rc, _, err = run_cli(["traffic-pool", "--evals", str(a), "--out", str(tmp_path / "p2"), "--union-ttc", "nan"])
+    assert "--union-ttc must be a finite number of seconds > 0" in one_line_error(rc, err)
 
 
 def test_collisions_split_by_who_saw_them(tmp_path, tiny_model_dir):
