@@ -77,7 +77,7 @@ def pool_traffic_evals(config: TrafficPoolConfig, *, out: str | Path) -> dict[st
     reports = [read_eval_report(e) for e in config.evals]
     first, name0 = reports[0], config.evals[0]
     trained = (first.get("config") or {}).get("trained_junction_types") or []
-    seeds: dict[Any, str] = {}
+    seeds: dict[str, str] = {}
     for e, r in zip(config.evals, reports, strict=True):
         if r["model_weights_sha256"] != first["model_weights_sha256"]:
             raise UserError(f"{e} evaluated other weights than {name0} (sha256 {r['model_weights_sha256'][:12]}…, "
@@ -90,10 +90,14 @@ def pool_traffic_evals(config: TrafficPoolConfig, *, out: str | Path) -> dict[st
                             f"({_served(r)[diff[0]]} vs {_served(first)[diff[0]]})")
         if ((r.get("config") or {}).get("trained_junction_types") or []) != trained:
             raise UserError(f"{e} splits seen and unseen junction types otherwise than {name0}")
-        seed = ((r.get("config") or {}).get("factory") or {}).get("seed")
-        if seed in seeds:
-            raise UserError(f"{e} and {seeds[seed]} both hold nets of factory seed {seed} (the same nets twice)")
-        seeds[seed] = e
+        factory = (r.get("config") or {}).get("factory") or {}
+        # a net is drawn from the seed, its index and the factory's other fields (junction types, kinds,
+        # demand): two evaluations of one seed and otherwise the same factory hold the same first nets
+        drawn = json.dumps({k: v for k, v in factory.items() if k != "nets"}, sort_keys=True, default=str)
+        if drawn in seeds:
+            raise UserError(f"{e} and {seeds[drawn]} both hold nets of factory seed {factory.get('seed')} drawn "
+                            "alike (the same nets twice)")
+        seeds[drawn] = e
     every = int(_served(first)["every"] or 1)
     evals, tables = [], {"all": [], "in": [], "out": []}
     for i, (e, r) in enumerate(zip(config.evals, reports, strict=True)):

@@ -171,3 +171,15 @@ def test_refuses_what_is_not_a_finished_evaluation(tmp_path, tiny_model_dir):
     with pytest.raises(FieldError, match="twice"):
         TrafficPoolConfig(evals=(str(a), str(a)))
     assert not (tmp_path / "o").exists()
+
+
+def test_one_seed_drawn_with_other_junction_types_is_other_nets(tmp_path, tiny_model_dir):
+    """An all-way-stop evaluation of a seed beside that seed's evaluation of the trained types: the same
+    seed draws other nets when the factory's junction types differ, so both pool."""
+    a = _eval_dir(tmp_path / "eval", tiny_model_dir, seed=1, nets={"grid-0000": ("priority", True, 0)})
+    b = _eval_dir(tmp_path / "allway", tiny_model_dir, seed=1, nets={"grid-0000": ("allway_stop", False, 0)})
+    report = json.loads((b / "traffic_eval.json").read_text())
+    report["config"]["factory"]["junction_types"] = ["allway_stop"]
+    (b / "traffic_eval.json").write_text(json.dumps(report))
+    pooled = pool_traffic_evals(TrafficPoolConfig(evals=(str(a), str(b))), out=tmp_path / "pooled")
+    assert pooled["nets"] == 2 and pooled["pooled"]["dpm"]["collisions"] == 2
