@@ -209,7 +209,9 @@ traffic-mixed-head: $(STAMP)
 
 # The decision in the loop (issue 31, docs/traffic.md "Warnings and brakes"): every run equips 40 %
 # of the vehicles for 240 s with the served model's MC passes and cadence.
-LOOP_FLAGS = --seeds 0 --equip-probability 0.4 --end 240 --samples 30 --every 10 --model $(or $(MODEL),traffic) --no-progress $(JUDGED_CLASSES)
+# BRAKE_OR_TTC=S: the dpm variant brakes also on SUMO's TTC <= S s (run --brake-or-ttc; docs/traffic.md §5)
+LOOP_FLAGS = --seeds 0 --equip-probability 0.4 --end 240 --samples 30 --every 10 --model $(or $(MODEL),traffic) --no-progress $(JUDGED_CLASSES) \
+	  $(if $(BRAKE_OR_TTC),--brake-or-ttc $(BRAKE_OR_TTC))
 # the brake rule, from runs without reaction on 4 calibration nets (factory seed 2: no model was judged on them)
 traffic-brake-rule: $(STAMP)
 	$(VENV)/bin/risk-plugin factory $(TRAFFIC)/brake_nets --nets 4 --seed 2 --insert-until 240
