@@ -58,6 +58,13 @@ def _plain(obj: Any) -> Any:
     return obj
 
 
+def is_positive_seconds(value: Any) -> bool:
+    """Whether ``value`` is a finite number of seconds > 0 (a bool is not a number here)."""
+    import math
+
+    return not isinstance(value, bool) and isinstance(value, int | float) and math.isfinite(value) and value > 0
+
+
 def differing_keys(a: dict[str, Any], b: dict[str, Any]) -> list[str]:
     """The top-level keys whose values differ between two config dicts (either side may lack one), sorted."""
     return sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k))

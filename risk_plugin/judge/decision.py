@@ -123,17 +123,23 @@ def method_tradeoff(rows: Any, method: str, *, eval_interval_s: float, time_cons
     thresholds = thresholds_of(score) if flag_at is None else [*thresholds_of(score), math.inf]
     flag = flag_at or (lambda s, t: s >= t)
     curve = [{"threshold": float(t), **warning_outcome(timeline, flag(score, t), hours)} for t in thresholds]
+    nothing = {"threshold": None, **warning_outcome(timeline, score > np.inf, hours)}
+    logged = warning_outcome(timeline, rows.column("flagged").to_numpy(zero_copy_only=False).astype(bool), hours)
+    return {"method": method, "rows": rows.num_rows, "hours": hours, "curve": curve,
+            "operating_points": operating_points(curve, budgets, nothing), "as_logged": logged}
+
+
+def operating_points(curve: Sequence[dict[str, Any]], budgets: Sequence[float],
+                     nothing: dict[str, Any]) -> list[dict[str, Any]]:
+    """Per false-onset budget, the curve point that warns the most collisions at least 1 s ahead within
+    it (ties: more warned, a longer mean lead, then the fewest false onsets); ``nothing`` where none is."""
     points = []
     for budget in budgets:
         within = [c for c in curve if c["false_onsets_per_hour"] <= budget + 1e-9]
-        # ties: the fewest false onsets
         best = max(within, key=lambda c: (c["warned_1s"], c["warned"], c["mean_lead_s"] or 0.0,
                                           -c["false_onsets_per_hour"]), default=None)
-        points.append({"budget_per_hour": float(budget), **(best or {"threshold": None,
-                                                                     **warning_outcome(timeline, score > np.inf, hours)})})
-    logged = warning_outcome(timeline, rows.column("flagged").to_numpy(zero_copy_only=False).astype(bool), hours)
-    return {"method": method, "rows": rows.num_rows, "hours": hours, "curve": curve, "operating_points": points,
-            "as_logged": logged}
+        points.append({"budget_per_hour": float(budget), **(best or nothing)})
+    return points
 
 
 def decision_table(table: Any, *, eval_interval_s: float, truth: str = "rule", time_constant_s: float = 0.0,
@@ -170,10 +176,11 @@ UNION = "dpm_or_ttc"
 UNION_TTC_S = (0.5, 0.75, 1.0, 1.25, 1.5, 2.0, 2.5, 3.0)
 
 
-def union_rows(dpm: Any, ttc: Any) -> tuple[Any, np.ndarray, np.ndarray]:
-    """The DPM's rows with ``flagged`` the union of both methods' logged flags; TTC's measure (s, inf:
-    no encounter) and flag per DPM row (the TTC row of the same vehicle and time; none: no encounter).
-    Both methods are logged at every prediction."""
+def union_rows(dpm: Any, ttc: Any, *, served_ttc_s: float | None = None) -> tuple[Any, np.ndarray]:
+    """The DPM's rows with ``flagged`` the union as served: the DPM's logged flag or TTC's (with
+    ``served_ttc_s``: or TTC at or below it, what ``run --brake-or-ttc`` brakes on); and TTC's measure
+    per DPM row (s; inf: no encounter, or no TTC row of the same vehicle and time). Both methods are
+    logged at every prediction."""
     import pyarrow as pa
 
     def keys(rows: Any) -> list[tuple[str, float]]:
@@ -184,45 +191,37 @@ def union_rows(dpm: Any, ttc: Any) -> tuple[Any, np.ndarray, np.ndarray]:
                if "measure" in ttc.column_names else np.full(ttc.num_rows, np.inf))
     at = {k: i for i, k in enumerate(keys(ttc))}
     index = np.array([at.get(k, -1) for k in keys(dpm)], dtype=np.int64)
-    found = index >= 0
-    ttc_s = np.where(found, measure[np.maximum(index, 0)], np.inf)
+    found, row = index >= 0, np.maximum(index, 0)
+    ttc_s = np.where(found, measure[row], np.inf)
     ttc_s = np.where(np.isnan(ttc_s), np.inf, ttc_s)
-    ttc_flag = found & ttc.column("flagged").to_numpy(zero_copy_only=False).astype(bool)[np.maximum(index, 0)]
+    ttc_warns = (found & ttc.column("flagged").to_numpy(zero_copy_only=False).astype(bool)[row]
+                 if served_ttc_s is None else ttc_s <= served_ttc_s)
     own = dpm.column("flagged").to_numpy(zero_copy_only=False).astype(bool)
-    union = dpm.set_column(dpm.schema.get_field_index("flagged"), "flagged", pa.array(own | ttc_flag))
-    return union, ttc_s, ttc_flag
+    union = dpm.set_column(dpm.schema.get_field_index("flagged"), "flagged", pa.array(own | ttc_warns))
+    return union, ttc_s
 
 
 def union_tradeoff(dpm: Any, ttc: Any, *, eval_interval_s: float, time_constant_s: float = 0.0,
                    horizon_s: float = HORIZON_S, ttc_thresholds_s: Sequence[float] = UNION_TTC_S,
                    budgets: Sequence[float] = BUDGETS_PER_HOUR, served_ttc_s: float | None = None) -> dict[str, Any]:
-    """:func:`method_tradeoff` of the DPM's flag or ``TTC <= s``, over the DPM's thresholds at each
-    ``s`` of ``ttc_thresholds_s`` (each curve point carries its ``ttc_s``; None: the DPM alone), and
-    as logged the DPM's flag or TTC's (``served_ttc_s``: or TTC at or below it, what ``run
-    --brake-or-ttc`` brakes on)."""
-    union, ttc_s, _ = union_rows(dpm, ttc)
-    if served_ttc_s is not None:
-        import pyarrow as pa
-
-        own = dpm.column("flagged").to_numpy(zero_copy_only=False).astype(bool)
-        union = union.set_column(union.schema.get_field_index("flagged"), "flagged",
-                                 pa.array(own | (ttc_s <= served_ttc_s)))
-    curves = []
+    """:func:`method_tradeoff` of the DPM's flag or ``TTC <= s``: the DPM's thresholds (and inf) at each
+    ``s`` of ``ttc_thresholds_s`` and at inf (the DPM alone), each curve point carrying its ``ttc_s``
+    (None: the DPM alone); as logged, :func:`union_rows`'s union as served."""
+    union, ttc_s = union_rows(dpm, ttc, served_ttc_s=served_ttc_s)
+    timeline = FlagTimeline.of(union, horizon_s=horizon_s)
+    hours = max(union.num_rows * eval_interval_s / 3600.0, 1e-12)
+    score = method_score(union, "dpm", time_constant_s=time_constant_s)
+    thresholds = [*thresholds_of(score), math.inf]
+    curve = []
     for s in (*ttc_thresholds_s, math.inf):
         warn = ttc_s <= s
-        part = method_tradeoff(union, "dpm", eval_interval_s=eval_interval_s, time_constant_s=time_constant_s,
-                               horizon_s=horizon_s, budgets=(), flag_at=lambda sc, t, w=warn: (sc >= t) | w)
-        curves += [{**c, "ttc_s": None if math.isinf(s) else float(s)} for c in part["curve"]]
-    none = {"threshold": None, "ttc_s": None,  # no point within a budget: nothing warned
-            **warning_outcome(FlagTimeline.of(union, horizon_s=horizon_s), np.zeros(union.num_rows, bool),
-                              part["hours"])}
-    points = []
-    for budget in budgets:
-        within = [c for c in curves if c["false_onsets_per_hour"] <= budget + 1e-9]
-        best = max(within, key=lambda c: (c["warned_1s"], c["warned"], c["mean_lead_s"] or 0.0,
-                                          -c["false_onsets_per_hour"]), default=None)
-        points.append({"budget_per_hour": float(budget), **(best or none)})
-    return {**part, "method": UNION, "curve": curves, "operating_points": points, "served_ttc_s": served_ttc_s}
+        curve += [{"threshold": float(t), **warning_outcome(timeline, (score >= t) | warn, hours),
+                   "ttc_s": None if math.isinf(s) else float(s)} for t in thresholds]
+    nothing = {"threshold": None, "ttc_s": None, **warning_outcome(timeline, score > np.inf, hours)}
+    logged = warning_outcome(timeline, union.column("flagged").to_numpy(zero_copy_only=False).astype(bool), hours)
+    return {"method": UNION, "rows": union.num_rows, "hours": hours, "curve": curve,
+            "operating_points": operating_points(curve, budgets, nothing), "as_logged": logged,
+            "served_ttc_s": served_ttc_s}
 
 
 def headline(methods: dict[str, Any], *, reference: str = "ttc", method: str = "dpm") -> dict[str, Any] | None:

@@ -19,11 +19,11 @@ or flag rule, predicting at another interval, or on a factory seed another evalu
 from __future__ import annotations
 
 import json
-import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from risk_plugin.config import is_positive_seconds
 from risk_plugin.errors import FieldError, UserError
 
 # what must agree between the evaluations pooled: the served model and how it was run
@@ -47,9 +47,9 @@ class TrafficPoolConfig:
             raise FieldError("TrafficPoolConfig", "evals", f"names {dup[0]} twice")
         if isinstance(self.seed, bool) or not isinstance(self.seed, int):
             raise FieldError("TrafficPoolConfig", "seed", f"must be an integer, got {self.seed!r}")
-        v = self.union_ttc_s
-        if v is not None and (isinstance(v, bool) or not isinstance(v, int | float) or not (math.isfinite(v) and v > 0)):
-            raise FieldError("TrafficPoolConfig", "union_ttc_s", f"must be a finite number of seconds > 0, got {v!r}")
+        if self.union_ttc_s is not None and not is_positive_seconds(self.union_ttc_s):
+            raise FieldError("TrafficPoolConfig", "union_ttc_s",
+                             f"must be a finite number of seconds > 0, got {self.union_ttc_s!r}")
 
 
 def _served(report: dict[str, Any]) -> dict[str, Any]:

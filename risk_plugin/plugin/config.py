@@ -14,6 +14,7 @@ import math
 from dataclasses import dataclass, field, replace
 from typing import ClassVar
 
+from risk_plugin.config import is_positive_seconds
 from risk_plugin.errors import FieldError, UserError
 from risk_plugin.sim.conflict import CONFLICT_COLUMNS
 from risk_plugin.sim.radar import RADAR_COLUMNS, RadarConfig
@@ -123,9 +124,8 @@ class PluginConfig:
         if self.fallback == "ttc" and not (self.ttc_baseline and "ttc" in self.baselines):
             raise bad("fallback", "ttc needs the TTC baseline (SSM device)")
         if self.brake_or_ttc_s is not None:
-            v = self.brake_or_ttc_s
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and v > 0):
-                raise bad("brake_or_ttc_s", f"must be a finite number of seconds > 0, got {v!r}")
+            if not is_positive_seconds(self.brake_or_ttc_s):
+                raise bad("brake_or_ttc_s", f"must be a finite number of seconds > 0, got {self.brake_or_ttc_s!r}")
             if not (self.ttc_baseline and "ttc" in self.baselines):
                 raise bad("brake_or_ttc_s", "needs the TTC baseline (SSM device)")
         from risk_plugin.sim.image_faults import parse_fault

@@ -57,9 +57,9 @@ def test_a_crossing_the_dpm_never_flags_is_braked_for_on_ttc(tmp_path, tiny_mode
 
     from risk_plugin.plugin.risklog import read_log
     from risk_plugin.plugin.run import RunConfig, run
+    from risk_plugin.sim.equip import EquipPolicy
 
     sumocfg = build_tiny_net(tmp_path / "net", flows=COLLIDING_FLOWS)
-    from risk_plugin.sim.equip import EquipPolicy
 
     def once(name, **changes):
         plugin = PluginConfig(samples=2, flag_threshold=1.0, react="brake", react_on="flag", color_by_risk=False,
