@@ -578,6 +578,7 @@ def _cmd_uncertainty(args: argparse.Namespace) -> int:
     from risk_plugin.judge.uncertainty import SCORES, SIGNALS, judge_uncertainty, uncertainty_markdown
     from risk_plugin.model.checkpoint import load
     from risk_plugin.model.shipped import resolve_model_dir
+    from risk_plugin.plugin.config import model_vclasses
     from risk_plugin.sim.contacts import check_truth
 
     unknown = [s for s in args.signals if s not in SIGNALS]
@@ -590,12 +591,13 @@ def _cmd_uncertainty(args: argparse.Namespace) -> int:
     check_truth(args.truth)
     out = check_output_dir(args.out, what="--out")
     model_dir = resolve_model_dir(args.model)
-    model, _ = load(model_dir)
+    model, meta = load(model_dir)
     if model.familiarity is None and {"ood", "ood_hidden"} & set(args.signals):
         print(f"uncertainty: {model_dir} has no familiarity fit: ood and ood_hidden are not scored", file=sys.stderr)
     res = judge_uncertainty(args.familiar, args.unfamiliar, familiarity=model.familiarity, truth=args.truth,
                             signals=args.signals, log=lambda m: print(m, file=sys.stderr, flush=True),
-                            fallback_hold_s=args.fallback_hold, score=args.score)
+                            fallback_hold_s=args.fallback_hold, score=args.score,
+                            trained_vclasses=model_vclasses(meta))
     from risk_plugin.cli.model import command_line
 
     res["command"] = command_line(args, ["risk-plugin", "uncertainty"])

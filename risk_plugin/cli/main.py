@@ -135,11 +135,12 @@ def _add_plugin_args(p: argparse.ArgumentParser, *, model_field: str) -> None:
                 "(0: on each prediction alone)")
     option(p, "--react", field="PluginConfig.react", choices=("none", "brake"), help="reaction to a confident flag")
     option(p, "--react-source", field="PluginConfig.react_source", choices=("dpm", "ttc"), help="which warning brakes")
-    option(p, "--fallback", field="PluginConfig.fallback", choices=("none", "ttc"),
+    option(p, "--fallback", field="PluginConfig.fallback", choices=("none", "ttc", "either"),
            help="ttc: a vehicle whose window the model calls unfamiliar (risk.ood >= 1; needs a model with a "
-                "familiarity fit) brakes on SUMO's TTC instead of the DPM")
+                "familiarity fit) brakes on SUMO's TTC instead of the DPM; either: there it brakes on the DPM or "
+                "on TTC")
     option(p, "--fallback-hold", type=float, field="PluginConfig.fallback_hold_s",
-           help="s: with --fallback ttc, a vehicle stays on TTC this long after its last unfamiliar window")
+           help="s: with --fallback, a vehicle stays on the fallback this long after its last unfamiliar window")
     option(p, "--brake-or-ttc", type=float, field="PluginConfig.brake_or_ttc_s", metavar="S",
            default_text="none: the DPM alone",
            help="with --react brake on the DPM: brake also when SUMO's TTC is at or below S seconds, and hold "

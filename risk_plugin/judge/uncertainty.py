@@ -5,13 +5,16 @@ A signal of "do not trust this risk" is worth what it does on held-out runs, two
 
 * **a detector of the unfamiliar** — AUROC of the signal, the windows of a familiar evaluation
   (held-out nets like the training ones) against those of each unfamiliar kind (an unseen junction
-  type, an OSM city, other vehicle classes, camera faults, ...). For a vehicle-mix evaluation only
-  the windows of the non-passenger vehicles count as unfamiliar (the class the model never saw);
+  type, an OSM city, other vehicle classes, camera faults, ...). For an evaluation whose vehicle mix
+  holds classes the model was not trained on (``model.json`` ``trained_vclasses``) only those classes'
+  windows count as unfamiliar (the cars around them are the trained kind); a mix of trained classes
+  only (a model trained on every road user, judged on dark pictures) leaves every window unfamiliar;
 * **a guard on the risk** — the DPM's warning trade-off (:mod:`risk_plugin.judge.decision`) on the
   windows the signal calls *certain* (below its cutoff) against all windows, pooled over every
   evaluation given; and the *fallback*: on the windows called uncertain, SUMO's TTC flag as served
-  decides instead of the DPM (what ``run --fallback ttc`` does in the loop), against the DPM alone
-  and TTC alone on the same rows.
+  decides instead of the DPM (what ``run --fallback ttc`` does in the loop), or joins it (``--fallback
+  either``), against the DPM alone and TTC alone on the same rows. Beside them, what each kind does to
+  the risk on its own windows (:func:`risk_on`): a guard can only help where a kind makes it worse.
 
 Signals (higher = less trustworthy): ``p_std`` (the served MC spread), ``mode`` (the served
 ``risk.mode`` other than ``certain``), ``gal_std`` (the spread of
@@ -385,13 +388,16 @@ def _auroc(familiar: np.ndarray, unfamiliar: np.ndarray) -> float | None:
     return float(roc_auc_score(np.r_[np.zeros(len(a)), np.ones(len(b))], np.r_[a, b]))
 
 
-def unfamiliar_rows(table: Any, report: dict[str, Any]) -> Any:
-    """The rows that are unfamiliar in an unfamiliar evaluation: with a vehicle mix, those of the
-    mixed classes (the passenger cars around them are the trained kind); otherwise all."""
+def unfamiliar_rows(table: Any, report: dict[str, Any], trained_vclasses: Sequence[str] = ("passenger",)) -> Any:
+    """The rows that are unfamiliar in an unfamiliar evaluation: with a vehicle mix that holds classes
+    outside ``trained_vclasses``, those classes' rows (the vehicles around them are the trained kind);
+    otherwise all (what is unfamiliar is the net, the drivers or the pictures, for every vehicle)."""
+    import pyarrow as pa
     import pyarrow.compute as pc
 
-    if (report.get("config", {}).get("factory") or {}).get("vehicle_mix"):
-        return table.filter(pc.not_equal(table.column("vclass"), "passenger"))
+    mix = (report.get("config", {}).get("factory") or {}).get("vehicle_mix") or []
+    if any(str(c) not in trained_vclasses for c, _ in mix):
+        return table.filter(pc.invert(pc.is_in(table.column("vclass"), value_set=pa.array(list(trained_vclasses)))))
     return table
 
 
@@ -461,9 +467,11 @@ def held_uncertain(rows: Any, uncertain: np.ndarray, hold_s: float) -> np.ndarra
 
 def judge_uncertainty(familiar: str | Path, unfamiliar: dict[str, str | Path], *, familiarity: Any = None,
                       truth: str = "rule", signals: Sequence[str] = SIGNALS, log: Any = None,
-                      fallback_hold_s: float | None = None, score: str = "served") -> dict[str, Any]:
+                      fallback_hold_s: float | None = None, score: str = "served",
+                      trained_vclasses: Sequence[str] = ("passenger",)) -> dict[str, Any]:
     """See the module docstring: per kind and signal the detector's AUROC (and the share of unfamiliar /
-    familiar windows above the cutoff); pooled, the guard and the fallback."""
+    familiar windows above the cutoff), and what the kind does to the risk (:func:`risk_on`); pooled,
+    the guard and the fallback. ``trained_vclasses``: the model's (:func:`unfamiliar_rows`)."""
     import pyarrow as pa
 
     from risk_plugin.judge.decision import truth_rows
@@ -499,7 +507,7 @@ def judge_uncertainty(familiar: str | Path, unfamiliar: dict[str, str | Path], *
             raise UserError(f"{d} predicts every {report['config']['plugin']['every']} frames, {familiar} every "
                             f"{every}: judge runs made alike")
         pooled.append(rows)
-        odd = unfamiliar_rows(rows, report)
+        odd = unfamiliar_rows(rows, report, trained_vclasses)
         per_signal = {}
         for s in signals:
             a, b = signal_values(fam_rows, s), signal_values(odd, s)
@@ -511,7 +519,8 @@ def judge_uncertainty(familiar: str | Path, unfamiliar: dict[str, str | Path], *
                              if np.isfinite(c) and np.isfinite(b).any() else None,
                              "familiar_above_cutoff": float(np.mean(a[np.isfinite(a)] >= c))
                              if np.isfinite(c) and np.isfinite(a).any() else None}
-        kinds[kind] = {"dir": str(d), "rows": odd.num_rows, "signals": per_signal}
+        kinds[kind] = {"dir": str(d), "rows": odd.num_rows, "signals": per_signal,
+                       "risk": risk_on(odd, truth=truth, every=every, time_constant_s=tau)}
     everything = truth_rows(pa.concat_tables(pooled, promote_options="default"), truth)
     warned = everything.column("warn_score").to_numpy(zero_copy_only=False).astype(np.float64)
     if score == "served" and np.isfinite(warned).all() and len(warned):
@@ -537,12 +546,34 @@ def judge_uncertainty(familiar: str | Path, unfamiliar: dict[str, str | Path], *
         entry["fallback_ttc"] = _tradeoff(everything, every=every, time_constant_s=tau,
                                           flag_at=lambda score, t, on_ttc=on_ttc, ttc=ttc_flag:
                                           np.where(on_ttc, ttc, score >= t))
+        entry["fallback_either"] = _tradeoff(everything, every=every, time_constant_s=tau,
+                                             flag_at=lambda score, t, on_ttc=on_ttc, ttc=ttc_flag:
+                                             (score >= t) | (on_ttc & ttc))
         entry["fallback_hold_s"] = hold
         entry["ranking"] = {"certain": _ranking(everything, certain), "uncertain": _ranking(everything, ~certain)}
         guard[s] = entry
     return {"familiar": str(familiar), "truth": truth, "score": judged, "quantile": q, "cutoffs": cutoffs, "every": every,
-            "flag_time_constant_s": tau, "familiar_rows": fam_rows.num_rows, "kinds": kinds, "guard": guard,
+            "flag_time_constant_s": tau, "familiar_rows": fam_rows.num_rows,
+            "familiar_risk": risk_on(fam_rows, truth=truth, every=every, time_constant_s=tau),
+            "trained_vclasses": list(trained_vclasses), "kinds": kinds, "guard": guard,
             "targets": targets(kinds, guard)}
+
+
+def risk_on(rows: Any, *, truth: str, every: int, time_constant_s: float) -> dict[str, Any]:
+    """What the DPM's risk is worth on these windows alone (one kind's, or the familiar ones): its
+    AUROC against "a collision follows within the horizon" and its warning trade-off. A guard can only
+    help where a kind makes the risk worse than on the familiar windows; where it does not (a model
+    that reads the road state through dark pictures), calling those windows uncertain removes good
+    warnings with the bad."""
+    from risk_plugin.judge.decision import truth_rows
+
+    judged = truth_rows(rows, truth)
+    ranking = _ranking(judged, np.ones(judged.num_rows, dtype=bool))
+    t = _tradeoff(judged, every=every, time_constant_s=time_constant_s)
+    pts = {p["budget_per_hour"]: p for p in t["operating_points"]}
+    return {"rows": judged.num_rows, "hours": t["hours"], "collisions": t["collisions"], "auroc": ranking["auroc"],
+            "warned_1s_within_10": pts[10]["warned_1s"] if 10 in pts else None,
+            "mean_share_warned_1s": t["mean_share_warned_1s"]}
 
 
 def targets(kinds: dict[str, Any], guard: dict[str, Any]) -> dict[str, Any]:
@@ -559,11 +590,13 @@ def targets(kinds: dict[str, Any], guard: dict[str, Any]) -> dict[str, Any]:
                   "guard_better": (g["certain"]["mean_share_warned_1s"] or 0.0) > (base or 0.0) if g else None}
         if g:
             fb = {p["budget_per_hour"]: p for p in g["fallback_ttc"]["operating_points"]}
+            either = {p["budget_per_hour"]: p for p in g.get("fallback_either", {}).get("operating_points", [])}
             dp = {p["budget_per_hour"]: p for p in guard["all"]["operating_points"]}
             rate = ttc["false_onsets_per_hour"]
             at = [b for b in fb if b <= rate + 1e-9]  # the largest budget within TTC's own rate
             b0 = max(at) if at else None
             out[s]["fallback_at_ttc_rate"] = ({"budget_per_hour": b0, "fallback_warned_1s": fb[b0]["warned_1s"],
+                                               "either_warned_1s": either[b0]["warned_1s"] if b0 in either else None,
                                                "dpm_warned_1s": dp[b0]["warned_1s"], "ttc_warned_1s": ttc["warned_1s"]}
                                               if b0 is not None else None)
     return out
@@ -590,6 +623,16 @@ def uncertainty_markdown(res: dict[str, Any]) -> str:
                      if e["unfamiliar_above_cutoff"] is not None else "")
             cells.append(_f(e["auroc"]) + share)
         lines.append(f"| {kind} | {k['rows']} | " + " | ".join(cells) + " |")
+    if "familiar_risk" in res:
+        lines += ["", f"What each kind does to the risk, its windows alone ({res['truth']} collisions; the DPM's p_mean ranked "
+                  "against a collision within 5 s, and collisions warned at least 1 s ahead within 10 false onsets per "
+                  "equipped hour and on average over the budgets below). A guard can only help where a kind's risk is "
+                  "worse than the familiar windows':", "",
+                  "| windows of | rows | equipped h | collisions | AUROC | warned ≥ 1 s within 10 / h | mean share |",
+                  "|---|---|---|---|---|---|---|"]
+        for name, r in [("familiar", res["familiar_risk"])] + [(k, v["risk"]) for k, v in res["kinds"].items() if "risk" in v]:
+            lines.append(f"| {name} | {r['rows']} | {r['hours']:.2f} | {r['collisions']} | {_f(r['auroc'])} | "
+                         f"{_f(r['warned_1s_within_10'], 'd')} | {_f(r['mean_share_warned_1s'], '.3f')} |")
     g = res["guard"]
     lines += ["", f"Guard and fallback, every window of the evaluations above, pooled ({res['truth']} collisions; share of the collisions "
               f"warned at least 1 s ahead at each false-onset budget per equipped hour; mean over budgets "
@@ -612,6 +655,10 @@ def uncertainty_markdown(res: dict[str, Any]) -> str:
         if s in g:
             lines.append(row(f"DPM, TTC where {s} ≥ cutoff (held {g[s].get('fallback_hold_s', 0):g} s)",
                              g[s]["fallback_ttc"]))
+    for s in signals:
+        if s in g and "fallback_either" in g[s]:
+            lines.append(row(f"DPM, or TTC where {s} ≥ cutoff (held {g[s].get('fallback_hold_s', 0):g} s)",
+                             g[s]["fallback_either"]))
     judged = "the warning head's score" if res.get("score") == "warning" else "the DPM's p_mean"
     lines += ["", f"Is the risk worse where the signal says uncertain? The AUROC of {judged} (and its Brier score; "
               "its mean against the share of windows a collision follows within 5 s) on the windows on either side of the cutoff:",
@@ -637,5 +684,7 @@ def uncertainty_markdown(res: dict[str, Any]) -> str:
                      + (f"; guard {'better' if tg['guard_better'] else 'not better'} than all windows"
                         if tg["guard_better"] is not None else "")
                      + (f"; within TTC's false-onset rate (≤{fb['budget_per_hour']:g}/h) the fallback warns {fb['fallback_warned_1s']} "
-                        f"≥1 s ahead, the DPM {fb['dpm_warned_1s']}, TTC {fb['ttc_warned_1s']}" if fb else ""))
+                        f"≥1 s ahead" + (f" (the DPM or TTC there: {fb['either_warned_1s']})"
+                                         if fb.get("either_warned_1s") is not None else "")
+                        + f", the DPM {fb['dpm_warned_1s']}, TTC {fb['ttc_warned_1s']}" if fb else ""))
     return "\n".join(lines) + "\n"

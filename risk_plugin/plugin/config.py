@@ -34,7 +34,7 @@ SOURCES = ("dpm", "ttc")
 # `risk-plugin uncertainty` (docs/architecture.md §3): "gal_std" the spread of gal_samples passes with the
 # paper's Gal-scope masks (branches included); "ood_hidden" the familiarity of the head's hidden layer
 SIGNALS = ("gal_std", "ood_hidden")
-FALLBACKS = ("none", "ttc")
+FALLBACKS = ("none", "ttc", "either")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -86,7 +86,9 @@ class PluginConfig:
     # a camera fault put on the rendered images before the model sees them (sim/image_faults.py)
     image_fault: str = "none"
     # "ttc": a vehicle whose window the model calls unfamiliar (ood >= 1) brakes on SUMO's TTC instead
-    # of the DPM (--react brake with the DPM as its source); "none": the DPM whatever its familiarity
+    # of the DPM (--react brake with the DPM as its source); "either": there it brakes on the DPM or on
+    # TTC (a model whose risk holds on the unfamiliar keeps its warnings, TTC adds its own); "none": the
+    # DPM whatever its familiarity
     fallback: str = "none"
     # once a window is unfamiliar, the vehicle stays on TTC this long (s) after its last unfamiliar window:
     # a score that flickers around 1 would otherwise switch the brake's rule every prediction, and each
@@ -121,8 +123,8 @@ class PluginConfig:
         if isinstance(self.fallback_hold_s, bool) or not isinstance(self.fallback_hold_s, (int, float)) \
                 or not 0.0 <= self.fallback_hold_s <= 3600.0:
             raise bad("fallback_hold_s", f"must be seconds in [0, 3600], got {self.fallback_hold_s!r}")
-        if self.fallback == "ttc" and not (self.ttc_baseline and "ttc" in self.baselines):
-            raise bad("fallback", "ttc needs the TTC baseline (SSM device)")
+        if self.fallback != "none" and not (self.ttc_baseline and "ttc" in self.baselines):
+            raise bad("fallback", f"{self.fallback} needs the TTC baseline (SSM device)")
         if self.brake_or_ttc_s is not None:
             if not is_positive_seconds(self.brake_or_ttc_s):
                 raise bad("brake_or_ttc_s", f"must be a finite number of seconds > 0, got {self.brake_or_ttc_s!r}")

@@ -88,20 +88,23 @@ def brake_signals(cfg: PluginConfig, est: Any, *, flagged: bool, ttc_flag: bool,
                   ttc_s: float = math.inf) -> tuple[bool, bool]:
     """(trigger, hold) of the brake for one vehicle's prediction: what ``--react-source`` says, and with
     ``--fallback ttc`` SUMO's TTC flag where the model calls the vehicle's window unfamiliar (``ood >= 1``
-    now or within the last ``fallback_hold_s``: :func:`unfamiliar_until`); with ``--brake-or-ttc S``
-    also SUMO's TTC (``ttc_s``, the vehicle's reading; NaN or inf: no encounter) at or below S."""
+    now or within the last ``fallback_hold_s``: :func:`unfamiliar_until`), with ``--fallback either``
+    there the DPM's or TTC's; with ``--brake-or-ttc S`` also SUMO's TTC (``ttc_s``, the vehicle's
+    reading; NaN or inf: no encounter) at or below S."""
     also = cfg.brake_or_ttc_s is not None and ttc_s <= cfg.brake_or_ttc_s  # NaN compares False
-    if cfg.react_source == "dpm" and cfg.fallback == "ttc" and unfamiliar:
+    if cfg.react_source != "dpm":
+        return ttc_flag, ttc_flag
+    if cfg.fallback == "ttc" and unfamiliar:
         return ttc_flag or also, ttc_flag or also  # the model does not know this window: SUMO's TTC decides
-    if cfg.react_source == "dpm":
-        # Hysteresis: brake on a confident flag, hold while the vehicle is still flagged.
-        # Releasing as soon as p_q05 dips (it flickers while a crossing car is in front)
-        # would drive the vehicle into the very car it stopped for.
-        on = cfg.react_on
-        trigger = flagged if on == "flag" else \
-            (est.p_mean if on == "p_mean" else est.p_q05) >= cfg.react_quantile_threshold
-        return bool(trigger) or also, flagged or also
-    return ttc_flag, ttc_flag
+    # Hysteresis: brake on a confident flag, hold while the vehicle is still flagged.
+    # Releasing as soon as p_q05 dips (it flickers while a crossing car is in front)
+    # would drive the vehicle into the very car it stopped for.
+    on = cfg.react_on
+    trigger = flagged if on == "flag" else (est.p_mean if on == "p_mean" else est.p_q05) >= cfg.react_quantile_threshold
+    trigger, hold = bool(trigger) or also, flagged or also
+    if cfg.fallback == "either" and unfamiliar:
+        return trigger or ttc_flag, hold or ttc_flag  # TTC adds its warnings; the DPM's stay
+    return trigger, hold
 
 
 def unfamiliar_until(until: float, now: float, ood: float, hold_s: float) -> tuple[bool, float]:
@@ -221,8 +224,8 @@ class RiskPlugin(StepListener):
         if self.cfg.fallback != "none" and self._familiarity is None:
             from risk_plugin.errors import UserError
 
-            raise UserError("--fallback ttc needs a model with a familiarity fit (model.json familiarity; "
-                            "risk-plugin familiarity fits one)")
+            raise UserError(f"--fallback {self.cfg.fallback} needs a model with a familiarity fit (model.json "
+                            "familiarity; risk-plugin familiarity fits one)")
         # the log's uncertainty columns, named before the first row (RiskLog.add_columns)
         self.uncertainty_columns = (("ood",) if self._familiarity is not None else ()) \
             + (("ood_domain",) if self._domain is not None else ()) + tuple(self.cfg.signals)

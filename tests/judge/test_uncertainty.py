@@ -80,13 +80,14 @@ def test_run_gal_samples_error_names_the_flag(tmp_path):
     assert not (tmp_path / "risk.parquet").exists()
 
 
-def test_run_fallback_ttc_needs_a_familiarity_fit(tmp_path, tiny_model_dir):
+@pytest.mark.parametrize("fallback", ["ttc", "either"])
+def test_run_fallback_needs_a_familiarity_fit(tmp_path, tiny_model_dir, fallback):
     # a model without a fit: refused (after SUMO starts, within ~2 s), no log written
     log = tmp_path / "risk.parquet"
-    rc, _, err = run_cli(["run", str(SUMOCFG), "--model", str(tiny_model_dir), "--fallback", "ttc",
+    rc, _, err = run_cli(["run", str(SUMOCFG), "--model", str(tiny_model_dir), "--fallback", fallback,
                           "--equip-probability", "0.5", "--end", "1", "--log", str(log), "--no-progress"])
     line = one_line_error(rc, err)
-    assert "--fallback ttc" in line and "familiarity" in line
+    assert f"--fallback {fallback}" in line and "familiarity" in line
     assert not log.exists()
 
 
@@ -124,3 +125,22 @@ def test_uncertainty_unknown_score_is_one_line(tmp_path):
                           "--score", "p_max", "--out", str(tmp_path / "out")])
     assert "unknown --score 'p_max': one of served, p_mean" in one_line_error(rc, err)
     assert not (tmp_path / "out").exists()
+
+
+def test_unfamiliar_rows_are_the_untrained_classes_or_every_row():
+    import pyarrow as pa
+
+    from risk_plugin.judge.uncertainty import unfamiliar_rows
+
+    rows = pa.table({"vehicle_id": ["1", "bus_2", "bicycle_3", "4"],
+                     "vclass": ["passenger", "bus", "bicycle", "passenger"]})
+    mixed = {"config": {"factory": {"vehicle_mix": [["bus", 0.05], ["bicycle", 0.06]]}}}
+    # a passenger-car model: only the mixed classes' windows are unfamiliar
+    assert unfamiliar_rows(rows, mixed).column("vehicle_id").to_pylist() == ["bus_2", "bicycle_3"]
+    # a model trained on buses too: the bicycles alone
+    assert unfamiliar_rows(rows, mixed, ("passenger", "bus")).column("vehicle_id").to_pylist() == ["bicycle_3"]
+    # trained on every class of the mix: what is unfamiliar (the pictures, the net) is every window's
+    every = ("passenger", "bus", "bicycle")
+    assert unfamiliar_rows(rows, mixed, every).num_rows == 4
+    assert unfamiliar_rows(rows, {"config": {"factory": None}}).num_rows == 4  # no mix: every window
+

@@ -11,7 +11,7 @@ import numpy as np
 import pyarrow.compute as pc
 import pytest
 
-from risk_plugin.errors import UserError
+from risk_plugin.errors import FieldError, UserError
 from risk_plugin.plugin.config import PluginConfig
 from risk_plugin.plugin.listener import brake_signals
 from risk_plugin.plugin.risklog import read_log
@@ -126,6 +126,21 @@ def test_fallback_hands_the_brake_to_ttc_only_where_the_model_does_not_know():
     # a TTC source ignores the DPM whatever ood says
     ttc = PluginConfig(react="brake", react_source="ttc", fallback="ttc")
     assert brake_signals(ttc, est, flagged=True, ttc_flag=False, unfamiliar=False) == (False, False)
+
+
+def test_fallback_either_adds_ttc_where_the_model_does_not_know_and_keeps_the_dpm():
+    est, calm = SimpleNamespace(p_mean=0.9, p_q05=0.8), SimpleNamespace(p_mean=0.0, p_q05=0.0)
+    fb = PluginConfig(react="brake", react_quantile_threshold=0.5, fallback="either")
+    # unfamiliar: the DPM's confident brake stays (--fallback ttc would drop it), TTC's joins it
+    assert brake_signals(fb, est, flagged=True, ttc_flag=False, unfamiliar=True) == (True, True)
+    assert brake_signals(fb, calm, flagged=False, ttc_flag=True, unfamiliar=True) == (True, True)
+    assert brake_signals(fb, calm, flagged=False, ttc_flag=False, unfamiliar=True) == (False, False)
+    # a flag that is not yet confident holds a brake but does not start one, as without the fallback
+    assert brake_signals(fb, calm, flagged=True, ttc_flag=False, unfamiliar=True) == (False, True)
+    # familiar: TTC's flag brakes nothing
+    assert brake_signals(fb, calm, flagged=False, ttc_flag=True, unfamiliar=False) == (False, False)
+    with pytest.raises(FieldError, match="fallback"):
+        PluginConfig(fallback="either", ttc_baseline=False)
 
 
 def test_an_unfamiliar_window_keeps_the_vehicle_on_ttc_for_the_hold():
