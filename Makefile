@@ -9,7 +9,7 @@ STAMP := $(VENV)/.installed
 # (traffic-eval-N and traffic-calibration-eval-N are pattern targets: make skips pattern rules for .PHONY)
 .PHONY: venv demo test test-all lint clean traffic-data traffic-train traffic-calibrate traffic-eval traffic-pool \
 	traffic-recalibrate traffic-model traffic-brake-rule traffic-closed-loop traffic-decision \
-	traffic-familiarity traffic-uncertainty traffic-warning traffic-ablation traffic-closed-loop-31 \
+	traffic-familiarity traffic-uncertainty traffic-uncertainty-mixed traffic-warning traffic-ablation traffic-closed-loop-31 \
 	traffic-fallback-loop traffic-domain-loop traffic-mixed-head
 
 $(STAMP): pyproject.toml Makefile
@@ -295,6 +295,31 @@ traffic-domain-loop: $(STAMP)
 	  "tailgaters=$(TRAFFIC)/dom_loop/tailgate12_base,$(TRAFFIC)/dom_loop/tailgate12_fb" \
 	  "other classes=$(TRAFFIC)/dom_loop/vclass12_base,$(TRAFFIC)/dom_loop/vclass12_fb" \
 	  "familiar=$(TRAFFIC)/fb_loop/s1,$(TRAFFIC)/fb_loop/s2_fb"
+
+# Issue 33 for the bundled mixed model (`make traffic-uncertainty-mixed RECIPE=mixed`; docs/traffic.md §8): its
+# familiarity judged on factory seed 47 with every road user equipped and both careless styles (both trained, so its
+# unfamiliar kinds are the all-way stop, the OSM town and two camera faults), then braking on it with each fallback in
+# the closed loop of seed 45 (tabled against traffic-closed-loop-45's runs without reaction)
+MIXED_UNC = $(TRAFFIC)/unc47
+MIXED_UNC_FLAGS = --end 200 --insert-until 180 --every 10 --samples 30 --features --model $(or $(MODEL),mixed) --equip-vclass all
+MIXED_UNC_DRIVERS = --careless-style ignore_foes,tailgate --vehicle-mix bus:0.03,truck:0.05,motorcycle:0.04,bicycle:0.06
+traffic-uncertainty-mixed: $(STAMP)
+	$(VENV)/bin/risk-plugin traffic-eval --out $(MIXED_UNC)/fam47 --nets 6 --factory-seed 47 --junction-types $(TRAINED_TYPES) \
+	  $(MIXED_UNC_DRIVERS) $(MIXED_UNC_FLAGS)
+	$(VENV)/bin/risk-plugin traffic-eval --out $(MIXED_UNC)/allway47 --nets 4 --factory-seed 47 --junction-types allway_stop \
+	  $(MIXED_UNC_DRIVERS) $(MIXED_UNC_FLAGS)
+	$(VENV)/bin/risk-plugin traffic-eval --out $(MIXED_UNC)/osm --nets 3 --osm sumo_nets/town.osm $(MIXED_UNC_FLAGS)
+	for fault in dark drop:dash; do \
+	  $(VENV)/bin/risk-plugin traffic-eval --out $(MIXED_UNC)/$$(echo $$fault | tr -d :)47 --nets 3 --factory-seed 47 \
+	    --junction-types $(TRAINED_TYPES) $(MIXED_UNC_DRIVERS) --image-fault $$fault $(MIXED_UNC_FLAGS) || exit 1; done
+	$(VENV)/bin/risk-plugin uncertainty --model $(or $(MODEL),mixed) --familiar $(MIXED_UNC)/fam47 \
+	  --unfamiliar allway_stop=$(MIXED_UNC)/allway47,osm_town=$(MIXED_UNC)/osm,dark=$(MIXED_UNC)/dark47,dash_camera_dead=$(MIXED_UNC)/dropdash47 \
+	  --out $(MIXED_UNC)/judged
+	for fb in ttc either; do \
+	  $(VENV)/bin/risk-plugin sweep --out $(TRAFFIC)/fallback45_$$fb --sumocfg $(TRAFFIC)/loop_nets45/*/scenario.sumocfg \
+	    --variants dpm --react brake --fallback $$fb $(subst --model traffic,--model $(or $(MODEL),mixed),$(LOOP_FLAGS)) || exit 1; done
+	$(VENV)/bin/python docs/experiments/mixed-head-2026-12-25/closed_loop_table.py $(TRAFFIC)/closed_loop45 \
+	  "the mixed flag, --fallback ttc=$(TRAFFIC)/fallback45_ttc" "the mixed flag, --fallback either=$(TRAFFIC)/fallback45_either"
 
 # Issue 31: the warning head (risk_plugin/model/warning.py), reading the conflict sensor besides. Fitted on 52 nets:
 # the uncertainty evaluations' nets (factory seeds 20 and 12) run again as served now (each vehicle's own prediction

@@ -155,6 +155,9 @@ def _add_plugin_args(p: argparse.ArgumentParser, *, model_field: str) -> None:
     option(p, "--brake-decel", type=float, field="PluginConfig.brake_decel_mps2", help="braking deceleration m/s^2")
     option(p, "--brake-release", type=float, field="PluginConfig.brake_release_s",
            help="s a braked vehicle waits after its warning clears before it drives on")
+    option(p, "--no-brake-in-junction", action="store_true", field="PluginConfig.brake_in_junction",
+           help="a vehicle already inside a junction does not start a brake: it drives on and clears the junction "
+                "(a brake begun before still holds)")
     option(p, "--ttc-threshold", type=float, field="PluginConfig.ttc_threshold_s", help="SSM TTC warning threshold, s")
     option(p, "--no-ttc", action="store_true", field="PluginConfig.ttc_baseline", help="no SSM device baseline")
     option(p, "--baselines", field="PluginConfig.baselines", convert=",".join,
@@ -179,7 +182,7 @@ def _plugin_config(args: argparse.Namespace) -> Any:
     return PluginConfig(samples=args.samples, every=every, flag_threshold=args.flag_threshold,
                         flag_time_constant_s=args.flag_time_constant, react=args.react, react_source=args.react_source,
                         react_quantile_threshold=args.react_quantile, react_on=args.react_on, brake_decel_mps2=args.brake_decel,
-                        brake_release_s=args.brake_release,
+                        brake_release_s=args.brake_release, brake_in_junction=not args.no_brake_in_junction,
                         ttc_threshold_s=args.ttc_threshold, ttc_baseline=not args.no_ttc,
                         baselines=csv_list(args.baselines), color_by_risk=not args.no_color, seed=args.seed, bf16=args.bf16,
                         fresh_masks=args.fresh_masks, fallback=args.fallback, fallback_hold_s=args.fallback_hold,

@@ -64,6 +64,10 @@ class PluginConfig:
     react_on: str | None = None
     brake_decel_mps2: float = 6.0
     brake_release_s: float = 2.0  # a braked vehicle moves again once its warning has been clear this long
+    # False: a vehicle already inside a junction (on an internal lane) does not start a brake, it drives
+    # on and clears the junction: a car stopped inside it stands in the crossing traffic's path (in the
+    # closed loops most brake-made collisions were at all-way stops). A brake begun before still holds
+    brake_in_junction: bool = True
     color_by_risk: bool = True
     ttc_baseline: bool = True  # False: no baseline at all (nor the SSM device)
     ttc_threshold_s: float = 1.5
@@ -103,7 +107,8 @@ class PluginConfig:
     # table of the model card. Checked against the model's inputs by resolve_for_model
     ablate: tuple[str, ...] = ()
     ADDED_AT_DEFAULT: ClassVar[tuple[str, ...]] = ("signals", "gal_samples", "image_fault", "fallback",
-                                                    "fallback_hold_s", "ablate", "brake_or_ttc_s")
+                                                    "fallback_hold_s", "ablate", "brake_or_ttc_s",
+                                                    "brake_in_junction")
 
     def __post_init__(self) -> None:
         def bad(name: str, problem: str) -> FieldError:
@@ -171,6 +176,8 @@ class PluginConfig:
                 raise bad(name, f"must be in [0, 1], got {value}")
         if not self.brake_decel_mps2 > 0:
             raise bad("brake_decel_mps2", f"must be > 0 m/s^2 (brake deceleration), got {self.brake_decel_mps2}")
+        if not isinstance(self.brake_in_junction, bool):
+            raise bad("brake_in_junction", f"must be true or false, got {self.brake_in_junction!r}")
         if not self.brake_release_s >= 0:
             raise bad("brake_release_s", f"must be >= 0 s (brake release time), got {self.brake_release_s}")
         if not (self.ttc_threshold_s > 0 and math.isfinite(self.ttc_threshold_s)):

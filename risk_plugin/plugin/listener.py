@@ -107,6 +107,12 @@ def brake_signals(cfg: PluginConfig, est: Any, *, flagged: bool, ttc_flag: bool,
     return trigger, hold
 
 
+def may_start_brake(cfg: PluginConfig, lane_id: str) -> bool:
+    """Whether a vehicle on ``lane_id`` may start a brake now: always, unless ``brake_in_junction`` is
+    off and the lane is one of SUMO's internal lanes (``:``-prefixed: the vehicle is inside a junction)."""
+    return cfg.brake_in_junction or not lane_id.startswith(":")
+
+
 def unfamiliar_until(until: float, now: float, ood: float, hold_s: float) -> tuple[bool, float]:
     """(is the vehicle unfamiliar now, until when it stays so): a window with ``ood >= 1`` makes it
     unfamiliar for ``hold_s`` more seconds; NaN (no fit) never does."""
@@ -468,6 +474,8 @@ class RiskPlugin(StepListener):
         drives it back into the conflict it avoided.
         """
         tr = self.tracks[vid]
+        if trigger and not tr.holding and not may_start_brake(self.cfg, self.sim.vehicle.getLaneID(vid)):
+            return  # inside a junction: drive on and clear it (PluginConfig.brake_in_junction)
         if trigger or (tr.holding and hold):
             tr.clear_since = None
         elif tr.holding:
