@@ -474,8 +474,9 @@ class RiskPlugin(StepListener):
         drives it back into the conflict it avoided.
         """
         tr = self.tracks[vid]
-        if trigger and not tr.holding and not may_start_brake(self.cfg, self.sim.vehicle.getLaneID(vid)):
-            return  # inside a junction: drive on and clear it (PluginConfig.brake_in_junction)
+        if trigger and not tr.holding and not self.cfg.brake_in_junction \
+                and not may_start_brake(self.cfg, self.sim.vehicle.getLaneID(vid)):
+            return  # inside a junction: drive on and clear it (the default asks SUMO nothing)
         if trigger or (tr.holding and hold):
             tr.clear_since = None
         elif tr.holding:
