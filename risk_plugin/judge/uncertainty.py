@@ -520,7 +520,7 @@ def judge_uncertainty(familiar: str | Path, unfamiliar: dict[str, str | Path], *
                              "familiar_above_cutoff": float(np.mean(a[np.isfinite(a)] >= c))
                              if np.isfinite(c) and np.isfinite(a).any() else None}
         kinds[kind] = {"dir": str(d), "rows": odd.num_rows, "signals": per_signal,
-                       "risk": risk_on(odd, truth=truth, every=every, time_constant_s=tau)}
+                       "risk": risk_on(odd, truth=truth, every=every, time_constant_s=tau) if odd.num_rows else None}
     everything = truth_rows(pa.concat_tables(pooled, promote_options="default"), truth)
     warned = everything.column("warn_score").to_numpy(zero_copy_only=False).astype(np.float64)
     if score == "served" and np.isfinite(warned).all() and len(warned):
@@ -630,7 +630,8 @@ def uncertainty_markdown(res: dict[str, Any]) -> str:
                   "worse than the familiar windows':", "",
                   "| windows of | rows | equipped h | collisions | AUROC | warned ≥ 1 s within 10 / h | mean share |",
                   "|---|---|---|---|---|---|---|"]
-        for name, r in [("familiar", res["familiar_risk"])] + [(k, v["risk"]) for k, v in res["kinds"].items() if "risk" in v]:
+        for name, r in [("familiar", res["familiar_risk"])] + [(k, v["risk"]) for k, v in res["kinds"].items()
+                                                                if v.get("risk")]:
             lines.append(f"| {name} | {r['rows']} | {r['hours']:.2f} | {r['collisions']} | {_f(r['auroc'])} | "
                          f"{_f(r['warned_1s_within_10'], 'd')} | {_f(r['mean_share_warned_1s'], '.3f')} |")
     g = res["guard"]

@@ -144,3 +144,23 @@ def test_unfamiliar_rows_are_the_untrained_classes_or_every_row():
     assert unfamiliar_rows(rows, mixed, every).num_rows == 4
     assert unfamiliar_rows(rows, {"config": {"factory": None}}).num_rows == 4  # no mix: every window
 
+
+
+def test_the_report_says_what_each_kind_does_to_the_risk():
+    from risk_plugin.judge.uncertainty import uncertainty_markdown
+
+    risk = {"rows": 120, "hours": 0.5, "collisions": 3, "auroc": 0.9, "warned_1s_within_10": 2, "mean_share_warned_1s": 0.5}
+    pts = [{"budget_per_hour": b, "share_warned_1s": 0.5, "warned_1s": 1} for b in (1, 3, 5, 10, 20)]
+    trade = {"rows": 240, "collisions": 3, "operating_points": pts, "mean_share_warned_1s": 0.5}
+    res = {"familiar": "fam", "familiar_rows": 120, "truth": "rule", "score": "dpm", "targets": {},
+           "familiar_risk": risk,
+           "kinds": {"dark": {"rows": 120, "signals": {"ood": {"auroc": 1.0, "unfamiliar_above_cutoff": None}},
+                              "risk": dict(risk, auroc=0.8, warned_1s_within_10=None)},
+                     "empty": {"rows": 0, "signals": {"ood": {"auroc": None, "unfamiliar_above_cutoff": None}},
+                               "risk": None}},
+           "guard": {"all": trade, "ttc_alone": {"warned_1s": 1, "collisions": 3, "share_warned_1s": 0.33,
+                                                 "false_onsets_per_hour": 4.0}}}
+    md = uncertainty_markdown(res)
+    assert "| familiar | 120 | 0.50 | 3 | 0.900 | 2 | 0.500 |" in md
+    assert "| dark | 120 | 0.50 | 3 | 0.800 | – | 0.500 |" in md  # nothing warned within budget: a dash
+    assert "| empty |" not in md.split("What each kind does to the risk")[1].split("Guard and fallback")[0]

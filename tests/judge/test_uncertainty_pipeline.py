@@ -30,7 +30,12 @@ def _eval(tiny_model_dir, out, **plugin):
 @pytest.mark.slow
 def test_features_fit_serve_and_judge(tmp_path, tiny_model_dir, one_torch_thread):
     from risk_plugin.judge.traffic_eval import run_traffic_eval
-    from risk_plugin.judge.uncertainty import eval_rows, judge_uncertainty, write_fitted_model
+    from risk_plugin.judge.uncertainty import (
+        eval_rows,
+        judge_uncertainty,
+        uncertainty_markdown,
+        write_fitted_model,
+    )
     from risk_plugin.model.checkpoint import load, read_meta
 
     cfg, report = _eval(tiny_model_dir, tmp_path / "fit", signals=("gal_std",), gal_samples=2)
@@ -108,6 +113,12 @@ def test_features_fit_serve_and_judge(tmp_path, tiny_model_dir, one_torch_thread
     assert g["ood"]["certain"]["rows"] == round(g["all"]["rows"] * (1 - g["ood"]["share_uncertain"]))
     rk = g["ood"]["ranking"]  # the two sides of the cutoff split the rows and their positives
     assert rk["certain"]["rows"] + rk["uncertain"]["rows"] == g["all"]["rows"]
+    # what the kind does to the risk: its own windows alone (no vehicle mix: every window), beside the familiar's
+    assert res["kinds"]["dark"]["risk"]["rows"] == res["kinds"]["dark"]["rows"] == dpm.num_rows
+    assert res["familiar_risk"]["rows"] == res["familiar_rows"] and res["trained_vclasses"] == ["passenger"]
+    assert "What each kind does to the risk" in uncertainty_markdown(res)
+    # the DPM-or-TTC fallback is scored on every pooled row, as the TTC fallback is
+    assert g["ood"]["fallback_either"]["rows"] == g["all"]["rows"]
     json.dumps(res)  # the report is JSON as written
 
 
