@@ -498,6 +498,9 @@ def judge_uncertainty(familiar: str | Path, unfamiliar: dict[str, str | Path], *
     from risk_plugin.plugin.config import PluginConfig
 
     hold = PluginConfig().fallback_hold_s if fallback_hold_s is None else float(fallback_hold_s)
+    # the familiar windows' risk, judged as each kind's below (the DPM's p_mean and its flag's time
+    # constant; the served switch further down sets tau for the pooled guard only)
+    familiar_risk = risk_on(fam_rows, truth=truth, every=every, time_constant_s=tau)
     kinds: dict[str, Any] = {}
     pooled = [fam_rows]
     for kind, d in unfamiliar.items():
@@ -554,7 +557,7 @@ def judge_uncertainty(familiar: str | Path, unfamiliar: dict[str, str | Path], *
         guard[s] = entry
     return {"familiar": str(familiar), "truth": truth, "score": judged, "quantile": q, "cutoffs": cutoffs, "every": every,
             "flag_time_constant_s": tau, "familiar_rows": fam_rows.num_rows,
-            "familiar_risk": risk_on(fam_rows, truth=truth, every=every, time_constant_s=tau),
+            "familiar_risk": familiar_risk,
             "trained_vclasses": list(trained_vclasses), "kinds": kinds, "guard": guard,
             "targets": targets(kinds, guard)}
 

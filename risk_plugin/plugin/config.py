@@ -65,8 +65,8 @@ class PluginConfig:
     brake_decel_mps2: float = 6.0
     brake_release_s: float = 2.0  # a braked vehicle moves again once its warning has been clear this long
     # False: a vehicle already inside a junction (on an internal lane) does not start a brake, it drives
-    # on and clears the junction: a car stopped inside it stands in the crossing traffic's path (in the
-    # closed loops most brake-made collisions were at all-way stops). A brake begun before still holds
+    # on and clears the junction: a car stopped inside it stands in the crossing traffic's path (docs/traffic.md
+    # §5 judges it; not the default). A brake begun before still holds
     brake_in_junction: bool = True
     color_by_risk: bool = True
     ttc_baseline: bool = True  # False: no baseline at all (nor the SSM device)
