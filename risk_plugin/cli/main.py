@@ -406,6 +406,9 @@ def _add_report(sub: argparse._SubParsersAction) -> None:
                    help="which contacts count as collisions: rule (the truth rule: no walking-pace touches, no "
                         "cyclists merging), sumo (SUMO's own collision list) or any (every contact) (default: rule, "
                         "or any for a log written before the truth rule)")
+    p.add_argument("--without-reaction", default=None, metavar="SWEEP_DIR",
+                   help="a sweep folder whose runs without reaction (variant none) of the same nets, seeds, demand "
+                        "and equipped shares judge this sweep's braking runs, when it has none of its own")
     p.add_argument("--json", action="store_true", help="print the report as one JSON object")
     p.set_defaults(func=_cmd_report)
 
@@ -463,7 +466,8 @@ def _cmd_report(args: argparse.Namespace) -> int:
     else:
         check_output_dir(Path(args.path) if kind == "sweep" else Path(args.path).parent, what="the figures' folder")
     _check_truth(args.truth)
-    res = report(args.path, out=args.out, ttc_threshold_s=args.ttc_threshold, truth=args.truth)
+    res = report(args.path, out=args.out, ttc_threshold_s=args.ttc_threshold, truth=args.truth,
+                 without_reaction=args.without_reaction)
     if args.json:
         print_json({k: v for k, v in res.items() if k != "markdown"})
         return 0

@@ -32,6 +32,7 @@ from typing import Any
 
 from risk_plugin.errors import UserError
 from risk_plugin.judge.sweep_tables import markdown, summary_table
+from risk_plugin.plugin.risklog import HORIZON_S
 from risk_plugin.plugin.sweep import (
     FRAME_PERIOD_S,
     VARIANTS,
@@ -429,6 +430,81 @@ def truth_collisions(table: Any) -> dict[str, dict[str, float]]:
 CLOSED_LOOP_COLUMNS = ("variant", "flag_threshold", "truth", "runs", "equipped_hours", "collisions",
                        "none_collisions", "collisions_avoided", "avoided_share", "brakes", "false_brakes",
                        "false_brakes_per_hour", "braked_colliders", "median_brake_lead_s")
+# where each collision without reaction went (collider_outcomes), beside the collisions the brakes made
+OUTCOME_COLUMNS = ("avoided_braked", "avoided_unbraked", "still_unbraked", "still_braked_late", "still_braked_early",
+                   "made_braked", "made_unbraked")
+LATE_BRAKE_S = 1.0  # a brake less than this before the collision is late (the warning's "at least 1 s ahead")
+
+
+def _brake_before(starts: Sequence[float], t: float, *, since: float) -> float | None:
+    """The latest brake start in ``[since, t)``, or None."""
+    got = [s for s in starts if since - 1e-9 <= s < t - 1e-9]
+    return max(got) if got else None
+
+
+def collider_outcomes(base: dict[str, float], here: dict[str, float], brake_starts: dict[str, Sequence[float]], *,
+                      contacts: Sequence[dict[str, Any]] | None = None, late_s: float = LATE_BRAKE_S,
+                      horizon_s: float = HORIZON_S) -> dict[str, Any]:
+    """Where a braking run's collisions went, against the run without reaction of the same traffic.
+
+    ``base`` / ``here``: colliders (vehicle id -> first collision time, one truth) without reaction and in
+    the braking run; ``brake_starts``: each vehicle's brake starts in the braking run. A brake *for* a
+    collision at time t starts within ``horizon_s`` (the warning's horizon) before t: an older one was for
+    an earlier conflict and has been released. Every collider without reaction is one of
+
+    * ``avoided_braked``: no collision here, braked for its collision without reaction;
+    * ``avoided_unbraked``: no collision here, not braked for it (another vehicle's reaction moved it);
+    * ``still_unbraked``: collided here, no brake for it before it collided here (not warned, or too late
+      even for that);
+    * ``still_braked_late``: braked less than ``late_s`` before its collision without reaction;
+    * ``still_braked_early``: braked at least ``late_s`` before it and collided all the same (hit while
+      stopping or stopped, or the collision only came later);
+
+    and every collider here that had none without reaction, a collision the reaction *made*, is
+    ``made_braked`` (it had braked for it: its brake put it there) or ``made_unbraked`` (it ran into, or was
+    run into by, the traffic the brakes changed). So ``len(here) = still_* + made_*`` and the collisions
+    avoided, ``len(base) - len(here) = avoided_* - made_*``.
+
+    With the braking run's ``contacts`` (``vehicle_id``, ``other_id``, ``time_s``, ``kind``: the sweep row's)
+    also ``made_kinds`` (contact kind -> made collisions: the kind of its contact at its collision time) and
+    ``made_partner_braked`` (made collisions whose other vehicle had braked for it: run into while braking);
+    both None without contacts."""
+    out: dict[str, Any] = dict.fromkeys(OUTCOME_COLUMNS, 0)
+    out["made_kinds"], out["made_partner_braked"] = ({}, 0) if contacts is not None else (None, None)
+    at: dict[str, list[dict[str, Any]]] = {}
+    for c in contacts or ():
+        at.setdefault(str(c["vehicle_id"]), []).append(c)
+    for vid, t0 in base.items():
+        starts = brake_starts.get(vid, ())
+        if vid not in here:
+            braked = _brake_before(starts, t0, since=t0 - horizon_s) is not None
+            out["avoided_braked" if braked else "avoided_unbraked"] += 1
+            continue
+        start = _brake_before(starts, here[vid], since=t0 - horizon_s)
+        if start is None:
+            out["still_unbraked"] += 1
+        else:
+            out["still_braked_late" if t0 - start < late_s - 1e-9 else "still_braked_early"] += 1
+    for vid, t1 in here.items():
+        if vid not in base:
+            braked = _brake_before(brake_starts.get(vid, ()), t1, since=t1 - horizon_s) is not None
+            out["made_braked" if braked else "made_unbraked"] += 1
+            if contacts is not None and at.get(vid):
+                contact = min(at[vid], key=lambda c: abs(float(c["time_s"]) - t1))
+                out["made_kinds"][contact["kind"]] = out["made_kinds"].get(contact["kind"], 0) + 1
+                other = str(contact["other_id"])
+                out["made_partner_braked"] += _brake_before(brake_starts.get(other, ()), t1,
+                                                            since=t1 - horizon_s) is not None
+    return out
+
+
+def brake_starts_of(row: dict[str, Any]) -> dict[str, list[float]]:
+    """A sweep row's brake starts per vehicle: ``brake_starts``, or for a row written before it (only each
+    vehicle's first brake, ``brakes``) that first brake alone."""
+    starts = row.get("brake_starts")
+    if isinstance(starts, dict):
+        return {str(v): [float(t) for t in ts] for v, ts in starts.items()}
+    return {str(v): [float(t)] for v, t in (row.get("brakes") or {}).items()}
 
 
 def closed_loop_table(folder: Path, rows: list[dict[str, Any]], eval_interval_s: float) -> list[dict[str, Any]]:
@@ -436,7 +512,11 @@ def closed_loop_table(folder: Path, rows: list[dict[str, Any]], eval_interval_s:
     variant (and DPM threshold) and truth, the collisions, those avoided against the ``none`` run of
     the same point, brakes, false brakes (braked vehicles that did not collide, by that truth, without
     reaction) per equipped hour, and the median *brake lead*: for the braked vehicles that collided
-    without reaction, how long before that collision the first brake came (a brake needs time)."""
+    without reaction, how long before that collision the first brake came (a brake needs time); and
+    where the collisions without reaction went (:func:`collider_outcomes`, ``OUTCOME_COLUMNS``: None
+    without a ``none`` run; ``first_brakes_only`` where a row predates ``brake_starts``). A row's log is
+    found relative to ``folder`` or at its own (absolute) path, so runs of several sweeps can be judged
+    together."""
     import statistics
 
     from risk_plugin.sim.contacts import TRUTHS
@@ -469,7 +549,8 @@ def closed_loop_table(folder: Path, rows: list[dict[str, Any]], eval_interval_s:
                 b = by_key.get(traffic_key({**r, "variant": "none", "flag_threshold": None}))
                 if variant != "none" and b is not None and traffic_key(b) in found:
                     pairs.append((r, found[traffic_key(b)][0][truth]))
-            line.update({k: None for k in CLOSED_LOOP_COLUMNS if k not in line})
+            columns = (*CLOSED_LOOP_COLUMNS, *OUTCOME_COLUMNS, "made_kinds", "made_partner_braked", "first_brakes_only")
+            line.update({k: None for k in columns if k not in line})
             if pairs:
                 none_n = sum(len(base) for _, base in pairs)
                 this_n = sum(len(found[traffic_key(r)][0][truth]) for r, _ in pairs)
@@ -482,7 +563,21 @@ def closed_loop_table(folder: Path, rows: list[dict[str, Any]], eval_interval_s:
                              "false_brakes_per_hour": round(false / hours, 2) if hours > 0 else None,
                              "braked_colliders": len(leads),
                              "median_brake_lead_s": round(statistics.median(leads), 3) if leads else None})
-            table.append({c: line[c] for c in CLOSED_LOOP_COLUMNS})
+                outcomes: dict[str, Any] = dict.fromkeys(OUTCOME_COLUMNS, 0)
+                known = all(isinstance(r.get("contacts"), list) for r, _ in pairs)  # rows before contacts: None
+                kinds: dict[str, int] | None = {} if known else None
+                partner_braked: int | None = 0 if known else None
+                for r, base in pairs:
+                    got = collider_outcomes(base, found[traffic_key(r)][0][truth], brake_starts_of(r),
+                                            contacts=r.get("contacts") if known else None)
+                    outcomes = {k: outcomes[k] + got[k] for k in OUTCOME_COLUMNS}
+                    if known:
+                        for kind, n in got["made_kinds"].items():
+                            kinds[kind] = kinds.get(kind, 0) + n
+                        partner_braked += got["made_partner_braked"]
+                line.update(outcomes, made_kinds=kinds, made_partner_braked=partner_braked,
+                            first_brakes_only=any(not isinstance(r.get("brake_starts"), dict) for r, _ in pairs))
+            table.append({c: line[c] for c in columns})
     return table
 
 
@@ -494,14 +589,72 @@ def closed_loop_markdown(table: Sequence[dict[str, Any]]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def outcomes_markdown(table: Sequence[dict[str, Any]]) -> str:
+    """Where the collisions without reaction went, per braking variant and truth (``collider_outcomes``);
+    empty when no line has a ``none`` run to compare with."""
+    judged = [t for t in table if t.get("avoided_braked") is not None]
+    if not judged:
+        return ""
+    heads = ("variant", "threshold", "truth", "without reaction", "avoided: braked", "avoided: not braked",
+             "still: not braked", f"still: braked < {LATE_BRAKE_S:g} s before", f"still: braked ≥ {LATE_BRAKE_S:g} s before",
+             "made: braked", "made: not braked", "made: into a braking vehicle", "made: kinds", "collisions", "avoided")
+    cols = ("variant", "flag_threshold", "truth", "none_collisions", *OUTCOME_COLUMNS, "made_partner_braked")
+
+    def kinds(t: dict[str, Any]) -> str:
+        if t["made_kinds"] is None:
+            return "–"
+        return ", ".join(f"{k} {n}" for k, n in sorted(t["made_kinds"].items(), key=lambda kv: (-kv[1], kv[0]))) or "–"
+
+    lines = ["| " + " | ".join(heads) + " |", "|" + "---|" * len(heads)]
+    lines += ["| " + " | ".join([*(_cell(t[c]) for c in cols), kinds(t), _cell(t["collisions"]),
+                                 _cell(t["collisions_avoided"])]) + " |" for t in judged]
+    note = (" Rows written before `brake_starts` know each vehicle's first brake only: a vehicle braked earlier for "
+            "another conflict counts as not braked for its collision." if any(t["first_brakes_only"] for t in judged) else "")
+    return ("\n\nWhere the collisions without reaction went (a brake counts for a collision when it starts within "
+            f"{HORIZON_S:g} s before it; *made*: a collision the reaction made, of a vehicle that had none without "
+            f"reaction).{note}\n\n" + "\n".join(lines) + "\n")
+
+
+def runs_without_reaction(folder: str | Path, *, like: TrafficSweepConfig, rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """The ``none`` runs of another traffic sweep ``folder``, their logs' paths resolved, for judging a sweep
+    ``like`` that has none of its own (a braking variant run apart: ``report --without-reaction``). Nothing
+    reacts in them, so they are the same traffic when the nets, seeds, demand, equipped shares, end and
+    equipped classes are; refused in one line otherwise, or when ``rows`` have ``none`` runs themselves."""
+    folder = Path(folder)
+    if not is_sweep_dir(folder):
+        raise UserError(f"--without-reaction {folder}: not a sweep folder (it has no sweep.json)")
+    other, found = read_sweep(folder)
+    if not isinstance(other, TrafficSweepConfig):
+        raise UserError(f"--without-reaction {folder}: a scenario sweep, not a --sumocfg sweep")
+    if any(r["variant"] == "none" for r in rows):
+        raise UserError("--without-reaction: the sweep has runs without reaction of its own")
+    for name, what in (("end_s", "end"), ("equip_vclasses", "equipped classes")):
+        if getattr(other, name) != getattr(like, name):
+            raise UserError(f"--without-reaction {folder}: its {what} ({getattr(other, name)}) is not the sweep's "
+                            f"({getattr(like, name)}): not the same traffic")
+    none = [dict(r, log=str(_log_path(folder, r))) for r in found
+            if r["variant"] == "none" and _log_path(folder, r) is not None]
+    wanted = {traffic_key({**r, "variant": "none", "flag_threshold": None}) for r in rows}
+    none = [r for r in none if traffic_key(r) in wanted]
+    if not none:
+        raise UserError(f"--without-reaction {folder}: no run without reaction of the sweep's nets, seeds, demand "
+                        "and equipped shares")
+    return none
+
+
 def sweep_report(folder: str | Path, *, out: str | Path | None = None, figures: bool = True,
-                 truth: str | None = None) -> dict[str, Any]:
+                 truth: str | None = None, without_reaction: str | Path | None = None) -> dict[str, Any]:
     """A sweep folder: its results table (the traffic table, or the scenario sweep's summary), the
     warning trade-off of its runs without reaction against ``truth`` and its figures (into ``out``,
-    default the folder)."""
+    default the folder). ``without_reaction``: another traffic sweep whose ``none`` runs of the same
+    points stand in for this one's (:func:`runs_without_reaction`)."""
     folder = Path(folder)
     config, rows = read_sweep(folder)
     traffic = isinstance(config, TrafficSweepConfig)
+    if without_reaction is not None:
+        if not traffic:
+            raise UserError("--without-reaction judges a --sumocfg sweep; this is a scenario sweep")
+        rows = rows + runs_without_reaction(without_reaction, like=config, rows=rows)
     grid_size = len(dict.fromkeys(key_of(config)(p) for p in config.grid()))
     if traffic:
         table = results_table(rows)
@@ -517,7 +670,8 @@ def sweep_report(folder: str | Path, *, out: str | Path | None = None, figures: 
         if loop:
             result["closed_loop"] = loop
             result["markdown"] += ("\n\nThe closed loop by truth, pooled (brake lead: how long before the collision it "
-                                   "had without reaction a collider was first braked).\n\n" + closed_loop_markdown(loop))
+                                   "had without reaction a collider was first braked).\n\n" + closed_loop_markdown(loop)
+                                   + outcomes_markdown(loop))
     base = [p for r in rows if r["variant"] == "none" and (p := _log_path(folder, r)) is not None]
     decision = decision_of([(load_log(p), FRAME_PERIOD_S * config.plugin.every) for p in base], truth)
     if decision is not None:
@@ -576,11 +730,13 @@ def _collision_groups(config: SweepConfig | TrafficSweepConfig,
 
 
 def report(path: str | Path, *, out: str | Path | None = None, ttc_threshold_s: float | None = None,
-           truth: str | None = None) -> dict[str, Any]:
+           truth: str | None = None, without_reaction: str | Path | None = None) -> dict[str, Any]:
     """``risk-plugin report PATH``: a risk log (.parquet/.csv) or a sweep folder; else one line."""
     path = Path(path)
     if classify(path) == "sweep":
-        return sweep_report(path, out=out, truth=truth)
+        return sweep_report(path, out=out, truth=truth, without_reaction=without_reaction)
+    if without_reaction is not None:
+        raise UserError("--without-reaction judges a sweep folder, not a risk log")
     return log_report(path, out=out, ttc_threshold_s=ttc_threshold_s, truth=truth)
 
 

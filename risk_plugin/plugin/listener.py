@@ -161,6 +161,9 @@ class RiskPlugin(StepListener):
         self.evaluations = 0
         self.predict_s = 0.0
         self.brakes: dict[str, float] = {}  # vehicle id -> first time a reaction braked it
+        # vehicle id -> every time a reaction started braking it (a vehicle released and braked again for a
+        # later conflict has several: report.collider_outcomes asks which brake was for which collision)
+        self.brake_starts: dict[str, list[float]] = {}
         self.flagged_ids: set[str] = set()  # vehicles the DPM has flagged at least once (run's progress bar)
         self.on_frame = on_frame
         self.feature_sink = feature_sink
@@ -490,7 +493,9 @@ class RiskPlugin(StepListener):
             return
         if speed_mps > 0.1:
             self.sim.vehicle.slowDown(vid, 0.0, speed_mps / self.cfg.brake_decel_mps2)
-            self.brakes.setdefault(vid, now)
+            if not tr.holding:  # a new brake (a held one is renewed every prediction)
+                self.brakes.setdefault(vid, now)
+                self.brake_starts.setdefault(vid, []).append(now)
             tr.holding = True
         elif tr.holding:
             self.sim.vehicle.setSpeed(vid, 0.0)

@@ -288,6 +288,7 @@ def _run(config: RunConfig, *, model: Any, model_meta: dict[str, Any] | None, br
                        equipped=equipped,
                        collisions=dict(collisions), scores=scores,
                        extra={"brakes": dict(plugin.brakes) if plugin else {},
+                              "brake_starts": {v: list(ts) for v, ts in plugin.brake_starts.items()} if plugin else {},
                               "sumo_collisions": dict(plugin.sumo_collisions) if plugin else {},
                               "rule_collisions": truths["rule"], "contacts": contacts,
                               "first_flag": _first_flags(written),

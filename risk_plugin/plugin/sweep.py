@@ -254,6 +254,11 @@ def method_scores(table: Any, method: str, *, eval_interval_s: float,
     return score.as_dict()
 
 
+# what a traffic row keeps of each contact (the run's sim/contacts.ContactEvent): enough to say who hit whom,
+# and how, for report.closed_loop_table's collisions the reaction made
+ROW_CONTACT_FIELDS = ("vehicle_id", "other_id", "time_s", "source", "kind")
+
+
 def run_traffic_point(point: dict[str, Any], config: TrafficSweepConfig, sumocfg_path: str,
                       log: str | None, log_name: str | None) -> dict[str, Any]:
     """One closed-loop run of a traffic sweep (in whatever process calls it). ``log``: where the
@@ -284,6 +289,8 @@ def run_traffic_point(point: dict[str, Any], config: TrafficSweepConfig, sumocfg
                 by_threshold[repr(t)] = method_scores(table, "dpm", eval_interval_s=eval_s,
                                                       flagged=lambda p, t=t: p >= t)
     return {**point, "collisions": dict(result.collisions), "brakes": dict(result.extra.get("brakes") or {}),
+            "brake_starts": dict(result.extra.get("brake_starts") or {}),
+            "contacts": [{k: e[k] for k in ROW_CONTACT_FIELDS} for e in result.extra.get("contacts") or ()],
             "equipped": result.equipped, "evaluations": result.evaluations,
             "simulated_s": round(result.simulated_s, 3), "wall_s": round(result.wall_s, 3),
             "realtime_factor": result.summary()["realtime_factor"], "eval_interval_s": eval_s,

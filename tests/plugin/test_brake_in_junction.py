@@ -27,7 +27,7 @@ class _Vehicles:
 
 
 def _plugin(cfg: PluginConfig, lane: str) -> SimpleNamespace:
-    return SimpleNamespace(cfg=cfg, tracks={"v": _Track()}, brakes={}, sim=SimpleNamespace(vehicle=_Vehicles(lane)))
+    return SimpleNamespace(cfg=cfg, tracks={"v": _Track()}, brakes={}, brake_starts={}, sim=SimpleNamespace(vehicle=_Vehicles(lane)))
 
 
 def test_may_start_brake_by_hand():

@@ -298,7 +298,7 @@ def test_brake_reaction_holds_while_flagged_and_releases_after():
     plugin.sim = type("Sim", (), {"vehicle": Vehicle()})()
     plugin.cfg = PluginConfig(brake_decel_mps2=6.0, brake_release_s=0.1)
     plugin.tracks = {"ego": _Track()}
-    plugin.brakes = {}
+    plugin.brakes, plugin.brake_starts = {}, {}
     steps = [  # (trigger: p_q05 >= 0.5, hold: p_mean >= 0.5, speed m/s), frame i at t = 0.05 i
         (False, True, 12.0),   # flagged but not confident: nothing yet
         (True, True, 12.0),    # confident: brake from 12 m/s at 6 m/s² -> over 2 s
@@ -314,6 +314,12 @@ def test_brake_reaction_holds_while_flagged_and_releases_after():
     assert calls == [("slowDown", 0.0, 2.0), ("slowDown", 0.0, 1.0), ("setSpeed", 0.0), ("setSpeed", 0.0),
                      ("setSpeed", 0.0), ("setSpeed", -1.0)]
     assert plugin.brakes == {"ego": 0.05} and not plugin.tracks["ego"].holding
+    assert plugin.brake_starts == {"ego": [0.05]}  # the held frames renewed the brake; they did not start one
+    # released, it drives on and is braked again for a later conflict: a second start, the first brake stays
+    plugin._react("ego", True, True, 9.0, now=3.0)
+    plugin._react("ego", False, True, 3.0, now=3.5)
+    assert calls[-2:] == [("slowDown", 0.0, 1.5), ("slowDown", 0.0, 0.5)]
+    assert plugin.brakes == {"ego": 0.05} and plugin.brake_starts == {"ego": [0.05, 3.0]}
     with pytest.raises(UserError, match="release"):
         PluginConfig(brake_release_s=-1.0)
 

@@ -91,8 +91,14 @@ def test_traffic_sweep_table_worked_out_by_hand(tmp_path, tiny_model_dir, tiny_t
     for r in none:  # no reaction: m hits p
         assert set(r["collisions"]) == {"m", "p"} and r["brakes"] == {} and r["equipped"] == 3
         assert r["collisions"]["m"] == pytest.approx(4.3)
+        # who hit whom, as the row keeps it for the closed loop's made collisions (report.collider_outcomes)
+        firsts = {c["vehicle_id"]: c for c in sorted(r["contacts"], key=lambda c: c["time_s"], reverse=True)}
+        assert set(firsts) == {"m", "p"} and firsts["m"]["other_id"] == "p" and firsts["p"]["other_id"] == "m"
+        assert firsts["m"]["time_s"] == pytest.approx(4.3) and r["brake_starts"] == {}
     for r in dpm:  # everybody brakes at the first evaluation (0.25 s: five frames): nobody collides
         assert r["collisions"] == {} and set(r["brakes"]) == {"m", "p", "q"}
+        # each braked once, and held to the end
+        assert r["brake_starts"] == {v: [t] for v, t in r["brakes"].items()} and r["contacts"] == []
     assert all((out / r["log"]).is_file() for r in rows)  # logs named relative to the folder
 
     table = results_table(rows)
