@@ -152,7 +152,12 @@ def _add_plugin_args(p: argparse.ArgumentParser, *, model_field: str) -> None:
     option(p, "--react-on", field="PluginConfig.react_on", choices=("p_q05", "p_mean", "flag"),
            default_text="the model's (model.json serving.react_on), else p_q05",
            help="what triggers a DPM brake: p_q05 or p_mean >= --react-quantile, or the flag itself")
-    option(p, "--brake-decel", type=float, field="PluginConfig.brake_decel_mps2", help="braking deceleration m/s^2")
+    option(p, "--brake-decel", type=float, field="PluginConfig.brake_decel_mps2",
+           help="braking deceleration m/s^2 a brake asks for; SUMO caps it at the vehicle type's decel (4.5 for a "
+                "passenger car) unless --brake-hard")
+    option(p, "--brake-hard", action="store_true", field="PluginConfig.brake_hard",
+           help="brake at --brake-decel even beyond the vehicle type's decel, up to its emergencyDecel (the brake "
+                "lifts SUMO's speed-mode cap while it lasts): an emergency brake, not a driver's")
     option(p, "--brake-release", type=float, field="PluginConfig.brake_release_s",
            help="s a braked vehicle waits after its warning clears before it drives on")
     option(p, "--no-brake-in-junction", action="store_true", field="PluginConfig.brake_in_junction",
@@ -182,7 +187,7 @@ def _plugin_config(args: argparse.Namespace) -> Any:
     return PluginConfig(samples=args.samples, every=every, flag_threshold=args.flag_threshold,
                         flag_time_constant_s=args.flag_time_constant, react=args.react, react_source=args.react_source,
                         react_quantile_threshold=args.react_quantile, react_on=args.react_on, brake_decel_mps2=args.brake_decel,
-                        brake_release_s=args.brake_release, brake_in_junction=not args.no_brake_in_junction,
+                        brake_release_s=args.brake_release, brake_in_junction=not args.no_brake_in_junction, brake_hard=args.brake_hard,
                         ttc_threshold_s=args.ttc_threshold, ttc_baseline=not args.no_ttc,
                         baselines=csv_list(args.baselines), color_by_risk=not args.no_color, seed=args.seed, bf16=args.bf16,
                         fresh_masks=args.fresh_masks, fallback=args.fallback, fallback_hold_s=args.fallback_hold,

@@ -62,7 +62,14 @@ class PluginConfig:
     # which statistic triggers a DPM brake (REACT_STATISTICS). None: the model's own
     # (model.json serving.react_on), p_q05 where it names none
     react_on: str | None = None
+    # what a brake asks SUMO for. SUMO's default speed mode caps every slow-down at the vehicle type's own
+    # `decel` (4.5 m/s^2 for a passenger car), so without brake_hard a brake gets at most that, whatever
+    # this says (measured: tests/plugin/test_brake_hard.py)
     brake_decel_mps2: float = 6.0
+    # True: while it brakes, the vehicle's speed mode drops "regard maximum deceleration" (restored on
+    # release), so the brake is brake_decel_mps2 up to the vehicle's emergencyDecel: an emergency brake,
+    # not a driver's. False (the default, what every judged loop ran): capped at the type's decel
+    brake_hard: bool = False
     brake_release_s: float = 2.0  # a braked vehicle moves again once its warning has been clear this long
     # False: a vehicle already inside a junction (on an internal lane) does not start a brake, it drives
     # on and clears the junction: a car stopped inside it stands in the crossing traffic's path (docs/traffic.md
@@ -108,7 +115,7 @@ class PluginConfig:
     ablate: tuple[str, ...] = ()
     ADDED_AT_DEFAULT: ClassVar[tuple[str, ...]] = ("signals", "gal_samples", "image_fault", "fallback",
                                                     "fallback_hold_s", "ablate", "brake_or_ttc_s",
-                                                    "brake_in_junction")
+                                                    "brake_in_junction", "brake_hard")
 
     def __post_init__(self) -> None:
         def bad(name: str, problem: str) -> FieldError:
@@ -178,6 +185,8 @@ class PluginConfig:
             raise bad("brake_decel_mps2", f"must be > 0 m/s^2 (brake deceleration), got {self.brake_decel_mps2}")
         if not isinstance(self.brake_in_junction, bool):
             raise bad("brake_in_junction", f"must be true or false, got {self.brake_in_junction!r}")
+        if not isinstance(self.brake_hard, bool):
+            raise bad("brake_hard", f"must be true or false, got {self.brake_hard!r}")
         if not self.brake_release_s >= 0:
             raise bad("brake_release_s", f"must be >= 0 s (brake release time), got {self.brake_release_s}")
         if not (self.ttc_threshold_s > 0 and math.isfinite(self.ttc_threshold_s)):

@@ -46,6 +46,9 @@ from risk_plugin.plugin.config import (
 from risk_plugin.sim.equip import EquipPolicy, sensor_seed
 from risk_plugin.sim.frames import FRAME_PERIOD_S, ActionFn, FrameLoop, RecordConfig, sumo_action
 
+# SUMO's speed-mode bit "regard maximum deceleration": set, every slow-down is capped at the type's decel
+REGARD_MAX_DECEL = 4
+
 
 def risk_color(p: float) -> tuple[int, int, int, int]:
     """Green (0) → yellow (0.5) → red (1)."""
@@ -64,6 +67,7 @@ class _Track:
     smoothed: tuple[float, float] | None = None  # (flag_time_constant_s average of p_mean, at time)
     warn_history: list = field(default_factory=list)  # the warning head's base rows of the last predictions
     unfamiliar_until: float = -math.inf  # --fallback ttc: on TTC until then (unfamiliar_until)
+    speed_mode: int | None = None  # --brake-hard: the vehicle's own speed mode, restored when the brake ends
     # its phase of --every: predicted on the frames f with (f + phase) % every == every - 1. Drawn from
     # its id, so the vehicles' predictions (and the drawing of their windows) spread over the frames
     # instead of all falling on one: a render worker then draws at an even pace
@@ -487,12 +491,21 @@ class RiskPlugin(StepListener):
                 tr.clear_since = now
             if now - tr.clear_since >= self.cfg.brake_release_s - 1e-9:
                 self.sim.vehicle.setSpeed(vid, -1.0)
+                if tr.speed_mode is not None:
+                    self.sim.vehicle.setSpeedMode(vid, tr.speed_mode)
+                    tr.speed_mode = None
                 tr.holding, tr.clear_since = False, None
                 return
         else:
             return
         if speed_mps > 0.1:
-            self.sim.vehicle.slowDown(vid, 0.0, speed_mps / self.cfg.brake_decel_mps2)
+            decel = self.cfg.brake_decel_mps2
+            if self.cfg.brake_hard:
+                if tr.speed_mode is None:  # lift SUMO's cap at the type's decel while the brake lasts
+                    tr.speed_mode = int(self.sim.vehicle.getSpeedMode(vid))
+                    self.sim.vehicle.setSpeedMode(vid, tr.speed_mode & ~REGARD_MAX_DECEL)
+                decel = min(decel, float(self.sim.vehicle.getEmergencyDecel(vid)))
+            self.sim.vehicle.slowDown(vid, 0.0, speed_mps / decel)
             if not tr.holding:  # a new brake (a held one is renewed every prediction)
                 self.brakes.setdefault(vid, now)
                 self.brake_starts.setdefault(vid, []).append(now)
