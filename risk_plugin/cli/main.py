@@ -454,8 +454,13 @@ def _cmd_brake_rule(args: argparse.Namespace) -> int:
     print(f"{res['folder']}: {res['runs']} run(s) without reaction")
     print(res["markdown"], end="")
     c = res["chosen"]
-    print("chosen: " + (f"--react-on {c['statistic']} --react-quantile {c['threshold']:g}" if c else
-                        "none: no rule stays within the false-brake budget"))
+    if c is None:
+        choice = "none: no rule stays within the false-brake budget"
+    elif c["statistic"] == "flag":
+        choice = "--react-on flag" + (f" --brake-or-ttc {c['ttc_s']:g}" if c["ttc_s"] is not None else "")
+    else:
+        choice = f"--react-on {c['statistic']} --react-quantile {c['threshold']:g}"
+    print("chosen: " + choice)
     return 0
 
 

@@ -327,7 +327,11 @@ def brake_candidates(table: Any, *, eval_interval_s: float, truth: str = "rule",
     a *false brake* is a vehicle the rule brakes that does not collide. The reference is SUMO's TTC
     as served (its logged flag), the brake of ``--react-source ttc``. The chosen rule brakes the most
     colliding vehicles in time with at most ``1 + false_brake_margin`` times TTC's false brakes
-    (ties: the fewest false brakes); None when no rule within that budget brakes any in time."""
+    (ties: the fewest false brakes); None when no rule within that budget brakes any in time.
+
+    Besides the thresholds, the DPM's served flag as logged (``--react-on flag``; statistic ``flag``) and,
+    where TTC is logged, that flag or TTC at or below each of :data:`UNION_TTC_S` (``--react-on flag
+    --brake-or-ttc S``; ``ttc_s``), as :func:`union_rows` serves it."""
     import pyarrow.compute as pc
 
     scored = truth_rows(table, truth)
@@ -356,8 +360,14 @@ def brake_candidates(table: Any, *, eval_interval_s: float, truth: str = "rule",
     for stat in statistics:
         values = dpm.column(stat).to_numpy(zero_copy_only=False).astype(np.float64)
         for t in thresholds:
-            rows.append({"rule": f"{stat} >= {t:g}", "statistic": stat, "threshold": float(t),
+            rows.append({"rule": f"{stat} >= {t:g}", "statistic": stat, "threshold": float(t), "ttc_s": None,
                          **outcome(dpm, values >= t)})
+    flag = dpm.column("flagged").to_numpy(zero_copy_only=False).astype(bool)
+    rows.append({"rule": "flag", "statistic": "flag", "threshold": None, "ttc_s": None, **outcome(dpm, flag)})
+    for s in UNION_TTC_S if ttc.num_rows else ():
+        union, _ = union_rows(dpm, ttc, served_ttc_s=s)
+        rows.append({"rule": f"flag or ttc <= {s:g} s", "statistic": "flag", "threshold": None, "ttc_s": float(s),
+                     **outcome(dpm, union.column("flagged").to_numpy(zero_copy_only=False).astype(bool))})
     budget = None if reference is None else reference["false_brakes"] * (1 + false_brake_margin)
     allowed = [r for r in rows if (budget is None or r["false_brakes"] <= budget + 1e-9) and r["braked_in_time"]]
     chosen = max(allowed, key=lambda r: (r["braked_in_time"], -r["false_brakes"]), default=None)

@@ -323,18 +323,25 @@ def test_brake_candidates_by_hand():
     # of 0.6; p_q05 (half of p_mean here) >= 0.3 meets c at 7 s and a's spike (0.3)
     expect = {"p_mean >= 0.3": (1, 5.0, 1), "p_mean >= 0.5": (1, 3.0, 1), "p_mean >= 0.9": (0, None, 0),
               "p_q05 >= 0.3": (1, 3.0, 1), "p_q05 >= 0.5": (0, None, 0), "p_q05 >= 0.9": (0, None, 0)}
+    # the served flag (p_mean >= 0.5 in this log) brakes c from 7 s and a at its spike; with TTC at or below
+    # any S it is the same: TTC reaches c (9 s) after the flag has, and a's 1.2-s reading at 12 s after its spike
+    from risk_plugin.judge.decision import UNION_TTC_S
+
+    expect |= {"flag": (1, 3.0, 1)} | {f"flag or ttc <= {s:g} s": (1, 3.0, 1) for s in UNION_TTC_S}
     assert {k: (r["braked_in_time"], r["median_lead_s"], r["false_brakes"]) for k, r in rows.items()} == expect
+    assert rows["flag or ttc <= 1.5 s"]["ttc_s"] == 1.5 and rows["flag"]["ttc_s"] is None
     # within TTC's one false brake (+10 %), every rule that brakes c in time ties: the first is taken
     assert got["chosen"]["rule"] == "p_mean >= 0.3"
     # a brake must come 4 s ahead: only p_mean >= 0.3 does; TTC does not
     late = brake_candidates(tb, eval_interval_s=DT, lead_s=4.0, statistics=("p_mean",), thresholds=(0.3, 0.5))
-    assert [r["braked_in_time"] for r in late["candidates"]] == [1, 0] and late["reference"]["braked_in_time"] == 0
+    # (the flag, 3 s ahead, alone or with TTC: not in time either)
+    assert [r["braked_in_time"] for r in late["candidates"]] == [1, 0] + [0] * 9 and late["reference"]["braked_in_time"] == 0
     assert late["chosen"]["rule"] == "p_mean >= 0.3"
     # no false brake allowed (TTC's one removed): nothing that brakes c in time stays within the budget
     quiet = tb.filter(pc.invert(pc.and_(pc.equal(tb.column("method"), "ttc"), pc.equal(tb.column("vehicle_id"), "a"))))
     assert brake_candidates(quiet, eval_interval_s=DT, statistics=("p_mean",), thresholds=(0.3,))["chosen"] is None
     md = brake_candidates_markdown(got)
-    assert "| p_mean >= 0.3 (chosen) | 1 | 1 | 1 | 5.0 | 1 |" in md and len(md.splitlines()) == 4 + 1 + 6
+    assert "| p_mean >= 0.3 (chosen) | 1 | 1 | 1 | 5.0 | 1 |" in md and len(md.splitlines()) == 4 + 1 + 6 + 1 + 8
     with pytest.raises(UserError, match="no DPM rows"):
         brake_candidates(tb.filter(pc.equal(tb.column("method"), "ttc")), eval_interval_s=DT)
 

@@ -301,7 +301,7 @@ def test_traffic_sweep_cli_prints_the_table_and_writes_figures(tmp_path, tiny_mo
     rc, stdout, err = run_cli(["brake-rule", str(out), "--json"])
     assert rc == 0, err
     rule = json.loads(stdout)
-    assert rule["runs"] == 1 and rule["truth"] == "rule" and len(rule["candidates"]) == 2 * 15
+    assert rule["runs"] == 1 and rule["truth"] == "rule" and len(rule["candidates"]) == 2 * 15 + 1 + 8  # and the flag, alone or with TTC
     assert rule["reference"]["rule"] == "ttc flag"
     rc, _, err = run_cli(["brake-rule", str(out), "--truth", "nope"])
     assert rc == 2 and "unknown --truth 'nope'" in one_line_error(rc, err)
