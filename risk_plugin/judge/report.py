@@ -431,8 +431,8 @@ CLOSED_LOOP_COLUMNS = ("variant", "flag_threshold", "truth", "runs", "equipped_h
                        "none_collisions", "collisions_avoided", "avoided_share", "brakes", "false_brakes",
                        "false_brakes_per_hour", "braked_colliders", "median_brake_lead_s")
 # where each collision without reaction went (collider_outcomes), beside the collisions the brakes made
-OUTCOME_COLUMNS = ("avoided_braked", "avoided_unbraked", "still_unbraked", "still_braked_late", "still_braked_early",
-                   "made_braked", "made_unbraked")
+OUTCOME_COLUMNS = ("avoided_braked", "avoided_unbraked", "still_later", "still_unbraked", "still_braked_late",
+                   "still_braked_early", "made_braked", "made_unbraked")
 LATE_BRAKE_S = 1.0  # a brake less than this before the collision is late (the warning's "at least 1 s ahead")
 
 
@@ -454,6 +454,8 @@ def collider_outcomes(base: dict[str, float], here: dict[str, float], brake_star
 
     * ``avoided_braked``: no collision here, braked for its collision without reaction;
     * ``avoided_unbraked``: no collision here, not braked for it (another vehicle's reaction moved it);
+    * ``still_later``: collided here, but more than ``horizon_s`` after its collision without reaction: that
+      one was avoided, and the vehicle met another conflict later (a brake released, the traffic moved on);
     * ``still_unbraked``: collided here, no brake for it before it collided here (not warned, or too late
       even for that);
     * ``still_braked_late``: braked less than ``late_s`` before its collision without reaction;
@@ -481,7 +483,9 @@ def collider_outcomes(base: dict[str, float], here: dict[str, float], brake_star
             out["avoided_braked" if braked else "avoided_unbraked"] += 1
             continue
         start = _brake_before(starts, here[vid], since=t0 - horizon_s)
-        if start is None:
+        if here[vid] > t0 + horizon_s + 1e-9:
+            out["still_later"] += 1
+        elif start is None:
             out["still_unbraked"] += 1
         else:
             out["still_braked_late" if t0 - start < late_s - 1e-9 else "still_braked_early"] += 1
@@ -596,7 +600,7 @@ def outcomes_markdown(table: Sequence[dict[str, Any]]) -> str:
     if not judged:
         return ""
     heads = ("variant", "threshold", "truth", "without reaction", "avoided: braked", "avoided: not braked",
-             "still: not braked", f"still: braked < {LATE_BRAKE_S:g} s before", f"still: braked ≥ {LATE_BRAKE_S:g} s before",
+             f"hit > {HORIZON_S:g} s later", "still: not braked", f"still: braked < {LATE_BRAKE_S:g} s before", f"still: braked ≥ {LATE_BRAKE_S:g} s before",
              "made: braked", "made: not braked", "made: into a braking vehicle", "made: kinds", "collisions", "avoided")
     cols = ("variant", "flag_threshold", "truth", "none_collisions", *OUTCOME_COLUMNS, "made_partner_braked")
 
@@ -611,7 +615,8 @@ def outcomes_markdown(table: Sequence[dict[str, Any]]) -> str:
     note = (" Rows written before `brake_starts` know each vehicle's first brake only: a vehicle braked earlier for "
             "another conflict counts as not braked for its collision." if any(t["first_brakes_only"] for t in judged) else "")
     return ("\n\nWhere the collisions without reaction went (a brake counts for a collision when it starts within "
-            f"{HORIZON_S:g} s before it; *made*: a collision the reaction made, of a vehicle that had none without "
+            f"{HORIZON_S:g} s before it; *hit later*: it collided more than {HORIZON_S:g} s after its collision without "
+            "reaction, in another conflict; *made*: a collision the reaction made, of a vehicle that had none without "
             f"reaction).{note}\n\n" + "\n".join(lines) + "\n")
 
 

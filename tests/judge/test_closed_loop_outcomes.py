@@ -11,32 +11,33 @@ from risk_plugin.judge.report import brake_starts_of, closed_loop_table, collide
 
 
 def test_every_collider_without_reaction_and_every_made_collision_by_hand():
-    base = {"a": 10.0, "b": 20.0, "c": 30.0, "d": 40.0, "e": 50.0, "f": 60.0}
-    here = {"c": 30.0, "d": 40.2, "e": 56.0, "g": 70.0, "h": 80.0}
+    base = {"a": 10.0, "b": 20.0, "c": 30.0, "d": 40.0, "e": 50.0, "f": 60.0, "k": 90.0}
+    here = {"c": 30.0, "d": 40.2, "e": 54.0, "g": 70.0, "h": 80.0, "k": 96.0}
     starts = {
         "a": [8.0],          # braked 2 s before its collision: avoided by its brake
         # b: never braked, and no collision either: its partner's brake moved it (avoided, not braked)
         "c": [1.0, 29.5],    # the brake 29 s before was for an earlier conflict; 0.5 s before: late
         "d": [38.5],         # 1.5 s before: in time, and still hit (0.2 s later)
-        "e": [52.0],         # its collision came 6 s later than without reaction; this brake is 2 s after the
+        "e": [52.0],         # its collision came 4 s later than without reaction; this brake is 2 s after the
                              # earlier time, so it counts (within 5 s of it, before it collided here): late (-2 s)
         "f": [54.0],         # 6 s before: too long before to be for it; avoided all the same: not braked for it
         "g": [68.0],         # no collision without reaction, braked 2 s before this one: its brake put it there
         # h: no collision without reaction, never braked: run into by the traffic the brakes changed
+        "k": [86.0],         # braked 4 s ahead, and collided 6 s after its time without reaction: hit later
     }
     contacts = [{"vehicle_id": "g", "other_id": "x", "time_s": 70.0, "source": "boxes", "kind": "crossing"},
                 {"vehicle_id": "h", "other_id": "g", "time_s": 80.0, "source": "sumo", "kind": "rear_end"},
                 {"vehicle_id": "h", "other_id": "y", "time_s": 95.0, "source": "boxes", "kind": "side_swipe"}]
     got = collider_outcomes(base, here, starts, contacts=contacts)
-    assert {k: got[k] for k in ("avoided_braked", "avoided_unbraked", "still_unbraked", "still_braked_late",
-                                "still_braked_early", "made_braked", "made_unbraked")} == {
-        "avoided_braked": 1, "avoided_unbraked": 2, "still_unbraked": 0, "still_braked_late": 2,
+    assert {k: got[k] for k in ("avoided_braked", "avoided_unbraked", "still_later", "still_unbraked",
+                                "still_braked_late", "still_braked_early", "made_braked", "made_unbraked")} == {
+        "avoided_braked": 1, "avoided_unbraked": 2, "still_later": 1, "still_unbraked": 0, "still_braked_late": 2,
         "still_braked_early": 1, "made_braked": 1, "made_unbraked": 1}
     # g braked at 68 for its own; h's contact at its collision time is the rear-end into g, which had braked
     # 12 s before h's collision (not for it: more than 5 s), so h did not run into a braking vehicle
     assert got["made_kinds"] == {"crossing": 1, "rear_end": 1} and got["made_partner_braked"] == 0
     # the identities: here = still + made; avoided = base - here = avoided_* - made_*
-    still = got["still_unbraked"] + got["still_braked_late"] + got["still_braked_early"]
+    still = got["still_later"] + got["still_unbraked"] + got["still_braked_late"] + got["still_braked_early"]
     assert still + got["made_braked"] + got["made_unbraked"] == len(here)
     assert got["avoided_braked"] + got["avoided_unbraked"] - got["made_braked"] - got["made_unbraked"] == len(base) - len(here)
     # a follower that runs into a vehicle braking for it within 5 s: run into while braking
@@ -90,7 +91,7 @@ def test_closed_loop_table_carries_the_outcomes(tmp_path):
         "made_partner_braked": 0, "first_brakes_only": False, "collisions_avoided": 0}
     assert next(t for t in table if t["variant"] == "none")["avoided_braked"] is None
     md = outcomes_markdown(table)
-    assert "| dpm | 0.1 | rule | 2 | 1 | 0 | 1 | 0 | 0 | 1 | 0 | 0 | rear_end 1 | 2 | 0 |" in md
+    assert "| dpm | 0.1 | rule | 2 | 1 | 0 | 0 | 1 | 0 | 0 | 1 | 0 | 0 | rear_end 1 | 2 | 0 |" in md
     assert "first brake only" not in md
     assert outcomes_markdown([t for t in table if t["variant"] == "none"]) == ""
 
