@@ -9,7 +9,7 @@ STAMP := $(VENV)/.installed
 # (traffic-eval-N and traffic-calibration-eval-N are pattern targets: make skips pattern rules for .PHONY)
 .PHONY: venv demo test test-all lint clean traffic-data traffic-train traffic-calibrate traffic-eval traffic-pool \
 	traffic-recalibrate traffic-model traffic-brake-rule traffic-closed-loop traffic-decision \
-	traffic-familiarity traffic-uncertainty traffic-uncertainty-mixed traffic-warning traffic-ablation traffic-closed-loop-31 \
+	traffic-familiarity traffic-uncertainty traffic-uncertainty-mixed traffic-closed-loop-ceiling traffic-warning traffic-ablation traffic-closed-loop-31 \
 	traffic-fallback-loop traffic-domain-loop traffic-mixed-head
 
 $(STAMP): pyproject.toml Makefile
@@ -320,6 +320,29 @@ traffic-uncertainty-mixed: $(STAMP)
 	    --variants dpm --react brake --fallback $$fb $(subst --model traffic,--model $(or $(MODEL),mixed),$(LOOP_FLAGS)) || exit 1; done
 	$(VENV)/bin/python docs/experiments/mixed-head-2026-12-25/closed_loop_table.py $(TRAFFIC)/closed_loop45 \
 	  "the mixed flag, --fallback ttc=$(TRAFFIC)/fallback45_ttc" "the mixed flag, --fallback either=$(TRAFFIC)/fallback45_either"
+
+# Issue 31, where the closed loop's collisions go (docs/traffic.md §5 "Where the closed loop's collisions go";
+# `make traffic-closed-loop-ceiling RECIPE=mixed TRAFFIC=traffic_out/mixed`, after traffic-closed-loop-45 with
+# BRAKE_OR_TTC=1.25 and the flag alone into $(TRAFFIC)/flag45): the braking runs' outcomes; a perfect warning LEAD s
+# ahead (oracle.py) at 1, 2, 3 and 4 s and at 2 s with --brake-hard; --brake-hard on the calibration nets of seed 41
+# (the runs without reaction: traffic-closed-loop-41's) and on the held-out ones of seed 45
+CEILING = docs/experiments/closed-loop-outcomes-2026-12-25
+traffic-closed-loop-ceiling: $(STAMP)
+	for lead in 1 2 3 4; do OMP_NUM_THREADS=1 $(VENV)/bin/python $(CEILING)/oracle.py $(TRAFFIC)/closed_loop45_or \
+	  $(TRAFFIC)/oracle45_lead$$lead $$lead || exit 1; done
+	OMP_NUM_THREADS=1 $(VENV)/bin/python $(CEILING)/oracle.py $(TRAFFIC)/closed_loop45_or $(TRAFFIC)/oracle45_lead2_hard 2 --brake-hard
+	$(VENV)/bin/risk-plugin sweep --out $(TRAFFIC)/hard41 --sumocfg $(TRAFFIC)/loop_nets41/*/scenario.sumocfg \
+	  --variants dpm,ttc --react brake --brake-hard $(subst --model traffic,--model $(or $(MODEL),mixed),$(LOOP_FLAGS))
+	$(VENV)/bin/risk-plugin sweep --out $(TRAFFIC)/hard45 --sumocfg $(TRAFFIC)/loop_nets45/*/scenario.sumocfg \
+	  --variants dpm,ttc --react brake --brake-hard $(subst --model traffic,--model $(or $(MODEL),mixed),$(LOOP_FLAGS))
+	$(VENV)/bin/python $(CEILING)/tables.py $(TRAFFIC)/closed_loop45_or "the flag=$(TRAFFIC)/flag45" \
+	  "the flag or TTC ≤ 1.25 s=$(TRAFFIC)/closed_loop45_or:dpm" "SUMO's TTC=$(TRAFFIC)/closed_loop45_or:ttc" \
+	  "the flag, --brake-hard=$(TRAFFIC)/hard45:dpm" "SUMO's TTC, --brake-hard=$(TRAFFIC)/hard45:ttc" \
+	  $(foreach l,1 2 3 4,"a perfect warning $(l) s ahead=$(TRAFFIC)/oracle45_lead$(l)") \
+	  "a perfect warning 2 s ahead, --brake-hard=$(TRAFFIC)/oracle45_lead2_hard" > $(CEILING)/judged45.md
+	$(VENV)/bin/python $(CEILING)/tables.py $(TRAFFIC)/closed_loop41 "the flag=$(TRAFFIC)/closed_loop41:dpm" \
+	  "SUMO's TTC=$(TRAFFIC)/closed_loop41:ttc" "the flag, --brake-hard=$(TRAFFIC)/hard41:dpm" \
+	  "SUMO's TTC, --brake-hard=$(TRAFFIC)/hard41:ttc" > $(CEILING)/calibration41.md
 
 # Issue 31: the warning head (risk_plugin/model/warning.py), reading the conflict sensor besides. Fitted on 52 nets:
 # the uncertainty evaluations' nets (factory seeds 20 and 12) run again as served now (each vehicle's own prediction
