@@ -340,6 +340,10 @@ traffic-closed-loop-ceiling: $(STAMP)
 	  "the flag, --brake-hard=$(TRAFFIC)/hard45:dpm" "SUMO's TTC, --brake-hard=$(TRAFFIC)/hard45:ttc" \
 	  $(foreach l,1 2 3 4,"a perfect warning $(l) s ahead=$(TRAFFIC)/oracle45_lead$(l)") \
 	  "a perfect warning 2 s ahead, --brake-hard=$(TRAFFIC)/oracle45_lead2_hard" > $(CEILING)/judged45.md
+	$(VENV)/bin/risk-plugin sweep --out $(TRAFFIC)/fallback45_ttc_nbij --sumocfg $(TRAFFIC)/loop_nets45/*/scenario.sumocfg \
+	  --variants dpm --react brake --fallback ttc --no-brake-in-junction $(subst --model traffic,--model $(or $(MODEL),mixed),$(LOOP_FLAGS))
+	$(VENV)/bin/python $(CEILING)/tables.py $(TRAFFIC)/closed_loop45_or "the flag=$(TRAFFIC)/flag45" \
+	  "--fallback ttc=$(TRAFFIC)/fallback45_ttc" "--fallback ttc, --no-brake-in-junction=$(TRAFFIC)/fallback45_ttc_nbij" >> $(CEILING)/judged45.md
 	$(VENV)/bin/python $(CEILING)/tables.py $(TRAFFIC)/closed_loop41 "the flag=$(TRAFFIC)/closed_loop41:dpm" \
 	  "SUMO's TTC=$(TRAFFIC)/closed_loop41:ttc" "the flag, --brake-hard=$(TRAFFIC)/hard41:dpm" \
 	  "SUMO's TTC, --brake-hard=$(TRAFFIC)/hard41:ttc" > $(CEILING)/calibration41.md
