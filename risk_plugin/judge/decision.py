@@ -364,10 +364,11 @@ def brake_candidates(table: Any, *, eval_interval_s: float, truth: str = "rule",
                          **outcome(dpm, values >= t)})
     flag = dpm.column("flagged").to_numpy(zero_copy_only=False).astype(bool)
     rows.append({"rule": "flag", "statistic": "flag", "threshold": None, "ttc_s": None, **outcome(dpm, flag)})
-    for s in UNION_TTC_S if ttc.num_rows else ():
-        union, _ = union_rows(dpm, ttc, served_ttc_s=s)
-        rows.append({"rule": f"flag or ttc <= {s:g} s", "statistic": "flag", "threshold": None, "ttc_s": float(s),
-                     **outcome(dpm, union.column("flagged").to_numpy(zero_copy_only=False).astype(bool))})
+    if ttc.num_rows:
+        _, ttc_s = union_rows(dpm, ttc)  # TTC per DPM row, matched once; the union at S is what --brake-or-ttc S serves
+        for s in UNION_TTC_S:
+            rows.append({"rule": f"flag or ttc <= {s:g} s", "statistic": "flag", "threshold": None, "ttc_s": float(s),
+                         **outcome(dpm, flag | (ttc_s <= s))})
     budget = None if reference is None else reference["false_brakes"] * (1 + false_brake_margin)
     allowed = [r for r in rows if (budget is None or r["false_brakes"] <= budget + 1e-9) and r["braked_in_time"]]
     chosen = max(allowed, key=lambda r: (r["braked_in_time"], -r["false_brakes"]), default=None)

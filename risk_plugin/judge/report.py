@@ -408,6 +408,13 @@ def _log_path(folder: Path, row: dict[str, Any]) -> Path | None:
     return None
 
 
+def rows_with_logs(folder: str | Path) -> list[dict[str, Any]]:
+    """A sweep folder's finished rows (:func:`read_sweep`) that have their risk log, each row's ``log`` the
+    log's resolved path: rows of several sweeps can then be judged together (:func:`closed_loop_table`)."""
+    folder = Path(folder)
+    return [dict(r, log=str(p)) for r in read_sweep(folder)[1] if (p := _log_path(folder, r)) is not None]
+
+
 def truth_collisions(table: Any) -> dict[str, dict[str, float]]:
     """Each truth's colliders in a finished risk log: vehicle id -> collision time (the log's truth
     columns, read through :class:`~risk_plugin.plugin.risklog.FlagTimeline`; a log from before the
@@ -628,7 +635,7 @@ def runs_without_reaction(folder: str | Path, *, like: TrafficSweepConfig, rows:
     folder = Path(folder)
     if not is_sweep_dir(folder):
         raise UserError(f"--without-reaction {folder}: not a sweep folder (it has no sweep.json)")
-    other, found = read_sweep(folder)
+    other, _ = read_sweep(folder)
     if not isinstance(other, TrafficSweepConfig):
         raise UserError(f"--without-reaction {folder}: a scenario sweep, not a --sumocfg sweep")
     if any(r["variant"] == "none" for r in rows):
@@ -637,10 +644,8 @@ def runs_without_reaction(folder: str | Path, *, like: TrafficSweepConfig, rows:
         if getattr(other, name) != getattr(like, name):
             raise UserError(f"--without-reaction {folder}: its {what} ({getattr(other, name)}) is not the sweep's "
                             f"({getattr(like, name)}): not the same traffic")
-    none = [dict(r, log=str(_log_path(folder, r))) for r in found
-            if r["variant"] == "none" and _log_path(folder, r) is not None]
     wanted = {traffic_key({**r, "variant": "none", "flag_threshold": None}) for r in rows}
-    none = [r for r in none if traffic_key(r) in wanted]
+    none = [r for r in rows_with_logs(folder) if r["variant"] == "none" and traffic_key(r) in wanted]
     if not none:
         raise UserError(f"--without-reaction {folder}: no run without reaction of the sweep's nets, seeds, demand "
                         "and equipped shares")

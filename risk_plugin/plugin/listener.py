@@ -164,7 +164,6 @@ class RiskPlugin(StepListener):
         self._attached = False
         self.evaluations = 0
         self.predict_s = 0.0
-        self.brakes: dict[str, float] = {}  # vehicle id -> first time a reaction braked it
         # vehicle id -> every time a reaction started braking it (a vehicle released and braked again for a
         # later conflict has several: report.collider_outcomes asks which brake was for which collision)
         self.brake_starts: dict[str, list[float]] = {}
@@ -250,6 +249,11 @@ class RiskPlugin(StepListener):
             from risk_plugin.model.uncertainty import summarize as full
             summarize = functools.partial(full, fit_all=False)
         self._summarize = summarize
+
+    @property
+    def brakes(self) -> dict[str, float]:
+        """Vehicle id -> the first time a reaction braked it (the first of its ``brake_starts``)."""
+        return {vid: starts[0] for vid, starts in self.brake_starts.items()}
 
     # -- traci.StepListener ----------------------------------------------------------------
     def step(self, t: float = 0) -> bool:
@@ -507,7 +511,6 @@ class RiskPlugin(StepListener):
                 decel = min(decel, float(self.sim.vehicle.getEmergencyDecel(vid)))
             self.sim.vehicle.slowDown(vid, 0.0, speed_mps / decel)
             if not tr.holding:  # a new brake (a held one is renewed every prediction)
-                self.brakes.setdefault(vid, now)
                 self.brake_starts.setdefault(vid, []).append(now)
             tr.holding = True
         elif tr.holding:

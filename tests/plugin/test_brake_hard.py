@@ -25,7 +25,7 @@ def _braked_decels(tmp_path, cfg: PluginConfig) -> tuple[list[float], int, int]:
     sumocfg = build_tiny_net(tmp_path / "net", step_length_s=STEP_S)
     with SumoSession(SessionConfig(sumocfg=str(sumocfg), step_length_s=STEP_S, seed=0)) as s:
         sim = s.sim
-        plugin = SimpleNamespace(cfg=cfg, tracks={}, brakes={}, brake_starts={}, sim=sim)
+        plugin = SimpleNamespace(cfg=cfg, tracks={}, brake_starts={}, sim=sim)
         vid = None
         for _ in range(2000):
             s.step()

@@ -26,8 +26,11 @@ class _Vehicles:
         self.calls.append(("setSpeed", speed))
 
 
-def _plugin(cfg: PluginConfig, lane: str) -> SimpleNamespace:
-    return SimpleNamespace(cfg=cfg, tracks={"v": _Track()}, brakes={}, brake_starts={}, sim=SimpleNamespace(vehicle=_Vehicles(lane)))
+def _plugin(cfg: PluginConfig, lane: str) -> RiskPlugin:
+    plugin = RiskPlugin.__new__(RiskPlugin)  # only the reaction's state, no simulator
+    plugin.cfg, plugin.tracks, plugin.brake_starts = cfg, {"v": _Track()}, {}
+    plugin.sim = SimpleNamespace(vehicle=_Vehicles(lane))
+    return plugin
 
 
 def test_may_start_brake_by_hand():

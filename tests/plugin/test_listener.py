@@ -298,7 +298,7 @@ def test_brake_reaction_holds_while_flagged_and_releases_after():
     plugin.sim = type("Sim", (), {"vehicle": Vehicle()})()
     plugin.cfg = PluginConfig(brake_decel_mps2=6.0, brake_release_s=0.1)
     plugin.tracks = {"ego": _Track()}
-    plugin.brakes, plugin.brake_starts = {}, {}
+    plugin.brake_starts = {}
     steps = [  # (trigger: p_q05 >= 0.5, hold: p_mean >= 0.5, speed m/s), frame i at t = 0.05 i
         (False, True, 12.0),   # flagged but not confident: nothing yet
         (True, True, 12.0),    # confident: brake from 12 m/s at 6 m/s² -> over 2 s

@@ -8,16 +8,9 @@ reaction (the same traffic: nothing reacts there). Prints one Markdown table, by
 import sys
 from pathlib import Path
 
-from risk_plugin.judge.report import _log_path, closed_loop_table, read_sweep
+from risk_plugin.judge.report import closed_loop_table, rows_with_logs
 
-
-def rows_of(folder):
-    """The sweep's finished runs, each with its log's path resolved (runs of several sweeps judged together)."""
-    folder = Path(folder)
-    return [dict(r, log=str(_log_path(folder, r))) for r in read_sweep(folder)[1] if _log_path(folder, r) is not None]
-
-
-base, flag, nbij = (rows_of(a) for a in sys.argv[1:4])
+base, flag, nbij = (rows_with_logs(a) for a in sys.argv[1:4])
 none = [r for r in base if r["variant"] == "none"]
 cols = ("none_collisions", "collisions", "collisions_avoided", "brakes", "false_brakes", "false_brakes_per_hour",
         "median_brake_lead_s")

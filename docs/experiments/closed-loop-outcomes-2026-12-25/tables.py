@@ -8,16 +8,10 @@ picks one variant of a sweep that has several."""
 import sys
 from pathlib import Path
 
-from risk_plugin.judge.report import _log_path, closed_loop_table, read_sweep
-
-
-def rows_of(folder):
-    folder = Path(folder)
-    return [dict(r, log=str(_log_path(folder, r))) for r in read_sweep(folder)[1] if _log_path(folder, r) is not None]
-
+from risk_plugin.judge.report import closed_loop_table, rows_with_logs
 
 base = Path(sys.argv[1])
-none = [r for r in rows_of(base) if r["variant"] == "none"]
+none = [r for r in rows_with_logs(base) if r["variant"] == "none"]
 cols = ("none_collisions", "collisions_avoided", "false_brakes_per_hour", "avoided_braked", "avoided_unbraked",
         "still_later", "still_unbraked", "still_braked_late", "still_braked_early", "made_braked", "made_unbraked")
 heads = ("without reaction", "avoided", "false brakes / h", "avoided: own brake", "avoided: another's",
@@ -27,7 +21,7 @@ lines = {"rule": [], "sumo": []}
 for arg in sys.argv[2:]:
     label, _, spec = arg.partition("=")
     folder, _, variant = spec.partition(":")
-    runs = [r for r in rows_of(folder) if r["variant"] != "none" and (not variant or r["variant"] == variant)]
+    runs = [r for r in rows_with_logs(folder) if r["variant"] != "none" and (not variant or r["variant"] == variant)]
     for line in closed_loop_table(base, none + runs, 0.5):
         if line["variant"] != "none" and line["truth"] in lines:
             kinds = line["made_kinds"]

@@ -7,24 +7,16 @@ runs without reaction (the same traffic: nothing reacts there). Prints one Markd
 import sys
 from pathlib import Path
 
-from risk_plugin.judge.report import _log_path, closed_loop_table, read_sweep
-
-
-def rows_of(folder):
-    """The sweep's finished runs (``read_sweep``), each with its log's path resolved, so that runs of
-    several sweeps can be judged together against BASE."""
-    folder = Path(folder)
-    return [dict(r, log=str(_log_path(folder, r))) for r in read_sweep(folder)[1] if _log_path(folder, r) is not None]
-
+from risk_plugin.judge.report import closed_loop_table, rows_with_logs
 
 base = Path(sys.argv[1])
-s_base = rows_of(base)
+s_base = rows_with_logs(base)
 none = [r for r in s_base if r["variant"] == "none"]
 variants = {"brake on BASE's model": [r for r in s_base if r["variant"] == "dpm"],
             "brake on SUMO's TTC": [r for r in s_base if r["variant"] == "ttc"]}
 for arg in sys.argv[2:]:
     label, folder = arg.split("=", 1)
-    variants[f"brake on {label}"] = [r for r in rows_of(folder) if r["variant"] == "dpm"]
+    variants[f"brake on {label}"] = [r for r in rows_with_logs(folder) if r["variant"] == "dpm"]
 cols = ("none_collisions", "collisions", "collisions_avoided", "brakes", "false_brakes", "false_brakes_per_hour",
         "median_brake_lead_s", "runs")
 lines = []
