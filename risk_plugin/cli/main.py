@@ -160,6 +160,11 @@ def _add_plugin_args(p: argparse.ArgumentParser, *, model_field: str) -> None:
                 "lifts SUMO's speed-mode cap while it lasts): an emergency brake, not a driver's")
     option(p, "--brake-release", type=float, field="PluginConfig.brake_release_s",
            help="s a braked vehicle waits after its warning clears before it drives on")
+    option(p, "--brake-until-clear", type=float, field="PluginConfig.brake_until_clear_s", metavar="MARGIN_S",
+           default_text="none: drive on once --brake-release has passed",
+           help="after --brake-release, keep a braked vehicle stopped while a foe sharing a junction conflict with it "
+                "(SUMO's getJunctionFoes) would be in that conflict within MARGIN_S of the time the vehicle needs to "
+                "drive through it (at most 15 s more)")
     option(p, "--no-brake-in-junction", action="store_true", field="PluginConfig.brake_in_junction",
            help="a vehicle already inside a junction does not start a brake: it drives on and clears the junction "
                 "(a brake begun before still holds)")
@@ -188,6 +193,7 @@ def _plugin_config(args: argparse.Namespace) -> Any:
                         flag_time_constant_s=args.flag_time_constant, react=args.react, react_source=args.react_source,
                         react_quantile_threshold=args.react_quantile, react_on=args.react_on, brake_decel_mps2=args.brake_decel,
                         brake_release_s=args.brake_release, brake_in_junction=not args.no_brake_in_junction, brake_hard=args.brake_hard,
+                        brake_until_clear_s=args.brake_until_clear,
                         ttc_threshold_s=args.ttc_threshold, ttc_baseline=not args.no_ttc,
                         baselines=csv_list(args.baselines), color_by_risk=not args.no_color, seed=args.seed, bf16=args.bf16,
                         fresh_masks=args.fresh_masks, fallback=args.fallback, fallback_hold_s=args.fallback_hold,

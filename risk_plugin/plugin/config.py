@@ -22,6 +22,11 @@ from risk_plugin.sim.road import ROAD_COLUMNS
 from risk_plugin.sim.sensors import SensorConfig
 
 REACTIONS = ("none", "brake")
+# brake_until_clear_s: the longest a vehicle is kept stopped for crossing traffic after its warning cleared
+# (a foe that never moves out of the conflict must not park it for the rest of the run)
+CLEAR_HOLD_MAX_S = 15.0
+# how far ahead along its route a stopped vehicle's junction conflicts are looked for (m)
+CLEAR_LOOKAHEAD_M = 100.0
 # what a DPM brake is triggered on: the 5 % quantile of the MC passes >= react_quantile_threshold
 # ("flagged with confidence", the paper model's rule), p_mean >= it, or the served flag itself
 # (p_mean, or its exponential average, >= flag_threshold): the flag comes seconds earlier
@@ -75,6 +80,12 @@ class PluginConfig:
     # on and clears the junction: a car stopped inside it stands in the crossing traffic's path (docs/traffic.md
     # §5 judges it; not the default). A brake begun before still holds
     brake_in_junction: bool = True
+    # a braked vehicle whose warning has cleared (and brake_release_s passed) stays stopped while a foe
+    # that shares a junction conflict with it (SUMO's vehicle.getJunctionFoes) would be in that conflict
+    # within this margin (s) of the time the vehicle needs to drive through it from where it stands: the
+    # careless drivers the brake stops for would otherwise drive on into the crossing traffic (docs/traffic.md
+    # §5, "hit more than 5 s later"). At most CLEAR_HOLD_MAX_S after the warning cleared. None: release on time
+    brake_until_clear_s: float | None = None
     color_by_risk: bool = True
     ttc_baseline: bool = True  # False: no baseline at all (nor the SSM device)
     ttc_threshold_s: float = 1.5
@@ -115,7 +126,7 @@ class PluginConfig:
     ablate: tuple[str, ...] = ()
     ADDED_AT_DEFAULT: ClassVar[tuple[str, ...]] = ("signals", "gal_samples", "image_fault", "fallback",
                                                     "fallback_hold_s", "ablate", "brake_or_ttc_s",
-                                                    "brake_in_junction", "brake_hard")
+                                                    "brake_in_junction", "brake_hard", "brake_until_clear_s")
 
     def __post_init__(self) -> None:
         def bad(name: str, problem: str) -> FieldError:
@@ -187,6 +198,10 @@ class PluginConfig:
             raise bad("brake_in_junction", f"must be true or false, got {self.brake_in_junction!r}")
         if not isinstance(self.brake_hard, bool):
             raise bad("brake_hard", f"must be true or false, got {self.brake_hard!r}")
+        if self.brake_until_clear_s is not None and not (
+                not isinstance(self.brake_until_clear_s, bool) and isinstance(self.brake_until_clear_s, (int, float))
+                and math.isfinite(self.brake_until_clear_s) and self.brake_until_clear_s >= 0):
+            raise bad("brake_until_clear_s", f"must be a finite margin >= 0 s, got {self.brake_until_clear_s!r}")
         if not self.brake_release_s >= 0:
             raise bad("brake_release_s", f"must be >= 0 s (brake release time), got {self.brake_release_s}")
         if not (self.ttc_threshold_s > 0 and math.isfinite(self.ttc_threshold_s)):

@@ -35,6 +35,8 @@ from traci.step import StepListener
 
 from render.poses import VehicleState
 from risk_plugin.plugin.config import (
+    CLEAR_HOLD_MAX_S,
+    CLEAR_LOOKAHEAD_M,
     PluginConfig,
     model_conflict,
     model_radar,
@@ -115,6 +117,38 @@ def may_start_brake(cfg: PluginConfig, lane_id: str) -> bool:
     """Whether a vehicle on ``lane_id`` may start a brake now: always, unless ``brake_in_junction`` is
     off and the lane is one of SUMO's internal lanes (``:``-prefixed: the vehicle is inside a junction)."""
     return cfg.brake_in_junction or not lane_id.startswith(":")
+
+
+def time_to_travel_s(dist_m: float, speed_mps: float, accel_mps2: float) -> float:
+    """Seconds to cover ``dist_m`` (<= 0: now) from ``speed_mps`` at a constant ``accel_mps2`` (> 0)."""
+    if dist_m <= 0:
+        return 0.0
+    v = max(speed_mps, 0.0)
+    return (math.sqrt(v * v + 2 * accel_mps2 * dist_m) - v) / accel_mps2
+
+
+def conflict_clear(foes: list[tuple[float, float, float]], *, ego_dist_m: list[float], ego_exit_m: list[float],
+                   ego_speed_mps: float, ego_accel_mps2: float, margin_s: float) -> bool:
+    """Whether a stopped vehicle may drive on through its junction conflicts: gap acceptance.
+
+    ``foes`` are (foe's distance to the conflict's entry, to its exit, foe's speed), one per conflict that
+    SUMO's ``vehicle.getJunctionFoes`` names, with the ego vehicle's distances to the same conflict's entry and
+    exit in ``ego_dist_m`` / ``ego_exit_m`` (negative: passed). The ego vehicle would occupy the conflict from
+    the time it needs to reach its entry to the time it needs to pass its exit, accelerating at
+    ``ego_accel_mps2`` from ``ego_speed_mps``; the foe, at its own constant speed, from ``dist / speed`` to
+    ``exit / speed`` (a foe at rest outside the conflict never enters it; at rest inside, never leaves). Not
+    clear when the two intervals, each widened by ``margin_s``, overlap."""
+    for (foe_dist, foe_exit, foe_speed), e_dist, e_exit in zip(foes, ego_dist_m, ego_exit_m, strict=True):
+        if foe_exit <= 0 or e_exit <= 0:
+            continue  # one of the two has left this conflict
+        moving = foe_speed > 0.1
+        foe_in = foe_dist / foe_speed if moving and foe_dist > 0 else (0.0 if foe_dist <= 0 else math.inf)
+        foe_out = foe_exit / foe_speed if moving else math.inf
+        ego_in = time_to_travel_s(e_dist, ego_speed_mps, ego_accel_mps2)
+        ego_out = time_to_travel_s(e_exit, ego_speed_mps, ego_accel_mps2)
+        if foe_in < ego_out + margin_s and foe_out > ego_in - margin_s:
+            return False
+    return True
 
 
 def unfamiliar_until(until: float, now: float, ood: float, hold_s: float) -> tuple[bool, float]:
@@ -493,7 +527,7 @@ class RiskPlugin(StepListener):
         elif tr.holding:
             if tr.clear_since is None:
                 tr.clear_since = now
-            if now - tr.clear_since >= self.cfg.brake_release_s - 1e-9:
+            if now - tr.clear_since >= self.cfg.brake_release_s - 1e-9 and self._may_drive_on(vid, tr, speed_mps, now):
                 self.sim.vehicle.setSpeed(vid, -1.0)
                 if tr.speed_mode is not None:
                     self.sim.vehicle.setSpeedMode(vid, tr.speed_mode)
@@ -515,6 +549,20 @@ class RiskPlugin(StepListener):
             tr.holding = True
         elif tr.holding:
             self.sim.vehicle.setSpeed(vid, 0.0)
+
+    def _may_drive_on(self, vid: str, tr: _Track, speed_mps: float, now: float) -> bool:
+        """With ``brake_until_clear_s``: whether the crossing traffic lets a held vehicle go (``conflict_clear``
+        on SUMO's junction foes), or it has waited CLEAR_HOLD_MAX_S since its warning cleared; always otherwise."""
+        margin = self.cfg.brake_until_clear_s
+        if margin is None or now - tr.clear_since >= CLEAR_HOLD_MAX_S - 1e-9:
+            return True
+        found = self.sim.vehicle.getJunctionFoes(vid, CLEAR_LOOKAHEAD_M)
+        if not found:
+            return True
+        foes = [(f[2], f[4], self.sim.vehicle.getSpeed(f[0])) for f in found]
+        return conflict_clear(foes, ego_dist_m=[f[1] for f in found], ego_exit_m=[f[3] for f in found],
+                              ego_speed_mps=speed_mps, ego_accel_mps2=float(self.sim.vehicle.getAccel(vid)),
+                              margin_s=margin)
 
     def _read_baselines(self, vid: str, state: VehicleState, states: list[VehicleState]) -> dict[str, float]:
         """Each baseline's raw measure of the vehicle now (SUMO's SSM device, the 2-D TTC: plugin/baselines.py)."""

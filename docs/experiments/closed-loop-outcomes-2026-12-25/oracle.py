@@ -1,4 +1,4 @@
-"""Usage: oracle.py BASE OUT LEAD_S [--brake-hard]
+"""Usage: oracle.py BASE OUT LEAD_S [--brake-hard] [--until-clear MARGIN_S]
 
 The closed loop's ceiling: every vehicle that collides in BASE's runs without reaction (by the truth rule or
 SUMO's own list) is braked exactly LEAD_S before that collision, at its first prediction from then on (the
@@ -20,6 +20,8 @@ from risk_plugin.plugin.sweep import run_traffic_point, traffic_key, traffic_log
 
 base_dir, out = Path(sys.argv[1]), Path(sys.argv[2])
 lead_s, hard = float(sys.argv[3]), "--brake-hard" in sys.argv
+# --until-clear: the release waits for the crossing traffic too (run/sweep --brake-until-clear)
+until_clear = float(sys.argv[sys.argv.index("--until-clear") + 1]) if "--until-clear" in sys.argv else None
 config, rows = read_sweep(base_dir)
 none = [r for r in rows if r["variant"] == "none"]
 doomed = {}  # sumocfg -> vehicle -> the first collision without reaction, by the rule or SUMO's list
@@ -31,6 +33,7 @@ for r in none:
             times[vid] = min(t, times.get(vid, t))
     doomed[r["sumocfg"]] = times
 config = replace(config, variants=("dpm",), plugin=replace(config.plugin, react="brake", react_source="dpm", brake_hard=hard,
+                                                          brake_until_clear_s=until_clear,
                                                           brake_or_ttc_s=None, fallback="none"))
 _original = listener.RiskPlugin._react
 
