@@ -151,6 +151,27 @@ def conflict_clear(foes: list[tuple[float, float, float]], *, ego_dist_m: list[f
     return True
 
 
+def clear_lookahead_m(sim: Any, vid: str, junction_type: dict[str, str]) -> float:
+    """How far ahead (m) ``vid``'s junction conflicts may be asked of SUMO: CLEAR_LOOKAHEAD_M, or short of the
+    first ``unregulated`` junction on its way (0: it is inside or at one). SUMO 1.29's
+    ``vehicle.getJunctionFoes`` crashes the simulation (segmentation fault) when its look-ahead reaches an
+    unregulated junction (the centre of netgenerate's spider nets), and such a junction has no conflicts to give."""
+    lane = sim.vehicle.getLaneID(vid)
+    if lane.startswith(":") and junction_type.get(sim.edge.getToJunction(sim.lane.getEdgeID(lane))) == "unregulated":
+        return 0.0
+    for succ, *_, via_length_m in sim.vehicle.getNextLinks(vid):  # the links ahead along its route, in order
+        edge = sim.lane.getEdgeID(succ)
+        # the junction's entry: the lane after it starts at its exit, the link's internal lane before that
+        entry_m = float(sim.vehicle.getDrivingDistance(vid, edge, 0.0)) - float(via_length_m)
+        if not 0 <= entry_m < 1e9:  # SUMO's INVALID_DOUBLE_VALUE: not on its route after all
+            return 0.0
+        if entry_m >= CLEAR_LOOKAHEAD_M:
+            break
+        if junction_type.get(sim.edge.getFromJunction(edge)) == "unregulated":
+            return max(entry_m - 0.5, 0.0)
+    return CLEAR_LOOKAHEAD_M
+
+
 def unfamiliar_until(until: float, now: float, ood: float, hold_s: float) -> tuple[bool, float]:
     """(is the vehicle unfamiliar now, until when it stays so): a window with ``ood >= 1`` makes it
     unfamiliar for ``hold_s`` more seconds; NaN (no fit) never does."""
@@ -168,6 +189,8 @@ class RiskPlugin(StepListener):
                  on_frame: FrameHook | None = None, feature_sink: FeatureSink | None = None,
                  net_file: str | None = None) -> None:
         self.sim = sim
+        self.net_file = net_file
+        self._junction_type: dict[str, str] | None = None  # brake_until_clear_s: read from the net when first needed
         self.model = model
         self.meta = model_meta
         self.cfg = config = resolve_for_model(config, model_meta)  # e.g. the model's flag time constant
@@ -556,7 +579,12 @@ class RiskPlugin(StepListener):
         margin = self.cfg.brake_until_clear_s
         if margin is None or now - tr.clear_since >= CLEAR_HOLD_MAX_S - 1e-9:
             return True
-        found = self.sim.vehicle.getJunctionFoes(vid, CLEAR_LOOKAHEAD_M)
+        if self._junction_type is None:
+            from risk_plugin.sim.net import junction_types
+
+            self._junction_type = junction_types(self.net_file or self.sim.simulation.getOption("net-file"))
+        lookahead_m = clear_lookahead_m(self.sim, vid, self._junction_type)
+        found = self.sim.vehicle.getJunctionFoes(vid, lookahead_m) if lookahead_m > 0 else ()
         if not found:
             return True
         foes = [(f[2], f[4], self.sim.vehicle.getSpeed(f[0])) for f in found]

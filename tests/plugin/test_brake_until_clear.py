@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import math
 import types
+from pathlib import Path
 from types import SimpleNamespace
 
 import pytest
@@ -73,7 +74,8 @@ def _release(tmp_path, cfg: PluginConfig) -> tuple[float | None, float | None, f
     m_short_m = math.nan
     with SumoSession(SessionConfig(sumocfg=str(sumocfg), step_length_s=STEP_S, seed=0)) as s:
         sim = s.sim
-        plugin = SimpleNamespace(cfg=cfg, tracks={"m": _Track()}, brake_starts={}, sim=sim)
+        plugin = SimpleNamespace(cfg=cfg, tracks={"m": _Track()}, brake_starts={}, sim=sim, net_file=None,
+                                 _junction_type=None)
         plugin._may_drive_on = types.MethodType(RiskPlugin._may_drive_on, plugin)
         for k in range(1, 161):
             s.step()
@@ -123,6 +125,15 @@ class _Blocked:
     def getLaneID(self, vid):  # noqa: N802
         return "e_0"
 
+    def getLanePosition(self, vid):  # noqa: N802
+        return 46.0
+
+    def getNextLinks(self, vid):  # noqa: N802
+        return (("f_0", True, True, True, ":j_0_0", "M", "s", 9.0),)
+
+    def getDrivingDistance(self, vid, edge, pos):  # noqa: N802
+        return 13.0  # 4 m to the junction, 9 m through it
+
     def setSpeed(self, vid, speed):  # noqa: N802
         self.speeds.append((vid, speed))
 
@@ -134,7 +145,11 @@ def test_a_foe_that_never_leaves_holds_the_vehicle_at_most_clear_hold_max_s():
     vehicle = _Blocked()
     plugin = SimpleNamespace(cfg=PluginConfig(react="brake", brake_release_s=2.0, brake_until_clear_s=0.5),
                              tracks={"v": _Track(holding=True)}, brake_starts={"v": [0.0]},
-                             sim=SimpleNamespace(vehicle=vehicle))
+                             sim=SimpleNamespace(vehicle=vehicle, lane=SimpleNamespace(getLength=lambda lane: 50.0,
+                                                                                        getEdgeID=lambda lane: lane[:-2]),
+                                                 edge=SimpleNamespace(getToJunction=lambda edge: "j",
+                                                                      getFromJunction=lambda edge: "j")),
+                             _junction_type={"j": "priority"})
     plugin._may_drive_on = types.MethodType(RiskPlugin._may_drive_on, plugin)
     released = None
     for k in range(1, 100):
@@ -152,3 +167,36 @@ def test_the_cli_names_the_longest_hold():
 
     rc, out, _ = run_cli(["run", "--help"])
     assert rc == 0 and "--brake-until-clear" in out and f"at most {CLEAR_HOLD_MAX_S:g} s more" in " ".join(out.split())
+
+
+def test_the_look_ahead_stops_short_of_an_unregulated_junction_in_real_sumo(tmp_path):
+    """SUMO 1.29's getJunctionFoes crashes the process when its look-ahead reaches an unregulated junction;
+    clear_lookahead_m stops 0.5 m short of its entry (80 m ahead of a car 20 m down an 100-m road, less the
+    junction's own half-width that netconvert takes off the lane)."""
+    import subprocess
+
+    from risk_plugin.plugin.listener import clear_lookahead_m
+    from risk_plugin.sim.net import junction_types
+    from risk_plugin.sim.session import sumo_binary
+
+    (tmp_path / "u.nod.xml").write_text('<nodes><node id="a" x="0" y="0"/><node id="j" x="100" y="0" type="unregulated"/>'
+                                        '<node id="b" x="200" y="0"/><node id="c" x="100" y="-100"/></nodes>')
+    (tmp_path / "u.edg.xml").write_text('<edges><edge id="aj" from="a" to="j"/><edge id="jb" from="j" to="b"/>'
+                                        '<edge id="cj" from="c" to="j"/></edges>')
+    netconvert = Path(sumo_binary(gui=False)).with_name("netconvert")
+    subprocess.run([str(netconvert), "-n", "u.nod.xml", "-e", "u.edg.xml", "-o", "u.net.xml"], cwd=tmp_path, check=True,
+                   capture_output=True)
+    (tmp_path / "u.rou.xml").write_text('<routes><vehicle id="v" depart="0" departPos="20"><route edges="aj jb"/></vehicle>'
+                                        '<vehicle id="w" depart="0" departPos="20"><route edges="cj jb"/></vehicle></routes>')
+    (tmp_path / "u.sumocfg").write_text('<configuration><input><net-file value="u.net.xml"/><route-files value="u.rou.xml"/>'
+                                        '</input></configuration>')
+    types = junction_types(tmp_path / "u.net.xml")
+    assert types["j"] == "unregulated"
+    with SumoSession(SessionConfig(sumocfg=str(tmp_path / "u.sumocfg"), step_length_s=STEP_S, seed=0)) as s:
+        s.step()
+        sim = s.sim
+        entry_m = sim.lane.getLength("aj_0") - sim.vehicle.getLanePosition("v")
+        assert clear_lookahead_m(sim, "v", types) == pytest.approx(entry_m - 0.5, abs=1e-6)
+        assert sim.vehicle.getJunctionFoes("v", clear_lookahead_m(sim, "v", types)) == ()  # and SUMO answers
+        # the same road with a priority junction: the whole look-ahead
+        assert clear_lookahead_m(sim, "v", {**types, "j": "priority"}) == 100.0

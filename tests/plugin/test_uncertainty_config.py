@@ -13,7 +13,7 @@ from risk_plugin.errors import FieldError
 from risk_plugin.plugin.config import PluginConfig
 
 NEW = ("signals", "gal_samples", "image_fault", "fallback", "fallback_hold_s", "ablate", "brake_or_ttc_s",
-       "brake_in_junction", "brake_hard")
+       "brake_in_junction", "brake_hard", "brake_until_clear_s")
 
 
 @pytest.mark.parametrize("kwargs, field, words", [
@@ -59,7 +59,8 @@ def test_saved_config_leaves_the_new_fields_out_at_their_defaults():
     assert set(saved) == {f.name for f in dataclasses.fields(PluginConfig)} - set(NEW)
     # the defaults given explicitly are still the defaults: left out too
     assert to_dict(PluginConfig(signals=(), gal_samples=10, image_fault="none", fallback="none", fallback_hold_s=2.0,
-                                ablate=(), brake_or_ttc_s=None, brake_in_junction=True, brake_hard=False)) == saved
+                                ablate=(), brake_or_ttc_s=None, brake_in_junction=True, brake_hard=False,
+                                brake_until_clear_s=None)) == saved
     # and the old dict builds the same config
     assert from_mapping(PluginConfig, saved) == PluginConfig()
 
