@@ -25,8 +25,6 @@ REACTIONS = ("none", "brake")
 # brake_until_clear_s: the longest a vehicle is kept stopped for crossing traffic after its warning cleared
 # (a foe that never moves out of the conflict must not park it for the rest of the run)
 CLEAR_HOLD_MAX_S = 15.0
-# how far ahead along its route a stopped vehicle's junction conflicts are looked for (m)
-CLEAR_LOOKAHEAD_M = 100.0
 # what a DPM brake is triggered on: the 5 % quantile of the MC passes >= react_quantile_threshold
 # ("flagged with confidence", the paper model's rule), p_mean >= it, or the served flag itself
 # (p_mean, or its exponential average, >= flag_threshold): the flag comes seconds earlier
@@ -81,7 +79,7 @@ class PluginConfig:
     # §5 judges it; not the default). A brake begun before still holds
     brake_in_junction: bool = True
     # a braked vehicle whose warning has cleared (and brake_release_s passed) stays stopped while a foe
-    # that shares a junction conflict with it (SUMO's vehicle.getJunctionFoes) would be in that conflict
+    # that shares a conflict with it at the junction ahead (the conflict sensor, sim/conflict.py) would be in it
     # within this margin (s) of the time the vehicle needs to drive through it from where it stands: the
     # careless drivers the brake stops for would otherwise drive on into the crossing traffic (docs/traffic.md
     # §5, "hit more than 5 s later"). At most CLEAR_HOLD_MAX_S after the warning cleared. None: release on time

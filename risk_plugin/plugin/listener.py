@@ -36,7 +36,6 @@ from traci.step import StepListener
 from render.poses import VehicleState
 from risk_plugin.plugin.config import (
     CLEAR_HOLD_MAX_S,
-    CLEAR_LOOKAHEAD_M,
     PluginConfig,
     model_conflict,
     model_radar,
@@ -127,18 +126,18 @@ def time_to_travel_s(dist_m: float, speed_mps: float, accel_mps2: float) -> floa
     return (math.sqrt(v * v + 2 * accel_mps2 * dist_m) - v) / accel_mps2
 
 
-def conflict_clear(foes: list[tuple[float, float, float]], *, ego_dist_m: list[float], ego_exit_m: list[float],
+def conflict_clear(foes: list[tuple[float, ...]], *, ego_dist_m: Any, ego_exit_m: Any,
                    ego_speed_mps: float, ego_accel_mps2: float, margin_s: float) -> bool:
     """Whether a stopped vehicle may drive on through its junction conflicts: gap acceptance.
 
-    ``foes`` are (foe's distance to the conflict's entry, to its exit, foe's speed), one per conflict that
-    SUMO's ``vehicle.getJunctionFoes`` names, with the ego vehicle's distances to the same conflict's entry and
-    exit in ``ego_dist_m`` / ``ego_exit_m`` (negative: passed). The ego vehicle would occupy the conflict from
+    ``foes`` are (foe's distance to the conflict's entry, to its exit, foe's speed, ...), one per foe of the
+    junction ahead (:meth:`risk_plugin.sim.conflict.ConflictMap.foes_ahead`), with the ego vehicle's distances
+    to the same conflict's entry and exit in ``ego_dist_m`` / ``ego_exit_m`` (negative: passed). The ego vehicle would occupy the conflict from
     the time it needs to reach its entry to the time it needs to pass its exit, accelerating at
     ``ego_accel_mps2`` from ``ego_speed_mps``; the foe, at its own constant speed, from ``dist / speed`` to
     ``exit / speed`` (a foe at rest outside the conflict never enters it; at rest inside, never leaves). Not
     clear when the two intervals, each widened by ``margin_s``, overlap."""
-    for (foe_dist, foe_exit, foe_speed), e_dist, e_exit in zip(foes, ego_dist_m, ego_exit_m, strict=True):
+    for (foe_dist, foe_exit, foe_speed, *_), e_dist, e_exit in zip(foes, ego_dist_m, ego_exit_m, strict=True):
         if foe_exit <= 0 or e_exit <= 0:
             continue  # one of the two has left this conflict
         moving = foe_speed > 0.1
@@ -149,27 +148,6 @@ def conflict_clear(foes: list[tuple[float, float, float]], *, ego_dist_m: list[f
         if foe_in < ego_out + margin_s and foe_out > ego_in - margin_s:
             return False
     return True
-
-
-def clear_lookahead_m(sim: Any, vid: str, junction_type: dict[str, str]) -> float:
-    """How far ahead (m) ``vid``'s junction conflicts may be asked of SUMO: CLEAR_LOOKAHEAD_M, or short of the
-    first ``unregulated`` junction on its way (0: it is inside or at one). SUMO 1.29's
-    ``vehicle.getJunctionFoes`` crashes the simulation (segmentation fault) when its look-ahead reaches an
-    unregulated junction (the centre of netgenerate's spider nets), and such a junction has no conflicts to give."""
-    lane = sim.vehicle.getLaneID(vid)
-    if lane.startswith(":") and junction_type.get(sim.edge.getToJunction(sim.lane.getEdgeID(lane))) == "unregulated":
-        return 0.0
-    for succ, *_, via_length_m in sim.vehicle.getNextLinks(vid):  # the links ahead along its route, in order
-        edge = sim.lane.getEdgeID(succ)
-        # the junction's entry: the lane after it starts at its exit, the link's internal lane before that
-        entry_m = float(sim.vehicle.getDrivingDistance(vid, edge, 0.0)) - float(via_length_m)
-        if not 0 <= entry_m < 1e9:  # SUMO's INVALID_DOUBLE_VALUE: not on its route after all
-            return 0.0
-        if entry_m >= CLEAR_LOOKAHEAD_M:
-            break
-        if junction_type.get(sim.edge.getFromJunction(edge)) == "unregulated":
-            return max(entry_m - 0.5, 0.0)
-    return CLEAR_LOOKAHEAD_M
 
 
 def unfamiliar_until(until: float, now: float, ood: float, hold_s: float) -> tuple[bool, float]:
@@ -189,8 +167,7 @@ class RiskPlugin(StepListener):
                  on_frame: FrameHook | None = None, feature_sink: FeatureSink | None = None,
                  net_file: str | None = None) -> None:
         self.sim = sim
-        self.net_file = net_file
-        self._junction_type: dict[str, str] | None = None  # brake_until_clear_s: read from the net when first needed
+        self._clear_map: Any = None  # brake_until_clear_s: the conflict sensor it asks (sim/conflict.py)
         self.model = model
         self.meta = model_meta
         self.cfg = config = resolve_for_model(config, model_meta)  # e.g. the model's flag time constant
@@ -550,7 +527,8 @@ class RiskPlugin(StepListener):
         elif tr.holding:
             if tr.clear_since is None:
                 tr.clear_since = now
-            if now - tr.clear_since >= self.cfg.brake_release_s - 1e-9 and self._may_drive_on(vid, tr, speed_mps, now):
+            if now - tr.clear_since >= self.cfg.brake_release_s - 1e-9 and (
+                    self.cfg.brake_until_clear_s is None or self._may_drive_on(vid, tr, speed_mps, now)):
                 self.sim.vehicle.setSpeed(vid, -1.0)
                 if tr.speed_mode is not None:
                     self.sim.vehicle.setSpeedMode(vid, tr.speed_mode)
@@ -574,23 +552,21 @@ class RiskPlugin(StepListener):
             self.sim.vehicle.setSpeed(vid, 0.0)
 
     def _may_drive_on(self, vid: str, tr: _Track, speed_mps: float, now: float) -> bool:
-        """With ``brake_until_clear_s``: whether the crossing traffic lets a held vehicle go (``conflict_clear``
-        on SUMO's junction foes), or it has waited CLEAR_HOLD_MAX_S since its warning cleared; always otherwise."""
+        """With ``brake_until_clear_s`` set: whether the crossing traffic at the junction ahead lets a held vehicle
+        go (``conflict_clear`` on the conflict sensor's foes, sim/conflict.py: the crossing points of the
+        junction's connections, worked out from the lane shapes), or it has waited CLEAR_HOLD_MAX_S since its
+        warning cleared. (SUMO's own ``vehicle.getJunctionFoes`` crashes the process at
+        unregulated junctions: sim/conflict.py says why it is not used.)"""
         margin = self.cfg.brake_until_clear_s
-        if margin is None or now - tr.clear_since >= CLEAR_HOLD_MAX_S - 1e-9:
+        if now - tr.clear_since >= CLEAR_HOLD_MAX_S - 1e-9:
             return True
-        if self._junction_type is None:
-            from risk_plugin.sim.net import junction_types
+        if self._clear_map is None:  # the frame loop's own when the model senses conflicts, else one of ours
+            from risk_plugin.sim.conflict import ConflictMap
 
-            self._junction_type = junction_types(self.net_file or self.sim.simulation.getOption("net-file"))
-        lookahead_m = clear_lookahead_m(self.sim, vid, self._junction_type)
-        found = self.sim.vehicle.getJunctionFoes(vid, lookahead_m) if lookahead_m > 0 else ()
-        if not found:
-            return True
-        foes = [(f[2], f[4], self.sim.vehicle.getSpeed(f[0])) for f in found]
-        return conflict_clear(foes, ego_dist_m=[f[1] for f in found], ego_exit_m=[f[3] for f in found],
-                              ego_speed_mps=speed_mps, ego_accel_mps2=float(self.sim.vehicle.getAccel(vid)),
-                              margin_s=margin)
+            self._clear_map = self.frames.conflicts or ConflictMap(self.sim)
+        ego_d, ego_x, _, foes = self._clear_map.foes_ahead(vid)
+        return not foes or conflict_clear(foes, ego_dist_m=ego_d, ego_exit_m=ego_x, ego_speed_mps=speed_mps,
+                                          ego_accel_mps2=float(self.sim.vehicle.getAccel(vid)), margin_s=margin)
 
     def _read_baselines(self, vid: str, state: VehicleState, states: list[VehicleState]) -> dict[str, float]:
         """Each baseline's raw measure of the vehicle now (SUMO's SSM device, the 2-D TTC: plugin/baselines.py)."""

@@ -278,15 +278,19 @@ class ConflictMap:
             got = self._lane_length[lane] = float(self.sim.lane.getLength(lane))
         return got
 
-    def read(self, vehicle_id: str) -> np.ndarray:
-        """One frame's :data:`CONFLICT_COLUMNS` for ``vehicle_id``."""
-        cfg, sim = self.config, self.sim
+    def foes_ahead(self, vehicle_id: str) -> tuple[np.ndarray, np.ndarray, float, list[tuple[float, float, float, bool, bool]]]:
+        """The conflicts of ``vehicle_id`` at the next junction on its route (or the one it is in): its
+        distances to entering and leaving each conflict area (m, one per foe), its speed, and per foe
+        ``(distance to entering, to leaving, speed, ego yields, foe yields)``; foes already through, and
+        conflicts the ego has passed, left out."""
+        sim = self.sim
         t = float(sim.simulation.getTime())
         if t != self._tick:  # a new step: the vehicles on each lane (and their routes, speeds) are read afresh
             self._tick, self._on_lane, self._next_edge, self._kinematics = t, {}, {}, {}
+        speed = float(sim.vehicle.getSpeed(vehicle_id))
         ahead = self._next_connection(vehicle_id)
         if ahead is None:
-            return conflict_row(0.0, 0.0, 0.0, [], cfg)
+            return np.zeros(0), np.zeros(0), speed, []
         junction, mine, to_start = ahead
         length = float(sim.vehicle.getLength(vehicle_id))
         prio_over_me = self._has_priority_over(mine)
@@ -314,5 +318,9 @@ class ConflictMap:
                     ego_x.append(to_start + x.at_m + _HALF_WIDTH_M + length)
                     foes.append((foe_d - _HALF_WIDTH_M, foe_exit, foe_speed, *yields))
         keep = [k for k in range(len(foes)) if ego_x[k] > 0]  # the ego has not passed that point yet
-        return conflict_row(np.array(ego_d)[keep], np.array(ego_x)[keep], float(sim.vehicle.getSpeed(vehicle_id)),
-                            [foes[k] for k in keep], cfg)
+        return np.array(ego_d)[keep], np.array(ego_x)[keep], speed, [foes[k] for k in keep]
+
+    def read(self, vehicle_id: str) -> np.ndarray:
+        """One frame's :data:`CONFLICT_COLUMNS` for ``vehicle_id``."""
+        ego_d, ego_x, speed, foes = self.foes_ahead(vehicle_id)
+        return conflict_row(ego_d, ego_x, speed, foes, self.config)

@@ -268,6 +268,11 @@ class FrameLoop:
         # the junctions' crossings are worked out once per junction and shared by every tracked vehicle
         self._conflicts = ConflictMap(sim) if record is not None and record.conflict else None
 
+    @property
+    def conflicts(self) -> ConflictMap | None:
+        """The conflict sensor's map of this simulation (None when the recording senses no conflicts)."""
+        return self._conflicts
+
     # -- who is tracked ------------------------------------------------------------------------
     def spawn(self, vehicle_id: str, *, sensor_seed: int = 0) -> None:
         sensors = Sensors(self.record.sensors, seed=sensor_seed) if self.record is not None else None

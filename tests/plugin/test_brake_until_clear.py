@@ -1,9 +1,11 @@
 """--brake-until-clear: a braked vehicle waits for the crossing traffic before it drives on.
 
 Gap acceptance worked out by hand (``conflict_clear``), then the reaction in real SUMO on the tiny
-T-junction: the careless driver ``m`` (it ignores every foe) is braked for 1.5 s, to a stop 2.5 m short of their conflict, while ``p`` comes along the
-priority road towards their conflict. Released on time it would move off while ``p`` is still coming; with
-``brake_until_clear_s`` it stays stopped until ``p`` has left the conflict, then drives on."""
+T-junction: the careless driver ``m`` (it ignores every foe) is braked for 1.5 s, to a near stop short of
+its conflict with ``p``, who comes along the priority road. Released on time it would move off while ``p``
+is still coming; with ``brake_until_clear_s`` it waits until ``p`` is as good as through (SUMO's own
+getJunctionFoes, which works at a priority junction, is the independent witness), then drives on. And at an
+unregulated junction, where getJunctionFoes would crash the process, from the conflict sensor's crossings."""
 from __future__ import annotations
 
 import math
@@ -11,6 +13,7 @@ import types
 from pathlib import Path
 from types import SimpleNamespace
 
+import numpy as np
 import pytest
 
 from risk_plugin.errors import FieldError
@@ -74,8 +77,8 @@ def _release(tmp_path, cfg: PluginConfig) -> tuple[float | None, float | None, f
     m_short_m = math.nan
     with SumoSession(SessionConfig(sumocfg=str(sumocfg), step_length_s=STEP_S, seed=0)) as s:
         sim = s.sim
-        plugin = SimpleNamespace(cfg=cfg, tracks={"m": _Track()}, brake_starts={}, sim=sim, net_file=None,
-                                 _junction_type=None)
+        plugin = SimpleNamespace(cfg=cfg, tracks={"m": _Track()}, brake_starts={}, sim=sim, _clear_map=None,
+                                 frames=SimpleNamespace(conflicts=None))
         plugin._may_drive_on = types.MethodType(RiskPlugin._may_drive_on, plugin)
         for k in range(1, 161):
             s.step()
@@ -107,32 +110,17 @@ def test_a_braked_vehicle_waits_for_the_crossing_car_in_real_sumo(tmp_path):
     assert speed > 1.0
 
 
-class _Blocked:
-    """A fake SUMO vehicle domain: a foe stands still inside the held vehicle's conflict for ever."""
+class _Vehicles:
+    """A fake SUMO vehicle domain: what _react asks of a held vehicle at rest."""
 
     def __init__(self) -> None:
         self.speeds: list[tuple[str, float]] = []
 
-    def getJunctionFoes(self, vid, dist):  # noqa: N802 (TraCI's names)
-        return (("f", 4.0, -1.0, 7.0, 3.0, ":j_0_0", ":j_1_0", True, False),)
-
-    def getSpeed(self, vid):  # noqa: N802
-        return 0.0
-
-    def getAccel(self, vid):  # noqa: N802
+    def getAccel(self, vid):  # noqa: N802 (TraCI's names)
         return 2.6
 
     def getLaneID(self, vid):  # noqa: N802
         return "e_0"
-
-    def getLanePosition(self, vid):  # noqa: N802
-        return 46.0
-
-    def getNextLinks(self, vid):  # noqa: N802
-        return (("f_0", True, True, True, ":j_0_0", "M", "s", 9.0),)
-
-    def getDrivingDistance(self, vid, edge, pos):  # noqa: N802
-        return 13.0  # 4 m to the junction, 9 m through it
 
     def setSpeed(self, vid, speed):  # noqa: N802
         self.speeds.append((vid, speed))
@@ -142,14 +130,12 @@ class _Blocked:
 
 
 def test_a_foe_that_never_leaves_holds_the_vehicle_at_most_clear_hold_max_s():
-    vehicle = _Blocked()
+    # the conflict sensor sees a foe standing inside the conflict area 4 m ahead, for ever
+    blocked = SimpleNamespace(foes_ahead=lambda vid: (np.array([4.0]), np.array([9.0]), 0.0, [(-1.0, 3.0, 0.0, False, False)]))
+    vehicle = _Vehicles()
     plugin = SimpleNamespace(cfg=PluginConfig(react="brake", brake_release_s=2.0, brake_until_clear_s=0.5),
                              tracks={"v": _Track(holding=True)}, brake_starts={"v": [0.0]},
-                             sim=SimpleNamespace(vehicle=vehicle, lane=SimpleNamespace(getLength=lambda lane: 50.0,
-                                                                                        getEdgeID=lambda lane: lane[:-2]),
-                                                 edge=SimpleNamespace(getToJunction=lambda edge: "j",
-                                                                      getFromJunction=lambda edge: "j")),
-                             _junction_type={"j": "priority"})
+                             sim=SimpleNamespace(vehicle=vehicle), _clear_map=blocked)
     plugin._may_drive_on = types.MethodType(RiskPlugin._may_drive_on, plugin)
     released = None
     for k in range(1, 100):
@@ -169,34 +155,50 @@ def test_the_cli_names_the_longest_hold():
     assert rc == 0 and "--brake-until-clear" in out and f"at most {CLEAR_HOLD_MAX_S:g} s more" in " ".join(out.split())
 
 
-def test_the_look_ahead_stops_short_of_an_unregulated_junction_in_real_sumo(tmp_path):
-    """SUMO 1.29's getJunctionFoes crashes the process when its look-ahead reaches an unregulated junction;
-    clear_lookahead_m stops 0.5 m short of its entry (80 m ahead of a car 20 m down an 100-m road, less the
-    junction's own half-width that netconvert takes off the lane)."""
+def test_it_waits_at_an_unregulated_junction_too_in_real_sumo(tmp_path):
+    """Where SUMO's own getJunctionFoes crashes the process (an unregulated junction, the centre of every
+    spider net), the conflict sensor's crossing points still say who is coming. v (40 m down a 100-m road)
+    is braked from 1 s to 3 s and comes to rest some 26 m short of the crossing; w comes straight across
+    from 100 m out at 13.9 m/s."""
     import subprocess
 
-    from risk_plugin.plugin.listener import clear_lookahead_m
-    from risk_plugin.sim.net import junction_types
     from risk_plugin.sim.session import sumo_binary
 
     (tmp_path / "u.nod.xml").write_text('<nodes><node id="a" x="0" y="0"/><node id="j" x="100" y="0" type="unregulated"/>'
-                                        '<node id="b" x="200" y="0"/><node id="c" x="100" y="-100"/></nodes>')
-    (tmp_path / "u.edg.xml").write_text('<edges><edge id="aj" from="a" to="j"/><edge id="jb" from="j" to="b"/>'
-                                        '<edge id="cj" from="c" to="j"/></edges>')
+                                        '<node id="b" x="200" y="0"/><node id="c" x="100" y="-100"/>'
+                                        '<node id="n" x="100" y="100"/></nodes>')
+    (tmp_path / "u.edg.xml").write_text('<edges><edge id="aj" from="a" to="j" speed="13.9"/><edge id="jb" from="j" to="b" speed="13.9"/>'
+                                        '<edge id="cj" from="c" to="j" speed="13.9"/><edge id="jn" from="j" to="n" speed="13.9"/></edges>')
     netconvert = Path(sumo_binary(gui=False)).with_name("netconvert")
     subprocess.run([str(netconvert), "-n", "u.nod.xml", "-e", "u.edg.xml", "-o", "u.net.xml"], cwd=tmp_path, check=True,
                    capture_output=True)
-    (tmp_path / "u.rou.xml").write_text('<routes><vehicle id="v" depart="0" departPos="20"><route edges="aj jb"/></vehicle>'
-                                        '<vehicle id="w" depart="0" departPos="20"><route edges="cj jb"/></vehicle></routes>')
+    (tmp_path / "u.rou.xml").write_text(
+        '<routes><vType id="car" speedDev="0"/>'
+        '<vehicle id="v" type="car" depart="0" departPos="40" departSpeed="max"><route edges="aj jb"/></vehicle>'
+        '<vehicle id="w" type="car" depart="0" departPos="0" departSpeed="max"><route edges="cj jn"/></vehicle></routes>')
     (tmp_path / "u.sumocfg").write_text('<configuration><input><net-file value="u.net.xml"/><route-files value="u.rou.xml"/>'
                                         '</input></configuration>')
-    types = junction_types(tmp_path / "u.net.xml")
-    assert types["j"] == "unregulated"
-    with SumoSession(SessionConfig(sumocfg=str(tmp_path / "u.sumocfg"), step_length_s=STEP_S, seed=0)) as s:
-        s.step()
-        sim = s.sim
-        entry_m = sim.lane.getLength("aj_0") - sim.vehicle.getLanePosition("v")
-        assert clear_lookahead_m(sim, "v", types) == pytest.approx(entry_m - 0.5, abs=1e-6)
-        assert sim.vehicle.getJunctionFoes("v", clear_lookahead_m(sim, "v", types)) == ()  # and SUMO answers
-        # the same road with a priority junction: the whole look-ahead
-        assert clear_lookahead_m(sim, "v", {**types, "j": "priority"}) == 100.0
+
+    def release(cfg: PluginConfig) -> float | None:
+        with SumoSession(SessionConfig(sumocfg=str(tmp_path / "u.sumocfg"), step_length_s=STEP_S, seed=0)) as s:
+            sim = s.sim
+            plugin = SimpleNamespace(cfg=cfg, tracks={"v": _Track()}, brake_starts={}, sim=sim, _clear_map=None,
+                                     frames=SimpleNamespace(conflicts=None))
+            plugin._may_drive_on = types.MethodType(RiskPlugin._may_drive_on, plugin)
+            for k in range(1, 161):
+                s.step()
+                if k % 10 == 0:
+                    t = s.time_s
+                    warned = 1.0 - 1e-9 <= t < 3.0 - 1e-9
+                    was = plugin.tracks["v"].holding
+                    RiskPlugin._react(plugin, "v", warned, warned, sim.vehicle.getSpeed("v"), t)
+                    if was and not plugin.tracks["v"].holding:
+                        assert not sim.simulation.getCollidingVehiclesIDList()
+                        return t
+        return None
+
+    assert release(PluginConfig(react="brake", brake_release_s=0.0)) == pytest.approx(3.0)
+    # at 4 s v is 26.4 m short at 0.7 m/s (in after 4.2 s, at 2.6 m/s²), w's front 42.6 m and its rear 49.6 m
+    # from the conflict area at 13.8 m/s (out after 3.6 s > 4.2 - 1): held. At 4.5 s w is out after 3.1 s and v
+    # in after about 4.4 s: clear by more than the 1-s margin, released
+    assert release(PluginConfig(react="brake", brake_release_s=0.0, brake_until_clear_s=1.0)) == pytest.approx(4.5)
