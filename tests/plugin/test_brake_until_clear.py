@@ -62,6 +62,14 @@ def test_brake_until_clear_must_be_a_margin_and_is_left_out_at_its_default():
     assert PluginConfig(brake_until_clear_s=0).brake_until_clear_s == 0
 
 
+def _reacting(cfg: PluginConfig, sim, vid: str) -> SimpleNamespace:
+    """What RiskPlugin._react needs of the plugin, for one tracked vehicle (no model, no frame loop)."""
+    plugin = SimpleNamespace(cfg=cfg, tracks={vid: _Track()}, brake_starts={}, sim=sim, _clear_map=None,
+                             frames=SimpleNamespace(conflicts=None))
+    plugin._may_drive_on = types.MethodType(RiskPlugin._may_drive_on, plugin)
+    return plugin
+
+
 def _release(tmp_path, cfg: PluginConfig) -> tuple[float | None, float | None, float, float]:
     """Brake ``m`` from 2 s to 3.5 s (predictions every 0.5 s); returns when the brake was released, when ``p``
     left its conflict with ``m`` (SUMO's junction foes of ``m``), how far ``m`` was from that conflict then
@@ -77,9 +85,7 @@ def _release(tmp_path, cfg: PluginConfig) -> tuple[float | None, float | None, f
     m_short_m = math.nan
     with SumoSession(SessionConfig(sumocfg=str(sumocfg), step_length_s=STEP_S, seed=0)) as s:
         sim = s.sim
-        plugin = SimpleNamespace(cfg=cfg, tracks={"m": _Track()}, brake_starts={}, sim=sim, _clear_map=None,
-                                 frames=SimpleNamespace(conflicts=None))
-        plugin._may_drive_on = types.MethodType(RiskPlugin._may_drive_on, plugin)
+        plugin = _reacting(cfg, sim, "m")
         for k in range(1, 161):
             s.step()
             t = s.time_s
@@ -182,9 +188,7 @@ def test_it_waits_at_an_unregulated_junction_too_in_real_sumo(tmp_path):
     def release(cfg: PluginConfig) -> float | None:
         with SumoSession(SessionConfig(sumocfg=str(tmp_path / "u.sumocfg"), step_length_s=STEP_S, seed=0)) as s:
             sim = s.sim
-            plugin = SimpleNamespace(cfg=cfg, tracks={"v": _Track()}, brake_starts={}, sim=sim, _clear_map=None,
-                                     frames=SimpleNamespace(conflicts=None))
-            plugin._may_drive_on = types.MethodType(RiskPlugin._may_drive_on, plugin)
+            plugin = _reacting(cfg, sim, "v")
             for k in range(1, 161):
                 s.step()
                 if k % 10 == 0:
