@@ -9,7 +9,7 @@ STAMP := $(VENV)/.installed
 # (traffic-eval-N and traffic-calibration-eval-N are pattern targets: make skips pattern rules for .PHONY)
 .PHONY: venv demo test test-all lint clean traffic-data traffic-train traffic-calibrate traffic-eval traffic-pool \
 	traffic-recalibrate traffic-model traffic-brake-rule traffic-closed-loop traffic-decision \
-	traffic-familiarity traffic-uncertainty traffic-uncertainty-mixed traffic-closed-loop-ceiling traffic-warning traffic-ablation traffic-closed-loop-31 \
+	traffic-familiarity traffic-uncertainty traffic-uncertainty-mixed traffic-closed-loop-ceiling traffic-until-clear traffic-warning traffic-ablation traffic-closed-loop-31 \
 	traffic-fallback-loop traffic-domain-loop traffic-mixed-head
 
 $(STAMP): pyproject.toml Makefile
@@ -320,6 +320,13 @@ traffic-uncertainty-mixed: $(STAMP)
 	    --variants dpm --react brake --fallback $$fb $(subst --model traffic,--model $(or $(MODEL),mixed),$(LOOP_FLAGS)) || exit 1; done
 	$(VENV)/bin/python docs/experiments/mixed-head-2026-12-25/closed_loop_table.py $(TRAFFIC)/closed_loop45 \
 	  "the mixed flag, --fallback ttc=$(TRAFFIC)/fallback45_ttc" "the mixed flag, --fallback either=$(TRAFFIC)/fallback45_either"
+
+# Issue 31, a brake that waits for the crossing traffic (docs/traffic.md §5 "A brake that waits for the crossing
+# traffic"; after traffic-closed-loop-ceiling, on traffic_out/mixed): --brake-until-clear 1 on the calibration nets
+# of seed 41 and the held-out ones of seed 45, and the perfect warning 3 s ahead with it; the tables' commands are
+# in the experiment's README
+traffic-until-clear: $(STAMP)
+	PY=$(VENV)/bin/python bash docs/experiments/until-clear-2026-12-25/chain.sh
 
 # Issue 31, where the closed loop's collisions go (docs/traffic.md §5 "Where the closed loop's collisions go";
 # `make traffic-closed-loop-ceiling RECIPE=mixed TRAFFIC=traffic_out/mixed`, after traffic-closed-loop-45 with
