@@ -162,9 +162,9 @@ def _add_plugin_args(p: argparse.ArgumentParser, *, model_field: str) -> None:
            help="s a braked vehicle waits after its warning clears before it drives on")
     option(p, "--brake-until-clear", type=float, field="PluginConfig.brake_until_clear_s", metavar="MARGIN_S",
            default_text="none: drive on once --brake-release has passed",
-           help="after --brake-release, keep a braked vehicle stopped while a foe sharing a junction conflict with it "
-                "(SUMO's getJunctionFoes) would be in that conflict within MARGIN_S of the time the vehicle needs to "
-                "drive through it (at most 15 s more)")
+           help="after --brake-release, keep a braked vehicle stopped while a foe at the junction ahead (the conflict "
+                "sensor's crossing points) would be in their shared conflict area within MARGIN_S of the time the "
+                "vehicle needs to drive through it (at most 15 s more)")
     option(p, "--no-brake-in-junction", action="store_true", field="PluginConfig.brake_in_junction",
            help="a vehicle already inside a junction does not start a brake: it drives on and clears the junction "
                 "(a brake begun before still holds)")

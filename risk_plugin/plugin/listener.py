@@ -44,6 +44,7 @@ from risk_plugin.plugin.config import (
     served_state_index,
     smoothed_risk,
 )
+from risk_plugin.sim.conflict import time_to_reach_s
 from risk_plugin.sim.equip import EquipPolicy, sensor_seed
 from risk_plugin.sim.frames import FRAME_PERIOD_S, ActionFn, FrameLoop, RecordConfig, sumo_action
 
@@ -140,9 +141,7 @@ def conflict_clear(foes: list[tuple[float, ...]], *, ego_dist_m: Any, ego_exit_m
     for (foe_dist, foe_exit, foe_speed, *_), e_dist, e_exit in zip(foes, ego_dist_m, ego_exit_m, strict=True):
         if foe_exit <= 0 or e_exit <= 0:
             continue  # one of the two has left this conflict
-        moving = foe_speed > 0.1
-        foe_in = foe_dist / foe_speed if moving and foe_dist > 0 else (0.0 if foe_dist <= 0 else math.inf)
-        foe_out = foe_exit / foe_speed if moving else math.inf
+        foe_in, foe_out = time_to_reach_s(foe_dist, foe_speed), time_to_reach_s(foe_exit, foe_speed)
         ego_in = time_to_travel_s(e_dist, ego_speed_mps, ego_accel_mps2)
         ego_out = time_to_travel_s(e_exit, ego_speed_mps, ego_accel_mps2)
         if foe_in < ego_out + margin_s and foe_out > ego_in - margin_s:

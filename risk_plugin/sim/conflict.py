@@ -35,6 +35,7 @@ checks that a run read every frame is the run unread.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -120,8 +121,8 @@ def conflict_row(ego_dist_m: float, ego_exit_m: float, ego_speed_mps: float,
     ego_d, ego_x = np.broadcast_to(ego_dist_m, (len(foes),)), np.broadcast_to(ego_exit_m, (len(foes),))
     best, count = None, 0
     for k, (foe_d, foe_x, v_foe, ego_yields, foe_yields) in enumerate(foes):
-        te, tf = _time_to(ego_d[k], ego_speed_mps, h), _time_to(foe_d, v_foe, h)
-        te_out, tf_out = _time_to(ego_x[k], ego_speed_mps, h), _time_to(foe_x, v_foe, h)
+        te, tf = time_to_reach_s(ego_d[k], ego_speed_mps, h), time_to_reach_s(foe_d, v_foe, h)
+        te_out, tf_out = time_to_reach_s(ego_x[k], ego_speed_mps, h), time_to_reach_s(foe_x, v_foe, h)
         gap = h if (te >= h and tf >= h) else min(max(max(te - tf_out, tf - te_out), -h), h)
         count += int(gap < cfg.overlap_within_s)
         key = (gap, max(te, tf))
@@ -133,7 +134,9 @@ def conflict_row(ego_dist_m: float, ego_exit_m: float, ego_speed_mps: float,
     return row
 
 
-def _time_to(dist_m: float, speed_mps: float, horizon_s: float) -> float:
+def time_to_reach_s(dist_m: float, speed_mps: float, horizon_s: float = math.inf) -> float:
+    """Seconds until a front ``dist_m`` away reaches it at constant ``speed_mps`` (0 once there; a vehicle at
+    rest never does: ``horizon_s``), at most ``horizon_s``."""
     if dist_m <= 0.0:
         return 0.0
     return horizon_s if speed_mps < _AT_REST_MPS else min(dist_m / speed_mps, horizon_s)
@@ -280,17 +283,17 @@ class ConflictMap:
 
     def foes_ahead(self, vehicle_id: str) -> tuple[np.ndarray, np.ndarray, float, list[tuple[float, float, float, bool, bool]]]:
         """The conflicts of ``vehicle_id`` at the next junction on its route (or the one it is in): its
-        distances to entering and leaving each conflict area (m, one per foe), its speed, and per foe
+        distances to entering and leaving each conflict area (m, one per foe), its speed (0 with no junction
+        ahead), and per foe
         ``(distance to entering, to leaving, speed, ego yields, foe yields)``; foes already through, and
         conflicts the ego has passed, left out."""
         sim = self.sim
         t = float(sim.simulation.getTime())
         if t != self._tick:  # a new step: the vehicles on each lane (and their routes, speeds) are read afresh
             self._tick, self._on_lane, self._next_edge, self._kinematics = t, {}, {}, {}
-        speed = float(sim.vehicle.getSpeed(vehicle_id))
         ahead = self._next_connection(vehicle_id)
-        if ahead is None:
-            return np.zeros(0), np.zeros(0), speed, []
+        if ahead is None:  # nothing to cross: its speed is not asked (read runs for every tracked vehicle and frame)
+            return np.zeros(0), np.zeros(0), 0.0, []
         junction, mine, to_start = ahead
         length = float(sim.vehicle.getLength(vehicle_id))
         prio_over_me = self._has_priority_over(mine)
@@ -318,7 +321,7 @@ class ConflictMap:
                     ego_x.append(to_start + x.at_m + _HALF_WIDTH_M + length)
                     foes.append((foe_d - _HALF_WIDTH_M, foe_exit, foe_speed, *yields))
         keep = [k for k in range(len(foes)) if ego_x[k] > 0]  # the ego has not passed that point yet
-        return np.array(ego_d)[keep], np.array(ego_x)[keep], speed, [foes[k] for k in keep]
+        return np.array(ego_d)[keep], np.array(ego_x)[keep], float(sim.vehicle.getSpeed(vehicle_id)), [foes[k] for k in keep]
 
     def read(self, vehicle_id: str) -> np.ndarray:
         """One frame's :data:`CONFLICT_COLUMNS` for ``vehicle_id``."""
